@@ -1,0 +1,317 @@
+"""Every parameter of mjx_clutter, with units, in one place.
+
+Each dataclass is constructible with no arguments; the defaults are the paper's settings where the
+paper gives one, and physically sensible, documented choices where it is silent (README, "Choices").
+Fields that fix array shapes or loop counts are static under `jax.jit`; the rest may be traced.
+All lengths are metres, angles radians, times seconds, masses kilograms, unless a name says `_px`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+MAX_BLOCKS = 8
+CUBE = "cube"
+LONG = "long"
+BLOCK_KINDS = (CUBE, LONG)
+
+
+def _require(cond: bool, name: str, msg: str) -> None:
+    if not cond:
+        raise ValueError(f"{name}: {msg}")
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """The MJCF scene: table, blocks, gripper, physics options."""
+
+    table_size: float = 0.4
+    """Side of the square table top (m). The paper's table is 0.4 m x 0.4 m."""
+    n_blocks: int = 8
+    """Block bodies in the model (block0 ... block{n-1}); at most 8. Unused ones are parked."""
+    n_long: int = 4
+    """How many of the block bodies are long 4x8x4 cm blocks (the last `n_long` slots); the others
+    are 4x4x4 cm cubes."""
+    cube_size: tuple[float, float, float] = (0.04, 0.04, 0.04)
+    """Full extents of a cube (m): x, y, z."""
+    long_size: tuple[float, float, float] = (0.08, 0.04, 0.04)
+    """Full extents of a long block (m): x (long side), y, z."""
+    block_mass: float = 0.05
+    """Mass of every block (kg)."""
+    block_friction: float = 0.8
+    """Sliding friction coefficient of blocks and table (MuJoCo takes the max of a pair)."""
+    finger_friction: float = 1.5
+    """Sliding friction coefficient of the fingertips, high enough to hold a block."""
+    max_opening: float = 0.07
+    """Largest distance between the inner faces of the two fingers (m): the gripper's opening."""
+    finger_thickness: float = 0.01
+    """Finger extent along the closing direction (m)."""
+    finger_width: float = 0.02
+    """Finger extent across the closing direction (m)."""
+    finger_length: float = 0.06
+    """Finger extent vertically (m); the palm sits above, so blocks up to this tall fit."""
+    finger_force: float = 15.0
+    """Largest force each finger's actuator applies (N)."""
+    gripper_mass: float = 0.4
+    """Mass of the gripper's palm carriage (kg); each finger adds 0.05 kg."""
+    gripper_kp: float = 4000.0
+    """Stiffness of the x, y, z position actuators (N/m); critically damped."""
+    yaw_kp: float = 40.0
+    """Stiffness of the yaw position actuator (N m / rad); critically damped."""
+    finger_kp: float = 2000.0
+    """Stiffness of the finger position actuator (N/m); force-limited by `finger_force`."""
+    timestep: float = 0.005
+    """Physics time step (s)."""
+    iterations: int = 6
+    """Solver iterations: 4 in float32 flipped a landing long block in 1 of 8-16 worlds; 6 did not."""
+    ls_iterations: int = 8
+    """Solver line-search iterations."""
+    cone: str = "pyramidal"
+    """Friction cone, "pyramidal" or "elliptic" (elliptic keeps slanted pushes on their line, at
+    about 22% more physics cost)."""
+    max_contact_points: int = 64
+    """MJX contact-point cap per world: a packed layout reaches 48, a grasp 40, a push 43."""
+    max_geom_pairs: int = 12
+    """MJX cap on box-box candidate pairs per world (the plane table is exempt)."""
+    park_height: float = 1.0
+    """Height (m) above the table where removed or unused blocks are held, out of every contact
+    and above the camera's ray origin."""
+
+    def __post_init__(self) -> None:
+        _require(self.table_size > 0, "table_size", "must be positive")
+        _require(1 <= self.n_blocks <= MAX_BLOCKS, "n_blocks", f"must be in [1, {MAX_BLOCKS}]")
+        _require(0 <= self.n_long <= self.n_blocks, "n_long", "must be in [0, n_blocks]")
+        for name in ("cube_size", "long_size"):
+            v = getattr(self, name)
+            _require(len(v) == 3 and all(s > 0 for s in v), name, "needs 3 positive extents")
+        for name in (
+            "block_mass", "block_friction", "finger_friction", "max_opening", "finger_thickness",
+            "finger_width", "finger_length", "finger_force", "gripper_mass", "gripper_kp",
+            "yaw_kp", "finger_kp", "timestep", "park_height",
+        ):
+            _require(getattr(self, name) > 0, name, "must be positive")
+        _require(self.iterations >= 1, "iterations", "must be >= 1")
+        _require(self.ls_iterations >= 1, "ls_iterations", "must be >= 1")
+        _require(self.cone in ("pyramidal", "elliptic"), "cone", "must be pyramidal or elliptic")
+        _require(self.max_contact_points >= 1, "max_contact_points", "must be >= 1")
+        _require(self.max_geom_pairs >= 1, "max_geom_pairs", "must be >= 1")
+
+    def block_kind(self, i: int) -> str:
+        """Kind of block slot i: "cube" or "long"."""
+        return LONG if i >= self.n_blocks - self.n_long else CUBE
+
+    def block_extents(self, i: int) -> tuple[float, float, float]:
+        """Full extents (m) of block slot i."""
+        return self.long_size if self.block_kind(i) == LONG else self.cube_size
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """The top-down orthographic camera over the table (height maps)."""
+
+    grasp_res: int = 288
+    """Side (pixels) of the height map used for grasp detection."""
+    policy_res: int = 84
+    """Side (pixels) of the height map given to the policy; rendered directly, not resized."""
+    table_size: float = 0.4
+    """Side of the imaged square (m); equal to the table's, so the map covers the table top."""
+    ray_origin_z: float = 0.5
+    """Height (m) the vertical rays start from: above any block on the table, below parked ones."""
+
+    def __post_init__(self) -> None:
+        _require(self.grasp_res > 0, "grasp_res", "must be positive")
+        _require(self.policy_res > 0, "policy_res", "must be positive")
+        _require(self.table_size > 0, "table_size", "must be positive")
+        _require(self.ray_origin_z > 0, "ray_origin_z", "must be positive")
+
+
+@dataclass(frozen=True)
+class GraspConfig:
+    """The morphology grasp detector (the paper's Algorithm 1). Defaults are for 288x288 maps of
+    the 0.4 m table (720 px per m)."""
+
+    height_threshold: float = 0.01
+    """Binary image: a pixel is object where the height map exceeds this (m)."""
+    tau: float = 0.01
+    """Validity margin (m): each fingertip landing patch must be lower than the grasp centre by
+    more than tau."""
+    delta_px: float = 43.2
+    """Largest grasp width (pixels): the opening (0.07 m) less 5 mm clearance per finger, 0.06 m."""
+    finger_clearance_px: float = 3.6
+    """Gap (pixels) between the rectangle's short side and the finger's inner face (5 mm)."""
+    finger_thickness_px: float = 7.2
+    """Finger extent along the closing direction (pixels), 10 mm."""
+    finger_width_px: float = 14.4
+    """Finger extent across the closing direction (pixels), 20 mm."""
+    max_regions: int = 16
+    """Static cap on connected regions considered per image (at least 16)."""
+    mode: str = "optimized"
+    """"optimized" (validity rule and delta) or "original" (every region, no rule, no delta)."""
+    connectivity: int = 8
+    """Pixel connectivity of regions, 4 or 8 (8 matches cv2.connectedComponents' default)."""
+
+    def __post_init__(self) -> None:
+        _require(self.height_threshold > 0, "height_threshold", "must be positive")
+        _require(self.tau >= 0, "tau", "must be >= 0")
+        _require(self.delta_px > 0, "delta_px", "must be positive")
+        _require(self.max_regions >= 1, "max_regions", "must be >= 1")
+        _require(self.mode in ("original", "optimized"), "mode", "must be original or optimized")
+        _require(self.connectivity in (4, 8), "connectivity", "must be 4 or 8")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The clutter-clearing environment: arrangements, primitives, episode rules, rewards."""
+
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    grasp: GraspConfig = field(default_factory=GraspConfig)
+    scenario: str = "random"
+    """"random", "test1", "test2", or the path of an arrangement JSON file."""
+    min_blocks: int = 1
+    """Random drops place k blocks, k uniform in [min_blocks, max_blocks]."""
+    max_blocks: int = 8
+    """Upper end of k for random drops (at most scene.n_blocks)."""
+    drop_region: float = 0.24
+    """Side (m) of the central square over which random drops are spread."""
+    drop_height: float = 0.03
+    """Height (m) of the lowest dropped block's centre; each further block is 0.045 m higher."""
+    settle_steps: int = 200
+    """Physics steps that a fresh arrangement settles for before the first image."""
+    decision_steps: int = 160
+    """Physics steps of one decision (a push or a grasp), the same for both (0.8 s at 5 ms)."""
+    push_distance: float = 0.1
+    """Length (m) of the straight push stroke."""
+    push_zone: float = 0.6
+    """Push start points cover a centred square of this fraction of the table side."""
+    push_min_height: float = 0.015
+    """Lowest fingertip height (m) while pushing: 1.5 cm above the table as in the paper."""
+    hover_height: float = 0.1
+    """Fingertip height (m) the gripper arrives at above a start point, clear of a two-block stack."""
+    grasp_depth: float = 0.025
+    """How far (m) below the grasp centre's top surface the fingertips descend."""
+    grasp_min_height: float = 0.004
+    """Lowest fingertip height (m) during a grasp (fingers do not collide with the table)."""
+    lift_height: float = 0.15
+    """Fingertip height (m) a grasp lifts to."""
+    lift_success_height: float = 0.1
+    """A grasp succeeds when a block's centre is above this height (m) at the end of the hold."""
+    change_threshold: float = 0.01
+    """A pixel of the 84x84 map changed when its height moved by more than this (m)."""
+    change_fraction: float = 0.005
+    """A push earns 0.5 when more than this fraction of the 84x84 pixels changed."""
+    max_pushes: int = 15
+    """An episode ends after this many pushes."""
+    max_failed_grasps: int = 2
+    """After this many failed grasps in a row the next decision is a push."""
+    max_decisions: int = 40
+    """Hard bound on decisions per episode, so every episode ends."""
+    input: str = "depth"
+    """Policy input: "depth" (1 channel), "rgb" (3) or "rgbd" (4)."""
+
+    def __post_init__(self) -> None:
+        _require(
+            1 <= self.min_blocks <= self.max_blocks <= self.scene.n_blocks,
+            "min_blocks/max_blocks",
+            f"need 1 <= min_blocks <= max_blocks <= n_blocks ({self.scene.n_blocks})",
+        )
+        _require(self.input in ("depth", "rgb", "rgbd"), "input", "must be depth, rgb or rgbd")
+        for name in ("settle_steps", "decision_steps", "max_pushes", "max_decisions"):
+            _require(getattr(self, name) >= 1, name, "must be >= 1")
+        for name in ("push_distance", "push_zone", "drop_region", "hover_height", "lift_height"):
+            _require(getattr(self, name) > 0, name, "must be positive")
+        _require(
+            abs(self.render.table_size - self.scene.table_size) < 1e-9,
+            "render.table_size",
+            "must equal scene.table_size",
+        )
+
+    @property
+    def obs_channels(self) -> int:
+        """Channels of the policy observation."""
+        return {"depth": 1, "rgb": 3, "rgbd": 4}[self.input]
+
+
+@dataclass(frozen=True)
+class TD3Config:
+    """TD3 for pushes and the training loop around it."""
+
+    num_envs: int = 4
+    """Parallel worlds."""
+    total_pushes: int = 400
+    """Training length in stored push transitions (summed over worlds)."""
+    seed: int = 0
+    """Random seed of everything: networks, noise, arrangements."""
+    gamma: float = 0.5
+    """Discount; the paper finds 0.5 best (0.9 and above worse)."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the critics."""
+    batch_size: int = 128
+    """Minibatch size of every update."""
+    tau: float = 0.01
+    """Polyak rate of the target networks."""
+    expl_noise: float = 0.2
+    """Std of the Gaussian exploration noise in training (action units)."""
+    target_noise: float = 0.1
+    """Std of the target-policy smoothing noise (not on a3)."""
+    target_noise_clip: float = 0.25
+    """Clip of the target-policy smoothing noise."""
+    eval_noise: float = 0.1
+    """Std of the Gaussian noise kept in evaluation (not on a3), as the paper does."""
+    policy_delay: int = 2
+    """Actor and target updates once every this many critic updates."""
+    buffer_size: int = 100_000
+    """Replay capacity in push transitions."""
+    warmup_pushes: int = 128
+    """Pushes with uniform random actions before the policy acts (summed over worlds)."""
+    updates_per_step: float = 0.25
+    """Gradient updates per stored push (update-to-data ratio)."""
+    steps_per_interval: int = 8
+    """Environment decisions (of every world) per jitted training interval."""
+    trunk_channels: tuple[int, ...] = (32, 64, 64)
+    """Channels of the convolutional trunk shared in design by actor and critics."""
+    hidden: int = 256
+    """Units of the fully connected layer after the trunk (SeLU)."""
+
+    def __post_init__(self) -> None:
+        _require(self.num_envs >= 1, "num_envs", "must be >= 1")
+        _require(self.total_pushes >= 1, "total_pushes", "must be >= 1")
+        _require(0 <= self.gamma < 1, "gamma", "must be in [0, 1)")
+        _require(self.batch_size >= 1, "batch_size", "must be >= 1")
+        _require(0 < self.tau <= 1, "tau", "must be in (0, 1]")
+        _require(self.buffer_size >= self.batch_size, "buffer_size", "must be >= batch_size")
+        _require(self.policy_delay >= 1, "policy_delay", "must be >= 1")
+        _require(self.updates_per_step >= 0, "updates_per_step", "must be >= 0")
+        _require(self.steps_per_interval >= 1, "steps_per_interval", "must be >= 1")
+
+
+def to_dict(cfg: Any) -> dict:
+    """A config dataclass (nested) as plain JSON-able data."""
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(cls: type, data: dict) -> Any:
+    """Rebuild a config dataclass from `to_dict` output; unknown keys raise ValueError."""
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(names)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown fields {sorted(unknown)}")
+    kwargs = {}
+    for k, v in data.items():
+        sub = {"scene": SceneConfig, "render": RenderConfig, "grasp": GraspConfig}.get(k)
+        if sub is not None and isinstance(v, dict):
+            v = from_dict(sub, v)
+        elif isinstance(v, list):
+            v = tuple(v)
+        kwargs[k] = v
+    return cls(**kwargs)
+
+
+def dumps(cfg: Any) -> str:
+    """JSON text of a config dataclass."""
+    return json.dumps(to_dict(cfg), indent=2, sort_keys=True)
