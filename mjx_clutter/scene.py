@@ -1,0 +1,362 @@
+"""The MJCF scene (table, blocks, gripper) and the arrangements of blocks on it.
+
+World frame: origin at the centre of the table top, z up. The table is a plane geom named `table`
+(a plane is exempt from MJX's box-box pair cap, and the fingers never touch it). Blocks are free
+bodies `block0` ... `block7`; the last `n_long` slots are 4x8x4 cm long blocks, the others 4 cm
+cubes. The gripper is a floating parallel-jaw hand: slide joints x, y, z and a yaw hinge carry a
+palm, two finger slides coupled by an equality close it; all are driven by position actuators, so
+friction of moving fingers, not a kinematic (mocap) body, carries a lifted block.
+
+qpos layout: [gx, gy, gz, gyaw, finger_l, finger_r] then 7 numbers (pos, quat) per block.
+gz is the height of the fingertips' lower ends; finger q is the half-opening (m).
+Blocks not in play are parked: held `park_height` above the table, far apart, out of every
+contact, above the camera's ray origin (the rollout resets their pose and velocity each step).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from mjx_clutter.config import BLOCK_KINDS, CUBE, LONG, MAX_BLOCKS, EnvConfig, SceneConfig
+
+GRIPPER_NQ = 6
+BLOCK_NQ = 7
+BLOCK_NV = 6
+# Geom groups: the renderer sees groups 0 (table) and 1 (blocks), never the gripper.
+TABLE_GROUP, BLOCK_GROUP, GRIPPER_GROUP = 0, 1, 3
+# Collision bits: blocks collide with everything; fingers (contype 2) only with blocks.
+BLOCK_COLORS = (
+    (0.85, 0.20, 0.20),
+    (0.20, 0.65, 0.25),
+    (0.20, 0.35, 0.85),
+    (0.90, 0.75, 0.15),
+    (0.65, 0.25, 0.75),
+    (0.15, 0.75, 0.80),
+    (0.95, 0.50, 0.15),
+    (0.55, 0.55, 0.55),
+)
+TABLE_COLOR = (0.35, 0.25, 0.18)
+# Gap (m) left between hand-placed blocks so nothing starts interpenetrating.
+PLACE_GAP = 0.0005
+
+
+def build_xml(cfg: SceneConfig) -> str:
+    """MJCF text of the scene for `cfg`."""
+    half = cfg.table_size / 2
+    t, w, ln = cfg.finger_thickness, cfg.finger_width, cfg.finger_length
+    fr = cfg.finger_friction
+    blocks = []
+    for i in range(cfg.n_blocks):
+        sx, sy, sz = (s / 2 for s in cfg.block_extents(i))
+        px, py, pz = park_position(i, cfg)
+        r, g, b = BLOCK_COLORS[i % len(BLOCK_COLORS)]
+        blocks.append(
+            f'    <body name="block{i}" pos="{px} {py} {pz}">\n'
+            f'      <freejoint name="block{i}"/>\n'
+            f'      <geom name="block{i}" type="box" size="{sx} {sy} {sz}" mass="{cfg.block_mass}"'
+            f' rgba="{r} {g} {b} 1" material="block" group="{BLOCK_GROUP}" contype="1"'
+            f' conaffinity="3" friction="{cfg.block_friction} 0.005 0.0001"/>\n'
+            f"    </body>"
+        )
+    palm_z = ln + 0.01
+    return f"""<mujoco model="mjx_clutter">
+  <compiler autolimits="true"/>
+  <option timestep="{cfg.timestep}" iterations="{cfg.iterations}"
+          ls_iterations="{cfg.ls_iterations}" cone="{cfg.cone}"/>
+  <custom>
+    <numeric name="max_contact_points" data="{cfg.max_contact_points}"/>
+    <numeric name="max_geom_pairs" data="{cfg.max_geom_pairs}"/>
+  </custom>
+  <asset>
+    <material name="table" rgba="{TABLE_COLOR[0]} {TABLE_COLOR[1]} {TABLE_COLOR[2]} 1"/>
+    <material name="block" rgba="1 1 1 1"/>
+    <material name="gripper" rgba="0.7 0.7 0.75 1"/>
+  </asset>
+  <worldbody>
+    <light pos="0 0 1.5" dir="0 0 -1" directional="true"/>
+    <camera name="top" pos="0 0 1.2" xyaxes="1 0 0 0 1 0"/>
+    <geom name="table" type="plane" size="{half} {half} 0.01" material="table"
+          group="{TABLE_GROUP}" contype="1" conaffinity="1"
+          friction="{cfg.block_friction} 0.005 0.0001"/>
+    <body name="gripper" gravcomp="1">
+      <joint name="gx" type="slide" axis="1 0 0" damping="1"/>
+      <joint name="gy" type="slide" axis="0 1 0" damping="1"/>
+      <joint name="gz" type="slide" axis="0 0 1" damping="1"/>
+      <joint name="gyaw" type="hinge" axis="0 0 1" armature="0.005" damping="0.1"/>
+      <geom name="palm" type="box" pos="0 0 {palm_z}" size="{cfg.max_opening / 2 + t} {w / 2} 0.01"
+            mass="{cfg.gripper_mass}" material="gripper" group="{GRIPPER_GROUP}"
+            contype="0" conaffinity="0"/>
+      <body name="finger_l" gravcomp="1">
+        <joint name="finger_l" type="slide" axis="-1 0 0" range="0 {cfg.max_opening / 2}"
+               armature="0.01" damping="1"/>
+        <geom name="finger_l" type="box" pos="{-t / 2} 0 {ln / 2}" size="{t / 2} {w / 2} {ln / 2}"
+              mass="0.05" material="gripper" group="{GRIPPER_GROUP}" contype="2" conaffinity="0"
+              friction="{fr} 0.005 0.0001"/>
+      </body>
+      <body name="finger_r" gravcomp="1">
+        <joint name="finger_r" type="slide" axis="1 0 0" range="0 {cfg.max_opening / 2}"
+               armature="0.01" damping="1"/>
+        <geom name="finger_r" type="box" pos="{t / 2} 0 {ln / 2}" size="{t / 2} {w / 2} {ln / 2}"
+              mass="0.05" material="gripper" group="{GRIPPER_GROUP}" contype="2" conaffinity="0"
+              friction="{fr} 0.005 0.0001"/>
+      </body>
+    </body>
+{chr(10).join(blocks)}
+  </worldbody>
+  <equality>
+    <joint joint1="finger_r" joint2="finger_l" polycoef="0 1 0 0 0" solref="0.004 1"/>
+  </equality>
+  <actuator>
+    <position name="gx" joint="gx" kp="{cfg.gripper_kp}" dampratio="1"/>
+    <position name="gy" joint="gy" kp="{cfg.gripper_kp}" dampratio="1"/>
+    <position name="gz" joint="gz" kp="{cfg.gripper_kp}" dampratio="1"/>
+    <position name="gyaw" joint="gyaw" kp="{cfg.yaw_kp}" dampratio="1"/>
+    <position name="fingers" joint="finger_l" kp="{cfg.finger_kp}" dampratio="1"
+              forcerange="{-cfg.finger_force} {cfg.finger_force}"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def build_model(cfg: SceneConfig | None = None) -> mujoco.MjModel:
+    """The scene's compiled MuJoCo model (table geom `table`, bodies `block0`...)."""
+    return mujoco.MjModel.from_xml_string(build_xml(cfg or SceneConfig()))
+
+
+def park_position(i: int, cfg: SceneConfig) -> tuple[float, float, float]:
+    """Where block slot i waits out of play (m): in the air, 0.15 m from its neighbours."""
+    return ((i - (MAX_BLOCKS - 1) / 2) * 0.15, 0.0, cfg.park_height)
+
+
+GRIPPER_PARK = (0.0, 0.0, 0.7, 0.0, 0.0, 0.0)
+"""Gripper qpos while out of the camera's view (fingertips 0.7 m up, closed)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Ids and static arrays resolved once from the model, with numpy.
+
+    Attributes:
+      n_blocks: block slots.
+      block_qadr: int[n] qpos address of each block's free joint.
+      block_vadr: int[n] qvel address of each block's free joint.
+      block_geom: int[n] geom id of each block.
+      block_half: f32[n, 3] half extents (m).
+      block_kind: tuple of "cube" / "long" per slot.
+      park_qpos: f32[n, 7] parked pose of each slot.
+      table_geom: geom id of the table.
+      finger_geoms: (left, right) geom ids.
+    """
+
+    n_blocks: int
+    block_qadr: np.ndarray
+    block_vadr: np.ndarray
+    block_geom: np.ndarray
+    block_half: np.ndarray
+    block_kind: tuple[str, ...]
+    park_qpos: np.ndarray
+    table_geom: int
+    finger_geoms: tuple[int, int]
+
+
+def layout(model: mujoco.MjModel, cfg: SceneConfig) -> Layout:
+    """Resolve names to ids for `model` built from `cfg`."""
+    n = cfg.n_blocks
+    jid = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"block{i}") for i in range(n)]
+    gid = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"block{i}") for i in range(n)]
+    park = np.zeros((n, 7), np.float32)
+    for i in range(n):
+        park[i, :3] = park_position(i, cfg)
+        park[i, 3] = 1.0
+    return Layout(
+        n_blocks=n,
+        block_qadr=np.array([model.jnt_qposadr[j] for j in jid], np.int32),
+        block_vadr=np.array([model.jnt_dofadr[j] for j in jid], np.int32),
+        block_geom=np.array(gid, np.int32),
+        block_half=np.array([model.geom_size[g] for g in gid], np.float32),
+        block_kind=tuple(cfg.block_kind(i) for i in range(n)),
+        park_qpos=park,
+        table_geom=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "table"),
+        finger_geoms=(
+            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "finger_l"),
+            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "finger_r"),
+        ),
+    )
+
+
+def yaw_quat(yaw):
+    """Quaternion (w, x, y, z) of a rotation by `yaw` (rad) about z; works on numpy and jax."""
+    xp = jnp if isinstance(yaw, jax.Array) else np
+    return xp.stack([xp.cos(yaw / 2), 0 * yaw, 0 * yaw, xp.sin(yaw / 2)], axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Arrangements: lists of {"size": "cube"|"long", "x": m, "y": m, "yaw": rad}.
+
+
+def _corners(obj: dict, cfg: SceneConfig) -> np.ndarray:
+    ext = cfg.long_size if obj["size"] == LONG else cfg.cube_size
+    hx, hy = ext[0] / 2, ext[1] / 2
+    c, s = math.cos(obj["yaw"]), math.sin(obj["yaw"])
+    local = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
+    rot = np.array([[c, -s], [s, c]])
+    return local @ rot.T + np.array([obj["x"], obj["y"]])
+
+
+def _overlap(a: np.ndarray, b: np.ndarray, tol: float = 1e-4) -> bool:
+    # Separating-axis test of two convex quadrilaterals; touching (within tol) is not overlap.
+    for poly in (a, b):
+        for k in range(4):
+            e = poly[(k + 1) % 4] - poly[k]
+            n = np.array([-e[1], e[0]]) / np.linalg.norm(e)
+            pa, pb = a @ n, b @ n
+            if pa.max() <= pb.min() + tol or pb.max() <= pa.min() + tol:
+                return False
+    return True
+
+
+def validate_arrangement(objects: list, cfg: SceneConfig) -> list[dict]:
+    """Check an arrangement and return it normalised; raise ValueError naming the problem.
+
+    Each object needs "size" ("cube" | "long"), "x", "y" (m, table-centred) and "yaw" (rad,
+    default 0). Objects must lie wholly on the table, must not overlap, and must fit the scene's
+    block slots (at most `n_blocks - n_long` cubes and `n_long` long blocks).
+    """
+    if not isinstance(objects, list) or not objects:
+        raise ValueError("objects: must be a non-empty list")
+    out = []
+    for k, o in enumerate(objects):
+        if not isinstance(o, dict):
+            raise ValueError(f"objects[{k}]: must be an object with size, x, y, yaw")
+        size = o.get("size")
+        if size not in BLOCK_KINDS:
+            raise ValueError(f"objects[{k}].size: must be one of {BLOCK_KINDS}, got {size!r}")
+        try:
+            norm = {"size": size, "x": float(o["x"]), "y": float(o["y"])}
+            norm["yaw"] = float(o.get("yaw", 0.0))
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"objects[{k}]: x, y must be numbers (m), yaw a number (rad)") from e
+        if not all(math.isfinite(norm[f]) for f in ("x", "y", "yaw")):
+            raise ValueError(f"objects[{k}]: x, y, yaw must be finite")
+        half = cfg.table_size / 2
+        if np.abs(_corners(norm, cfg)).max() > half + 1e-9:
+            raise ValueError(f"objects[{k}]: off the table (|x|, |y| of a corner > {half} m)")
+        out.append(norm)
+    for a in range(len(out)):
+        for b in range(a + 1, len(out)):
+            if _overlap(_corners(out[a], cfg), _corners(out[b], cfg)):
+                raise ValueError(f"objects[{a}] and objects[{b}]: overlap")
+    n_cube = sum(o["size"] == CUBE for o in out)
+    n_long = len(out) - n_cube
+    if n_cube > cfg.n_blocks - cfg.n_long or n_long > cfg.n_long:
+        raise ValueError(
+            f"objects: {n_cube} cubes and {n_long} long blocks do not fit the scene's "
+            f"{cfg.n_blocks - cfg.n_long} cube and {cfg.n_long} long block slots"
+        )
+    return out
+
+
+def load_arrangement(path: str | pathlib.Path, cfg: SceneConfig) -> list[dict]:
+    """Read and validate an arrangement JSON file `{"objects": [...]}`; ValueError if bad."""
+    try:
+        data = json.loads(pathlib.Path(path).read_text())
+    except FileNotFoundError as e:
+        raise ValueError(f"arrangement {path}: no such file") from e
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"arrangement {path}: not valid JSON ({e})") from e
+    if not isinstance(data, dict) or "objects" not in data:
+        raise ValueError(f'arrangement {path}: needs a top-level {{"objects": [...]}}')
+    return validate_arrangement(data["objects"], cfg)
+
+
+def _row(kind: str, n: int, x0: float, y: float, yaw: float, cfg: SceneConfig) -> list[dict]:
+    """n blocks side by side along x, centred on x0 + their half span."""
+    ext = cfg.long_size if kind == LONG else cfg.cube_size
+    along = ext[1] if abs(math.sin(yaw)) > 0.5 else ext[0]
+    step = along + PLACE_GAP
+    return [{"size": kind, "x": x0 + k * step, "y": y, "yaw": yaw} for k in range(n)]
+
+
+def fixed_arrangement(name: str, cfg: SceneConfig) -> list[dict]:
+    """The hand-placed layouts of tightly touching blocks.
+
+    test1: two tight packs. Four long blocks side by side (long sides touching) form one
+      8 x 16 cm slab; four cubes form an 8 x 8 cm square. Every region is at least 8 cm across,
+      wider than the gripper's opening, so no grasp exists until pushes separate blocks.
+    test2: a pinwheel of four long blocks around a centre cube (one 12 x 12 cm square) and an L of
+      three cubes (8 x 8 cm bounding box): no grasp until pushes break them up.
+    """
+    c, lg = cfg.cube_size[0] + PLACE_GAP, cfg.long_size[1] + PLACE_GAP
+    if name == "test1":
+        objs = [{"size": LONG, "x": -0.07, "y": -0.06 + k * lg, "yaw": 0.0} for k in range(4)]
+        objs += [
+            {"size": CUBE, "x": 0.06 + dx * c, "y": 0.03 + dy * c, "yaw": 0.0}
+            for dx in (0, 1)
+            for dy in (0, 1)
+        ]
+    elif name == "test2":
+        a = cfg.long_size[0] / 2 - cfg.cube_size[0] / 2 + PLACE_GAP / 2  # 2 cm + gap/2
+        b = cfg.long_size[1] / 2 + cfg.cube_size[0] / 2 + PLACE_GAP  # 4 cm + gap
+        cx, cy = -0.05, 0.0
+        objs = [
+            {"size": CUBE, "x": cx, "y": cy, "yaw": 0.0},
+            {"size": LONG, "x": cx + a, "y": cy + b, "yaw": 0.0},
+            {"size": LONG, "x": cx - b, "y": cy + a, "yaw": math.pi / 2},
+            {"size": LONG, "x": cx - a, "y": cy - b, "yaw": 0.0},
+            {"size": LONG, "x": cx + b, "y": cy - a, "yaw": math.pi / 2},
+        ]
+        objs += [
+            {"size": CUBE, "x": 0.1, "y": 0.07, "yaw": 0.0},
+            {"size": CUBE, "x": 0.1 + c, "y": 0.07, "yaw": 0.0},
+            {"size": CUBE, "x": 0.1, "y": 0.07 - c, "yaw": 0.0},
+        ]
+    else:
+        raise ValueError(f"scenario: unknown fixed arrangement {name!r} (test1 or test2)")
+    return validate_arrangement(objs, cfg)
+
+
+def arrangement_qpos(objects: list[dict], lay: Layout, cfg: SceneConfig) -> np.ndarray:
+    """Block part of qpos (f32[n_blocks, 7]) placing `objects` at rest on the table.
+
+    Objects take the free slots of their kind in order; slots left over are parked.
+    """
+    q = lay.park_qpos.copy()
+    free = {
+        kind: [i for i in range(lay.n_blocks) if lay.block_kind[i] == kind] for kind in BLOCK_KINDS
+    }
+    for o in objects:
+        i = free[o["size"]].pop(0)
+        q[i, :3] = (o["x"], o["y"], lay.block_half[i, 2] + 1e-4)
+        q[i, 3:] = yaw_quat(np.float32(o["yaw"]))
+    return q
+
+
+def random_drop(rng: jax.Array, lay: Layout, cfg: EnvConfig) -> tuple[jax.Array, jax.Array]:
+    """A random drop of k blocks, k uniform in [min_blocks, max_blocks] (jittable).
+
+    Returns:
+      qpos f32[n_blocks, 7]: dropped blocks spread over the central `drop_region` square with
+        random yaw, one above another (0.045 m apart) so none starts interpenetrating; the others
+        parked. They fall and settle under physics afterwards.
+      active bool[n_blocks]: which slots are in play.
+    """
+    n = lay.n_blocks
+    k_rng, perm_rng, xy_rng, yaw_rng = jax.random.split(rng, 4)
+    k = jax.random.randint(k_rng, (), cfg.min_blocks, cfg.max_blocks + 1)
+    order = jax.random.permutation(perm_rng, n)  # order[r] = slot dropped r-th
+    rank = jnp.zeros(n, jnp.int32).at[order].set(jnp.arange(n))
+    active = rank < k
+    xy = jax.random.uniform(xy_rng, (n, 2), minval=-0.5, maxval=0.5) * cfg.drop_region
+    yaw = jax.random.uniform(yaw_rng, (n,), minval=-jnp.pi, maxval=jnp.pi)
+    z = cfg.drop_height + 0.045 * rank
+    pose = jnp.concatenate([xy, z[:, None], yaw_quat(yaw)], axis=-1)
+    qpos = jnp.where(active[:, None], pose, jnp.asarray(lay.park_qpos))
+    return qpos, active
