@@ -66,7 +66,7 @@ class SceneConfig:
     timestep: float = 0.005
     """Physics time step (s)."""
     iterations: int = 6
-    """Solver iterations: 4 in float32 flipped a landing long block in 1 of 8-16 worlds; 6 did not."""
+    """Solver iterations: 4 in float32 flipped a landing long block in 1 of 8-16 worlds."""
     ls_iterations: int = 8
     """Solver line-search iterations."""
     cone: str = "pyramidal"
@@ -190,7 +190,7 @@ class EnvConfig:
     push_min_height: float = 0.015
     """Lowest fingertip height (m) while pushing: 1.5 cm above the table as in the paper."""
     hover_height: float = 0.1
-    """Fingertip height (m) the gripper arrives at above a start point, clear of a two-block stack."""
+    """Fingertip height (m) the gripper arrives at above a start point, over a 2-block stack."""
     grasp_depth: float = 0.025
     """How far (m) below the grasp centre's top surface the fingertips descend."""
     grasp_min_height: float = 0.004
