@@ -209,6 +209,8 @@ class EnvConfig:
     """After this many failed grasps in a row the next decision is a push."""
     max_decisions: int = 40
     """Hard bound on decisions per episode, so every episode ends."""
+    grasp_only: bool = False
+    """Never push: where a push would be needed the episode ends, uncleared (VPG's baseline)."""
     input: str = "depth"
     """Policy input: "depth" (1 channel), "rgb" (3) or "rgbd" (4)."""
 
@@ -276,7 +278,10 @@ class TD3Config:
     trunk_channels: tuple[int, ...] = (32, 64, 64)
     """Channels of the convolutional trunk shared in design by actor and critics."""
     hidden: int = 256
-    """Units of the fully connected layer after the trunk (SeLU)."""
+    """Units of the fully connected layer after the trunk (SeLU); also the width of the critic's
+    action features and of its layer after the concatenation."""
+    bn_momentum: float = 0.99
+    """Decay of the critics' BatchNorm running averages per critic update (flax `momentum`)."""
 
     def __post_init__(self) -> None:
         _require(self.num_envs >= 1, "num_envs", "must be >= 1")
@@ -288,6 +293,9 @@ class TD3Config:
         _require(self.policy_delay >= 1, "policy_delay", "must be >= 1")
         _require(self.updates_per_step >= 0, "updates_per_step", "must be >= 0")
         _require(self.steps_per_interval >= 1, "steps_per_interval", "must be >= 1")
+        _require(len(self.trunk_channels) >= 1, "trunk_channels", "needs at least one layer")
+        _require(self.hidden >= 1, "hidden", "must be >= 1")
+        _require(0 <= self.bn_momentum < 1, "bn_momentum", "must be in [0, 1)")
 
 
 def to_dict(cfg: Any) -> dict:
