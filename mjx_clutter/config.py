@@ -152,6 +152,13 @@ class GraspConfig:
     """"optimized" (validity rule and delta) or "original" (every region, no rule, no delta)."""
     connectivity: int = 8
     """Pixel connectivity of regions, 4 or 8 (8 matches cv2.connectedComponents' default)."""
+    label_iters: int = 32
+    """Static cap on rounds (count) of the labelling loop (hook to the smallest neighbouring label,
+    then two pointer jumps). Block scenes converge in about 5; 1-px mazes, spirals and percolation
+    noise of 288x288 in at most 10 (tests). An image still changing at the cap has found=False."""
+    max_hull_vertices: int = 64
+    """Static cap on convex-hull vertices (count) per region; block scenes have at most about 25.
+    A region with more is never a grasp candidate (its hull_ok is False)."""
 
     def __post_init__(self) -> None:
         _require(self.height_threshold > 0, "height_threshold", "must be positive")
@@ -160,6 +167,8 @@ class GraspConfig:
         _require(self.max_regions >= 1, "max_regions", "must be >= 1")
         _require(self.mode in ("original", "optimized"), "mode", "must be original or optimized")
         _require(self.connectivity in (4, 8), "connectivity", "must be 4 or 8")
+        _require(self.label_iters >= 1, "label_iters", "must be >= 1")
+        _require(self.max_hull_vertices >= 3, "max_hull_vertices", "must be >= 3")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,499 @@
+"""Jittable morphology grasp detector: the paper's Algorithm 1 in pure JAX.
+
+Pipeline on one height map (metres above the table), all shapes fixed, no host callbacks:
+
+1. binary = height > threshold;
+2. connected-component labelling by label propagation with hooking and pointer jumping under a
+   `lax.while_loop` with a static round cap (`label_components`);
+3. keep at most `max_regions` regions, the largest by pixel count;
+4. per region, the leftmost and rightmost pixel of every row (they contain every hull vertex), the
+   convex hull of those points by an exact slope test, and the minimum-area rectangle of the hull
+   by rotating calipers over the hull edges (equivalent to
+   `cv2.minAreaRect(cv2.convexHull(points))`, points the (column, row) of the region's pixels);
+5. the grasp line crosses the rectangle's short side through its centre; validity of the fingertip
+   landing patches, then the shortest valid width below delta.
+
+Pixel coordinates are OpenCV's: x = column, y = row, integer values are pixel centres. Angles are
+radians in pixel coordinates (x right, y down), wrapped to [-pi/2, pi/2) since the two fingers are
+symmetric. The OpenCV reference lives in tests/test_grasp.py only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax import lax
+
+from mjx_clutter.config import GraspConfig
+from mjx_clutter.render import pixel_angle_to_yaw, pixel_to_table
+
+
+@struct.dataclass
+class Regions:
+    """Per-region results, K = cfg.max_regions slots ordered by pixel count (largest first).
+
+    Empty slots have present False and zeros elsewhere.
+    """
+
+    present: jnp.ndarray
+    """bool[K]: the slot holds a region."""
+    root: jnp.ndarray
+    """i32[K]: raster index (row * W + column) of the region's first pixel; -1 if empty."""
+    size: jnp.ndarray
+    """i32[K]: pixel count."""
+    center: jnp.ndarray
+    """f32[K, 2]: rectangle centre (x = column, y = row), pixels."""
+    angle: jnp.ndarray
+    """f32[K]: closing direction (along the short side), radians in [-pi/2, pi/2)."""
+    width: jnp.ndarray
+    """f32[K]: short side as a pixel extent, OpenCV's centre-to-centre span + 1 (pixels)."""
+    length: jnp.ndarray
+    """f32[K]: long side, span + 1 (pixels)."""
+    hull_ok: jnp.ndarray
+    """bool[K]: the hull fitted in cfg.max_hull_vertices (else the rectangle is unreliable)."""
+    n_hull: jnp.ndarray
+    """i32[K]: hull vertices found (may exceed the cap)."""
+    valid: jnp.ndarray
+    """bool[K]: the fingertip validity rule holds (computed in both modes)."""
+    candidate: jnp.ndarray
+    """bool[K]: eligible for the final choice under cfg.mode."""
+
+
+@struct.dataclass
+class Grasp:
+    """The detector's answer for one height map (batch axes lead when vmapped)."""
+
+    found: jnp.ndarray
+    """bool[]: a grasp was chosen."""
+    center: jnp.ndarray
+    """f32[2]: grasp centre (x = column, y = row), pixels; (0, 0) when not found."""
+    angle: jnp.ndarray
+    """f32[]: fingers' closing direction, radians in pixel coordinates (x right, y down), in
+    [-pi/2, pi/2); 0 when not found."""
+    width: jnp.ndarray
+    """f32[]: object width between the fingers as a pixel extent (span between the outermost
+    pixel centres + 1), pixels; 0 when not found."""
+    index: jnp.ndarray
+    """i32[]: chosen slot of `regions`, -1 when not found."""
+    n_regions: jnp.ndarray
+    """i32[]: connected regions in the image before the max_regions cap."""
+    converged: jnp.ndarray
+    """bool[]: labelling reached its fixed point before cfg.label_iters rounds."""
+    regions: Regions
+    """Per-region rectangles and flags (for debugging and pictures)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Connected components.
+
+
+def _neighbour_min(lab: jnp.ndarray, fill: int, connectivity: int) -> jnp.ndarray:
+    """Min of each pixel's label and its neighbours' (i32[H, W]); off-image counts as `fill`."""
+    h, w = lab.shape
+    p = jnp.pad(lab, 1, constant_values=fill)
+    if connectivity == 8:
+        # Separable 3x3 min: columns then rows.
+        r = jnp.minimum(jnp.minimum(p[:, :-2], p[:, 1:-1]), p[:, 2:])
+        return jnp.minimum(jnp.minimum(r[:-2], r[1:-1]), r[2:])
+    m = jnp.minimum(lab, p[:-2, 1 : w + 1])
+    m = jnp.minimum(m, p[2:, 1 : w + 1])
+    m = jnp.minimum(m, p[1 : h + 1, :-2])
+    return jnp.minimum(m, p[1 : h + 1, 2:])
+
+
+def label_components(
+    binary: jnp.ndarray, connectivity: int = 8, max_iters: int = 32
+) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """Connected-component labels of a binary image, exact at convergence.
+
+    Every foreground pixel points at a pixel of its region (a forest of parent pointers over raster
+    indices, each pointer never larger than its pixel's index). A round: each pixel takes the
+    smallest label in its neighbourhood and hooks its parent onto it (scatter-min, so a whole tree
+    moves at once), then two pointer jumps flatten the trees. The fixed point (no label changed)
+    gives every region one label, the smallest raster index in it, because labels only ever copy
+    labels of connected pixels. Rounds grow with the depth of tree merging, not with the image
+    size: 1-px mazes with paths of 20k pixels converge in 9-10 rounds. At the cap the labels are
+    still a refinement of the true partition (never merging two regions), and `converged` is False.
+
+    Args:
+      binary: bool[H, W], foreground pixels.
+      connectivity: 4 or 8 (static).
+      max_iters: static cap on rounds.
+    Returns:
+      labels i32[H, W] (raster index of the region's first pixel; H * W on background),
+      rounds i32[] (rounds run, the last one unchanged if converged), converged bool[].
+    """
+    h, w = binary.shape
+    n = h * w
+    b = binary.reshape(-1)
+    lab0 = jnp.where(b, jnp.arange(n, dtype=jnp.int32), n)
+
+    def body(state):
+        lab, _, it = state
+        m = jnp.where(b, _neighbour_min(lab.reshape(h, w), n, connectivity).reshape(-1), n)
+        par = lab
+        grand = jnp.where(b, lab[jnp.minimum(par, n - 1)], n)
+        # Hook only when it lowers the parent's pointer: fewer atomics on the GPU.
+        tgt = jnp.where(m < grand, par, n)
+        new = lab.at[tgt].min(m, mode="drop")
+        new = jnp.minimum(new, m)
+        for _ in range(2):
+            new = jnp.where(b, new[jnp.minimum(new, n - 1)], n)
+        return new, jnp.any(new != lab), it + 1
+
+    lab, changed, it = lax.while_loop(
+        lambda s: s[1] & (s[2] < max_iters), body, (lab0, jnp.asarray(True), jnp.asarray(0))
+    )
+    return lab.reshape(h, w), it, ~changed
+
+
+# --------------------------------------------------------------------------------------------
+# Convex hull and minimum-area rectangle of each region.
+
+
+def _chain_vertices(x: jnp.ndarray, ok: jnp.ndarray, inv: jnp.ndarray) -> jnp.ndarray:
+    """Strict vertices of the convex minorant of points (x_r, r) over rows r where ok.
+
+    Row r is a vertex iff max_{j<r} s(j, r) < min_{k>r} s(r, k), s(a, b) = (x_b - x_a) / (b - a)
+    the slope dx/dy (a supporting line through it exists and it is not inside a straight run).
+    Slopes of small integers in float32 are safe to compare: distinct ones differ by at least
+    1 / 287^2 relative, far above rounding; equal ones (collinear points) may come out unequal
+    and keep a harmless extra vertex.
+
+    Args:
+      x: f32[K, H] chain abscissae; ok: bool[K, H]; inv: f32[H, H], 1 / (b - a) for a < b else 0.
+    Returns:
+      bool[K, H].
+    """
+    hh = x.shape[-1]
+    tri = jnp.arange(hh)[:, None] < jnp.arange(hh)[None, :]  # [a, b]: a < b
+    s = (x[:, None, :] - x[:, :, None]) * inv  # [k, a, b] = s(a, b)
+    pair = tri & ok[:, :, None] & ok[:, None, :]
+    incoming = jnp.max(jnp.where(pair, s, -jnp.inf), axis=1)  # over a < b, indexed by b
+    outgoing = jnp.min(jnp.where(pair, s, jnp.inf), axis=2)  # over b > a, indexed by a
+    return ok & (incoming < outgoing)
+
+
+def _min_area_rect(verts: jnp.ndarray, nv: jnp.ndarray):
+    """Minimum-area bounding rectangle of a convex polygon by rotating calipers (dense form).
+
+    Args:
+      verts: f32[K, V, 2] hull vertices in cyclic order (x, y), the first nv[k] of each valid.
+      nv: i32[K] vertex counts (clipped to V by the caller).
+    Returns:
+      centre f32[K, 2]; direction u f32[K, 2] (unit, along an edge); spans along u and along its
+      normal, f32[K] each (centre-to-centre pixel spans, as OpenCV's sides).
+    """
+    v = verts.shape[1]
+    i = jnp.arange(v)
+    valid_v = i[None, :] < nv[:, None]
+    nxt = jnp.where(i[None, :] + 1 < nv[:, None], i[None, :] + 1, 0)
+    d = jnp.take_along_axis(verts, nxt[..., None], axis=1) - verts  # edge vectors [K, V, 2]
+    ln = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    edge_ok = valid_v & (ln > 0.5)  # zero-length edges come from repeated vertices
+    u = d / jnp.maximum(ln, 1e-6)[..., None]
+    nrm = jnp.stack([-u[..., 1], u[..., 0]], axis=-1)
+    pu = jnp.einsum("kec,kvc->kev", u, verts)
+    pn = jnp.einsum("kec,kvc->kev", nrm, verts)
+    vv = valid_v[:, None, :]
+    umin = jnp.min(jnp.where(vv, pu, jnp.inf), -1)
+    umax = jnp.max(jnp.where(vv, pu, -jnp.inf), -1)
+    nmin = jnp.min(jnp.where(vv, pn, jnp.inf), -1)
+    nmax = jnp.max(jnp.where(vv, pn, -jnp.inf), -1)
+    area = jnp.where(edge_ok, (umax - umin) * (nmax - nmin), jnp.inf)
+    e = jnp.argmin(area, axis=1)
+    any_edge = jnp.any(edge_ok, axis=1)
+
+    def pick(a):
+        return jnp.take_along_axis(a, e[:, None], axis=1)[:, 0]
+
+    uu = jnp.take_along_axis(u, e[:, None, None], axis=1)[:, 0]
+    uu = jnp.where(any_edge[:, None], uu, jnp.array([1.0, 0.0]))
+    nn = jnp.stack([-uu[:, 1], uu[:, 0]], axis=-1)
+    su = jnp.where(any_edge, pick(umax) - pick(umin), 0.0)
+    sn = jnp.where(any_edge, pick(nmax) - pick(nmin), 0.0)
+    cu = jnp.where(any_edge, 0.5 * (pick(umax) + pick(umin)), 0.0)
+    cn = jnp.where(any_edge, 0.5 * (pick(nmax) + pick(nmin)), 0.0)
+    # A single point (no edge): its own centre.
+    cen = jnp.where(any_edge[:, None], cu[:, None] * uu + cn[:, None] * nn, verts[:, 0])
+    return cen, uu, su, sn
+
+
+def _largest(size: jnp.ndarray, k: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """The k largest entries of a sparse non-negative i32[H, W] map, ties to the lower raster index.
+
+    Same answer as `lax.top_k(size.ravel(), k)` without a sort of H * W entries (slow on CPU):
+    one pass of row maxima, then k picks, each re-reducing only the picked row.
+
+    Returns:
+      values i32[k] (descending), raster indices i32[k].
+    """
+    hh, ww = size.shape
+    cols = jnp.arange(ww, dtype=jnp.int32)
+    rmax = jnp.max(size, axis=1)
+    rarg = jnp.argmax(size, axis=1).astype(jnp.int32)  # first (lowest column) on ties
+
+    def pick(carry, i):
+        rmax, rarg, taken = carry
+        r = jnp.argmax(rmax).astype(jnp.int32)  # first (lowest row) on ties
+        idx = r * ww + rarg[r]
+        val = rmax[r]
+        taken = taken.at[i].set(idx)
+        # Re-reduce row r without the entries taken so far.
+        used = jnp.any(taken[:, None] == r * ww + cols[None, :], axis=0)
+        row = jnp.where(used, -1, size[r])
+        rmax = rmax.at[r].set(jnp.max(row))
+        rarg = rarg.at[r].set(jnp.argmax(row).astype(jnp.int32))
+        return (rmax, rarg, taken), (val, idx)
+
+    init = (rmax, rarg, jnp.full(k, -1, jnp.int32))
+    _, (vals, idxs) = lax.scan(pick, init, jnp.arange(k))
+    return vals, idxs
+
+
+def _wrap_half_pi(a: jnp.ndarray) -> jnp.ndarray:
+    """Angle modulo pi into [-pi/2, pi/2)."""
+    return jnp.mod(a + 0.5 * jnp.pi, jnp.pi) - 0.5 * jnp.pi
+
+
+# --------------------------------------------------------------------------------------------
+# Fingertip patches and the validity rule.
+
+
+def _patch_offsets(cfg: GraspConfig) -> jnp.ndarray:
+    """Sample offsets f32[S, 2] of a finger patch in its own frame (along, across), pixels.
+
+    A grid spaced at most 1 px covering thickness x width, edges included, so nearest-pixel
+    sampling visits every pixel the patch overlaps by more than half a pixel.
+    """
+    na = max(2, math.ceil(cfg.finger_thickness_px) + 1)
+    nc = max(2, math.ceil(cfg.finger_width_px) + 1)
+    a = jnp.linspace(-0.5 * cfg.finger_thickness_px, 0.5 * cfg.finger_thickness_px, na)
+    c = jnp.linspace(-0.5 * cfg.finger_width_px, 0.5 * cfg.finger_width_px, nc)
+    aa, cc = jnp.meshgrid(a, c, indexing="ij")
+    return jnp.stack([aa.reshape(-1), cc.reshape(-1)], axis=-1)
+
+
+def _finger_centres(center, angle, width, cfg: GraspConfig):
+    """Patch centres f32[..., 2, 2] (finger k, xy) and closing direction f32[..., 2]."""
+    u = jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1)
+    dist = 0.5 * width + cfg.finger_clearance_px + 0.5 * cfg.finger_thickness_px
+    off = dist[..., None] * u
+    return jnp.stack([center + off, center - off], axis=-2), u
+
+
+def _sample(height: jnp.ndarray, pts: jnp.ndarray) -> jnp.ndarray:
+    """Nearest-pixel heights at points f32[..., 2] (x, y); points off the image read 0 m."""
+    h, w = height.shape
+    ix = jnp.floor(pts[..., 0] + 0.5).astype(jnp.int32)
+    iy = jnp.floor(pts[..., 1] + 0.5).astype(jnp.int32)
+    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    val = height[jnp.clip(iy, 0, h - 1), jnp.clip(ix, 0, w - 1)]
+    return jnp.where(inside, val, 0.0)
+
+
+def _patch_points(center, angle, width, cfg: GraspConfig) -> jnp.ndarray:
+    """Sample points f32[..., 2, S, 2] of both finger patches, pixels (x, y)."""
+    fc, u = _finger_centres(center, angle, width, cfg)
+    nrm = jnp.stack([-u[..., 1], u[..., 0]], axis=-1)
+    off = _patch_offsets(cfg)  # [S, 2]
+    d = off[:, 0:1] * u[..., None, :] + off[:, 1:2] * nrm[..., None, :]  # [..., S, 2]
+    return fc[..., :, None, :] + d[..., None, :, :]
+
+
+# --------------------------------------------------------------------------------------------
+# Public API.
+
+
+def detect(height: jnp.ndarray, cfg: GraspConfig) -> Grasp:
+    """Grasp detection (Algorithm 1) on one height map.
+
+    Geometry per region: the minimum-area rectangle of the convex hull of its pixel centres
+    (x = column, y = row). The grasp line crosses the rectangle's short side through its centre:
+    `center` = rectangle centre, `angle` = direction of the short side (the closing direction),
+    `width` = short side as a pixel extent, i.e. OpenCV's centre-to-centre span + 1 px (what the
+    fingers must clear; a 28.8 px cube gives about 28-29.8).
+
+    Validity (pixels and metres): finger k in {+1, -1} lands on a patch centred at
+    center + k * (width / 2 + finger_clearance_px + finger_thickness_px / 2) * (cos angle,
+    sin angle), finger_thickness_px along the closing direction by finger_width_px across it. With
+    h the nearest-pixel height (m, 0 off the image) and H_k the max of h over a <= 1 px grid of
+    sample points covering patch k, a region is valid when h(center) - H_k > tau for both k.
+
+    Choice: "optimized" mode takes, among the valid regions with width < delta_px, the one with
+    the shortest width; "original" mode takes the shortest width among all regions, with no
+    validity rule and no delta. Ties go to the larger region. Regions beyond cfg.max_regions (the
+    smallest by pixel count, ties to the later raster index) and regions whose hull exceeds
+    cfg.max_hull_vertices are never chosen; an image whose labelling did not converge within
+    cfg.label_iters rounds gives found = False.
+
+    Args:
+      height: f32[H, W], metres above the table (0 = table).
+      cfg: GraspConfig (static: shapes and loop counts come from it).
+    Returns:
+      Grasp with scalar fields (vmap adds leading batch axes).
+    """
+    hh, ww = height.shape
+    n = hh * ww
+    k = cfg.max_regions
+    vmax = cfg.max_hull_vertices
+    height = height.astype(jnp.float32)
+    binary = height > cfg.height_threshold
+    lab, _, converged = label_components(binary, cfg.connectivity, cfg.label_iters)
+
+    flat = lab.reshape(-1)
+    bf = binary.reshape(-1)
+    rows = jnp.arange(hh, dtype=jnp.int32)
+    cols = jnp.arange(ww, dtype=jnp.int32)
+    colg = jnp.broadcast_to(cols[None, :], (hh, ww))
+    rowg = jnp.broadcast_to(rows[:, None], (hh, ww))
+
+    # Only run ends carry information: a row's extremes of a region are run starts / ends, and
+    # its pixel count is the sum of (end + 1) - start over its runs. Scattering from them alone
+    # keeps atomics few and uncontended.
+    left_bg = jnp.pad(binary, ((0, 0), (1, 0)))[:, :-1]
+    right_bg = jnp.pad(binary, ((0, 0), (0, 1)))[:, 1:]
+    start = binary & ~left_bg
+    end = binary & ~right_bg
+    contrib = jnp.where(start, -colg, 0) + jnp.where(end, colg + 1, 0)
+    sel = (start | end).reshape(-1)
+    size_at = (
+        jnp.zeros(n, jnp.int32).at[jnp.where(sel, flat, n)].add(contrib.reshape(-1), mode="drop")
+    )
+    is_root = bf & (flat == jnp.arange(n))
+    n_regions = jnp.sum(is_root).astype(jnp.int32)
+
+    top_size, top_root = _largest(size_at.reshape(hh, ww), k)
+    present = top_size > 0
+    slot_of = (
+        jnp.full(n + 1, k, jnp.int32)
+        .at[top_root]
+        .set(jnp.where(present, jnp.arange(k, dtype=jnp.int32), k))
+    )
+    slot = slot_of[flat].reshape(hh, ww)  # k for background and dropped regions
+
+    # Row extremes per slot: segment ids slot * H + row, dropped (>= K * H) for slot k.
+    seg_s = jnp.where(start, slot * hh + rowg, k * hh).reshape(-1)
+    seg_e = jnp.where(end, slot * hh + rowg, k * hh).reshape(-1)
+    big = jnp.int32(ww + 1)
+    xmin = jnp.full(k * hh, big).at[seg_s].min(colg.reshape(-1), mode="drop").reshape(k, hh)
+    xmax = jnp.full(k * hh, -1).at[seg_e].max(colg.reshape(-1), mode="drop").reshape(k, hh)
+    row_ok = xmin <= xmax
+
+    # Hull: convex minorant of the left ends, concave majorant of the right ends (x -> -x).
+    d = rows[None, :] - rows[:, None]
+    inv = jnp.where(d > 0, 1.0 / jnp.maximum(d, 1).astype(jnp.float32), 0.0)
+    xl = xmin.astype(jnp.float32)
+    xr = xmax.astype(jnp.float32)
+    vl = _chain_vertices(xl, row_ok, inv)
+    vr = _chain_vertices(-xr, row_ok, inv)
+    # Cyclic order: left chain top to bottom, then right chain bottom to top.
+    rf = rows.astype(jnp.float32)
+    px = jnp.concatenate([xl, xr[:, ::-1]], axis=1)  # [K, 2H]
+    py = jnp.broadcast_to(jnp.concatenate([rf, rf[::-1]])[None, :], px.shape)
+    flag = jnp.concatenate([vl, vr[:, ::-1]], axis=1)
+    pos = jnp.cumsum(flag, axis=1) - 1
+    n_hull = jnp.sum(flag, axis=1).astype(jnp.int32)
+    tgt = jnp.where(flag & (pos < vmax), pos, vmax)
+    pts = jnp.stack([px, py], axis=-1)
+    verts = jax.vmap(lambda t, p: jnp.zeros((vmax, 2), jnp.float32).at[t].set(p, mode="drop"))(
+        tgt, pts
+    )
+    hull_ok = present & (n_hull <= vmax)
+    cen, u, su, sn = _min_area_rect(verts, jnp.minimum(n_hull, vmax))
+
+    # Closing direction along the short side.
+    short_u = su <= sn
+    close = jnp.where(short_u[:, None], u, jnp.stack([-u[:, 1], u[:, 0]], axis=-1))
+    angle = _wrap_half_pi(jnp.arctan2(close[:, 1], close[:, 0]))
+    width = jnp.minimum(su, sn) + 1.0
+    length = jnp.maximum(su, sn) + 1.0
+
+    # Validity of the fingertip landing patches.
+    h_c = _sample(height, cen)
+    h_patch = jnp.max(_sample(height, _patch_points(cen, angle, width, cfg)), axis=-1)  # [K, 2]
+    valid = present & jnp.all(h_c[:, None] - h_patch > cfg.tau, axis=-1)
+
+    base = hull_ok & converged
+    if cfg.mode == "optimized":
+        candidate = base & valid & (width < cfg.delta_px)
+    else:
+        candidate = base
+    best = jnp.argmin(jnp.where(candidate, width, jnp.inf))
+    found = jnp.any(candidate)
+
+    zero = jnp.zeros((), jnp.float32)
+    z = present.astype(jnp.float32)
+    regions = Regions(
+        present=present,
+        root=jnp.where(present, top_root, -1).astype(jnp.int32),
+        size=jnp.where(present, top_size, 0).astype(jnp.int32),
+        center=cen * z[:, None],
+        angle=angle * z,
+        width=width * z,
+        length=length * z,
+        hull_ok=hull_ok,
+        n_hull=jnp.where(present, n_hull, 0),
+        valid=valid,
+        candidate=candidate,
+    )
+    return Grasp(
+        found=found,
+        center=jnp.where(found, cen[best], jnp.zeros(2, jnp.float32)),
+        angle=jnp.where(found, angle[best], zero),
+        width=jnp.where(found, width[best], zero),
+        index=jnp.where(found, best, -1).astype(jnp.int32),
+        n_regions=n_regions,
+        converged=converged,
+        regions=regions,
+    )
+
+
+def finger_points(g: Grasp, cfg: GraspConfig) -> jnp.ndarray:
+    """Centres of the two fingertip landing patches, f32[..., 2, 2] (finger, (x, y)), pixels.
+
+    Finger 0 sits at center + dist * (cos angle, sin angle), finger 1 at center - dist * (...),
+    dist = width / 2 + finger_clearance_px + finger_thickness_px / 2 (pixels).
+    """
+    return _finger_centres(g.center, g.angle, g.width, cfg)[0]
+
+
+def finger_corners(g: Grasp, cfg: GraspConfig) -> jnp.ndarray:
+    """Corners of the two landing patches, f32[..., 2, 4, 2] (finger, corner, (x, y)), pixels,
+    in cyclic order; for drawing."""
+    fc, u = _finger_centres(g.center, g.angle, g.width, cfg)
+    nrm = jnp.stack([-u[..., 1], u[..., 0]], axis=-1)
+    a = 0.5 * cfg.finger_thickness_px
+    c = 0.5 * cfg.finger_width_px
+    signs = jnp.array([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])
+    d = (signs[:, 0:1] * a) * u[..., None, :] + (signs[:, 1:2] * c) * nrm[..., None, :]
+    return fc[..., :, None, :] + d[..., None, :, :]
+
+
+def finger_heights(height: jnp.ndarray, g: Grasp, cfg: GraspConfig) -> jnp.ndarray:
+    """Highest surface (m) under each landing patch, f32[2] (finger order of `finger_points`).
+
+    The same nearest-pixel samples as the validity rule; off-image samples read 0 m. One map:
+    vmap for a batch.
+    """
+    pts = _patch_points(g.center, g.angle, g.width, cfg)
+    return jnp.max(_sample(height, pts), axis=-1)
+
+
+def grasp_to_table(g: Grasp, res: int, table_size: float):
+    """A grasp in table coordinates.
+
+    Args:
+      g: Grasp (any leading batch axes).
+      res: side of the square height map (pixels).
+      table_size: side of the table (m).
+    Returns:
+      xy f32[..., 2] (m, table frame), yaw f32[...] (rad, counter-clockwise from table +x, the
+      closing direction), width_m f32[...] (m).
+    """
+    xy = pixel_to_table(g.center, res, table_size)
+    yaw = pixel_angle_to_yaw(g.angle)
+    return xy, yaw, g.width * (table_size / res)
