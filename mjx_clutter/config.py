@@ -65,8 +65,9 @@ class SceneConfig:
     """Stiffness of the finger position actuator (N/m); force-limited by `finger_force`."""
     timestep: float = 0.005
     """Physics time step (s)."""
-    iterations: int = 6
-    """Solver iterations: 4 in float32 flipped a landing long block in 1 of 8-16 worlds."""
+    iterations: int = 10
+    """Solver iterations: 4 flipped a landing long block (float32); 6 let a block leaning on
+    another creep 2 mm/s; 10 holds it below 0.2 mm/s."""
     ls_iterations: int = 8
     """Solver line-search iterations."""
     cone: str = "pyramidal"

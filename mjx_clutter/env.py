@@ -1,0 +1,322 @@
+"""The clutter-clearing environment: one world, brax `Env` API, batched by `jax.vmap` outside.
+
+One `step` is one decision. If the detector found a grasp on the current image and fewer than
+`max_failed_grasps` grasps have failed in a row, the world grasps (the action is unused);
+otherwise it pushes with the action. `info["is_push"]` tells which, so a learner stores only push
+transitions. The step after an episode ends is a reset step: a fresh arrangement is dropped and
+settles for one decision's physics while the gripper is parked (`is_push` False, reward 0); so
+resets cost one rollout like any decision and need no second branch. (brax's AutoResetWrapper
+would replay the episode's first state instead of drawing a new one; it is not needed.)
+
+Push reward (the paper): 1 if a grasp is detected on the image after the push; else 0.5 if more
+than `change_fraction` of the 84x84 pixels changed height by more than `change_threshold` (m);
+else 0.
+
+A block is removed when a grasp lifts it above `lift_success_height`; it is lost when its centre
+leaves the table top (pushed or knocked off); both are parked. An episode ends when no block is
+left on the table, after `max_pushes` pushes, after `max_decisions` decisions, or when the world's
+state became invalid (non-finite, a block far outside the workspace, exploding speed), which is
+counted in the episode's metrics and answered by the usual reset.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from brax.envs.base import Env, State
+from mujoco import mjx
+
+from mjx_clutter import grasp as grasp_lib
+from mjx_clutter import primitives as prim
+from mjx_clutter import render, scene
+from mjx_clutter.config import EnvConfig
+
+EPISODE_KEYS = (
+    "cleared",
+    "pushes",
+    "grasp_attempts",
+    "grasp_successes",
+    "removed",
+    "lost",
+    "total_reward",
+    "decisions",
+    "invalid_resets",
+    "n_blocks",
+)
+"""Per-episode metrics, reported in `info["episode"]` on the step an episode ends."""
+
+
+class ClutterEnv(Env):
+    """Clutter clearing on the 0.4 m table with MJX physics (one world).
+
+    Attributes:
+      cfg: the EnvConfig.
+      mj_model: mujoco.MjModel of the scene.
+      mjx_model: its mjx.Model.
+      layout: static ids (scene.Layout).
+    """
+
+    def __init__(self, cfg: EnvConfig | None = None):
+        self.cfg = cfg = cfg or EnvConfig()
+        self.mj_model = scene.build_model(cfg.scene)
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self.layout = lay = scene.layout(self.mj_model, cfg.scene)
+        d = mujoco.MjData(self.mj_model)
+        d.qpos[: scene.GRIPPER_NQ] = scene.GRIPPER_PARK
+        for i in range(lay.n_blocks):
+            d.qpos[lay.block_qadr[i] : lay.block_qadr[i] + scene.BLOCK_NQ] = lay.park_qpos[i]
+        d.ctrl[:] = scene.GRIPPER_PARK[:5]
+        mujoco.mj_forward(self.mj_model, d)
+        self._data0 = mjx.put_data(self.mj_model, d)
+        self.renderer = render.Renderer.from_model(self.mj_model, cfg.render)
+        self._fixed = None
+        if cfg.scenario != "random":
+            if cfg.scenario in ("test1", "test2"):
+                objs = scene.fixed_arrangement(cfg.scenario, cfg.scene)
+            else:
+                objs = scene.load_arrangement(cfg.scenario, cfg.scene)
+            q = scene.arrangement_qpos(objs, lay, cfg.scene)
+            self._fixed = (q, q[:, 2] < cfg.scene.park_height / 2)
+
+    # -- brax Env API ---------------------------------------------------------------------------
+    @property
+    def observation_size(self) -> tuple[int, int, int]:
+        r = self.cfg.render.policy_res
+        return (r, r, self.cfg.obs_channels)
+
+    @property
+    def action_size(self) -> int:
+        return 4
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    def init_state(self, rng: jax.Array) -> State:
+        """A state whose next `step` is a reset step (no physics run yet, obs all zero).
+
+        `step(init_state(rng), a)` equals `reset(rng)`; a loop that starts this way compiles only
+        `step`.
+        """
+        res = self.cfg.render.grasp_res
+        pr = self.cfg.render.policy_res
+        return State(
+            pipeline_state=self._data0,
+            obs=jnp.zeros(self.observation_size),
+            reward=jnp.zeros(()),
+            done=jnp.ones(()),
+            metrics={},
+            info=self._initial_info(rng, jnp.zeros((res, res)), jnp.zeros((pr, pr))),
+        )
+
+    def reset(self, rng: jax.Array) -> State:
+        """A fresh, settled arrangement (one decision of physics) and its first image."""
+        return self.step(self.init_state(rng), jnp.zeros(4))
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One decision (push, grasp, or the reset step after an episode ended)."""
+        cfg, lay = self.cfg, self.layout
+        info = state.info
+        rng, drop_rng, next_rng = jax.random.split(info["rng"], 3)
+        needs_reset = info["needs_reset"]
+
+        g = info["grasp"]
+        can_grasp = g.found & (info["failed_in_row"] < cfg.max_failed_grasps)
+        do_grasp = ~needs_reset & can_grasp
+        wants_push = ~needs_reset & ~can_grasp
+        # A grasp-only policy never pushes: where it would have to, the episode ends uncleared.
+        do_push = wants_push & (not cfg.grasp_only)
+
+        # Arrangement for a reset step; a reset also starts from clean solver state.
+        if self._fixed is None:
+            drop_q, drop_active = scene.random_drop(drop_rng, lay, cfg)
+        else:
+            drop_q, drop_active = jnp.asarray(self._fixed[0]), jnp.asarray(self._fixed[1])
+        data = jax.tree.map(
+            lambda a, b: jnp.where(needs_reset, a, b), self._data0, state.pipeline_state
+        )
+        qadr = jnp.asarray(lay.block_qadr)[:, None] + jnp.arange(scene.BLOCK_NQ)
+        data = data.replace(qpos=jnp.where(needs_reset, data.qpos.at[qadr].set(drop_q), data.qpos))
+        active = jnp.where(needs_reset, drop_active, info["active"])
+
+        # The decision's set-points: push, grasp or park, chosen per world without a branch.
+        height = info["height"]
+        res = height.shape[0]
+        xy, yaw, width_m = grasp_lib.grasp_to_table(g, res, cfg.scene.table_size)
+        z_tip = self._grasp_depth(g, height)
+        sched = prim.select(
+            do_push,
+            prim.push_schedule(action, height, cfg),
+            prim.select(
+                do_grasp,
+                prim.grasp_schedule(xy, yaw, width_m, z_tip, cfg),
+                prim.park_schedule(),
+            ),
+        )
+        data = prim.rollout(self.mjx_model, data, sched, ~active, lay, cfg.decision_steps)
+
+        # Outcomes: lifted blocks are removed, blocks off the table lost; both are parked.
+        pos = prim.block_positions(data, lay)
+        lifted = active & (pos[:, 2] > cfg.lift_success_height) & do_grasp
+        success = jnp.any(lifted)
+        half = cfg.scene.table_size / 2
+        off = (jnp.abs(pos[:, 0]) > half) | (jnp.abs(pos[:, 1]) > half) | (pos[:, 2] < -0.05)
+        lost = active & ~lifted & off
+        active = active & ~lifted & ~lost
+        vel = data.qvel
+        invalid = (
+            ~jnp.all(jnp.isfinite(data.qpos))
+            | ~jnp.all(jnp.isfinite(vel))
+            | jnp.any(active & (jnp.max(jnp.abs(pos), axis=1) > 0.5))
+            | (jnp.max(jnp.abs(vel)) > 50.0)
+        )
+        data = mjx.kinematics(self.mjx_model, prim.hold_parked(data, ~active, lay))
+
+        # The new images and the grasp on them.
+        h288, h84, rgb84 = self._images(data)
+        new_g = grasp_lib.detect(h288, cfg.grasp)
+        changed = jnp.mean(jnp.abs(h84 - info["h84"]) > cfg.change_threshold)
+        reward = jnp.where(
+            do_push,
+            jnp.where(new_g.found, 1.0, jnp.where(changed > cfg.change_fraction, 0.5, 0.0)),
+            0.0,
+        )
+
+        # Counters and episode end.
+        z = jnp.zeros((), jnp.int32)
+        keep = lambda k: jnp.where(needs_reset, z, info[k])  # noqa: E731
+        pushes = keep("pushes") + do_push
+        decisions = keep("decisions") + ~needs_reset
+        attempts = keep("grasp_attempts") + do_grasp
+        successes = keep("grasp_successes") + success
+        removed = keep("removed") + jnp.sum(lifted)
+        n_lost = keep("lost") + jnp.sum(lost)
+        total_reward = jnp.where(needs_reset, 0.0, info["total_reward"]) + reward
+        failed = jnp.where(
+            do_grasp,
+            jnp.where(success, 0, info["failed_in_row"] + 1),
+            jnp.where(do_push, 0, keep("failed_in_row")),
+        )
+        n_blocks = jnp.where(needs_reset, jnp.sum(drop_active), info["n_blocks"])
+        clear = ~jnp.any(active)
+        done = ~needs_reset & (
+            clear
+            | (pushes >= cfg.max_pushes)
+            | (decisions >= cfg.max_decisions)
+            | invalid
+            | (wants_push & cfg.grasp_only)
+        )
+        episode = {
+            "cleared": (clear & (n_lost == 0) & ~invalid).astype(jnp.float32),
+            "pushes": pushes,
+            "grasp_attempts": attempts,
+            "grasp_successes": successes,
+            "removed": removed,
+            "lost": n_lost,
+            "total_reward": total_reward,
+            "decisions": decisions,
+            "invalid_resets": invalid.astype(jnp.int32),
+            "n_blocks": n_blocks,
+        }
+        episode = {k: jnp.where(done, v, jnp.zeros_like(v)) for k, v in episode.items()}
+        start, theta = prim.action_to_push(action, cfg)
+        new_info = {
+            "rng": next_rng,
+            "height": h288,
+            "h84": h84,
+            "grasp": new_g,
+            "active": active,
+            "needs_reset": done,
+            "failed_in_row": failed.astype(jnp.int32),
+            "pushes": pushes.astype(jnp.int32),
+            "decisions": decisions.astype(jnp.int32),
+            "grasp_attempts": attempts.astype(jnp.int32),
+            "grasp_successes": successes.astype(jnp.int32),
+            "removed": removed.astype(jnp.int32),
+            "lost": n_lost.astype(jnp.int32),
+            "total_reward": total_reward,
+            "n_blocks": n_blocks.astype(jnp.int32),
+            "is_push": do_push,
+            "is_grasp": do_grasp,
+            "grasp_success": success,
+            "push_start": start,
+            "push_theta": theta,
+            "episode_done": done,
+            "episode": episode,
+        }
+        del rng
+        return state.replace(
+            pipeline_state=data,
+            obs=self._obs(h84, rgb84),
+            reward=reward,
+            done=done.astype(jnp.float32),
+            info={**info, **new_info},
+        )
+
+    # -- helpers --------------------------------------------------------------------------------
+    def _initial_info(self, rng: jax.Array, h288: jax.Array, h84: jax.Array) -> dict:
+        z = jnp.zeros((), jnp.int32)
+        g = grasp_lib.detect(h288, self.cfg.grasp)
+        return {
+            "rng": rng,
+            "height": h288,
+            "h84": h84,
+            "grasp": g,
+            "active": jnp.zeros(self.layout.n_blocks, bool),
+            "needs_reset": jnp.ones((), bool),
+            "failed_in_row": z,
+            "pushes": z,
+            "decisions": z,
+            "grasp_attempts": z,
+            "grasp_successes": z,
+            "removed": z,
+            "lost": z,
+            "total_reward": jnp.zeros(()),
+            "n_blocks": z,
+        }
+
+    def _grasp_depth(self, g, height: jax.Array) -> jax.Array:
+        """Fingertip height (m) for grasp g: `grasp_depth` below the top at the grasp centre,
+        above whatever lies under the fingertip landing patches, never below the minimum."""
+        res = height.shape[0]
+        ij = jnp.clip(jnp.round(g.center).astype(jnp.int32), 0, res - 1)
+        top = height[ij[1], ij[0]]
+        ends = grasp_lib.finger_heights(height, g, self.cfg.grasp)
+        return jnp.maximum(
+            jnp.maximum(top - self.cfg.grasp_depth, jnp.max(ends) + 0.003),
+            self.cfg.grasp_min_height,
+        )
+
+    def _images(self, data: mjx.Data):
+        rc = self.cfg.render
+        h288 = self.renderer.height_map(data, rc.grasp_res)
+        if self.cfg.input == "depth":
+            h84 = self.renderer.height_map(data, rc.policy_res)
+            rgb84 = None
+        else:
+            out = self.renderer.render(data, rc.policy_res)
+            h84, rgb84 = out.height, out.rgb
+        # A world whose state went non-finite still yields finite images; it is reset next step.
+        h288 = jnp.nan_to_num(h288, nan=0.0, posinf=0.0, neginf=0.0)
+        h84 = jnp.nan_to_num(h84, nan=0.0, posinf=0.0, neginf=0.0)
+        return h288, h84, rgb84
+
+    def _obs(self, h84: jax.Array, rgb84) -> jax.Array:
+        if self.cfg.input == "depth":
+            return h84[..., None]
+        rgb84 = jnp.nan_to_num(rgb84)
+        if self.cfg.input == "rgb":
+            return rgb84
+        return jnp.concatenate([rgb84, h84[..., None]], axis=-1)
+
+
+def batch_reset(env: ClutterEnv, rng: jax.Array, n: int) -> State:
+    """Reset n worlds (vmapped) from one key."""
+    return jax.vmap(env.reset)(jax.random.split(rng, n))
+
+
+def n_blocks_on_table(state: State) -> np.ndarray:
+    """Blocks still in play per world (host numpy), for reports."""
+    return np.asarray(jnp.sum(state.info["active"], axis=-1))
