@@ -153,6 +153,9 @@ class GraspConfig:
     """"optimized" (validity rule and delta) or "original" (every region, no rule, no delta)."""
     connectivity: int = 8
     """Pixel connectivity of regions, 4 or 8 (8 matches cv2.connectedComponents' default)."""
+    square_tol_px: float = 2.0
+    """A region whose rectangle's sides differ by at most this (pixels) is a near square (a cube):
+    when the grasp across its short side is invalid, the grasp turned by 90 degrees is tried."""
     label_iters: int = 32
     """Static cap on rounds (count) of the labelling loop (hook to the smallest neighbouring label,
     then two pointer jumps). Block scenes converge in about 5; 1-px mazes, spirals and percolation
@@ -168,6 +171,7 @@ class GraspConfig:
         _require(self.max_regions >= 1, "max_regions", "must be >= 1")
         _require(self.mode in ("original", "optimized"), "mode", "must be original or optimized")
         _require(self.connectivity in (4, 8), "connectivity", "must be 4 or 8")
+        _require(self.square_tol_px >= 0, "square_tol_px", "must be >= 0")
         _require(self.label_iters >= 1, "label_iters", "must be >= 1")
         _require(self.max_hull_vertices >= 3, "max_hull_vertices", "must be >= 3")
 

@@ -57,9 +57,15 @@ class Regions:
     n_hull: jnp.ndarray
     """i32[K]: hull vertices found (may exceed the cap)."""
     valid: jnp.ndarray
-    """bool[K]: the fingertip validity rule holds (computed in both modes)."""
+    """bool[K]: the fingertip validity rule holds for the grasp across the short side (computed
+    in both modes)."""
+    valid_turned: jnp.ndarray
+    """bool[K]: a near-square region (length - width <= cfg.square_tol_px) whose grasp turned by
+    90 degrees (closing along the other side, width = length) is valid; False otherwise."""
     candidate: jnp.ndarray
-    """bool[K]: eligible for the final choice under cfg.mode."""
+    """bool[K]: eligible for the final choice under cfg.mode (set by `choose`)."""
+    turned: jnp.ndarray
+    """bool[K]: the region's grasp is the turned one (invalid across, valid turned; `choose`)."""
 
 
 @struct.dataclass
@@ -204,7 +210,12 @@ def _min_area_rect(verts: jnp.ndarray, nv: jnp.ndarray):
     nmin = jnp.min(jnp.where(vv, pn, jnp.inf), -1)
     nmax = jnp.max(jnp.where(vv, pn, -jnp.inf), -1)
     area = jnp.where(edge_ok, (umax - umin) * (nmax - nmin), jnp.inf)
-    e = jnp.argmin(area, axis=1)
+    # Several edges can give the same minimum area (a right triangle: its legs and its
+    # hypotenuse); among those within rounding, take the narrowest rectangle, the easier grasp.
+    amin = jnp.min(area, axis=1, keepdims=True)
+    near = area <= amin * (1.0 + 1e-5) + 1e-3
+    short = jnp.minimum(umax - umin, nmax - nmin)
+    e = jnp.argmin(jnp.where(near, short, jnp.inf), axis=1)
     any_edge = jnp.any(edge_ok, axis=1)
 
     def pick(a):
@@ -308,33 +319,15 @@ def _patch_points(center, angle, width, cfg: GraspConfig) -> jnp.ndarray:
 # Public API.
 
 
-def detect(height: jnp.ndarray, cfg: GraspConfig) -> Grasp:
-    """Grasp detection (Algorithm 1) on one height map.
-
-    Geometry per region: the minimum-area rectangle of the convex hull of its pixel centres
-    (x = column, y = row). The grasp line crosses the rectangle's short side through its centre:
-    `center` = rectangle centre, `angle` = direction of the short side (the closing direction),
-    `width` = short side as a pixel extent, i.e. OpenCV's centre-to-centre span + 1 px (what the
-    fingers must clear; a 28.8 px cube gives about 28-29.8).
-
-    Validity (pixels and metres): finger k in {+1, -1} lands on a patch centred at
-    center + k * (width / 2 + finger_clearance_px + finger_thickness_px / 2) * (cos angle,
-    sin angle), finger_thickness_px along the closing direction by finger_width_px across it. With
-    h the nearest-pixel height (m, 0 off the image) and H_k the max of h over a <= 1 px grid of
-    sample points covering patch k, a region is valid when h(center) - H_k > tau for both k.
-
-    Choice: "optimized" mode takes, among the valid regions with width < delta_px, the one with
-    the shortest width; "original" mode takes the shortest width among all regions, with no
-    validity rule and no delta. Ties go to the larger region. Regions beyond cfg.max_regions (the
-    smallest by pixel count, ties to the later raster index) and regions whose hull exceeds
-    cfg.max_hull_vertices are never chosen; an image whose labelling did not converge within
-    cfg.label_iters rounds gives found = False.
+def find_regions(height: jnp.ndarray, cfg: GraspConfig) -> tuple[Regions, jnp.ndarray, jnp.ndarray]:
+    """Regions of one height map with their rectangles and validity (see `detect` for the rules).
 
     Args:
       height: f32[H, W], metres above the table (0 = table).
-      cfg: GraspConfig (static: shapes and loop counts come from it).
+      cfg: GraspConfig (static).
     Returns:
-      Grasp with scalar fields (vmap adds leading batch axes).
+      Regions (K = cfg.max_regions slots, largest first; candidate all False), n_regions i32[]
+      (regions in the image before the cap), converged bool[] (labelling reached its fixed point).
     """
     hh, ww = height.shape
     n = hh * ww
@@ -413,19 +406,18 @@ def detect(height: jnp.ndarray, cfg: GraspConfig) -> Grasp:
     length = jnp.maximum(su, sn) + 1.0
 
     # Validity of the fingertip landing patches.
+    # Validity of the fingertip landing patches; for a near square (a cube), the short side is a
+    # matter of rounding, so the grasp turned by 90 degrees is checked too.
     h_c = _sample(height, cen)
-    h_patch = jnp.max(_sample(height, _patch_points(cen, angle, width, cfg)), axis=-1)  # [K, 2]
-    valid = present & jnp.all(h_c[:, None] - h_patch > cfg.tau, axis=-1)
 
-    base = hull_ok & converged
-    if cfg.mode == "optimized":
-        candidate = base & valid & (width < cfg.delta_px)
-    else:
-        candidate = base
-    best = jnp.argmin(jnp.where(candidate, width, jnp.inf))
-    found = jnp.any(candidate)
+    def rule(ang, wid):
+        h_patch = jnp.max(_sample(height, _patch_points(cen, ang, wid, cfg)), axis=-1)  # [K, 2]
+        return present & jnp.all(h_c[:, None] - h_patch > cfg.tau, axis=-1)
 
-    zero = jnp.zeros((), jnp.float32)
+    valid = rule(angle, width)
+    valid_turned = rule(_wrap_half_pi(angle + 0.5 * jnp.pi), length)
+    valid_turned = valid_turned & (length - width <= cfg.square_tol_px)
+
     z = present.astype(jnp.float32)
     regions = Regions(
         present=present,
@@ -438,18 +430,82 @@ def detect(height: jnp.ndarray, cfg: GraspConfig) -> Grasp:
         hull_ok=hull_ok,
         n_hull=jnp.where(present, n_hull, 0),
         valid=valid,
-        candidate=candidate,
+        valid_turned=valid_turned,
+        candidate=jnp.zeros_like(present),
+        turned=jnp.zeros_like(present),
     )
+    return regions, n_regions, converged
+
+
+def choose(
+    regions: Regions, n_regions: jnp.ndarray, converged: jnp.ndarray, cfg: GraspConfig
+) -> Grasp:
+    """The choice of Algorithm 1 over per-region results (`find_regions`), under cfg.mode.
+
+    Candidates: regions present, with hull_ok, in a converged image; in "optimized" mode also
+    valid (or, for a near square, valid turned by 90 degrees, which is then its grasp) and with
+    width < cfg.delta_px (pixels). The candidate of the shortest width wins (ties to the lower
+    slot, i.e. the larger region).
+
+    Returns:
+      Grasp; its regions.candidate and regions.turned say which regions competed, and how.
+    """
+    candidate = regions.present & regions.hull_ok & converged
+    if cfg.mode == "optimized":
+        turned = ~regions.valid & regions.valid_turned
+        ang = jnp.where(turned, _wrap_half_pi(regions.angle + 0.5 * jnp.pi), regions.angle)
+        wid = jnp.where(turned, regions.length, regions.width)
+        candidate = candidate & (regions.valid | turned) & (wid < cfg.delta_px)
+    else:
+        turned = jnp.zeros_like(candidate)
+        ang, wid = regions.angle, regions.width
+    best = jnp.argmin(jnp.where(candidate, wid, jnp.inf))
+    found = jnp.any(candidate)
+    zero = jnp.zeros((), jnp.float32)
     return Grasp(
         found=found,
-        center=jnp.where(found, cen[best], jnp.zeros(2, jnp.float32)),
-        angle=jnp.where(found, angle[best], zero),
-        width=jnp.where(found, width[best], zero),
+        center=jnp.where(found, regions.center[best], jnp.zeros(2, jnp.float32)),
+        angle=jnp.where(found, ang[best], zero),
+        width=jnp.where(found, wid[best], zero),
         index=jnp.where(found, best, -1).astype(jnp.int32),
         n_regions=n_regions,
         converged=converged,
-        regions=regions,
+        regions=regions.replace(candidate=candidate, turned=turned & candidate),
     )
+
+
+def detect(height: jnp.ndarray, cfg: GraspConfig) -> Grasp:
+    """Grasp detection (Algorithm 1) on one height map: `choose(*find_regions(height, cfg), cfg)`.
+
+    Geometry per region: the minimum-area rectangle of the convex hull of its pixel centres
+    (x = column, y = row). The grasp line crosses the rectangle's short side through its centre:
+    `center` = rectangle centre, `angle` = direction of the short side (the closing direction),
+    `width` = short side as a pixel extent, i.e. OpenCV's centre-to-centre span + 1 px (what the
+    fingers must clear; a 28.8 px cube gives about 28-29.8).
+
+    Validity (pixels and metres): finger k in {+1, -1} lands on a patch centred at
+    center + k * (width / 2 + finger_clearance_px + finger_thickness_px / 2) * (cos angle,
+    sin angle), finger_thickness_px along the closing direction by finger_width_px across it. With
+    h the nearest-pixel height (m, 0 off the image) and H_k the max of h over a <= 1 px grid of
+    sample points covering patch k, a region is valid when h(center) - H_k > tau for both k.
+    A near-square region (long - short side <= cfg.square_tol_px, a cube) that is invalid across
+    one side may be grasped across the other: the same rule with the angle turned by 90 degrees
+    and width = its long side.
+
+    Choice: "optimized" mode takes, among the valid regions with width < delta_px, the one with
+    the shortest width; "original" mode takes the shortest width among all regions, with no
+    validity rule and no delta. Ties go to the larger region. Regions beyond cfg.max_regions (the
+    smallest by pixel count, ties to the later raster index) and regions whose hull exceeds
+    cfg.max_hull_vertices are never chosen; an image whose labelling did not converge within
+    cfg.label_iters rounds gives found = False.
+
+    Args:
+      height: f32[H, W], metres above the table (0 = table).
+      cfg: GraspConfig (static: shapes and loop counts come from it).
+    Returns:
+      Grasp with scalar fields (vmap adds leading batch axes).
+    """
+    return choose(*find_regions(height, cfg), cfg)
 
 
 def finger_points(g: Grasp, cfg: GraspConfig) -> jnp.ndarray:
