@@ -43,6 +43,12 @@ class SceneConfig:
     """Mass of every block (kg)."""
     block_friction: float = 0.8
     """Sliding friction coefficient of blocks and table (MuJoCo takes the max of a pair)."""
+    contact_solimp: tuple[float, float, float] = (0.95, 0.99, 0.001)
+    """MuJoCo solimp of blocks and table (dmin, dmax, width m), stiffer than MuJoCo's default
+    (0.9, 0.95): with the default a cube leaning on two blocks crept 2-4 mm/s."""
+    contact_solref: tuple[float, float] = (0.01, 1.0)
+    """MuJoCo solref of blocks and table (time constant s, damping ratio); default 0.02 s.
+    (0.99, 0.999) solimp stopped creep in C but went NaN in float32 MJX."""
     finger_friction: float = 1.5
     """Sliding friction coefficient of the fingertips, high enough to hold a block."""
     max_opening: float = 0.07

@@ -47,7 +47,8 @@ def action_to_push(action: jax.Array, cfg: EnvConfig) -> tuple[jax.Array, jax.Ar
 
     (a1, a2) map linearly onto the centred square of side `push_zone * table_size`: (1, 1) is its
     corner at +x, +y, (0, 0) the table centre. a3 < 0 pushes into the left half-plane (directions
-    with a -x component), a3 >= 0 into the right; a4 maps linearly onto the 180 degrees of that side:
+    with a -x component), a3 >= 0 into the right; a4 maps linearly onto the 180 degrees of that
+    side:
     right: theta = a4 * 90 deg in [-90, 90); left: theta = 180 + a4 * 90 deg in [90, 270).
 
     Args:

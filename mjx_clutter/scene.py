@@ -44,8 +44,9 @@ BLOCK_COLORS = (
     (0.55, 0.55, 0.55),
 )
 TABLE_COLOR = (0.35, 0.25, 0.18)
-# Gap (m) left between hand-placed blocks so nothing starts interpenetrating.
-PLACE_GAP = 0.0005
+# Gap (m) between hand-placed blocks: none. A gap wider than a pixel-centre spacing fraction can
+# show up as a line of table pixels and split a pack into graspable pieces.
+PLACE_GAP = 0.0
 
 
 def build_xml(cfg: SceneConfig) -> str:
@@ -53,6 +54,8 @@ def build_xml(cfg: SceneConfig) -> str:
     half = cfg.table_size / 2
     t, w, ln = cfg.finger_thickness, cfg.finger_width, cfg.finger_length
     fr = cfg.finger_friction
+    solimp = " ".join(str(v) for v in cfg.contact_solimp)
+    solimp += '" solref="' + " ".join(str(v) for v in cfg.contact_solref)
     blocks = []
     for i in range(cfg.n_blocks):
         sx, sy, sz = (s / 2 for s in cfg.block_extents(i))
@@ -63,7 +66,7 @@ def build_xml(cfg: SceneConfig) -> str:
             f'      <freejoint name="block{i}"/>\n'
             f'      <geom name="block{i}" type="box" size="{sx} {sy} {sz}" mass="{cfg.block_mass}"'
             f' rgba="{r} {g} {b} 1" material="block" group="{BLOCK_GROUP}" contype="1"'
-            f' conaffinity="3" friction="{cfg.block_friction} 0.005 0.0001"/>\n'
+            f' conaffinity="3" friction="{cfg.block_friction} 0.005 0.0001" solimp="{solimp}"/>\n'
             f"    </body>"
         )
     palm_z = ln + 0.01
@@ -85,7 +88,7 @@ def build_xml(cfg: SceneConfig) -> str:
     <camera name="top" pos="0 0 1.2" xyaxes="1 0 0 0 1 0"/>
     <geom name="table" type="plane" size="{half} {half} 0.01" material="table"
           group="{TABLE_GROUP}" contype="1" conaffinity="1"
-          friction="{cfg.block_friction} 0.005 0.0001"/>
+          friction="{cfg.block_friction} 0.005 0.0001" solimp="{solimp}"/>
     <body name="gripper" gravcomp="1">
       <joint name="gx" type="slide" axis="1 0 0" damping="1"/>
       <joint name="gy" type="slide" axis="0 1 0" damping="1"/>
