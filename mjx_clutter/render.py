@@ -202,9 +202,14 @@ class Renderer:
         return xy[:, 0], xy[:, 1]
 
     def _planes(self, data: mjx.Data, res: int) -> tuple[jnp.ndarray, jnp.ndarray]:
-        """First plane hit of every pixel: heights f32[res, res] (m, -inf where missed) and geom
-        ids int32[res, res] (-1 where missed). As MuJoCo's ray-plane test: the front face only,
-        inside the plane's half sizes where those are positive."""
+        """First plane hit of every pixel: heights f32[res, res] (m, 0 where missed) and geom ids
+        int32[res, res] (-1 where missed). As MuJoCo's ray-plane test: the front face only,
+        inside the plane's half sizes where those are positive.
+
+        Misses start at 0 here rather than at the end, which saves a pass over the image; the one
+        difference it makes is that a box seen below z = 0 where no plane is (never the case: the
+        table covers the image) would read 0 instead of its negative height.
+        """
         xs, ys = self._pixels(res)
         z0 = self.cfg.ray_origin_z
         best_h = jnp.full((res, res), -jnp.inf, jnp.float32)
@@ -226,7 +231,7 @@ class Renderer:
             better = h > best_h
             best_h = jnp.where(better, h, best_h)
             best_id = jnp.where(better, jnp.int32(g), best_id)
-        return best_h, best_id
+        return jnp.where(best_id >= 0, best_h, 0.0), best_id
 
     def _box(self, xs, ys, pos, mat, half) -> jnp.ndarray:
         """Heights f32[len(ys), len(xs)] (m, -inf where missed) where vertical rays from
@@ -296,7 +301,7 @@ class Renderer:
             cols = c0[:, None, None] + jnp.arange(side, dtype=jnp.int32)[None, None, :]
             # One scatter-max of all windows; misses carry -inf and change nothing.
             h = h.at[rows, cols].max(hw, mode="promise_in_bounds")
-        return jnp.where(jnp.isfinite(h), h, 0.0)
+        return h
 
     def render(self, data: mjx.Data, res: int | None = None) -> Render:
         """Height, RGB and hit geom id of every pixel, the fast windowed form."""
@@ -322,7 +327,7 @@ class Renderer:
     def _finish(self, h: jnp.ndarray, ids: jnp.ndarray) -> Render:
         colors = jnp.asarray(self.colors)
         rgb = colors[jnp.where(ids < 0, colors.shape[0] - 1, ids)]
-        return Render(jnp.where(jnp.isfinite(h), h, 0.0), rgb, ids)
+        return Render(h, rgb, ids)
 
     def render_reference(self, data: mjx.Data, res: int | None = None) -> Render:
         """The simple form: every pixel against every box (a (pixels x boxes) computation)."""
@@ -350,7 +355,7 @@ class Renderer:
         vec = jnp.array([0.0, 0.0, -1.0], jnp.float32)
         ray = jax.vmap(lambda p: mjx.ray(model, data, p, vec, geomgroup=self.geomgroup))
         dist, ids = ray(pnt.reshape(-1, 3))
-        h = jnp.where(dist >= 0, z0 - dist, -jnp.inf).reshape(res, res)
+        h = jnp.where(dist >= 0, z0 - dist, 0.0).reshape(res, res)
         return self._finish(h, ids.reshape(res, res).astype(jnp.int32))
 
 

@@ -82,7 +82,7 @@ def _random_world(m, lay, seed):
     return _settle(m, d, lay, active)
 
 
-def _tilted_world(m, lay, sc):
+def _tilted_world(m, lay):
     """A long block resting at an angle on a cube, a generally oriented block whose space
     diagonal is horizontal (the widest footprint a box can have: it fills its window), and blocks
     sticking out over the image's border and corner; slot 3 stays parked above the image."""
@@ -90,11 +90,17 @@ def _tilted_world(m, lay, sc):
     longs = [i for i in range(lay.n_blocks) if lay.block_kind[i] == "long"]
     cubes = [i for i in range(lay.n_blocks) if lay.block_kind[i] == "cube"]
     active = np.zeros(lay.n_blocks, bool)
-    # Physics: the long block's one end on the cube, the other on the table.
-    _set_block(d, lay, cubes[0], (-0.05, -0.05, 0.0201), scene.yaw_quat(np.float64(0.2)))
-    _set_block(d, lay, longs[0], (-0.02, -0.05, 0.065), scene.yaw_quat(np.float64(0.1)))
+    # Physics: a long block leaning on a cube's edge (38.7 degrees), its lower end on the table at
+    # x = 0.02; it settles at about 37 degrees.
+    _set_block(d, lay, cubes[0], (-0.05, -0.05, 0.0201))
+    th = math.atan2(0.04, 0.05)
+    com = np.array([0.02 - 0.04 * math.cos(th), 0.04 * math.sin(th)])
+    com += 0.02 * np.array([math.sin(th), math.cos(th)])  # bottom face centre -> centre
+    _set_block(d, lay, longs[0], (com[0], -0.05, com[1] + 2e-4), _quat_axis_angle((0, 1, 0), th))
     active[[cubes[0], longs[0]]] = True
     _settle(m, d, lay, active)
+    tilt = d.geom_xmat[lay.block_geom[longs[0]]].reshape(3, 3)[2, 2]
+    assert 0.7 < tilt < 0.9, "the long block should lean at 25-45 degrees"
     # Posed by hand afterwards (kinematics only).
     half = lay.block_half[longs[1]].astype(np.float64)
     q = _quat_between(half, (1.0, 1.0, 0.0))  # local corner diagonal -> horizontal
@@ -179,7 +185,7 @@ def setup():
     m = scene.build_model(_SCENE_CFG)
     lay = scene.layout(m, _SCENE_CFG)
     worlds = {f"random{s}": _random_world(m, lay, s) for s in (0, 1, 2)}
-    worlds["tilted"] = _tilted_world(m, lay, _SCENE_CFG)
+    worlds["tilted"] = _tilted_world(m, lay)
     worlds["cube"] = _cube_world(m, lay)
     worlds["gripper"] = _gripper_world(m, lay, worlds["random0"])
     mx = mjx.put_model(m)
