@@ -4,6 +4,19 @@ Frames (the contract): the world origin is the centre of the table top, z up. Pi
 column j) of an H x W map has its centre at table x = -L/2 + (j + 0.5) L / W and
 y = +L/2 - (i + 0.5) L / H, L the table side: image up is table +y. In continuous pixel
 coordinates (x = column, y = row, as OpenCV writes points) the centre of pixel (i, j) is (j, i).
+
+Rendering: pixel (i, j) casts the ray from (x_j, y_i, ray_origin_z) straight down; its height is
+ray_origin_z minus the distance to the first geom of groups 0 (table) and 1 (blocks), the gripper
+(group 3) never shows. `height_map` / `render` (contract, one world, vmap over worlds) build a
+`Renderer` from the model's static fields; build one yourself to resolve ids once. Three
+implementations give the same images (tests check them against C `mj_ray` pixel by pixel):
+  - `Renderer.height_map` / `.render`: the fast form. Each box is ray-cast (exact slab test) only
+    in a fixed square window around its centre, sized from its bounding radius, and merged into the
+    image by max (a scatter-max; a `lax.scan` of dynamic_update_slice when ids are wanted).
+  - `.render_reference`: every pixel against every box.
+  - `.render_mjx_ray`: `jax.vmap(mjx.ray)` over pixels, the baseline.
+Measured on one H200, 4096 worlds (bench, 2026-12): 84x84 0.62 ms a batch (mjx.ray 10.4 ms),
+288x288 2.5 ms (0.4 GB temporaries; mjx.ray needs 15 GB for 1024 worlds).
 """
 
 from __future__ import annotations
