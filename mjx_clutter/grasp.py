@@ -110,50 +110,142 @@ def _neighbour_min(lab: jnp.ndarray, fill: int, connectivity: int) -> jnp.ndarra
     return jnp.minimum(m, p[1 : h + 1, 2:])
 
 
+def _propagate(valid, nbr_min, max_iters):
+    """Label propagation over a graph of n nodes (raster indices) given its neighbourhood min.
+
+    Every valid node points at a node of its component (a forest of parent pointers, each never
+    larger than its node's index). A round: each node takes the smallest label among itself and
+    its neighbours and hooks its parent onto it (scatter-min, so a whole tree moves at once),
+    then two pointer jumps flatten the trees. At the fixed point (nothing changed) each component
+    has one label, its smallest index, because labels only ever copy labels of connected nodes.
+    Rounds grow with the depth of tree merging, not with the image size. At the cap the labels are
+    still a refinement of the true partition (never merging two components).
+
+    Args:
+      valid: bool[n]; nbr_min: i32[n] -> i32[n], the min over each node and its neighbours (n
+        for invalid neighbours); max_iters: static cap.
+    Returns:
+      labels i32[n] (n on invalid nodes), rounds i32[], converged bool[].
+    """
+    n = valid.shape[0]
+    lab0 = jnp.where(valid, jnp.arange(n, dtype=jnp.int32), n)
+
+    def body(state):
+        lab, _, it = state
+        m = jnp.where(valid, nbr_min(lab), n)
+        par = lab
+        grand = jnp.where(valid, lab[jnp.minimum(par, n - 1)], n)
+        # Hook only when it lowers the parent's pointer: fewer atomics on the GPU.
+        tgt = jnp.where(m < grand, par, n)
+        new = lab.at[tgt].min(m, mode="drop")
+        new = jnp.minimum(new, m)
+        for _ in range(2):
+            new = jnp.where(valid, new[jnp.minimum(new, n - 1)], n)
+        return new, jnp.any(new != lab), it + 1
+
+    lab, changed, it = lax.while_loop(
+        lambda s: s[1] & (s[2] < max_iters), body, (lab0, jnp.asarray(True), jnp.asarray(0))
+    )
+    return lab, it, ~changed
+
+
+def _shift(a, di, dj, fill):
+    """out[i, j] = a[i + di, j + dj], `fill` off the array."""
+    h, w = a.shape
+    p = jnp.pad(a, 1, constant_values=fill)
+    return p[1 + di : 1 + di + h, 1 + dj : 1 + dj + w]
+
+
+def _block_ids(binary, max_iters):
+    """8-connected labelling on 2 x 2 cells: the foreground pixels of a cell are always
+    8-connected to each other, so cells form a graph 4x smaller than the pixels' with the same
+    components. Two neighbouring cells are joined when some pixel pair across them is adjacent.
+
+    Returns:
+      per-pixel ids i32[H, W] (the region's smallest cell index; hb * wb on background), cell
+      grid shape (hb, wb), rounds i32[], converged bool[].
+    """
+    h, w = binary.shape
+    b = jnp.pad(binary, ((0, h % 2), (0, w % 2)))
+    p00, p01, p10, p11 = b[0::2, 0::2], b[0::2, 1::2], b[1::2, 0::2], b[1::2, 1::2]
+    hb, wb = p00.shape
+    nb = hb * wb
+    fg = p00 | p01 | p10 | p11
+    # Joins to the right, down, down-right and down-left neighbour (the other four by symmetry).
+    right = (p01 | p11) & _shift(p00 | p10, 0, 1, False)
+    down = (p10 | p11) & _shift(p00 | p01, 1, 0, False)
+    down_r = p11 & _shift(p00, 1, 1, False)
+    down_l = p10 & _shift(p01, 1, -1, False)
+    links = (
+        (right, 0, 1),
+        (_shift(right, 0, -1, False), 0, -1),
+        (down, 1, 0),
+        (_shift(down, -1, 0, False), -1, 0),
+        (down_r, 1, 1),
+        (_shift(down_r, -1, -1, False), -1, -1),
+        (down_l, 1, -1),
+        (_shift(down_l, -1, 1, False), -1, 1),
+    )
+
+    def nbr_min(lab):
+        lab = lab.reshape(hb, wb)
+        m = lab
+        for ok, di, dj in links:
+            m = jnp.minimum(m, jnp.where(ok, _shift(lab, di, dj, nb), nb))
+        return m.reshape(-1)
+
+    lab, it, conv = _propagate(fg.reshape(-1), nbr_min, max_iters)
+    per_pixel = jnp.repeat(jnp.repeat(lab.reshape(hb, wb), 2, axis=0), 2, axis=1)[:h, :w]
+    return jnp.where(binary, per_pixel, nb), (hb, wb), it, conv
+
+
+def _pixel_ids(binary, connectivity, max_iters):
+    """Labelling on pixels (any connectivity); ids are the region's smallest raster index."""
+    h, w = binary.shape
+    n = h * w
+
+    def nbr_min(lab):
+        return _neighbour_min(lab.reshape(h, w), n, connectivity).reshape(-1)
+
+    lab, it, conv = _propagate(binary.reshape(-1), nbr_min, max_iters)
+    return lab.reshape(h, w), (h, w), it, conv
+
+
+def _region_ids(binary, connectivity, max_iters):
+    """Region ids per pixel: (ids i32[H, W], id count, id grid shape, converged)."""
+    if connectivity == 8:
+        lab, shape, _, conv = _block_ids(binary, max_iters)
+    else:
+        lab, shape, _, conv = _pixel_ids(binary, connectivity, max_iters)
+    return lab, shape[0] * shape[1], shape, conv
+
+
 def label_components(
     binary: jnp.ndarray, connectivity: int = 8, max_iters: int = 32
 ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Connected-component labels of a binary image, exact at convergence.
 
-    Every foreground pixel points at a pixel of its region (a forest of parent pointers over raster
-    indices, each pointer never larger than its pixel's index). A round: each pixel takes the
-    smallest label in its neighbourhood and hooks its parent onto it (scatter-min, so a whole tree
-    moves at once), then two pointer jumps flatten the trees. The fixed point (no label changed)
-    gives every region one label, the smallest raster index in it, because labels only ever copy
-    labels of connected pixels. Rounds grow with the depth of tree merging, not with the image
-    size: 1-px mazes with paths of 20k pixels converge in 9-10 rounds. At the cap the labels are
-    still a refinement of the true partition (never merging two regions), and `converged` is False.
+    Label propagation with hooking and pointer jumping (`_propagate`): on the 2 x 2 cells of the
+    image for 8-connectivity (4x fewer nodes, same components), on pixels for 4-connectivity.
+    Block scenes converge in about 5 rounds; 1-px mazes with paths of 20k pixels, spirals and
+    percolation noise in at most 10. At the cap the labels still never merge two regions (they may
+    split one), and `converged` is False.
 
     Args:
       binary: bool[H, W], foreground pixels.
       connectivity: 4 or 8 (static).
       max_iters: static cap on rounds.
     Returns:
-      labels i32[H, W] (raster index of the region's first pixel; H * W on background),
-      rounds i32[] (rounds run, the last one unchanged if converged), converged bool[].
+      labels i32[H, W] (equal within a region, distinct across regions, < H * W; H * W on
+      background), rounds i32[] (rounds run; the last one changed nothing if converged),
+      converged bool[].
     """
     h, w = binary.shape
-    n = h * w
-    b = binary.reshape(-1)
-    lab0 = jnp.where(b, jnp.arange(n, dtype=jnp.int32), n)
-
-    def body(state):
-        lab, _, it = state
-        m = jnp.where(b, _neighbour_min(lab.reshape(h, w), n, connectivity).reshape(-1), n)
-        par = lab
-        grand = jnp.where(b, lab[jnp.minimum(par, n - 1)], n)
-        # Hook only when it lowers the parent's pointer: fewer atomics on the GPU.
-        tgt = jnp.where(m < grand, par, n)
-        new = lab.at[tgt].min(m, mode="drop")
-        new = jnp.minimum(new, m)
-        for _ in range(2):
-            new = jnp.where(b, new[jnp.minimum(new, n - 1)], n)
-        return new, jnp.any(new != lab), it + 1
-
-    lab, changed, it = lax.while_loop(
-        lambda s: s[1] & (s[2] < max_iters), body, (lab0, jnp.asarray(True), jnp.asarray(0))
-    )
-    return lab.reshape(h, w), it, ~changed
+    if connectivity == 8:
+        lab, _, it, conv = _block_ids(binary, max_iters)
+    else:
+        lab, _, it, conv = _pixel_ids(binary, connectivity, max_iters)
+    return jnp.where(binary, lab, h * w), it, conv
 
 
 # --------------------------------------------------------------------------------------------
@@ -319,71 +411,76 @@ def _patch_points(center, angle, width, cfg: GraspConfig) -> jnp.ndarray:
 # Public API.
 
 
-def find_regions(height: jnp.ndarray, cfg: GraspConfig) -> tuple[Regions, jnp.ndarray, jnp.ndarray]:
-    """Regions of one height map with their rectangles and validity (see `detect` for the rules).
+def _runs(binary: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """First and last pixel of every horizontal run of foreground, bool[H, W] each."""
+    left = jnp.pad(binary, ((0, 0), (1, 0)))[:, :-1]
+    right = jnp.pad(binary, ((0, 0), (0, 1)))[:, 1:]
+    return binary & ~left, binary & ~right
+
+
+def _select(lab, n_ids, id_shape, start, end, k):
+    """The k largest regions and each pixel's slot.
 
     Args:
-      height: f32[H, W], metres above the table (0 = table).
-      cfg: GraspConfig (static).
+      lab: i32[H, W] region ids (n_ids on background); n_ids: static id count; id_shape: static
+        (rows, cols) with rows * cols = n_ids, the ids' raster layout; start, end: run ends.
     Returns:
-      Regions (K = cfg.max_regions slots, largest first; candidate all False), n_regions i32[]
-      (regions in the image before the cap), converged bool[] (labelling reached its fixed point).
+      slot i32[H, W] (k for background and dropped regions), sizes i32[k], present bool[k],
+      n_regions i32[].
     """
-    hh, ww = height.shape
-    n = hh * ww
-    k = cfg.max_regions
-    vmax = cfg.max_hull_vertices
-    height = height.astype(jnp.float32)
-    binary = height > cfg.height_threshold
-    lab, _, converged = label_components(binary, cfg.connectivity, cfg.label_iters)
-
-    flat = lab.reshape(-1)
-    bf = binary.reshape(-1)
-    rows = jnp.arange(hh, dtype=jnp.int32)
-    cols = jnp.arange(ww, dtype=jnp.int32)
-    colg = jnp.broadcast_to(cols[None, :], (hh, ww))
-    rowg = jnp.broadcast_to(rows[:, None], (hh, ww))
-
-    # Only run ends carry information: a row's extremes of a region are run starts / ends, and
-    # its pixel count is the sum of (end + 1) - start over its runs. Scattering from them alone
-    # keeps atomics few and uncontended.
-    left_bg = jnp.pad(binary, ((0, 0), (1, 0)))[:, :-1]
-    right_bg = jnp.pad(binary, ((0, 0), (0, 1)))[:, 1:]
-    start = binary & ~left_bg
-    end = binary & ~right_bg
-    contrib = jnp.where(start, -colg, 0) + jnp.where(end, colg + 1, 0)
-    sel = (start | end).reshape(-1)
-    size_at = (
-        jnp.zeros(n, jnp.int32).at[jnp.where(sel, flat, n)].add(contrib.reshape(-1), mode="drop")
-    )
-    is_root = bf & (flat == jnp.arange(n))
-    n_regions = jnp.sum(is_root).astype(jnp.int32)
-
-    top_size, top_root = _largest(size_at.reshape(hh, ww), k)
+    hh, ww = lab.shape
+    cols = jnp.broadcast_to(jnp.arange(ww, dtype=jnp.int32)[None, :], (hh, ww))
+    # A region's pixel count is the sum over its runs of (end + 1) - start: scattering from run
+    # ends alone keeps the atomics few and uncontended.
+    contrib = jnp.where(start, -cols, 0) + jnp.where(end, cols + 1, 0)
+    tgt = jnp.where(start | end, lab, n_ids).reshape(-1)
+    size_at = jnp.zeros(n_ids, jnp.int32).at[tgt].add(contrib.reshape(-1), mode="drop")
+    n_regions = jnp.sum(size_at > 0).astype(jnp.int32)
+    top_size, top_id = _largest(size_at.reshape(id_shape), k)
     present = top_size > 0
     slot_of = (
-        jnp.full(n + 1, k, jnp.int32)
-        .at[top_root]
+        jnp.full(n_ids + 1, k, jnp.int32)
+        .at[top_id]
         .set(jnp.where(present, jnp.arange(k, dtype=jnp.int32), k))
     )
-    slot = slot_of[flat].reshape(hh, ww)  # k for background and dropped regions
+    return slot_of[lab], jnp.where(present, top_size, 0), present, n_regions
 
-    # Row extremes per slot: segment ids slot * H + row, dropped (>= K * H) for slot k.
-    seg_s = jnp.where(start, slot * hh + rowg, k * hh).reshape(-1)
-    seg_e = jnp.where(end, slot * hh + rowg, k * hh).reshape(-1)
-    big = jnp.int32(ww + 1)
-    xmin = jnp.full(k * hh, big).at[seg_s].min(colg.reshape(-1), mode="drop").reshape(k, hh)
-    xmax = jnp.full(k * hh, -1).at[seg_e].max(colg.reshape(-1), mode="drop").reshape(k, hh)
+
+def _row_extremes(slot, start, end, k):
+    """Leftmost and rightmost column of each kept region in each row, i32[k, H] each (W + 1 and
+    -1 where the region has no pixel in the row)."""
+    hh, ww = slot.shape
+    rows = jnp.broadcast_to(jnp.arange(hh, dtype=jnp.int32)[:, None], (hh, ww))
+    cols = jnp.broadcast_to(jnp.arange(ww, dtype=jnp.int32)[None, :], (hh, ww))
+    # Segment ids slot * H + row; slot k (none) lands out of range and is dropped.
+    seg_s = jnp.where(start, slot * hh + rows, k * hh).reshape(-1)
+    seg_e = jnp.where(end, slot * hh + rows, k * hh).reshape(-1)
+    c = cols.reshape(-1)
+    xmin = jnp.full(k * hh, ww + 1, jnp.int32).at[seg_s].min(c, mode="drop")
+    xmax = jnp.full(k * hh, -1, jnp.int32).at[seg_e].max(c, mode="drop")
+    return xmin.reshape(k, hh), xmax.reshape(k, hh)
+
+
+def _hull(xmin, xmax, vmax):
+    """Convex hull of the row extremes of each region, compacted to vmax vertices.
+
+    The hull's left boundary is the convex minorant of the left ends, its right boundary the
+    concave majorant of the right ends (the minorant of -x).
+
+    Returns:
+      verts f32[K, vmax, 2] (x, y) in cyclic order (left chain top to bottom, then right chain
+      bottom to top), n_hull i32[K] (vertices found, may exceed vmax: then only the first vmax
+      are kept).
+    """
+    hh = xmin.shape[1]
+    rows = jnp.arange(hh, dtype=jnp.int32)
     row_ok = xmin <= xmax
-
-    # Hull: convex minorant of the left ends, concave majorant of the right ends (x -> -x).
     d = rows[None, :] - rows[:, None]
     inv = jnp.where(d > 0, 1.0 / jnp.maximum(d, 1).astype(jnp.float32), 0.0)
     xl = xmin.astype(jnp.float32)
     xr = xmax.astype(jnp.float32)
     vl = _chain_vertices(xl, row_ok, inv)
     vr = _chain_vertices(-xr, row_ok, inv)
-    # Cyclic order: left chain top to bottom, then right chain bottom to top.
     rf = rows.astype(jnp.float32)
     px = jnp.concatenate([xl, xr[:, ::-1]], axis=1)  # [K, 2H]
     py = jnp.broadcast_to(jnp.concatenate([rf, rf[::-1]])[None, :], px.shape)
@@ -395,6 +492,34 @@ def find_regions(height: jnp.ndarray, cfg: GraspConfig) -> tuple[Regions, jnp.nd
     verts = jax.vmap(lambda t, p: jnp.zeros((vmax, 2), jnp.float32).at[t].set(p, mode="drop"))(
         tgt, pts
     )
+    return verts, n_hull
+
+
+def find_regions(height: jnp.ndarray, cfg: GraspConfig) -> tuple[Regions, jnp.ndarray, jnp.ndarray]:
+    """Regions of one height map with their rectangles and validity (see `detect` for the rules).
+
+    Args:
+      height: f32[H, W], metres above the table (0 = table).
+      cfg: GraspConfig (static).
+    Returns:
+      Regions (K = cfg.max_regions slots, largest first; candidate all False), n_regions i32[]
+      (regions in the image before the cap), converged bool[] (labelling reached its fixed point).
+    """
+    hh, ww = height.shape
+    k = cfg.max_regions
+    vmax = cfg.max_hull_vertices
+    height = height.astype(jnp.float32)
+    binary = height > cfg.height_threshold
+    lab, n_ids, id_shape, converged = _region_ids(binary, cfg.connectivity, cfg.label_iters)
+    start, end = _runs(binary)
+    slot, size, present, n_regions = _select(lab, n_ids, id_shape, start, end, k)
+    xmin, xmax = _row_extremes(slot, start, end, k)
+    # The region's first pixel in raster order: its top row's left end.
+    row_ok = xmin <= xmax
+    top = jnp.argmax(row_ok, axis=1)
+    root = jnp.where(present, top * ww + jnp.take_along_axis(xmin, top[:, None], 1)[:, 0], -1)
+
+    verts, n_hull = _hull(xmin, xmax, vmax)
     hull_ok = present & (n_hull <= vmax)
     cen, u, su, sn = _min_area_rect(verts, jnp.minimum(n_hull, vmax))
 
@@ -405,7 +530,6 @@ def find_regions(height: jnp.ndarray, cfg: GraspConfig) -> tuple[Regions, jnp.nd
     width = jnp.minimum(su, sn) + 1.0
     length = jnp.maximum(su, sn) + 1.0
 
-    # Validity of the fingertip landing patches.
     # Validity of the fingertip landing patches; for a near square (a cube), the short side is a
     # matter of rounding, so the grasp turned by 90 degrees is checked too.
     h_c = _sample(height, cen)
@@ -421,8 +545,8 @@ def find_regions(height: jnp.ndarray, cfg: GraspConfig) -> tuple[Regions, jnp.nd
     z = present.astype(jnp.float32)
     regions = Regions(
         present=present,
-        root=jnp.where(present, top_root, -1).astype(jnp.int32),
-        size=jnp.where(present, top_size, 0).astype(jnp.int32),
+        root=root.astype(jnp.int32),
+        size=size.astype(jnp.int32),
         center=cen * z[:, None],
         angle=angle * z,
         width=width * z,
