@@ -94,21 +94,41 @@ class ClutterEnv(Env):
     def backend(self) -> str:
         return "mjx"
 
-    def init_state(self, rng: jax.Array) -> State:
+    def init_state(
+        self, rng: jax.Array, objects: list[dict] | None = None, grasp_only: bool | None = None
+    ) -> State:
         """A state whose next `step` is a reset step (no physics run yet, obs all zero).
 
         `step(init_state(rng), a)` equals `reset(rng)`; a loop that starts this way compiles only
-        `step`.
+        `step`. The arrangement of every later reset is carried in the state, so one compiled
+        `step` serves every scenario: `objects` (an arrangement list, see scene.py) fixes it for
+        this world; by default it is the env's scenario (random drops, or its fixed layout).
+        `grasp_only` (default cfg.grasp_only) is carried the same way.
         """
         res = self.cfg.render.grasp_res
         pr = self.cfg.render.policy_res
+        fixed = self._fixed
+        if objects is not None:
+            objs = scene.validate_arrangement(objects, self.cfg.scene)
+            q = scene.arrangement_qpos(objs, self.layout, self.cfg.scene)
+            fixed = (q, q[:, 2] < self.cfg.scene.park_height / 2)
+        info = self._initial_info(rng, jnp.zeros((res, res)), jnp.zeros((pr, pr)))
+        info["grasp_only"] = jnp.asarray(self.cfg.grasp_only if grasp_only is None else grasp_only)
+        if fixed is None:
+            info["layout_q"] = jnp.asarray(self.layout.park_qpos)
+            info["layout_active"] = jnp.zeros(self.layout.n_blocks, bool)
+            info["fixed_layout"] = jnp.zeros((), bool)
+        else:
+            info["layout_q"] = jnp.asarray(fixed[0])
+            info["layout_active"] = jnp.asarray(fixed[1])
+            info["fixed_layout"] = jnp.ones((), bool)
         return State(
             pipeline_state=self._data0,
             obs=jnp.zeros(self.observation_size),
             reward=jnp.zeros(()),
             done=jnp.ones(()),
             metrics={},
-            info=self._initial_info(rng, jnp.zeros((res, res)), jnp.zeros((pr, pr))),
+            info=info,
         )
 
     def reset(self, rng: jax.Array) -> State:
@@ -127,13 +147,13 @@ class ClutterEnv(Env):
         do_grasp = ~needs_reset & can_grasp
         wants_push = ~needs_reset & ~can_grasp
         # A grasp-only policy never pushes: where it would have to, the episode ends uncleared.
-        do_push = wants_push & (not cfg.grasp_only)
+        do_push = wants_push & ~info["grasp_only"]
 
         # Arrangement for a reset step; a reset also starts from clean solver state.
-        if self._fixed is None:
-            drop_q, drop_active = scene.random_drop(drop_rng, lay, cfg)
-        else:
-            drop_q, drop_active = jnp.asarray(self._fixed[0]), jnp.asarray(self._fixed[1])
+        drop_q, drop_active = scene.random_drop(drop_rng, lay, cfg)
+        fixed = info["fixed_layout"]
+        drop_q = jnp.where(fixed, info["layout_q"], drop_q)
+        drop_active = jnp.where(fixed, info["layout_active"], drop_active)
         data = jax.tree.map(
             lambda a, b: jnp.where(needs_reset, a, b), self._data0, state.pipeline_state
         )
@@ -206,7 +226,7 @@ class ClutterEnv(Env):
             | (pushes >= cfg.max_pushes)
             | (decisions >= cfg.max_decisions)
             | invalid
-            | (wants_push & cfg.grasp_only)
+            | (wants_push & info["grasp_only"])
         )
         episode = {
             "cleared": (clear & (n_lost == 0) & ~invalid).astype(jnp.float32),
@@ -220,7 +240,12 @@ class ClutterEnv(Env):
             "invalid_resets": invalid.astype(jnp.int32),
             "n_blocks": n_blocks,
         }
-        episode = {k: jnp.where(done, v, jnp.zeros_like(v)) for k, v in episode.items()}
+        episode = {
+            k: jnp.where(done, v, 0).astype(
+                jnp.float32 if k in ("cleared", "total_reward") else jnp.int32
+            )
+            for k, v in episode.items()
+        }
         start, theta = prim.action_to_push(action, cfg)
         new_info = {
             "rng": next_rng,
@@ -243,7 +268,7 @@ class ClutterEnv(Env):
             "grasp_success": success,
             "push_start": start,
             "push_theta": theta,
-            "episode_done": done,
+            "episode_end": done,
             "episode": episode,
         }
         del rng
@@ -275,6 +300,16 @@ class ClutterEnv(Env):
             "lost": z,
             "total_reward": jnp.zeros(()),
             "n_blocks": z,
+            "is_push": jnp.zeros((), bool),
+            "is_grasp": jnp.zeros((), bool),
+            "grasp_success": jnp.zeros((), bool),
+            "push_start": jnp.zeros(2),
+            "push_theta": jnp.zeros(()),
+            "episode_end": jnp.zeros((), bool),
+            "episode": {
+                k: jnp.zeros((), jnp.float32 if k in ("cleared", "total_reward") else jnp.int32)
+                for k in EPISODE_KEYS
+            },
         }
 
     def _grasp_depth(self, g, height: jax.Array) -> jax.Array:
@@ -312,9 +347,37 @@ class ClutterEnv(Env):
         return jnp.concatenate([rgb84, h84[..., None]], axis=-1)
 
 
-def batch_reset(env: ClutterEnv, rng: jax.Array, n: int) -> State:
-    """Reset n worlds (vmapped) from one key."""
-    return jax.vmap(env.reset)(jax.random.split(rng, n))
+class BatchedEnv(Env):
+    """`n` worlds of a ClutterEnv, vmapped at this one edge (like brax's VmapWrapper, with
+    `batch_size`), whose `reset` is `init_state`: the first `step` of every world is its reset
+    step (not a push), so a training loop compiles the physics once, inside `step`.
+    """
+
+    def __init__(self, env: ClutterEnv, batch_size: int):
+        self.env = env
+        self.batch_size = batch_size
+
+    def reset(self, rng: jax.Array) -> State:
+        return jax.vmap(self.env.init_state)(jax.random.split(rng, self.batch_size))
+
+    def step(self, state: State, action: jax.Array) -> State:
+        return jax.vmap(self.env.step)(state, action)
+
+    @property
+    def observation_size(self):
+        return self.env.observation_size
+
+    @property
+    def action_size(self) -> int:
+        return self.env.action_size
+
+    @property
+    def backend(self) -> str:
+        return self.env.backend
+
+    @property
+    def unwrapped(self) -> ClutterEnv:
+        return self.env
 
 
 def n_blocks_on_table(state: State) -> np.ndarray:

@@ -1,0 +1,247 @@
+"""Evaluate a trained push policy, or a baseline, on the paper's protocol.
+
+    python eval.py --checkpoint runs/cpu --episodes 50 --out results/random
+    python eval.py --checkpoint runs/cpu --scenario test1 --episodes 20 --out results/test1
+    python eval.py --policy random-push --episodes 50 --out results/random_push
+    python eval.py --grasp-trials 50 --scenario clutter --grasp-mode optimized --out results/t1
+
+Writes OUT/metrics.json (completion, grasp_rate, reward_per_step, action_efficiency, episodes,
+per-episode rows), OUT/report.md, OUT/config.json, and with --pictures K, K episode strips.
+Bad input (missing or corrupt checkpoint, a malformed arrangement) prints one line on stderr and
+exits with code 2, writing nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import sys
+
+os.environ.setdefault("XLA_FLAGS", "")
+if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS"]:
+    # A jitted vmap of scanned mjx.step was seen to hang on small CPUs with this scheduler.
+    os.environ["XLA_FLAGS"] += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
+
+PAPER = {
+    "random": {"completion": 0.94, "reward_per_step": 0.57, "episodes": 50},
+    "test1": {"completion": 0.85, "grasp_rate": 0.742, "reward_per_step": 0.58, "episodes": 20},
+    "test2": {"completion": 0.90, "grasp_rate": 0.728, "reward_per_step": 0.62, "episodes": 20},
+}
+PAPER_TABLE1 = {
+    ("single", "optimized"): 0.96,
+    ("clutter", "original"): 0.54,
+    ("clutter", "optimized"): 0.84,
+}
+
+
+def parse(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n")[1].strip(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--checkpoint", help="training workdir (its latest checkpoint's policy)")
+    p.add_argument(
+        "--policy",
+        choices=["checkpoint", "random-push", "grasp-only"],
+        default=None,
+        help="what pushes: the checkpoint's policy (default when "
+        "--checkpoint is given), uniform random pushes, or never push",
+    )
+    p.add_argument("--episodes", type=int, default=50, help="episodes to evaluate (default 50)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--scenario",
+        default="random",
+        help="random | test1 | test2 (with --grasp-trials: single | clutter)",
+    )
+    g.add_argument(
+        "--arrangement",
+        help="arrangement JSON file, "
+        '{"objects": [{"size": "cube"|"long", "x": m, "y": m, "yaw": rad}, ...]}',
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of arrangements and noise")
+    p.add_argument(
+        "--num-envs",
+        type=int,
+        default=None,
+        help="parallel worlds (default: min(episodes, 16) on CPU, episodes on GPU)",
+    )
+    p.add_argument(
+        "--grasp-trials",
+        type=int,
+        default=None,
+        help="Table I: run the grasp check alone for this many grasp attempts",
+    )
+    p.add_argument(
+        "--grasp-mode",
+        choices=["original", "optimized"],
+        default="optimized",
+        help="grasp detector mode (Table I compares both; default optimized)",
+    )
+    p.add_argument("--pictures", type=int, default=0, help="episode strips to write (PNG)")
+    p.add_argument(
+        "--timing",
+        action="store_true",
+        help="also time one push decision and one grasp detection (single, batch)",
+    )
+    p.add_argument("--out", required=True, help="output directory")
+    return p.parse_args(argv)
+
+
+def fail(msg: str) -> int:
+    print(f"error: {msg}", file=sys.stderr)
+    return 2
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    if args.episodes < 1:
+        return fail("--episodes must be >= 1")
+    if args.num_envs is not None and args.num_envs < 1:
+        return fail("--num-envs must be >= 1")
+    if args.grasp_trials is not None and args.grasp_trials < 1:
+        return fail("--grasp-trials must be >= 1")
+    if args.pictures < 0:
+        return fail("--pictures must be >= 0")
+    policy_name = args.policy or ("checkpoint" if args.checkpoint else None)
+    if args.grasp_trials is not None:
+        policy_name = "grasp-only"
+        if args.scenario not in ("single", "clutter"):
+            return fail("--grasp-trials needs --scenario single or clutter")
+    elif policy_name is None:
+        return fail("give --checkpoint DIR or --policy random-push|grasp-only")
+    if policy_name == "checkpoint" and not args.checkpoint:
+        return fail("--policy checkpoint needs --checkpoint DIR")
+
+    import jax
+
+    from mjx_clutter import evaluate, scene, viz
+    from mjx_clutter.config import EnvConfig, GraspConfig, from_dict
+    from mjx_clutter.env import ClutterEnv
+
+    # Everything that can fail on bad input is checked before anything is written.
+    env_cfg = EnvConfig()
+    pol = None
+    if args.checkpoint:
+        from mjx_clutter import checkpoint as ckpt
+
+        try:
+            pol = ckpt.restore_policy(args.checkpoint)
+            env_file = pathlib.Path(args.checkpoint) / ckpt.ENV_CONFIG_FILE
+            if env_file.exists():
+                env_cfg = from_dict(EnvConfig, json.loads(env_file.read_text()))
+        except (FileNotFoundError, ValueError, TypeError, KeyError) as e:
+            return fail(f"checkpoint {args.checkpoint}: {e}")
+    objects = None
+    scenario = args.scenario
+    try:
+        if args.arrangement:
+            objects = scene.load_arrangement(args.arrangement, env_cfg.scene)
+            scenario = "random"  # the fixed layout travels in the state
+        elif args.grasp_trials is not None:
+            k = 1 if args.scenario == "single" else env_cfg.scene.n_blocks
+            env_cfg = dataclasses.replace(
+                env_cfg,
+                min_blocks=k,
+                max_blocks=k,
+                grasp=dataclasses.replace(env_cfg.grasp, mode=args.grasp_mode),
+            )
+            scenario = "random"
+        elif args.scenario not in ("random", "test1", "test2"):
+            return fail(f"--scenario must be random, test1 or test2, got {args.scenario!r}")
+        else:
+            env_cfg = dataclasses.replace(
+                env_cfg, grasp=dataclasses.replace(env_cfg.grasp, mode=args.grasp_mode)
+            )
+        env_cfg = dataclasses.replace(env_cfg, scenario=scenario)
+        env = ClutterEnv(env_cfg)
+    except ValueError as e:
+        return fail(str(e))
+    if pol is not None and tuple(pol.obs_shape) != tuple(env.observation_size):
+        return fail(
+            f"checkpoint observations {tuple(pol.obs_shape)} do not match the "
+            f"environment's {env.observation_size}"
+        )
+    assert isinstance(env_cfg.grasp, GraspConfig)
+
+    on_cpu = jax.devices()[0].platform == "cpu"
+    episodes = args.episodes
+    grasp_trials = args.grasp_trials
+    if grasp_trials is not None:
+        episodes = grasp_trials  # at least one attempt per episode, so this bounds them
+    num_envs = args.num_envs or (min(episodes, 16) if on_cpu else episodes)
+    policy = (
+        None if policy_name in ("random-push", "grasp-only") else (lambda obs, r: pol.act(obs, r))
+    )
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=episodes, desc="episodes", unit="ep", dynamic_ncols=True)
+
+    def progress(done, total):
+        bar.n = min(done, total)
+        bar.refresh()
+
+    res = evaluate.run_episodes(
+        env,
+        policy,
+        episodes=episodes,
+        num_envs=num_envs,
+        seed=args.seed,
+        grasp_only=policy_name == "grasp-only",
+        objects=objects,
+        record=args.pictures,
+        grasp_attempts=grasp_trials,
+        progress=progress,
+    )
+    bar.close()
+
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    label = {
+        "checkpoint": "TD3 push + rule grasp",
+        "random-push": "random push + rule grasp",
+        "grasp-only": "grasp only",
+    }[policy_name]
+    where = args.arrangement or args.scenario
+    metrics = dict(res.metrics)
+    if grasp_trials is not None:
+        attempts = sum(r["grasp_attempts"] for r in res.rows)
+        metrics["grasp_attempts"] = attempts
+        title = f"Table I: grasp check alone, {args.scenario}, {args.grasp_mode} mode"
+        paper_rate = PAPER_TABLE1.get((args.scenario, args.grasp_mode))
+        report = (
+            f"# {title}\n\n| grasp attempts | grasp rate | paper |\n| --- | --- | --- |\n"
+            f"| {attempts} | {metrics['grasp_rate']:.3f} | "
+            f"{paper_rate if paper_rate is not None else 'n/a'} |\n"
+        )
+    else:
+        report = evaluate.format_report(
+            f"{label} on {where} ({metrics['episodes']} episodes, seed {args.seed})",
+            [(label, metrics)],
+            {where: PAPER[where]} if where in PAPER and policy_name == "checkpoint" else None,
+        )
+    metrics.update(
+        policy=policy_name, scenario=where, seed=args.seed, seconds=res.seconds, rows=res.rows
+    )
+    if args.timing:
+        metrics["timing"] = evaluate.timing(pol.act if pol else None, env)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    (out / "report.md").write_text(report)
+    (out / "config.json").write_text(
+        json.dumps({"args": vars(args), "env": dataclasses.asdict(env_cfg)}, indent=2, default=str)
+    )
+    for w in range(min(args.pictures, num_envs)):
+        frames = viz.frames_from_trajectory(res.trajectories, w)
+        if frames:
+            viz.save_png(viz.episode_strip(frames, env_cfg), out / f"episode_{w}.png")
+    print(report)
+    print(f"wrote {out / 'metrics.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,269 @@
+"""Evaluation: the paper's metrics over parallel episodes, baselines, the grasp-only Table I.
+
+Metrics (over the evaluated episodes E; sums run over E):
+  completion        = episodes in which every block was grasped off the table, none lost over
+                      the edge and no invalid state / |E|
+  grasp_rate        = successful grasps / grasp attempts
+  reward_per_step   = sum of push rewards / pushes (the mean push reward)
+  action_efficiency = blocks removed by grasps / decisions (pushes + grasps), as VPG reports it
+
+Policies: "checkpoint" (a trained actor with evaluation noise 0.1 on every component but a3, as
+the paper evaluates), "random-push" (uniform random push actions; the policy is never consulted),
+"grasp-only" (never pushes: where a push would be needed the episode ends uncleared, VPG's
+grasping-only baseline).
+
+Episodes run in `num_envs` parallel worlds; world w runs its episodes one after another and the
+k-th episode of world w is episode number k * num_envs + w; the first `episodes` of them count.
+The same seed gives the same episodes for every policy (arrangements are drawn from the world's
+own key, independent of the actions).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_clutter.config import EnvConfig
+from mjx_clutter.env import EPISODE_KEYS, ClutterEnv
+
+POLICIES = ("checkpoint", "random-push", "grasp-only")
+CHUNK = 8  # decisions per jitted call; the host checks between chunks whether all are done
+
+
+def metrics_from_episodes(rows: list[dict]) -> dict:
+    """The paper's metrics from per-episode rows (each with the keys of env.EPISODE_KEYS).
+
+    Returns a dict with completion, grasp_rate, reward_per_step, action_efficiency (floats;
+    NaN where the denominator is 0) and episodes (int).
+    """
+    n = len(rows)
+    tot = {k: float(sum(r[k] for r in rows)) for k in EPISODE_KEYS}
+    div = lambda a, b: a / b if b > 0 else float("nan")  # noqa: E731
+    return {
+        "completion": div(tot["cleared"], n),
+        "grasp_rate": div(tot["grasp_successes"], tot["grasp_attempts"]),
+        "reward_per_step": div(tot["total_reward"], tot["pushes"]),
+        "action_efficiency": div(tot["removed"], tot["decisions"]),
+        "episodes": n,
+    }
+
+
+@dataclasses.dataclass
+class Result:
+    """Episodes of one evaluation run.
+
+    Attributes:
+      rows: per-episode dicts (EPISODE_KEYS plus "episode" index and "world").
+      metrics: `metrics_from_episodes(rows)`.
+      trajectories: recorded decisions of the first worlds (see viz.frames_from_trajectory).
+      seconds: wall-clock of the run (s), compile included.
+    """
+
+    rows: list[dict]
+    metrics: dict
+    trajectories: dict | None
+    seconds: float
+
+
+def run_episodes(
+    env: ClutterEnv,
+    policy: Callable[[jax.Array, jax.Array], jax.Array] | None,
+    *,
+    episodes: int,
+    num_envs: int,
+    seed: int,
+    grasp_only: bool = False,
+    objects: list[dict] | None = None,
+    record: int = 0,
+    grasp_attempts: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> Result:
+    """Run `episodes` episodes in `num_envs` parallel worlds.
+
+    Args:
+      env: the environment (its scenario gives the arrangements unless `objects` is given).
+      policy: `policy(obs f32[B, 84, 84, C], rng) -> f32[B, 4]` in [-1, 1], jittable; None for
+        uniform random pushes (never consulted, there is nothing to consult).
+      episodes: how many episodes count.
+      num_envs: parallel worlds.
+      seed: seed of the arrangements and of the policy's noise.
+      grasp_only: never push (the grasp-only baseline and the Table I grasp check).
+      objects: a fixed arrangement for every world (list of objects), or None.
+      record: record the decisions of the first `record` worlds for pictures.
+      grasp_attempts: stop instead once this many grasps were attempted (Table I); `episodes`
+        is then only an upper bound on the episodes.
+      progress: called as progress(done, total) between chunks.
+    """
+    t0 = time.perf_counter()
+    num_envs = max(1, min(num_envs, episodes))
+    rounds = math.ceil(episodes / num_envs)
+    rng = jax.random.PRNGKey(seed)
+    world_rng, policy_rng = jax.random.split(rng)
+    keys = jax.random.split(world_rng, num_envs)
+    state = jax.vmap(lambda k: env.init_state(k, objects, grasp_only))(keys)
+    k_rec = min(record, num_envs)
+    fns = _compiled(env, policy, k_rec)
+    ep_done = np.zeros(num_envs, int)
+    rows: list[dict] = []
+    traj: dict[str, list] = {}
+    attempts = 0
+    step_rng = policy_rng
+    # Every episode takes at most max_decisions decisions and one reset step.
+    max_chunks = math.ceil(rounds * (env.cfg.max_decisions + 1) / CHUNK) + 1
+    for _ in range(max_chunks):
+        state, step_rng, out = fns(state, step_rng)
+        out = jax.device_get(out)
+        end = out["episode_end"]  # (CHUNK, num_envs)
+        for t in range(end.shape[0]):
+            for w in np.nonzero(end[t])[0]:
+                if ep_done[w] < rounds:
+                    row = {k: out["episode"][k][t, w].item() for k in EPISODE_KEYS}
+                    row.update(episode=int(ep_done[w] * num_envs + w), world=int(w))
+                    rows.append(row)
+                    attempts += row["grasp_attempts"]
+                ep_done[w] += 1
+        if k_rec:
+            for k, v in out["record"].items():
+                traj.setdefault(k, []).append(v)
+        n_done = sum(1 for r in rows if r["episode"] < episodes)
+        if progress is not None:
+            progress(n_done, episodes)
+        if grasp_attempts is not None and attempts >= grasp_attempts:
+            break
+        if np.all(ep_done >= rounds):
+            break
+    rows = sorted((r for r in rows if r["episode"] < episodes), key=lambda r: r["episode"])
+    trajectories = {k: np.concatenate(v) for k, v in traj.items()} if k_rec else None
+    return Result(rows, metrics_from_episodes(rows), trajectories, time.perf_counter() - t0)
+
+
+_CACHE: dict = {}
+
+
+def _compiled(env: ClutterEnv, policy, k_rec: int):
+    """One jitted chunk of CHUNK decisions of every world (cached per env, policy, k_rec)."""
+    key = (id(env), id(policy), k_rec)
+    if key in _CACHE:
+        return _CACHE[key]
+    step = jax.vmap(env.step)
+
+    def one(carry, _):
+        state, rng = carry
+        rng, r = jax.random.split(rng)
+        n = state.obs.shape[0]
+        if policy is None:
+            action = jax.random.uniform(r, (n, 4), minval=-1.0, maxval=1.0)
+        else:
+            action = policy(state.obs, r)
+        nxt = step(state, action)
+        i = nxt.info
+        out = {"episode_end": i["episode_end"], "episode": i["episode"]}
+        if k_rec:
+            g = state.info["grasp"]
+            out["record"] = {
+                "height": state.info["height"][:k_rec],
+                "center": g.center[:k_rec],
+                "angle": g.angle[:k_rec],
+                "width": g.width[:k_rec],
+                **{
+                    k: i[k][:k_rec]
+                    for k in (
+                        "is_push",
+                        "is_grasp",
+                        "grasp_success",
+                        "push_start",
+                        "push_theta",
+                        "episode_end",
+                    )
+                },
+                "reward": nxt.reward[:k_rec],
+            }
+        return (nxt, rng), out
+
+    @jax.jit
+    def chunk(state, rng):
+        (state, rng), out = jax.lax.scan(one, (state, rng), None, length=CHUNK)
+        return state, rng, out
+
+    _CACHE[key] = chunk
+    return chunk
+
+
+def strip_for(scenario: str, checkpoint: str | None, seed: int, decisions: int):
+    """An episode strip (BGR uint8 image) of one episode on `scenario` (for `python -m
+    mjx_clutter.viz`): random pushes, or the policy of a training workdir."""
+    from mjx_clutter import viz
+
+    policy = None
+    env_cfg = EnvConfig(scenario=scenario)
+    if checkpoint is not None:
+        from mjx_clutter import checkpoint as ckpt
+
+        pol = ckpt.restore_policy(checkpoint)
+        policy = lambda obs, r: pol.act(obs, r)  # noqa: E731
+    env = ClutterEnv(dataclasses.replace(env_cfg, max_decisions=decisions))
+    res = run_episodes(env, policy, episodes=1, num_envs=1, seed=seed, record=1)
+    return viz.episode_strip(viz.frames_from_trajectory(res.trajectories, 0), env.cfg)
+
+
+def format_report(title: str, results: list[tuple[str, dict]], paper: dict | None = None) -> str:
+    """A Markdown table of metrics, one row per (label, metrics), like the paper's tables."""
+    lines = [
+        f"# {title}",
+        "",
+        "| policy | episodes | completion | grasp rate | reward/step | action efficiency |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    fmt = lambda v: "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"  # noqa: E731
+    for label, m in results:
+        lines.append(
+            f"| {label} | {m['episodes']} | {fmt(m['completion'])} | {fmt(m['grasp_rate'])} | "
+            f"{fmt(m['reward_per_step'])} | {fmt(m['action_efficiency'])} |"
+        )
+    if paper:
+        for label, m in paper.items():
+            lines.append(
+                f"| {label} (paper) | {m.get('episodes', '')} | {fmt(m.get('completion'))} | "
+                f"{fmt(m.get('grasp_rate'))} | {fmt(m.get('reward_per_step'))} | n/a |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def timing(policy_act: Callable | None, env: ClutterEnv, batch: int = 1024, repeats: int = 5):
+    """Latency (s, median of `repeats` after a warm-up) of one push decision (policy on one
+    84x84 image) and one grasp detection (one 288x288 map), and per image in a batch."""
+    from mjx_clutter import grasp as grasp_lib
+
+    rng = jax.random.PRNGKey(0)
+    state = jax.vmap(env.reset)(jax.random.split(rng, 2))
+    h = state.info["height"]
+    obs = state.obs
+    det = jax.jit(jax.vmap(lambda m: grasp_lib.detect(m, env.cfg.grasp)))
+
+    def med(f, *a):
+        jax.block_until_ready(f(*a))
+        ts = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            jax.block_until_ready(f(*a))
+            ts.append(time.perf_counter() - t)
+        return float(np.median(ts))
+
+    out = {
+        "grasp_detect_single_s": med(det, h[:1]),
+        "grasp_detect_batch_per_image_s": med(det, jnp.tile(h[:1], (batch, 1, 1))) / batch,
+    }
+    if policy_act is not None:
+        out["push_decision_single_s"] = med(policy_act, obs[:1], rng)
+        out["push_decision_batch_per_image_s"] = (
+            med(policy_act, jnp.tile(obs[:1], (batch, 1, 1, 1)), rng) / batch
+        )
+    out["batch"] = batch
+    out["device"] = str(jax.devices()[0])
+    return out

@@ -1,0 +1,175 @@
+"""ClutterEnv: decisions, physics outcomes, rewards and episode rules.
+
+Every test drives the same jitted, batched step (4 worlds, through brax's VmapWrapper and
+EpisodeWrapper, unmodified); arrangements and counters are state, so nothing recompiles.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
+
+from mjx_clutter import grasp as grasp_lib
+from mjx_clutter.config import EnvConfig
+from mjx_clutter.env import ClutterEnv
+
+N = 4
+LONG_GAP = 0.0405  # centre spacing of long blocks side by side, 0.5 mm apart
+CUBE = lambda x, y, yaw=0.0: {"size": "cube", "x": x, "y": y, "yaw": yaw}  # noqa: E731
+LONG = lambda x, y, yaw=0.0: {"size": "long", "x": x, "y": y, "yaw": yaw}  # noqa: E731
+PAIR = [LONG(0.0, -LONG_GAP / 2), LONG(0.0, LONG_GAP / 2)]
+SLAB = [LONG(0.0, (k - 1.5) * LONG_GAP) for k in range(4)]
+
+
+class CountingEnv(ClutterEnv):
+    traces = 0
+
+    def step(self, state, action):
+        CountingEnv.traces += 1
+        return super().step(state, action)
+
+
+@pytest.fixture(scope="module")
+def sim():
+    env = CountingEnv(EnvConfig())
+    wrapped = VmapWrapper(EpisodeWrapper(env, episode_length=1000, action_repeat=1))
+    step = jax.jit(wrapped.step)
+
+    def init(layouts, grasp_only=False):
+        keys = jax.random.split(jax.random.PRNGKey(7), len(layouts))
+        states = [env.init_state(k, o, grasp_only) for k, o in zip(keys, layouts, strict=True)]
+        s = jax.tree.map(lambda *x: jnp.stack(x), *states)
+        # What EpisodeWrapper.reset adds to info.
+        z = jnp.zeros(len(layouts))
+        s.info.update(
+            steps=z, truncation=z, episode_done=z, episode_metrics={"sum_reward": z, "length": z}
+        )
+        return s
+
+    return env, step, init
+
+
+def np_(x):
+    return np.asarray(x)
+
+
+def test_grasps_rewards_and_clearing(sim):
+    env, step, init = sim
+    s = init([[CUBE(0.05, -0.03, 0.4)], [LONG(-0.06, 0.05, 1.0)], PAIR, PAIR])
+    s = step(s, jnp.zeros((N, 4)))  # reset step: the layouts settle
+    i = s.info
+    assert not np_(i["is_push"]).any() and not np_(i["is_grasp"]).any()
+    assert np_(i["active"].sum(-1)).tolist() == [1, 1, 2, 2]
+    # Lone blocks are graspable at their true width; side-by-side pairs (8 cm) are not.
+    assert np_(i["grasp"].found).tolist() == [True, True, False, False]
+    width_m = np_(i["grasp"].width) * 0.4 / 288
+    np.testing.assert_allclose(width_m[:2], 0.04, atol=0.4 / 288)
+    assert np_(i["grasp"].n_regions)[2:].tolist() == [1, 1]
+
+    actions = jnp.array(
+        [
+            [0.0, 0.0, 0.0, 0.0],  # unused: this world grasps
+            [0.0, 0.0, 0.0, 0.0],  # unused: this world grasps
+            # slide the upper long block of the pair out along +x: start 6 cm left of it
+            [-0.06 / 0.12, (LONG_GAP / 2) / 0.12, 0.5, 0.0],
+            # shove the whole pair along +y from 1.4 cm below its lower face: it stays one piece
+            [0.0, -0.075 / 0.12, -0.5, -1.0],
+        ]
+    )
+    s = step(s, actions)
+    i = s.info
+    assert np_(i["is_grasp"]).tolist() == [True, True, False, False]
+    assert np_(i["is_push"]).tolist() == [False, False, True, True]
+    assert np_(i["grasp_success"])[:2].all()
+    ep = {k: np_(v) for k, v in i["episode"].items()}
+    # Lone blocks: grasped off, table clear, episode over and counted as cleared.
+    assert np_(s.done)[:2].tolist() == [1, 1] and ep["cleared"][:2].tolist() == [1, 1]
+    assert ep["removed"][:2].tolist() == [1, 1] and ep["grasp_successes"][:2].tolist() == [1, 1]
+    # Push rewards: a grasp appeared after the pair was split (1); the other pair moved but no
+    # grasp exists on it (0.5).
+    assert np_(s.reward)[2:].tolist() == [1.0, 0.5]
+    assert np_(i["grasp"].found)[2] and not np_(i["grasp"].found)[3]
+
+    # A push into empty space changes nothing and finds nothing: reward 0.
+    s = step(s, jnp.array([[0.0] * 4, [0.0] * 4, [0.0] * 4, [-1.0, -1.0, -0.5, 0.0]]))
+    assert not np_(s.info["is_push"])[:2].any()  # worlds 0, 1 take their reset step
+    assert np_(s.info["is_grasp"])[2]  # the split-off block is grasped
+    assert np_(s.info["is_push"])[3] and np_(s.reward)[3] == 0.0
+
+
+def test_rules_failures_push_limit_and_invalid_state(sim):
+    env, step, init = sim
+    s = init([[CUBE(0.05, 0.05)], [CUBE(-0.05, -0.05)], SLAB, [CUBE(0.0, 0.08)]])
+    s = step(s, jnp.zeros((N, 4)))
+    assert np_(s.info["grasp"].found).tolist() == [True, True, False, True]
+    info = dict(s.info)
+    # World 0: two failures in a row: it must push although a grasp is found.
+    # World 1: a grasp aimed at an empty spot of the table: it lifts nothing and fails honestly.
+    # World 2: 14 pushes already: its next push ends the episode, uncleared.
+    # World 3: an earlier failure does not stop a good grasp, which resets the count.
+    info["failed_in_row"] = jnp.array([2, 0, 0, 1], jnp.int32)
+    g = info["grasp"]
+    info["grasp"] = g.replace(center=g.center.at[1].set(jnp.array([250.0, 250.0])))
+    info["pushes"] = jnp.array([0, 0, 14, 0], jnp.int32)
+    s = s.replace(info=info)
+    s = step(s, jnp.tile(jnp.array([[0.9, 0.9, 0.5, 0.0]]), (N, 1)))
+    i = s.info
+    assert np_(i["is_push"]).tolist() == [True, False, True, False]
+    assert np_(i["is_grasp"]).tolist() == [False, True, False, True]
+    assert np_(i["grasp_success"]).tolist() == [False, False, False, True]
+    assert np_(i["failed_in_row"]).tolist() == [0, 1, 0, 0]
+    assert np_(s.done).tolist() == [0, 0, 1, 1]
+    assert np_(i["episode"]["pushes"])[2] == 15 and np_(i["episode"]["cleared"])[2] == 0
+    assert np_(i["active"].sum(-1))[1] == 1  # the failed grasp left the cube on the table
+
+    # A world whose physics turned non-finite ends its episode, is counted, and is reset.
+    ps = s.pipeline_state
+    s = s.replace(pipeline_state=ps.replace(qvel=ps.qvel.at[0, 10].set(jnp.nan)))
+    s = step(s, jnp.zeros((N, 4)))
+    assert np_(s.done)[0] == 1 and np_(s.info["episode"]["invalid_resets"])[0] == 1
+    assert np_(s.info["episode"]["cleared"])[0] == 0
+    s = step(s, jnp.zeros((N, 4)))
+    assert np.isfinite(np_(s.pipeline_state.qvel)).all() and np.isfinite(np_(s.obs)).all()
+
+
+def test_fixed_layouts_need_pushes(sim):
+    env, step, init = sim
+    from mjx_clutter import scene
+
+    t1 = scene.fixed_arrangement("test1", env.cfg.scene)
+    t2 = scene.fixed_arrangement("test2", env.cfg.scene)
+    s = init([t1, t2, t1, t2], grasp_only=True)
+    s = step(s, jnp.zeros((N, 4)))
+    # Tight packs offer no grasp: a grasp-only policy ends every episode at once, uncleared.
+    assert not np_(s.info["grasp"].found).any()
+    s = step(s, jnp.zeros((N, 4)))
+    assert np_(s.done).all() and not np_(s.info["is_push"]).any()
+    assert np_(s.info["episode"]["removed"]).sum() == 0
+    # With pushes (random ones here) blocks come apart and grasps start removing them.
+    s = init([t1, t2, t1, t2])
+    rng = jax.random.PRNGKey(3)
+    removed = np.zeros(N, int)
+    for _ in range(16):
+        rng, r = jax.random.split(rng)
+        s = step(s, jax.random.uniform(r, (N, 4), minval=-1, maxval=1))
+        removed += np_(s.info["grasp_success"]).astype(int)
+    assert removed[0::2].sum() > 0 and removed[1::2].sum() > 0
+
+
+def test_brax_wrappers_and_single_compile(sim):
+    env, step, init = sim
+    s = init([[CUBE(0.0, 0.0)]] * N)
+    s = step(s, jnp.zeros((N, 4)))
+    assert np_(s.info["steps"]).tolist() == [1] * N  # EpisodeWrapper counted the step
+    assert s.obs.shape == (N, 84, 84, 1) and env.observation_size == (84, 84, 1)
+    assert env.action_size == 4
+    assert CountingEnv.traces == 1, "step retraced"
+
+
+def test_finger_heights_used_for_descent(sim):
+    env, _, _ = sim
+    h = jnp.zeros((288, 288)).at[100:130, 100:130].set(0.04)
+    g = grasp_lib.detect(h, env.cfg.grasp)
+    z = env._grasp_depth(g, h)
+    assert float(z) == pytest.approx(0.04 - env.cfg.grasp_depth, abs=1e-6)

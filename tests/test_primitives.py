@@ -1,0 +1,122 @@
+"""Push and grasp primitives: the action mapping by hand, and their physics in MJX."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from mjx_clutter import primitives as prim
+from mjx_clutter import scene
+from mjx_clutter.config import EnvConfig
+
+CFG = EnvConfig()
+
+
+def test_action_mapping_corners_and_centre():
+    f = jax.jit(lambda a: prim.action_to_push(a, CFG))
+    half = 0.6 * 0.4 / 2  # 0.12 m
+    for a1, a2 in [(1, 1), (-1, 1), (1, -1), (-1, -1), (0, 0), (0.5, -0.25)]:
+        start, _ = f(jnp.array([a1, a2, 0.0, 0.0]))
+        np.testing.assert_allclose(start, [a1 * half, a2 * half], atol=1e-7)
+
+
+def test_action_mapping_angles():
+    f = jax.jit(jax.vmap(lambda a: prim.action_to_push(a, CFG)[1]))
+    deg = lambda a3, a4: float(np.degrees(f(jnp.array([[0, 0, a3, a4]], jnp.float32))[0]))  # noqa: E731
+    assert deg(0.5, 0.0) == pytest.approx(0.0)  # right side, middle: +x
+    assert deg(0.5, 0.5) == pytest.approx(45.0)
+    assert deg(0.5, -1.0) == pytest.approx(-90.0)
+    assert deg(-0.5, 0.0) == pytest.approx(180.0)  # left side, middle: -x
+    assert deg(-0.5, -1.0) == pytest.approx(90.0)
+    assert deg(-0.5, 1.0) == pytest.approx(270.0)
+    assert deg(0.0, 0.0) == pytest.approx(0.0)  # a3 = 0 belongs to the right side
+    # Together the two sides cover 360 degrees with no gap and no overlap.
+    a4 = np.linspace(-1, 1, 2001, endpoint=False, dtype=np.float32)
+    right = np.degrees(f(jnp.stack([0 * a4, 0 * a4, 0 * a4 + 0.5, a4], 1)))
+    left = np.degrees(f(jnp.stack([0 * a4, 0 * a4, 0 * a4 - 0.5, a4], 1)))
+    both = np.sort(np.mod(np.concatenate([right, left]), 360.0))
+    gaps = np.diff(np.concatenate([both, [both[0] + 360]]))
+    np.testing.assert_allclose(gaps, 360.0 / 4002, rtol=1e-3)
+
+
+@pytest.fixture(scope="module")
+def sim():
+    m = scene.build_model(CFG.scene)
+    mm = mjx.put_model(m)
+    lay = scene.layout(m, CFG.scene)
+
+    def make(objs):
+        q = scene.arrangement_qpos(objs, lay, CFG.scene)
+        d = mujoco.MjData(m)
+        d.qpos[:6] = scene.GRIPPER_PARK
+        for i in range(8):
+            d.qpos[lay.block_qadr[i] : lay.block_qadr[i] + 7] = q[i]
+        return mjx.put_data(m, d), jnp.asarray(q[:, 2] > 0.5)
+
+    run = jax.jit(jax.vmap(lambda d, s, p: prim.rollout(mm, d, s, p, lay, CFG.decision_steps)))
+    return make, run, lay
+
+
+def _batch(items):
+    return jax.tree.map(lambda *x: jnp.stack(x), *items)
+
+
+def test_push_and_grasp_in_one_rollout(sim):
+    """Four worlds, two pushing and two grasping, executed by one batched rollout."""
+    make, run, lay = sim
+    flat = jnp.zeros((288, 288))
+    th = np.pi / 6
+    worlds = [
+        # push +x: start 4 cm left of a cube at the centre
+        (
+            [{"size": "cube", "x": 0.0, "y": 0.0, "yaw": 0.0}],
+            prim.push_schedule(jnp.array([-0.04 / 0.12, 0.0, 1.0, 0.0]), flat, CFG),
+        ),
+        # push at 30 degrees toward a long block, from 7 cm before it
+        (
+            [{"size": "long", "x": 0.0, "y": 0.0, "yaw": th}],
+            prim.push_schedule(
+                jnp.array([-0.07 / 0.12 * np.cos(th), -0.07 / 0.12 * np.sin(th), 1.0, 1 / 3]),
+                flat,
+                CFG,
+            ),
+        ),
+        # grasp a rotated cube across its faces
+        (
+            [{"size": "cube", "x": 0.05, "y": -0.05, "yaw": 0.3}],
+            prim.grasp_schedule(
+                jnp.array([0.05, -0.05]), jnp.array(0.3), jnp.array(0.04), jnp.array(0.015), CFG
+            ),
+        ),
+        # grasp a long block across its short side
+        (
+            [{"size": "long", "x": -0.05, "y": 0.06, "yaw": 0.5}],
+            prim.grasp_schedule(
+                jnp.array([-0.05, 0.06]),
+                jnp.array(0.5 + np.pi / 2),
+                jnp.array(0.04),
+                jnp.array(0.015),
+                CFG,
+            ),
+        ),
+    ]
+    data, parked = zip(*[make(o) for o, _ in worlds], strict=True)
+    out = run(_batch(data), _batch([s for _, s in worlds]), _batch(parked))
+    pos = np.asarray(jax.vmap(lambda d: prim.block_positions(d, lay))(out))
+    live = ~np.asarray(_batch(parked))
+    p = [pos[w][live[w]][0] for w in range(4)]
+    assert np.all(np.isfinite(np.asarray(out.qpos)))
+    # Push 1: the finger meets the cube after 1 cm (finger face 1 cm ahead of the gripper
+    # centre, cube face 2 cm from its centre), so a 10 cm stroke moves it about 9 cm.
+    assert 0.07 < p[0][0] < 0.10 and abs(p[0][1]) < 0.01 and p[0][2] < 0.025
+    # Push 2: the block moves along the stroke direction (within 15 degrees: pyramidal cones
+    # let a slanted push drift off its line), by several centimetres, and stays flat.
+    disp = p[1][:2]
+    ang = np.degrees(np.arctan2(disp[1], disp[0]))
+    assert np.linalg.norm(disp) > 0.05 and abs(ang - 30.0) < 15.0 and p[1][2] < 0.025
+    # Grasps: both blocks were lifted with the fingers, far above the success height.
+    assert p[2][2] > CFG.lift_success_height and p[3][2] > CFG.lift_success_height
+    np.testing.assert_allclose(p[2][:2], [0.05, -0.05], atol=0.01)
+    np.testing.assert_allclose(p[3][:2], [-0.05, 0.06], atol=0.01)
