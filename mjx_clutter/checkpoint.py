@@ -1,0 +1,201 @@
+"""Orbax checkpoints of TD3 training, with the config beside the weights.
+
+Layout of a workdir:
+
+    WORKDIR/config.json        TD3Config (`config.dumps`), written at every save
+    WORKDIR/env_config.json    EnvConfig, when `save(..., env_cfg=...)` got one
+    WORKDIR/<step>/state       the whole `td3.TrainState` (orbax StandardSave)
+    WORKDIR/<step>/meta        JSON: obs_shape, action_dim, td3 config dict, env config dict
+    WORKDIR/<step>/buffer      the replay buffer, only with `save(..., buffer=...)`
+
+The replay buffer is optional because of its size: `replay.bytes_per_transition` times
+`buffer_size` (2.8 GB for the default 100k depth transitions; tens of GB for a full-card
+buffer). Save it to resume training exactly; leave it out for evaluation checkpoints.
+`step` is any increasing integer (e.g. the stored pushes or the interval count).
+
+`restore_policy(workdir)` needs nothing but the directory: the networks are rebuilt from the
+saved config and observation shape.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import orbax.checkpoint as ocp
+
+from mjx_clutter import config as config_lib
+from mjx_clutter import replay
+from mjx_clutter.config import TD3Config
+from mjx_clutter.td3 import TrainState, create_train_state, make_act
+
+CONFIG_FILE = "config.json"
+ENV_CONFIG_FILE = "env_config.json"
+
+
+def _manager(workdir: str, create: bool, max_to_keep: int | None = None) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=max_to_keep, create=create, enable_async_checkpointing=False
+    )
+    return ocp.CheckpointManager(os.path.abspath(workdir), options=options)
+
+
+def save(
+    workdir: str,
+    step: int,
+    train_state: TrainState,
+    cfg: TD3Config,
+    *,
+    obs_shape: tuple[int, ...],
+    action_dim: int = 4,
+    buffer: replay.ReplayBuffer | None = None,
+    env_cfg: Any = None,
+    max_to_keep: int | None = 3,
+) -> str:
+    """Save `train_state` (and optionally `buffer`) as checkpoint `step` of `workdir`.
+
+    Args:
+      obs_shape: (H, W, C) of one observation (needed to rebuild the networks).
+      env_cfg: optional `EnvConfig`, stored as JSON beside the TD3 config.
+      max_to_keep: older steps beyond this many are deleted (None keeps all).
+
+    Returns:
+      The step's directory. Synchronous: the files are complete when it returns.
+    """
+    os.makedirs(workdir, exist_ok=True)
+    with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
+        f.write(config_lib.dumps(cfg))
+    if env_cfg is not None:
+        with open(os.path.join(workdir, ENV_CONFIG_FILE), "w") as f:
+            f.write(config_lib.dumps(env_cfg))
+    meta = {
+        "obs_shape": [int(s) for s in obs_shape],
+        "action_dim": int(action_dim),
+        "td3": config_lib.to_dict(cfg),
+        "env": None if env_cfg is None else config_lib.to_dict(env_cfg),
+    }
+    items = {"state": ocp.args.StandardSave(train_state), "meta": ocp.args.JsonSave(meta)}
+    if buffer is not None:
+        items["buffer"] = ocp.args.StandardSave(buffer)
+    with _manager(workdir, create=True, max_to_keep=max_to_keep) as mngr:
+        mngr.save(int(step), args=ocp.args.Composite(**items), force=True)
+        mngr.wait_until_finished()
+    return os.path.join(os.path.abspath(workdir), str(int(step)))
+
+
+def _existing_step(workdir: str, step: int | None) -> int:
+    if not os.path.isdir(workdir):
+        raise FileNotFoundError(f"checkpoint directory {workdir!r} does not exist")
+    with _manager(workdir, create=False) as mngr:
+        steps = mngr.all_steps()
+    if not steps:
+        raise FileNotFoundError(f"no checkpoint steps in {workdir!r}")
+    if step is None:
+        return max(steps)
+    if int(step) not in steps:
+        raise FileNotFoundError(f"step {step} not in {workdir!r} (have {sorted(steps)})")
+    return int(step)
+
+
+def latest_step(workdir: str) -> int | None:
+    """The newest step saved in `workdir`, or None when there is none."""
+    try:
+        return _existing_step(workdir, None)
+    except FileNotFoundError:
+        return None
+
+
+def _read_meta(workdir: str, step: int) -> dict:
+    try:
+        with _manager(workdir, create=False) as mngr:
+            meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        cfg = config_lib.from_dict(TD3Config, meta["td3"])
+        obs_shape = tuple(int(s) for s in meta["obs_shape"])
+        action_dim = int(meta["action_dim"])
+    except (FileNotFoundError, ValueError, KeyError, TypeError, json.JSONDecodeError) as e:
+        raise ValueError(
+            f"checkpoint {workdir!r} step {step}: metadata (config) missing or corrupt: {e!r}"
+        ) from e
+    return {"cfg": cfg, "obs_shape": obs_shape, "action_dim": action_dim, "env": meta.get("env")}
+
+
+def restore(
+    workdir: str, step: int | None = None, *, with_buffer: bool = False
+) -> tuple[TrainState, TD3Config, dict, replay.ReplayBuffer | None]:
+    """Restore a `TrainState` from `workdir` (the newest step unless `step` is given).
+
+    Returns:
+      (train_state, cfg, meta, buffer): meta holds obs_shape, action_dim and the env config
+      dict (or None); buffer is None unless `with_buffer`.
+
+    Raises:
+      FileNotFoundError: no such directory, no steps, or no such step (or no saved buffer).
+      ValueError: the checkpoint's metadata or arrays are corrupt or do not match the config.
+    """
+    step = _existing_step(workdir, step)
+    meta = _read_meta(workdir, step)
+    cfg, obs_shape, action_dim = meta["cfg"], meta["obs_shape"], meta["action_dim"]
+    abstract = jax.eval_shape(
+        lambda: create_train_state(cfg, jax.random.PRNGKey(0), obs_shape, action_dim)
+    )
+    items = {"state": ocp.args.StandardRestore(abstract)}
+    if with_buffer:
+        if not os.path.isdir(os.path.join(os.path.abspath(workdir), str(step), "buffer")):
+            raise FileNotFoundError(f"checkpoint {workdir!r} step {step} has no saved buffer")
+        items["buffer"] = ocp.args.StandardRestore(
+            jax.eval_shape(lambda: replay.init(cfg.buffer_size, obs_shape, action_dim))
+        )
+    try:
+        with _manager(workdir, create=False) as mngr:
+            out = mngr.restore(step, args=ocp.args.Composite(**items))
+    except Exception as e:  # orbax raises assorted types for truncated or mismatched files
+        raise ValueError(
+            f"checkpoint {workdir!r} step {step}: cannot restore the train state ({e!r}); "
+            "the files are corrupt or were written with another network configuration"
+        ) from e
+    return out["state"], cfg, meta, out["buffer"] if with_buffer else None
+
+
+@dataclass(frozen=True)
+class Policy:
+    """A restored actor. `act(obs f32[B, H, W, C], rng, noise_std=cfg.eval_noise) -> f32[B, A]`
+    is jitted, with the evaluation rule (Gaussian noise on every component but a3)."""
+
+    params: Any
+    act: Callable
+    cfg: TD3Config
+    obs_shape: tuple[int, ...]
+    action_dim: int
+    step: int
+
+
+def restore_policy(workdir: str, step: int | None = None) -> Policy:
+    """Rebuild the actor from a checkpoint's config alone and return its params and `act`.
+
+    Raises FileNotFoundError / ValueError as `restore` does.
+    """
+    ts, cfg, meta, _ = restore(workdir, step)
+    raw_act = make_act(cfg, meta["action_dim"])
+    params = ts.actor_params
+
+    @jax.jit
+    def _act(params, obs, rng, noise_std):
+        return raw_act(params, obs, rng, noise_std, noise_a3=False)
+
+    def act(obs: jnp.ndarray, rng: jax.Array, noise_std: float | None = None) -> jnp.ndarray:
+        std = cfg.eval_noise if noise_std is None else noise_std
+        return _act(params, obs, rng, jnp.float32(std))
+
+    return Policy(
+        params=params,
+        act=act,
+        cfg=cfg,
+        obs_shape=meta["obs_shape"],
+        action_dim=meta["action_dim"],
+        step=_existing_step(workdir, step),
+    )

@@ -1,0 +1,148 @@
+"""Actor and twin critic of TD3 (flax.linen).
+
+Observations are f32[B, H, W, C] images (84x84 in the paper), with the channel layout the env
+contract fixes (see `OBS_LAYOUT`):
+
+- C = 1: height above the table (m), about 0-0.1 with blocks 4 cm tall and stacks of two;
+- C = 3: RGB in [0, 1];
+- C = 4: RGB in [0, 1] then height (m).
+
+`preprocess` multiplies heights by `HEIGHT_SCALE` (10 per m, so a block is 0.4 and a two-block
+stack 0.8) and centres RGB at 0 (`rgb - 0.5`), so every input channel is O(1) for the first
+convolution. Any other C is passed through unscaled.
+
+Both networks use the same trunk design (`Trunk`): Nature-DQN convolutions (8x8 stride 4,
+4x4 stride 2, 3x3 stride 1, ReLU, VALID padding; channels `TD3Config.trunk_channels`, a fourth
+or later layer is again 3x3 stride 1), flatten, Dense(hidden) and SeLU. The actor then has
+Dense(action_dim) and tanh. A critic feeds the trunk's state features and a Dense(hidden) of the
+action each through BatchNorm, concatenates them, and maps them by Dense(hidden)-SeLU-Dense(1) to
+a scalar Q. `TwinCritic` holds two such critics with independent parameters (and trunks and
+batch statistics), submodules "q1" and "q2"; its output stacks them, f32[2, B].
+
+BatchNorm statistics live in the `batch_stats` collection. `train=True` normalises with the
+minibatch's statistics and updates the running averages (apply with `mutable=["batch_stats"]`);
+`train=False` uses the running averages (targets, actor loss, acting). The actor loss uses
+inference mode on purpose: in training mode a common shift of every action in the batch is
+normalised away, so dQ/da would vanish along it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+HEIGHT_SCALE = 10.0
+"""Heights (m) are multiplied by this before the first convolution (1 unit = 10 cm)."""
+
+OBS_LAYOUT = {1: "height", 3: "rgb", 4: "rgb+height"}
+"""Channel layout of the policy observation per channel count (RGB in [0, 1], height in m)."""
+
+_KERNELS = ((8, 4), (4, 2), (3, 1))  # (kernel side, stride) of conv layers 1, 2, 3 (and later)
+
+
+def preprocess(obs: jnp.ndarray) -> jnp.ndarray:
+    """Scale an observation batch for the trunk.
+
+    Args:
+      obs: f32[..., H, W, C] in the `OBS_LAYOUT` of C.
+
+    Returns:
+      f32[..., H, W, C]: heights * `HEIGHT_SCALE`, RGB - 0.5; other C unchanged.
+    """
+    obs = obs.astype(jnp.float32)
+    c = obs.shape[-1]
+    if c == 1:
+        return obs * HEIGHT_SCALE
+    if c == 3:
+        return obs - 0.5
+    if c == 4:
+        return jnp.concatenate([obs[..., :3] - 0.5, obs[..., 3:] * HEIGHT_SCALE], axis=-1)
+    return obs
+
+
+class Trunk(nn.Module):
+    """Convolutional trunk + Dense(hidden) + SeLU: f32[B, H, W, C] -> f32[B, hidden]."""
+
+    channels: Sequence[int] = (32, 64, 64)
+    hidden: int = 256
+
+    @nn.compact
+    def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
+        x = preprocess(obs)
+        for i, ch in enumerate(self.channels):
+            k, s = _KERNELS[min(i, len(_KERNELS) - 1)]
+            x = nn.relu(nn.Conv(ch, (k, k), strides=(s, s), padding="VALID")(x))
+        x = x.reshape(x.shape[:-3] + (-1,))
+        return nn.selu(nn.Dense(self.hidden)(x))
+
+
+class Actor(nn.Module):
+    """Deterministic policy: f32[B, H, W, C] -> f32[B, action_dim] in (-1, 1)."""
+
+    channels: Sequence[int] = (32, 64, 64)
+    hidden: int = 256
+    action_dim: int = 4
+
+    @nn.compact
+    def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
+        x = Trunk(self.channels, self.hidden)(obs)
+        return jnp.tanh(nn.Dense(self.action_dim)(x))
+
+
+class Critic(nn.Module):
+    """One Q network: (f32[B, H, W, C], f32[B, A]) -> f32[B].
+
+    State features (trunk output) and action features (Dense(hidden) of the action) each pass
+    BatchNorm before concatenation; `train` (static) selects batch statistics (True) or running
+    averages (False).
+    """
+
+    channels: Sequence[int] = (32, 64, 64)
+    hidden: int = 256
+    bn_momentum: float = 0.99
+    train: bool = False
+    head_layers: int = 2
+
+    @nn.compact
+    def __call__(self, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
+        train = self.train
+        s = Trunk(self.channels, self.hidden)(obs)
+        s = nn.BatchNorm(use_running_average=not train, momentum=self.bn_momentum)(s)
+        a = nn.Dense(self.hidden)(action.astype(jnp.float32))
+        a = nn.BatchNorm(use_running_average=not train, momentum=self.bn_momentum)(a)
+        x = jnp.concatenate([s, a], axis=-1)
+        for _ in range(self.head_layers):
+            x = nn.selu(nn.Dense(self.hidden)(x))
+        return nn.Dense(1)(x)[..., 0]
+
+
+class TwinCritic(nn.Module):
+    """Two independent critics "q1", "q2": (f32[B, H, W, C], f32[B, A]) -> f32[2, B] (Q1, Q2).
+
+    Two explicit submodules rather than `nn.vmap`: a vmapped convolution becomes a grouped
+    convolution, which XLA on CPU ran 4.5x slower (46 vs 10 ms for a gradient, batch 64).
+    """
+
+    channels: Sequence[int] = (32, 64, 64)
+    hidden: int = 256
+    bn_momentum: float = 0.99
+
+    @nn.compact
+    def __call__(self, obs: jnp.ndarray, action: jnp.ndarray, train: bool = False) -> jnp.ndarray:
+        qs = [
+            Critic(self.channels, self.hidden, self.bn_momentum, train, name=f"q{i + 1}")(
+                obs, action
+            )
+            for i in range(2)
+        ]
+        return jnp.stack(qs)
+
+
+def make_networks(cfg, action_dim: int = 4) -> tuple[Actor, TwinCritic]:
+    """The actor and twin critic that a `TD3Config` describes."""
+    channels = tuple(cfg.trunk_channels)
+    actor = Actor(channels, cfg.hidden, action_dim)
+    critic = TwinCritic(channels, cfg.hidden, cfg.bn_momentum)
+    return actor, critic

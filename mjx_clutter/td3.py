@@ -1,0 +1,440 @@
+"""TD3 for pushes: train state, losses, updates, and the jitted training loop.
+
+TD3 (Fujimoto et al. 2018) as the paper uses it: one actor, twin critics and target copies of
+all three; clipped double-Q targets with target-policy smoothing noise (std `target_noise`,
+clipped at `target_noise_clip`) on every action component except a3 (index 2, the sign that
+picks the push's side); actor and Polyak target updates (rate `tau`) once every `policy_delay`
+critic updates; Adam. Critics carry BatchNorm (see `networks`): training mode when fitting the
+critics, running averages for targets, the actor loss and acting.
+
+`make_train(env, cfg)` returns `init(rng) -> Carry` and a jitted `train_interval(carry) ->
+(carry, metrics)` (purejaxrl style): `cfg.steps_per_interval` decisions of all `cfg.num_envs`
+worlds under `lax.scan`, each one act -> env.step -> masked replay insert of the pushes ->
+gradient updates, with no host transfer inside.
+
+Env contract (a brax `Env` already batched over `num_envs`, e.g. `VmapWrapper(env, num_envs)`):
+- `reset(key)` (or `reset(keys[num_envs])` when the wrapper has no `batch_size`) and
+  `step(state, action f32[num_envs, A])` return a `brax.envs.base.State` with
+  `obs` f32[num_envs, H, W, C] (layout `networks.OBS_LAYOUT`), `reward` f32[num_envs],
+  `done` bool/f32[num_envs];
+- `state.info["is_push"]` bool[num_envs]: the decision that produced this state was a push (only
+  these transitions are stored; the action is ignored by the env for grasp decisions);
+- the env resets a world itself on the step after `done` (that step is not a push); the stored
+  transition is (obs before, action, reward, obs after, done after);
+- optional `state.info["episode_done"]` (or `"episode_end"`, as `ClutterEnv` names it)
+  bool[num_envs] and `state.info["episode"]`, a dict of [num_envs] per-episode figures valid
+  where the episode ended; their sums over finished episodes are reported per interval.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from mjx_clutter import replay
+from mjx_clutter.config import TD3Config
+from mjx_clutter.networks import make_networks
+
+EPISODE_DONE_KEYS = ("episode_done", "episode_end")
+"""info keys (first found) flagging worlds whose episode ended on this step."""
+
+A3 = 2
+"""Index of a3, the push-side sign: no target-policy noise and no evaluation noise on it."""
+
+
+@struct.dataclass
+class TrainState:
+    """Everything TD3 learns or counts; one pytree (checkpointed whole).
+
+    Parameters are flax variable dicts; the critic's hold the twins "q1" and "q2". `rng` is a
+    raw uint32[2] key.
+    """
+
+    actor_params: Any
+    critic_params: Any
+    target_actor_params: Any
+    target_critic_params: Any
+    critic_batch_stats: Any
+    target_critic_batch_stats: Any
+    actor_opt_state: Any
+    critic_opt_state: Any
+    critic_steps: jnp.ndarray
+    """i32[]: critic updates done."""
+    actor_steps: jnp.ndarray
+    """i32[]: actor (and target) updates done."""
+    decisions: jnp.ndarray
+    """i32[]: env decisions summed over worlds."""
+    pushes: jnp.ndarray
+    """i32[]: push transitions stored, summed over worlds (drives warm-up)."""
+    update_credit: jnp.ndarray
+    """f32[]: gradient updates owed (updates_per_step per stored push), spent in whole units."""
+    rng: jnp.ndarray
+
+
+@struct.dataclass
+class Carry:
+    """State of the training loop between intervals."""
+
+    train_state: TrainState
+    env_state: Any
+    buffer: replay.ReplayBuffer
+
+
+def _optimizers(cfg: TD3Config):
+    return optax.adam(cfg.actor_lr), optax.adam(cfg.critic_lr)
+
+
+def create_train_state(
+    cfg: TD3Config, rng: jax.Array, obs_shape: tuple[int, ...], action_dim: int = 4
+) -> TrainState:
+    """Fresh networks (targets equal to them), optimiser states and zero counters.
+
+    Args:
+      cfg: the TD3 configuration (networks, learning rates).
+      rng: a PRNG key.
+      obs_shape: (H, W, C) of one observation.
+      action_dim: A.
+    """
+    actor, critic = make_networks(cfg, action_dim)
+    k_a, k_c, k_state = jax.random.split(rng, 3)
+    obs = jnp.zeros((1, *obs_shape), jnp.float32)
+    act = jnp.zeros((1, action_dim), jnp.float32)
+    actor_params = actor.init(k_a, obs)["params"]
+    cvars = critic.init(k_c, obs, act)
+    actor_opt, critic_opt = _optimizers(cfg)
+    return TrainState(
+        actor_params=actor_params,
+        critic_params=cvars["params"],
+        target_actor_params=actor_params,
+        target_critic_params=cvars["params"],
+        critic_batch_stats=cvars["batch_stats"],
+        target_critic_batch_stats=cvars["batch_stats"],
+        actor_opt_state=actor_opt.init(actor_params),
+        critic_opt_state=critic_opt.init(cvars["params"]),
+        critic_steps=jnp.zeros((), jnp.int32),
+        actor_steps=jnp.zeros((), jnp.int32),
+        decisions=jnp.zeros((), jnp.int32),
+        pushes=jnp.zeros((), jnp.int32),
+        update_credit=jnp.zeros((), jnp.float32),
+        rng=jax.random.key_data(k_state) if _is_typed(k_state) else k_state,
+    )
+
+
+def _is_typed(key) -> bool:
+    return jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key)
+
+
+def a3_mask(action_dim: int) -> jnp.ndarray:
+    """f32[A]: 1 on every action component except a3 (0)."""
+    return jnp.ones((action_dim,), jnp.float32).at[A3].set(0.0)
+
+
+def target_policy_action(
+    action: jnp.ndarray, rng: jax.Array, noise_std: float, noise_clip: float
+) -> jnp.ndarray:
+    """Target-policy smoothing: clip(a + clip(eps, -c, c) * m, -1, 1), eps ~ N(0, std^2), m zero
+    at a3.
+
+    Args:
+      action: f32[B, A] target actor output pi'(s').
+      rng: key of the noise (`noise_std * jax.random.normal(rng, action.shape)`).
+    """
+    eps = noise_std * jax.random.normal(rng, action.shape, jnp.float32)
+    eps = jnp.clip(eps, -noise_clip, noise_clip) * a3_mask(action.shape[-1])
+    return jnp.clip(action + eps, -1.0, 1.0)
+
+
+def td3_target(
+    reward: jnp.ndarray,
+    done: jnp.ndarray,
+    next_obs: jnp.ndarray,
+    rng: jax.Array,
+    policy_fn: Callable[[jnp.ndarray], jnp.ndarray],
+    q_fn: Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray],
+    *,
+    gamma: float,
+    noise_std: float,
+    noise_clip: float,
+) -> jnp.ndarray:
+    """Clipped double-Q target y = r + gamma (1 - done) min(Q1', Q2')(s', a~'), a pure function.
+
+    a~' = `target_policy_action(policy_fn(next_obs), rng, noise_std, noise_clip)` (no noise on a3).
+
+    Args:
+      reward: f32[B]; done: bool/f32[B] (1 = no bootstrap); next_obs: [B, ...].
+      policy_fn: next_obs -> f32[B, A], the target actor.
+      q_fn: (next_obs, action) -> f32[2, B], the target twin critic.
+
+    Returns:
+      f32[B], gradient-stopped.
+    """
+    a = target_policy_action(policy_fn(next_obs), rng, noise_std, noise_clip)
+    q = q_fn(next_obs, a)
+    y = reward + gamma * (1.0 - done.astype(jnp.float32)) * jnp.minimum(q[0], q[1])
+    return jax.lax.stop_gradient(y)
+
+
+def make_act(cfg: TD3Config, action_dim: int = 4) -> Callable:
+    """The acting function of the actor that `cfg` describes.
+
+    Returns `act(actor_params, obs, rng, noise_std, noise_a3=False) -> f32[B, A]`:
+    clip(pi(obs) + noise, -1, 1), Gaussian noise of std `noise_std` on every component, a3 only
+    when `noise_a3` (training: `expl_noise`, a3 included; evaluation: `eval_noise`, a3 exact).
+    obs is f32[B, H, W, C]. Pure; jit it or call it inside a jitted function.
+    """
+    actor, _ = make_networks(cfg, action_dim)
+
+    def act(actor_params, obs, rng, noise_std, noise_a3: bool = False):
+        a = actor.apply({"params": actor_params}, obs)
+        eps = noise_std * jax.random.normal(rng, a.shape, jnp.float32)
+        if not noise_a3:
+            eps = eps * a3_mask(action_dim)
+        return jnp.clip(a + eps, -1.0, 1.0)
+
+    return act
+
+
+def _polyak(target, online, tau):
+    return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+
+
+def make_update(cfg: TD3Config, action_dim: int = 4) -> Callable:
+    """One TD3 gradient step on a minibatch: `update(ts, batch) -> (ts, metrics)`.
+
+    batch is a `replay.Transition` of B = cfg.batch_size rows. Always a critic update; when the
+    new critic step count is a multiple of `policy_delay`, also an actor update and Polyak
+    updates of all targets (target batch stats included). metrics: `critic_loss` (sum of both
+    critics' MSE), `q_mean` (mean of Q1, Q2 on the batch), `actor_loss` (-mean Q1(s, pi(s)),
+    0 when no actor step), `actor_update` (0/1), all f32[].
+    """
+    actor, critic = make_networks(cfg, action_dim)
+    actor_opt, critic_opt = _optimizers(cfg)
+
+    def update(ts: TrainState, batch: replay.Transition):
+        rng, k_noise = jax.random.split(ts.rng)
+
+        def policy_t(o):
+            return actor.apply({"params": ts.target_actor_params}, o)
+
+        def q_t(o, a):
+            tv = {"params": ts.target_critic_params, "batch_stats": ts.target_critic_batch_stats}
+            return critic.apply(tv, o, a, train=False)
+
+        y = td3_target(
+            batch.reward, batch.done, batch.next_obs, k_noise, policy_t, q_t,
+            gamma=cfg.gamma, noise_std=cfg.target_noise, noise_clip=cfg.target_noise_clip,
+        )  # fmt: skip
+
+        def critic_loss(cp):
+            q, new_vars = critic.apply(
+                {"params": cp, "batch_stats": ts.critic_batch_stats},
+                batch.obs,
+                batch.action,
+                train=True,
+                mutable=["batch_stats"],
+            )
+            loss = jnp.mean(jnp.sum((q - y[None]) ** 2, axis=0))
+            return loss, (new_vars["batch_stats"], jnp.mean(q))
+
+        (closs, (bstats, q_mean)), g = jax.value_and_grad(critic_loss, has_aux=True)(
+            ts.critic_params
+        )
+        upd, copt = critic_opt.update(g, ts.critic_opt_state, ts.critic_params)
+        ts = ts.replace(
+            critic_params=optax.apply_updates(ts.critic_params, upd),
+            critic_opt_state=copt,
+            critic_batch_stats=bstats,
+            critic_steps=ts.critic_steps + 1,
+            rng=rng,
+        )
+
+        def actor_step(ts: TrainState):
+            def actor_loss(ap):
+                a = actor.apply({"params": ap}, batch.obs)
+                cv = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
+                return -jnp.mean(critic.apply(cv, batch.obs, a, train=False)[0])
+
+            aloss, ga = jax.value_and_grad(actor_loss)(ts.actor_params)
+            upd, aopt = actor_opt.update(ga, ts.actor_opt_state, ts.actor_params)
+            ap = optax.apply_updates(ts.actor_params, upd)
+            ts = ts.replace(
+                actor_params=ap,
+                actor_opt_state=aopt,
+                actor_steps=ts.actor_steps + 1,
+                target_actor_params=_polyak(ts.target_actor_params, ap, cfg.tau),
+                target_critic_params=_polyak(ts.target_critic_params, ts.critic_params, cfg.tau),
+                target_critic_batch_stats=_polyak(
+                    ts.target_critic_batch_stats, ts.critic_batch_stats, cfg.tau
+                ),
+            )
+            return ts, aloss, jnp.ones((), jnp.float32)
+
+        def no_actor_step(ts: TrainState):
+            return ts, jnp.zeros((), jnp.float32), jnp.zeros((), jnp.float32)
+
+        do_actor = ts.critic_steps % cfg.policy_delay == 0
+        ts, aloss, did = jax.lax.cond(do_actor, actor_step, no_actor_step, ts)
+        metrics = {"critic_loss": closs, "q_mean": q_mean, "actor_loss": aloss, "actor_update": did}
+        return ts, metrics
+
+    return update
+
+
+def _strong(tree):
+    """Drop weak types, so that a carry leaving a jitted call matches the one that entered it
+    (an env returning e.g. `jnp.where(done, 2.0, 0.0)` would otherwise retrace every call)."""
+    return jax.tree.map(lambda x: jax.lax.convert_element_type(x, jnp.asarray(x).dtype), tree)
+
+
+def updates_per_decision(cfg: TD3Config) -> int:
+    """Static most gradient updates per decision: ceil(updates_per_step * num_envs)."""
+    return int(math.ceil(cfg.updates_per_step * cfg.num_envs - 1e-9))
+
+
+def make_train(env, cfg: TD3Config, *, donate: bool = True):
+    """The training loop over a batched brax env (see the module docstring's env contract).
+
+    Returns:
+      init: `init(rng) -> Carry`, jitted: resets the worlds, fresh `TrainState`, empty buffer.
+      train_interval: `train_interval(carry) -> (carry, metrics)`, jitted (with `donate`, the
+        input carry's buffers are donated: do not reuse it). Runs `cfg.steps_per_interval`
+        decisions of every world. Each decision: actions uniform in [-1, 1] while fewer than
+        `warmup_pushes` pushes are stored, else `act` with `expl_noise` on all components;
+        env.step; insert of the rows with `info["is_push"]`; then up to
+        `updates_per_decision(cfg)` gradient updates, each run (lax.cond) while the update
+        credit (`updates_per_step` per stored push, accrued once the buffer holds
+        `batch_size` rows) is >= 1.
+        metrics (dict of f32[]/i32[] arrays): critic_loss, q_mean (means over the interval's
+        critic updates), actor_loss (mean over actor updates), updates, actor_updates,
+        pushes (stored this interval), push_reward_sum, push_reward_mean, warmup_fraction,
+        buffer_size, total_pushes, critic_steps; with `info["episode_done"]` (or
+        `"episode_end"`): episodes and
+        `episode/<key>` sums over finished episodes of `info["episode"][key]`.
+    """
+    n_env = cfg.num_envs
+    action_dim = int(env.action_size)
+    act = make_act(cfg, action_dim)
+    update = make_update(cfg, action_dim)
+    k_max = updates_per_decision(cfg)
+
+    def reset(rng):
+        if getattr(env, "batch_size", None) is None:
+            return env.reset(jax.random.split(rng, n_env))
+        return env.reset(rng)
+
+    def init(rng: jax.Array) -> Carry:
+        k_env, k_ts = jax.random.split(rng)
+        env_state = reset(k_env)
+        obs_shape = env_state.obs.shape
+        if obs_shape[0] != n_env:
+            raise ValueError(
+                f"make_train: env observations have leading size {obs_shape[0]}, expected "
+                f"num_envs={n_env} (wrap the env with VmapWrapper(env, batch_size=num_envs))"
+            )
+        if "is_push" not in env_state.info:
+            raise ValueError("make_train: env state.info must hold 'is_push' bool[num_envs]")
+        ts = create_train_state(cfg, k_ts, tuple(obs_shape[1:]), action_dim)
+        buf = replay.init(cfg.buffer_size, tuple(obs_shape[1:]), action_dim)
+        return _strong(Carry(train_state=ts, env_state=env_state, buffer=buf))
+
+    def decision(carry: Carry, _):
+        ts, env_state, buf = carry.train_state, carry.env_state, carry.buffer
+        rng, k_act, k_rand = jax.random.split(ts.rng, 3)
+        obs = env_state.obs
+        a_pol = act(ts.actor_params, obs, k_act, cfg.expl_noise, noise_a3=True)
+        a_rand = jax.random.uniform(k_rand, a_pol.shape, jnp.float32, -1.0, 1.0)
+        warm = ts.pushes < cfg.warmup_pushes
+        action = jnp.where(warm, a_rand, a_pol)
+
+        nstate = env.step(env_state, action)
+        is_push = nstate.info["is_push"].astype(bool)
+        trans = replay.Transition(
+            obs=obs,
+            action=action,
+            reward=nstate.reward.astype(jnp.float32),
+            next_obs=nstate.obs,
+            done=nstate.done.astype(bool),
+        )
+        buf = replay.insert(buf, trans, is_push)
+        n_push = is_push.sum().astype(jnp.int32)
+        can_train = buf.size >= cfg.batch_size
+        credit = ts.update_credit + jnp.where(can_train, cfg.updates_per_step * n_push, 0.0)
+        ts = ts.replace(
+            rng=rng,
+            pushes=ts.pushes + n_push,
+            decisions=ts.decisions + n_env,
+            update_credit=credit.astype(jnp.float32),
+        )
+
+        zero = jnp.zeros((), jnp.float32)
+        zm = {"critic_loss": zero, "q_mean": zero, "actor_loss": zero, "actor_update": zero}
+
+        def one_update(ts: TrainState, _):
+            k_s, k_next = jax.random.split(ts.rng)
+            # Sampled outside the cond, so that the (large) buffer is no operand of it.
+            batch = replay.sample(buf, k_s, cfg.batch_size)
+
+            def do(ts, batch):
+                ts, m = update(ts.replace(rng=k_next), batch)
+                return ts.replace(update_credit=ts.update_credit - 1.0), m, jnp.ones(())
+
+            def skip(ts, batch):
+                return ts, zm, jnp.zeros(())
+
+            ts, m, did = jax.lax.cond(ts.update_credit >= 1.0, do, skip, ts, batch)
+            return ts, (m, did)
+
+        if k_max > 0:
+            ts, (um, did) = jax.lax.scan(one_update, ts, None, length=k_max)
+            um = {k: v.sum() for k, v in um.items()}
+            n_upd = did.sum()
+        else:
+            um, n_upd = zm, zero
+
+        m = {
+            "critic_loss_sum": um["critic_loss"],
+            "q_mean_sum": um["q_mean"],
+            "actor_loss_sum": um["actor_loss"],
+            "actor_updates": um["actor_update"],
+            "updates": n_upd,
+            "pushes": n_push,
+            "push_reward_sum": jnp.sum(jnp.where(is_push, trans.reward, 0.0)),
+            "warmup": warm.astype(jnp.float32),
+        }
+        info = nstate.info
+        done_key = next((k for k in EPISODE_DONE_KEYS if k in info), None)
+        if done_key is not None:
+            ep_done = info[done_key].astype(jnp.float32)
+            m["episodes"] = ep_done.sum()
+            for k, v in info.get("episode", {}).items():
+                m[f"episode/{k}"] = jnp.sum(v.astype(jnp.float32) * ep_done)
+        return Carry(train_state=ts, env_state=nstate, buffer=buf), m
+
+    def train_interval(carry: Carry):
+        carry, ms = jax.lax.scan(decision, carry, None, length=cfg.steps_per_interval)
+        s = {k: v.sum() for k, v in ms.items()}
+        n_upd = s.pop("updates")
+        n_act = s.pop("actor_updates")
+        pushes = s["pushes"]
+        out = {
+            "critic_loss": s.pop("critic_loss_sum") / jnp.maximum(n_upd, 1.0),
+            "q_mean": s.pop("q_mean_sum") / jnp.maximum(n_upd, 1.0),
+            "actor_loss": s.pop("actor_loss_sum") / jnp.maximum(n_act, 1.0),
+            "updates": n_upd,
+            "actor_updates": n_act,
+            "push_reward_mean": s["push_reward_sum"] / jnp.maximum(pushes, 1),
+            "warmup_fraction": s.pop("warmup") / cfg.steps_per_interval,
+            "buffer_size": carry.buffer.size,
+            "total_pushes": carry.train_state.pushes,
+            "critic_steps": carry.train_state.critic_steps,
+        }
+        out.update(s)
+        return _strong(carry), out
+
+    return jax.jit(init), jax.jit(train_interval, donate_argnums=(0,) if donate else ())

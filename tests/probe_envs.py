@@ -1,0 +1,94 @@
+"""Probe environment with a known value function for the TD3 tests (rejax-style probe).
+
+A single-world brax `Env`, batched with `VmapWrapper`, that follows the clutter env's contract:
+`info["is_push"]`, self-reset on the step after `done` (that step is not a push and its action
+is ignored), and `info["episode_done"]` / `info["episode"]` per-episode figures.
+
+`ContextBandit`: every episode is one push (done after it), then a reset step.
+- The observation shows one 6 cm block: upper-left quadrant (context c = 0) or lower-right
+  (c = 1), drawn at random per episode, on 0-2 mm of random height noise.
+- The push's reward is r(a, c) = 1 - sum_i w (a_i - a*_i(c))^2 with a*(0) = (0.4, -0.3, 0.5, -0.2)
+  and a*(1) = (-0.4, -0.3, 0.5, -0.2): smooth, maximum 1 at a*(c).
+So the true Q(s, a) = r(a, c) for every action (done: no bootstrap), and the greedy action is
+a*(c): the policy must read the image (a1 flips with the block's side) and set a3 exactly.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State
+
+A_STAR = ((0.4, -0.3, 0.5, -0.2), (-0.4, -0.3, 0.5, -0.2))
+W = 0.5
+BLOCK = 0.06
+NOISE = 0.002
+
+
+def reward(action: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray:
+    """r(a, c): f32[..., 4], i32[...] -> f32[...]."""
+    d = action - jnp.asarray(A_STAR)[context]
+    return 1.0 - W * jnp.sum(d**2, axis=-1)
+
+
+def probe_obs(rng: jax.Array, context: jnp.ndarray, side: int = 84, channels: int = 1):
+    """f32[side, side, channels] heights (m): a BLOCK-high square in the context's quadrant."""
+    h = NOISE * jax.random.uniform(rng, (side, side, 1))
+    block = jnp.zeros((side, side, 1)).at[: side // 2, : side // 2].set(BLOCK)
+    h = h + jnp.where(context == 0, block, block[::-1, ::-1])
+    return jnp.broadcast_to(h, (side, side, channels)).astype(jnp.float32)
+
+
+class ContextBandit(Env):
+    """See the module docstring. `step_traces` counts Python traces of `step`."""
+
+    def __init__(self, side: int = 84, channels: int = 1):
+        self.side = side
+        self.channels = channels
+        self.step_traces = 0
+
+    def _fresh(self, rng: jax.Array):
+        rng, k_c, k_o = jax.random.split(rng, 3)
+        c = jax.random.bernoulli(k_c).astype(jnp.int32)
+        return rng, c, probe_obs(k_o, c, self.side, self.channels)
+
+    def reset(self, rng: jax.Array) -> State:
+        rng, c, obs = self._fresh(rng)
+        f0 = jnp.zeros((), jnp.float32)
+        info = {
+            "rng": rng,
+            "context": c,
+            "is_push": jnp.zeros((), bool),
+            "episode_done": jnp.zeros((), bool),
+            "episode": {"return": f0, "pushes": f0},
+        }
+        return State(None, obs, f0, jnp.zeros((), bool), {}, info)
+
+    def step(self, state: State, action: jnp.ndarray) -> State:
+        self.step_traces += 1
+        was_done = state.done
+        rng, c_new, obs_new = self._fresh(state.info["rng"])
+        c = state.info["context"]
+        r = jnp.where(was_done, 0.0, reward(action, c)).astype(jnp.float32)
+        push = ~was_done
+        info = {
+            "rng": rng,
+            "context": jnp.where(was_done, c_new, c),
+            "is_push": push,
+            "episode_done": push,
+            "episode": {"return": r, "pushes": push.astype(jnp.float32)},
+        }
+        # After the push the image is taken again (a fresh draw; it is never bootstrapped from).
+        return State(None, obs_new, r, push, {}, info)
+
+    @property
+    def observation_size(self):
+        return (self.side, self.side, self.channels)
+
+    @property
+    def action_size(self) -> int:
+        return 4
+
+    @property
+    def backend(self) -> str:
+        return "probe"

@@ -1,0 +1,372 @@
+"""TD3: networks, replay buffer, targets, the jitted loop on a probe env, checkpoints (CPU).
+
+The learning probe (`probe_envs.ContextBandit`) has a known Q: a one-push episode whose reward
+is a quadratic in the action with its maximum at an action that depends on the image. It runs
+at 36x36 pixels, the smallest the trunk takes (8x8/4 -> 8, 4x4/2 -> 3, 3x3/1 -> 1): on this CPU
+an update at 84x84 costs about 9x more. Every other test uses 84x84.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import probe_envs as pe
+import pytest
+from brax.envs.wrappers.training import VmapWrapper
+
+from mjx_clutter import checkpoint, networks, replay, td3
+from mjx_clutter.config import TD3Config
+
+SMALL = dict(trunk_channels=(4, 8), hidden=16)
+
+
+def _obs(rng, b, c, side=84):
+    return jax.random.uniform(rng, (b, side, side, c), jnp.float32, 0.0, 0.1)
+
+
+# --------------------------------------------------------------------------- networks
+
+
+@pytest.mark.parametrize("channels", [1, 3, 4])
+def test_network_shapes(channels):
+    cfg = TD3Config(**SMALL)
+    actor, critic = networks.make_networks(cfg)
+    obs = _obs(jax.random.PRNGKey(0), 3, channels)
+    act = jnp.zeros((3, 4))
+    ap = actor.init(jax.random.PRNGKey(1), obs)
+    cv = critic.init(jax.random.PRNGKey(2), obs, act)
+    a = actor.apply(ap, obs)
+    assert a.shape == (3, 4) and bool(jnp.all(jnp.abs(a) < 1))
+    q = critic.apply(cv, obs, act)
+    assert q.shape == (2, 3)
+    assert set(cv) == {"params", "batch_stats"}
+    assert set(cv["params"]) == {"q1", "q2"}
+    # The twins are independent: different initial weights, different outputs.
+    assert not np.allclose(q[0], q[1])
+
+
+def test_preprocess_scales_heights_and_centres_rgb():
+    h = jnp.full((1, 2, 2, 1), 0.05)
+    np.testing.assert_allclose(networks.preprocess(h), 0.5, rtol=1e-6)
+    rgbd = jnp.concatenate([jnp.ones((1, 2, 2, 3)), h], -1)
+    out = networks.preprocess(rgbd)
+    np.testing.assert_allclose(out[..., :3], 0.5, rtol=1e-6)
+    np.testing.assert_allclose(out[..., 3], 0.5, rtol=1e-6)
+
+
+def test_batchnorm_train_vs_inference():
+    cfg = TD3Config(**SMALL)
+    _, critic = networks.make_networks(cfg)
+    obs = _obs(jax.random.PRNGKey(0), 8, 1)
+    act = jax.random.uniform(jax.random.PRNGKey(1), (8, 4), minval=-1, maxval=1) * 3 + 1
+    v = critic.init(jax.random.PRNGKey(2), obs, act)
+    q_inf = critic.apply(v, obs, act, train=False)
+    q_tr, upd = critic.apply(v, obs, act, train=True, mutable=["batch_stats"])
+    assert not np.allclose(q_inf, q_tr, atol=1e-4)
+    before = jax.tree.leaves(v["batch_stats"])
+    after = jax.tree.leaves(upd["batch_stats"])
+    assert len(before) == len(after) == 8  # 2 critics x 2 BatchNorms x (mean, var)
+    assert all(not np.allclose(b, a) for b, a in zip(before, after, strict=True))
+    # Inference mode neither needs nor changes the statistics.
+    q_inf2 = critic.apply({"params": v["params"], "batch_stats": upd["batch_stats"]}, obs, act)
+    assert not np.allclose(q_inf, q_inf2)
+
+
+# --------------------------------------------------------------------------- replay
+
+
+def _batch(ids, obs_shape=(84, 84, 1), rng=None):
+    ids = np.asarray(ids, np.float32)
+    b = len(ids)
+    rng = jax.random.PRNGKey(int(ids.sum())) if rng is None else rng
+    obs = jax.random.uniform(rng, (b, *obs_shape), jnp.float32, 0.0, 0.1)
+    return replay.Transition(
+        obs=obs,
+        action=jnp.tile(jnp.asarray(ids)[:, None], (1, 4)),
+        reward=jnp.asarray(ids) * 10,
+        next_obs=obs[::-1],
+        done=jnp.asarray(ids) % 2 == 1,
+    )
+
+
+def test_replay_masked_insert_and_wraparound():
+    buf = replay.init(5, (84, 84, 1))
+    ins = jax.jit(replay.insert)
+    buf = ins(buf, _batch([1, 2, 3, 4]), jnp.array([True, False, True, True]))
+    assert int(buf.pos) == 3 and int(buf.size) == 3
+    np.testing.assert_array_equal(buf.action[:, 0], [1, 3, 4, 0, 0])
+    buf = ins(buf, _batch([5, 6, 7, 8]), jnp.array([True, True, False, True]))
+    assert int(buf.pos) == 1 and int(buf.size) == 5
+    np.testing.assert_array_equal(buf.action[:, 0], [8, 3, 4, 5, 6])  # 8 wrapped to row 0
+    np.testing.assert_array_equal(buf.reward, [80, 30, 40, 50, 60])
+    np.testing.assert_array_equal(buf.done, [False, True, False, True, False])
+    buf = ins(buf, _batch([9, 10, 11, 12]), jnp.zeros(4, bool))  # nothing stored
+    assert int(buf.pos) == 1 and int(buf.size) == 5
+    np.testing.assert_array_equal(buf.action[:, 0], [8, 3, 4, 5, 6])
+    assert ins._cache_size() == 1  # one compilation for every mask
+
+
+@pytest.mark.parametrize("channels", [1, 3, 4])
+def test_replay_compact_round_trip(channels):
+    shape = (84, 84, channels)
+    buf = replay.init(10, shape)
+    rgb_parts = {1: [], 3: ["rgb"], 4: ["rgb"]}[channels]
+    h_parts = {1: ["height"], 3: [], 4: ["height"]}[channels]
+    for k in rgb_parts:
+        assert buf.obs[k].dtype == jnp.uint8
+    for k in h_parts:
+        assert buf.obs[k].dtype == jnp.uint16
+    b = _batch([1, 2, 3, 4], shape, jax.random.PRNGKey(7))
+    if channels >= 3:  # RGB channels in [0, 1]
+        obs = b.obs.at[..., :3].set(jax.random.uniform(jax.random.PRNGKey(8), (4, 84, 84, 3)))
+        b = b.replace(obs=obs, next_obs=obs[::-1])
+    buf = replay.insert(buf, b, jnp.array([True, True, False, True]))
+    s = replay.sample(buf, jax.random.PRNGKey(3), 64)
+    ids = np.asarray(s.action[:, 0]).astype(int)
+    assert set(ids) == {1, 2, 4}  # uniform over the filled part only, all rows drawn
+    src = {int(i): j for j, i in enumerate(np.asarray(b.action[:, 0]))}
+    rows = np.array([src[i] for i in ids])
+    tol = np.zeros(channels)
+    if channels == 1:
+        tol[:] = replay.HEIGHT_UNIT / 2
+    else:
+        tol[:3] = 0.5 / 255
+        tol[3:] = replay.HEIGHT_UNIT / 2
+    for got, want in ((s.obs, b.obs), (s.next_obs, b.next_obs)):
+        err = np.abs(np.asarray(got) - np.asarray(want)[rows]).max(axis=(0, 1, 2))
+        assert np.all(err <= tol + 1e-6), (err, tol)
+    np.testing.assert_array_equal(s.reward, np.asarray(b.reward)[rows])
+    np.testing.assert_array_equal(s.done, np.asarray(b.done)[rows])
+
+
+def test_bytes_per_transition():
+    assert replay.bytes_per_transition((84, 84, 1)) == 28_245
+    assert replay.bytes_per_transition((84, 84, 3)) == 42_357
+    assert replay.bytes_per_transition((84, 84, 4)) == 70_581
+    buf = replay.init(3, (84, 84, 1))
+    stored = sum(x.nbytes for x in jax.tree.leaves(buf)) - buf.pos.nbytes - buf.size.nbytes
+    assert stored == 3 * 28_245
+
+
+# --------------------------------------------------------------------------- targets, acting
+
+
+def test_td3_target_by_hand():
+    gamma, std, clip = 0.5, 1.0, 0.25  # std 1 so that the clip is active
+    reward = jnp.array([1.0, 0.5, -1.0])
+    done = jnp.array([False, True, False])
+    next_obs = jnp.zeros((3, 2))
+    pi = np.array([[0.1, -0.2, 0.3, 0.9], [0.0, 0.0, -0.5, 0.0], [-0.95, 0.5, 0.7, -0.1]])
+    rng = jax.random.PRNGKey(42)
+
+    def q_fn(o, a):  # Q1 = sum(a), Q2 = a0 - a1 + 2 a3
+        return jnp.stack([a.sum(-1), a[:, 0] - a[:, 1] + 2 * a[:, 3]])
+
+    y = td3.td3_target(
+        reward, done, next_obs, rng, lambda o: jnp.asarray(pi, jnp.float32), q_fn,
+        gamma=gamma, noise_std=std, noise_clip=clip,
+    )  # fmt: skip
+    eps = np.clip(std * np.asarray(jax.random.normal(rng, (3, 4))), -clip, clip)
+    eps[:, 2] = 0.0  # no smoothing noise on a3
+    a = np.clip(pi + eps, -1, 1)
+    q1, q2 = a.sum(-1), a[:, 0] - a[:, 1] + 2 * a[:, 3]
+    want = np.asarray(reward) + gamma * (1 - np.asarray(done)) * np.minimum(q1, q2)
+    np.testing.assert_allclose(y, want, rtol=1e-6, atol=1e-6)
+    assert float(y[1]) == 0.5  # done: the reward alone
+    assert np.any(np.abs(eps[:, [0, 1, 3]]) == clip)  # the clip was exercised
+
+    # a3 passes without noise: a critic that reads only a3 gives r + gamma * pi(s')_3 exactly.
+    y3 = td3.td3_target(
+        reward, jnp.zeros(3, bool), next_obs, rng, lambda o: jnp.asarray(pi, jnp.float32),
+        lambda o, a: jnp.stack([a[:, 2], a[:, 2]]), gamma=gamma, noise_std=std, noise_clip=clip,
+    )  # fmt: skip
+    np.testing.assert_allclose(y3, np.asarray(reward) + gamma * pi[:, 2], rtol=1e-6)
+
+
+def test_act_noise_rules():
+    cfg = TD3Config(**SMALL)
+    act = td3.make_act(cfg)
+    ts = td3.create_train_state(cfg, jax.random.PRNGKey(0), (84, 84, 1))
+    obs = _obs(jax.random.PRNGKey(1), 16, 1)
+    clean = act(ts.actor_params, obs, jax.random.PRNGKey(2), 0.0)
+    ev = act(ts.actor_params, obs, jax.random.PRNGKey(2), 0.1)
+    tr = act(ts.actor_params, obs, jax.random.PRNGKey(2), 0.2, noise_a3=True)
+    np.testing.assert_array_equal(ev[:, 2], clean[:, 2])  # evaluation: a3 exact
+    assert np.all(np.abs(np.asarray(ev - clean)[:, [0, 1, 3]]) > 0)
+    assert np.all(np.abs(np.asarray(tr - clean)) > 0)  # training: noise on all
+    assert float(jnp.abs(ev).max()) <= 1.0 and float(jnp.abs(tr).max()) <= 1.0
+
+
+# --------------------------------------------------------------------------- learning probe
+
+PROBE_SIDE = 36
+PROBE_INTERVALS = 14
+PROBE_CFG = TD3Config(
+    num_envs=16,
+    steps_per_interval=16,
+    trunk_channels=(4, 8),
+    hidden=64,
+    batch_size=64,
+    buffer_size=4096,
+    warmup_pushes=512,
+    updates_per_step=1.0,
+    tau=0.05,
+    bn_momentum=0.9,
+    actor_lr=1e-3,
+    critic_lr=1e-3,
+)
+
+
+@pytest.fixture(scope="module")
+def probe_run():
+    env = pe.ContextBandit(side=PROBE_SIDE)
+    init, train_interval = td3.make_train(
+        VmapWrapper(env, batch_size=PROBE_CFG.num_envs), PROBE_CFG
+    )
+    carry = init(jax.random.PRNGKey(0))
+    t0 = time.perf_counter()
+    history = []
+    for _ in range(PROBE_INTERVALS):
+        carry, m = train_interval(carry)
+        history.append(jax.device_get(m))
+    jax.block_until_ready(carry)
+    wall = time.perf_counter() - t0
+    return {"env": env, "carry": carry, "history": history, "wall": wall, "fn": train_interval}
+
+
+def test_probe_compiles_once(probe_run):
+    assert probe_run["env"].step_traces == 1  # step traced once: one trace of train_interval
+    assert probe_run["fn"]._cache_size() == 1
+
+
+def test_probe_loop_bookkeeping(probe_run):
+    h = probe_run["history"]
+    n = PROBE_CFG.num_envs * PROBE_CFG.steps_per_interval
+    for m in h:
+        # Every other decision is the env's reset step (not a push, not stored).
+        assert int(m["pushes"]) == n // 2
+        assert int(m["episodes"]) == n // 2  # one-push episodes
+        np.testing.assert_allclose(m["episode/return"], m["push_reward_sum"], rtol=1e-5)
+        assert float(m["episode/pushes"]) == n // 2
+    assert float(h[0]["warmup_fraction"]) == 1.0 and float(h[-1]["warmup_fraction"]) == 0.0
+    # Update-to-data ratio 1: one update per stored push once the buffer holds a batch.
+    for m in h[1:]:
+        assert int(m["updates"]) == int(m["pushes"])
+        assert int(m["actor_updates"]) == int(m["updates"]) // PROBE_CFG.policy_delay
+    ts = probe_run["carry"].train_state
+    assert int(ts.pushes) == PROBE_INTERVALS * n // 2
+    assert int(probe_run["carry"].buffer.size) == min(int(ts.pushes), PROBE_CFG.buffer_size)
+
+
+def test_probe_learns_known_q_and_optimum(probe_run):
+    cfg = PROBE_CFG
+    ts = probe_run["carry"].train_state
+    actor, critic = networks.make_networks(cfg)
+    ctx = jnp.array([0, 0, 0, 0, 1, 1, 1, 1])
+    obs = jax.vmap(lambda k, c: pe.probe_obs(k, c, PROBE_SIDE))(
+        jax.random.split(jax.random.PRNGKey(123), 8), ctx
+    )
+    a_star = jnp.asarray(pe.A_STAR)[ctx]
+    online = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
+    target = {"params": ts.target_critic_params, "batch_stats": ts.target_critic_batch_stats}
+    q_fn = jax.jit(critic.apply)  # inference mode: running averages
+    errs, errs_online = [], []
+    for off in ([0, 0, 0, 0], [0.2, 0, -0.2, 0], [0, -0.2, 0, 0.2]):
+        a = a_star + jnp.asarray(off)
+        q_true = pe.reward(a, ctx)
+        # f32[2, 8]: both twins, 4 observations of each context
+        errs.append(float(jnp.abs(q_fn(target, obs, a) - q_true).max()))
+        errs_online.append(float(jnp.abs(q_fn(online, obs, a) - q_true).max()))
+    pi = jax.jit(actor.apply)({"params": ts.actor_params}, obs)
+    pi_err = float(jnp.abs(pi - a_star).max())
+    r_pi = pe.reward(pi, ctx)
+    last = probe_run["history"][-1]
+    print(
+        f"\nprobe: {int(ts.critic_steps)} updates in {probe_run['wall']:.1f} s; "
+        f"|Q - Q*| max at a*, a*+d1, a*+d2: target critics {np.round(errs, 3).tolist()}, "
+        f"online {np.round(errs_online, 3).tolist()}; "
+        f"|pi - a*| max {pi_err:.3f}; r(pi) min {float(r_pi.min()):.3f}; "
+        f"last interval push reward (with expl noise) {float(last['push_reward_mean']):.3f}"
+    )
+    # The target critics (Polyak averages) are the Q that TD3 bootstraps from; the online ones
+    # fluctuate more from update to update (Adam at lr 1e-3, batch statistics).
+    assert max(errs) < 0.1
+    assert max(errs_online) < 0.15
+    assert pi_err < 0.25
+    assert bool(jnp.all(jnp.sign(pi[:, 0]) == jnp.where(ctx == 0, 1.0, -1.0)))  # reads the image
+    assert float(r_pi.min()) > 0.95
+    # Random pushes earn about -0.7 on average here; the trained, noisy policy nearly 0.92 (max).
+    assert float(last["push_reward_mean"]) > 0.85
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+
+def _tree_equal(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(la) == len(lb) and all(
+        np.asarray(x).dtype == np.asarray(y).dtype and np.array_equal(x, y)
+        for x, y in zip(la, lb, strict=True)
+    )
+
+
+def test_checkpoint_round_trip(probe_run, tmp_path):
+    ts = probe_run["carry"].train_state
+    buf = probe_run["carry"].buffer
+    shape = (PROBE_SIDE, PROBE_SIDE, 1)
+    wd = str(tmp_path / "run")
+    checkpoint.save(wd, 3, ts, PROBE_CFG, obs_shape=shape, buffer=buf)
+    checkpoint.save(wd, 7, ts, PROBE_CFG, obs_shape=shape)
+    assert os.path.isfile(os.path.join(wd, "config.json"))
+    assert checkpoint.latest_step(wd) == 7
+    ts2, cfg2, meta, none = checkpoint.restore(wd)
+    assert cfg2 == PROBE_CFG and meta["obs_shape"] == shape and none is None
+    assert _tree_equal(ts, ts2)
+    assert jax.tree.structure(ts) == jax.tree.structure(ts2)
+    _, _, _, buf2 = checkpoint.restore(wd, 3, with_buffer=True)
+    assert _tree_equal(buf, buf2)
+    with pytest.raises(FileNotFoundError, match="no saved buffer"):
+        checkpoint.restore(wd, 7, with_buffer=True)
+
+    pol = checkpoint.restore_policy(wd)
+    assert pol.step == 7 and pol.obs_shape == shape
+    obs = jax.vmap(lambda k, c: pe.probe_obs(k, c, PROBE_SIDE))(
+        jax.random.split(jax.random.PRNGKey(5), 4), jnp.array([0, 1, 0, 1])
+    )
+    want = jax.jit(td3.make_act(PROBE_CFG))(ts.actor_params, obs, jax.random.PRNGKey(9), 0.1)
+    np.testing.assert_array_equal(pol.act(obs, jax.random.PRNGKey(9)), want)
+
+
+def test_checkpoint_missing_and_corrupt(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        checkpoint.restore(str(tmp_path / "nothing"))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="no checkpoint steps"):
+        checkpoint.restore_policy(str(tmp_path / "empty"))
+
+    cfg = TD3Config(trunk_channels=(2,), hidden=4, batch_size=4, buffer_size=8)
+    ts = td3.create_train_state(cfg, jax.random.PRNGKey(0), (36, 36, 1))
+    wd = tmp_path / "run"
+    checkpoint.save(str(wd), 1, ts, cfg, obs_shape=(36, 36, 1))
+    with pytest.raises(FileNotFoundError, match="step 2 not in"):
+        checkpoint.restore(str(wd), 2)
+    # Corrupt array data: every data file of the state item overwritten with garbage.
+    for root, _, files in os.walk(wd / "1" / "state"):
+        for f in files:
+            if "ocdbt" in root or f.endswith(".ocdbt") or root.endswith("/d"):
+                with open(os.path.join(root, f), "wb") as fh:
+                    fh.write(b"\x00garbage")
+    with pytest.raises(ValueError, match="corrupt"):
+        checkpoint.restore(str(wd))
+    # Corrupt metadata (the config JSON inside the step).
+    checkpoint.save(str(wd), 2, ts, cfg, obs_shape=(36, 36, 1))
+    for root, _, files in os.walk(wd / "2" / "meta"):
+        for f in files:
+            with open(os.path.join(root, f), "w") as fh:
+                fh.write("{not json")
+    with pytest.raises(ValueError, match="corrupt"):
+        checkpoint.restore_policy(str(wd), 2)
