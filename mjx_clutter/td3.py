@@ -314,14 +314,16 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True):
         critic updates), actor_loss (mean over actor updates), updates, actor_updates,
         pushes (stored this interval), push_reward_sum, push_reward_mean, warmup_fraction,
         buffer_size, total_pushes, critic_steps; with `info["episode_done"]` (or
-        `"episode_end"`): episodes and
-        `episode/<key>` sums over finished episodes of `info["episode"][key]`.
+        `"episode_end"`): episodes and `episode/<key>`, sums over finished episodes of
+        `info["episode"][key]`.
     """
     n_env = cfg.num_envs
     action_dim = int(env.action_size)
     act = make_act(cfg, action_dim)
     update = make_update(cfg, action_dim)
     k_max = updates_per_decision(cfg)
+    if cfg.buffer_size < n_env:
+        raise ValueError(f"make_train: buffer_size {cfg.buffer_size} < num_envs {n_env}")
 
     def reset(rng):
         if getattr(env, "batch_size", None) is None:
