@@ -255,7 +255,7 @@ def label_components(
 def _chain_vertices(x: jnp.ndarray, ok: jnp.ndarray, inv: jnp.ndarray) -> jnp.ndarray:
     """Strict vertices of the convex minorant of points (x_r, r) over rows r where ok.
 
-    Row r is a vertex iff max_{j<r} s(j, r) < min_{k>r} s(r, k), s(a, b) = (x_b - x_a) / (b - a)
+    Row r is a vertex iff max_{a<r} s(a, r) < min_{b>r} s(r, b), s(a, b) = (x_b - x_a) / (b - a)
     the slope dx/dy (a supporting line through it exists and it is not inside a straight run).
     Slopes of small integers in float32 are safe to compare: distinct ones differ by at least
     1 / 287^2 relative, far above rounding; equal ones (collinear points) may come out unequal
@@ -267,11 +267,15 @@ def _chain_vertices(x: jnp.ndarray, ok: jnp.ndarray, inv: jnp.ndarray) -> jnp.nd
       bool[K, H].
     """
     hh = x.shape[-1]
-    tri = jnp.arange(hh)[:, None] < jnp.arange(hh)[None, :]  # [a, b]: a < b
-    s = (x[:, None, :] - x[:, :, None]) * inv  # [k, a, b] = s(a, b)
-    pair = tri & ok[:, :, None] & ok[:, None, :]
-    incoming = jnp.max(jnp.where(pair, s, -jnp.inf), axis=1)  # over a < b, indexed by b
-    outgoing = jnp.min(jnp.where(pair, s, jnp.inf), axis=2)  # over b > a, indexed by a
+    r = jnp.arange(hh)
+    # Both reductions run along the last axis over their own (never materialised) pair terms:
+    # one shared [K, H, H] product reduced along two axes would be written to memory.
+    before = (r[None, :] < r[:, None])[None] & ok[:, None, :]  # [k, r, a]: a < r
+    t_in = (x[:, :, None] - x[:, None, :]) * inv.T[None]  # [k, r, a] = s(a, r)
+    incoming = jnp.max(jnp.where(before, t_in, -jnp.inf), axis=2)
+    after = (r[None, :] > r[:, None])[None] & ok[:, None, :]  # [k, r, b]: b > r
+    t_out = (x[:, None, :] - x[:, :, None]) * inv[None]  # [k, r, b] = s(r, b)
+    outgoing = jnp.min(jnp.where(after, t_out, jnp.inf), axis=2)
     return ok & (incoming < outgoing)
 
 
