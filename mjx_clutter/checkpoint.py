@@ -199,3 +199,86 @@ def restore_policy(workdir: str, step: int | None = None) -> Policy:
         action_dim=meta["action_dim"],
         step=_existing_step(workdir, step),
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Whole training loop state, for an exact resume.
+
+CARRY_ITEMS = ("state", "buffer", "env")
+
+
+def save_carry(
+    workdir: str,
+    interval: int,
+    carry: Any,
+    cfg: TD3Config,
+    env_cfg: Any,
+    *,
+    obs_shape: tuple[int, ...],
+    action_dim: int = 4,
+    max_to_keep: int | None = 2,
+) -> str:
+    """Save a `td3.Carry` (train state, replay buffer and the worlds' states) as step `interval`.
+
+    With all three a resumed run continues exactly as an uninterrupted one would (on the same
+    machine and software); `restore_policy` reads the same checkpoint for evaluation.
+    """
+    os.makedirs(workdir, exist_ok=True)
+    with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
+        f.write(config_lib.dumps(cfg))
+    with open(os.path.join(workdir, ENV_CONFIG_FILE), "w") as f:
+        f.write(config_lib.dumps(env_cfg))
+    meta = {
+        "obs_shape": [int(s) for s in obs_shape],
+        "action_dim": int(action_dim),
+        "td3": config_lib.to_dict(cfg),
+        "env": config_lib.to_dict(env_cfg),
+    }
+    items = {
+        "state": ocp.args.StandardSave(carry.train_state),
+        "buffer": ocp.args.StandardSave(carry.buffer),
+        "env": ocp.args.StandardSave(_sized_leaves(carry.env_state)),
+        "meta": ocp.args.JsonSave(meta),
+    }
+    with _manager(workdir, create=True, max_to_keep=max_to_keep) as mngr:
+        mngr.save(int(interval), args=ocp.args.Composite(**items), force=True)
+        mngr.wait_until_finished()
+    return os.path.join(os.path.abspath(workdir), str(int(interval)))
+
+
+def restore_carry(workdir: str, like: Any, step: int | None = None) -> tuple[Any, int]:
+    """Restore the newest (or `step`) saved carry into the structure of `like` (a fresh
+    `td3.Carry` of the same configuration). Returns (carry, interval).
+
+    Raises FileNotFoundError (no checkpoint) or ValueError (corrupt, or a checkpoint without
+    the replay buffer and world states, e.g. one written by `save`).
+    """
+    step = _existing_step(workdir, step)
+    for item in ("buffer", "env"):
+        if not os.path.isdir(os.path.join(os.path.abspath(workdir), str(step), item)):
+            raise ValueError(f"checkpoint {workdir!r} step {step} has no saved {item}")
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+    items = {
+        "state": ocp.args.StandardRestore(abstract.train_state),
+        "buffer": ocp.args.StandardRestore(abstract.buffer),
+        "env": ocp.args.StandardRestore(_sized_leaves(abstract.env_state)),
+    }
+    try:
+        with _manager(workdir, create=False) as mngr:
+            out = mngr.restore(step, args=ocp.args.Composite(**items))
+    except Exception as e:  # orbax raises assorted types for truncated or mismatched files
+        raise ValueError(
+            f"checkpoint {workdir!r} step {step}: cannot restore ({e!r}); the files are corrupt "
+            "or were written with another configuration"
+        ) from e
+    leaves, treedef = jax.tree.flatten(like.env_state)
+    it = iter(out["env"])
+    env_state = jax.tree.unflatten(treedef, [next(it) if x.size else x for x in leaves])
+    carry = like.replace(train_state=out["state"], buffer=out["buffer"], env_state=env_state)
+    return carry, step
+
+
+def _sized_leaves(tree) -> list:
+    """The leaves of `tree` that hold data, as a list: orbax refuses zero-size arrays (an
+    mjx.Data has several, e.g. `act` of a model without activations)."""
+    return [x for x in jax.tree.leaves(tree) if x.size]

@@ -139,8 +139,11 @@ class ClutterEnv(Env):
         """One decision (push, grasp, or the reset step after an episode ended)."""
         cfg, lay = self.cfg, self.layout
         info = state.info
-        rng, drop_rng, next_rng = jax.random.split(info["rng"], 3)
         needs_reset = info["needs_reset"]
+        # Arrangement k of a world comes from its own key and k alone, so the same seed gives
+        # the same arrangements whatever the actions (and policies compare on equal ground).
+        drop_rng = jax.random.fold_in(info["rng"], info["episode_index"])
+        episode_index = info["episode_index"] + needs_reset
 
         g = info["grasp"]
         can_grasp = g.found & (info["failed_in_row"] < cfg.max_failed_grasps)
@@ -208,7 +211,7 @@ class ClutterEnv(Env):
         z = jnp.zeros((), jnp.int32)
         keep = lambda k: jnp.where(needs_reset, z, info[k])  # noqa: E731
         pushes = keep("pushes") + do_push
-        decisions = keep("decisions") + ~needs_reset
+        decisions = keep("decisions") + (do_push | do_grasp)
         attempts = keep("grasp_attempts") + do_grasp
         successes = keep("grasp_successes") + success
         removed = keep("removed") + jnp.sum(lifted)
@@ -248,7 +251,7 @@ class ClutterEnv(Env):
         }
         start, theta = prim.action_to_push(action, cfg)
         new_info = {
-            "rng": next_rng,
+            "episode_index": episode_index.astype(jnp.int32),
             "height": h288,
             "h84": h84,
             "grasp": new_g,
@@ -271,7 +274,6 @@ class ClutterEnv(Env):
             "episode_end": done,
             "episode": episode,
         }
-        del rng
         return state.replace(
             pipeline_state=data,
             obs=self._obs(h84, rgb84),
@@ -286,6 +288,7 @@ class ClutterEnv(Env):
         g = grasp_lib.detect(h288, self.cfg.grasp)
         return {
             "rng": rng,
+            "episode_index": z,
             "height": h288,
             "h84": h84,
             "grasp": g,

@@ -1,0 +1,140 @@
+"""Evaluation: metric definitions by hand, baselines, and eval.py's handling of bad input."""
+
+import json
+import math
+
+import pytest
+
+import eval as eval_cli
+from mjx_clutter import evaluate
+from mjx_clutter.config import EnvConfig
+from mjx_clutter.env import EPISODE_KEYS, ClutterEnv
+
+
+def _row(**kw):
+    r = {k: 0 for k in EPISODE_KEYS}
+    r.update(kw)
+    return r
+
+
+def test_metrics_by_hand():
+    rows = [
+        # 3 blocks: 1 push (reward 1), 3 grasps all good: cleared.
+        _row(
+            cleared=1,
+            pushes=1,
+            grasp_attempts=3,
+            grasp_successes=3,
+            removed=3,
+            total_reward=1.0,
+            decisions=4,
+            n_blocks=3,
+        ),
+        # 4 blocks: 15 pushes earning 0.5 x 4, 5 grasps of which 2 good, 2 removed: not cleared.
+        _row(
+            cleared=0,
+            pushes=15,
+            grasp_attempts=5,
+            grasp_successes=2,
+            removed=2,
+            total_reward=2.0,
+            decisions=20,
+            n_blocks=4,
+        ),
+    ]
+    m = evaluate.metrics_from_episodes(rows)
+    assert m["episodes"] == 2
+    assert m["completion"] == pytest.approx(0.5)
+    assert m["grasp_rate"] == pytest.approx(5 / 8)
+    assert m["reward_per_step"] == pytest.approx(3.0 / 16)
+    assert m["action_efficiency"] == pytest.approx(5 / 24)
+    empty = evaluate.metrics_from_episodes([_row(cleared=0, decisions=0)])
+    assert math.isnan(empty["grasp_rate"]) and math.isnan(empty["reward_per_step"])
+
+
+def test_report_table():
+    m = {
+        "episodes": 2,
+        "completion": 0.5,
+        "grasp_rate": 0.625,
+        "reward_per_step": 0.1875,
+        "action_efficiency": float("nan"),
+    }
+    text = evaluate.format_report("t", [("ours", m)], {"random": {"completion": 0.94}})
+    assert "| ours | 2 | 0.500 | 0.625 | 0.188 | n/a |" in text
+    assert "| random (paper) |" in text
+
+
+@pytest.mark.parametrize(
+    "content,why",
+    [
+        ("{broken", "not valid JSON"),
+        ('{"objects": [{"size": "cube", "x": 0.5, "y": 0.0}]}', "off the table"),
+        (
+            '{"objects": [{"size": "cube", "x": 0.0, "y": 0.0}, {"size": "cube", "x": 0.01, '
+            '"y": 0.0}]}',
+            "overlap",
+        ),
+        ('{"blocks": []}', "objects"),
+    ],
+)
+def test_bad_arrangement_exits_2_and_writes_nothing(tmp_path, capsys, content, why):
+    f = tmp_path / "a.json"
+    f.write_text(content)
+    out = tmp_path / "out"
+    rc = eval_cli.main(["--policy", "random-push", "--arrangement", str(f), "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and why in err[0] and not out.exists()
+
+
+def test_missing_and_corrupt_checkpoint_exit_2(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert eval_cli.main(["--checkpoint", str(tmp_path / "nope"), "--out", str(out)]) == 2
+    bad = tmp_path / "bad"
+    (bad / "3").mkdir(parents=True)
+    (bad / "3" / "meta").write_text("garbage")
+    assert eval_cli.main(["--checkpoint", str(bad), "--out", str(out)]) == 2
+    assert eval_cli.main(["--out", str(out)]) == 2  # neither a checkpoint nor a baseline
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(e.startswith("error: ") for e in err) and not out.exists()
+
+
+@pytest.fixture(scope="module")
+def baseline_runs():
+    env = ClutterEnv(EnvConfig(max_decisions=12, max_pushes=6))
+    kw = dict(episodes=3, num_envs=2, seed=5, record=1)
+    rand = evaluate.run_episodes(env, None, **kw)
+    rand2 = evaluate.run_episodes(env, None, **kw)
+    only = evaluate.run_episodes(env, None, grasp_only=True, **kw)
+    return rand, rand2, only
+
+
+def test_baselines_rows_add_up_and_repeat(baseline_runs):
+    rand, rand2, only = baseline_runs
+    assert [r["episode"] for r in rand.rows] == [0, 1, 2]
+    for res in (rand, only):
+        m = res.metrics
+        assert m["episodes"] == 3 and 0 <= m["completion"] <= 1
+        assert json.dumps(m) == json.dumps(evaluate.metrics_from_episodes(res.rows))
+        for r in res.rows:
+            assert r["decisions"] == r["pushes"] + r["grasp_attempts"]
+            assert (
+                r["removed"] + r["lost"] <= r["n_blocks"] and r["grasp_successes"] <= r["removed"]
+            )
+            assert 0 <= r["total_reward"] <= r["pushes"]
+    assert json.dumps(rand.rows) == json.dumps(rand2.rows)  # same seed, same numbers
+    # Grasp-only never pushes; its episodes end uncleared where a push would be needed.
+    assert all(r["pushes"] == 0 for r in only.rows)
+    assert all(r["cleared"] == (r["removed"] == r["n_blocks"]) for r in only.rows)
+    # Both baselines met the same arrangements (same seed): same block counts.
+    assert [r["n_blocks"] for r in rand.rows] == [r["n_blocks"] for r in only.rows]
+
+
+def test_recorded_frames_make_a_strip(baseline_runs):
+    from mjx_clutter import viz
+
+    rand = baseline_runs[0]
+    frames = viz.frames_from_trajectory(rand.trajectories, 0)
+    assert frames and frames[0]["height"].shape == (288, 288)
+    img = viz.episode_strip(frames, EnvConfig())
+    assert img.ndim == 3 and img.shape[2] == 3 and img.shape[0] >= 288

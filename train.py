@@ -1,0 +1,306 @@
+"""Train the TD3 push policy in parallel MJX clutter worlds.
+
+    python train.py                                   # CPU default: 4 worlds, 400 pushes
+    python train.py --num-envs 2048 --pushes 200000 --workdir runs/gpu   # on a GPU
+    python train.py --workdir runs/cpu --resume --pushes 800              # continue a run
+
+Writes into --workdir: orbax checkpoints (train state, replay buffer and world states, so a
+resumed run continues exactly), config.json and env_config.json beside them, metrics.csv and
+TensorBoard scalars (tb/). Bad input prints one line on stderr, exits with code 2, and
+overwrites nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import pathlib
+import sys
+import time
+from collections import deque
+
+os.environ.setdefault("XLA_FLAGS", "")
+if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS"]:
+    # A jitted vmap of scanned mjx.step was seen to hang on small CPUs with this scheduler.
+    os.environ["XLA_FLAGS"] += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
+
+CSV_FIELDS = [
+    "interval",
+    "pushes",
+    "decisions",
+    "episodes",
+    "completion",
+    "grasp_rate",
+    "reward_per_push",
+    "critic_loss",
+    "actor_loss",
+    "q_mean",
+    "pushes_per_s",
+    "decisions_per_s",
+    "invalid_resets",
+    "seconds",
+]
+
+
+@dataclasses.dataclass
+class Args:
+    """Command-line arguments of train.py."""
+
+    num_envs: int = 4
+    """Parallel worlds (thousands on a GPU)."""
+    pushes: int = 400
+    """Training length: stored push transitions, summed over worlds."""
+    seed: int = 0
+    """Seed of networks, noise and arrangements."""
+    gamma: float = 0.5
+    """Discount (the paper: 0.5 best)."""
+    input: str = "depth"
+    """Policy input: depth, rgb or rgbd."""
+    scenario: str = "random"
+    """Training arrangements: random, test1, test2 or an arrangement JSON file."""
+    workdir: str = "runs/default"
+    """Directory for checkpoints, configs and logs."""
+    checkpoint_every: int = 200
+    """Save a checkpoint every this many stored pushes (and at the end)."""
+    resume: bool = False
+    """Continue the run in --workdir from its latest checkpoint (its saved configs are used)."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the critics."""
+    batch_size: int = 128
+    """Minibatch size."""
+    tau: float = 0.01
+    """Polyak rate of the target networks."""
+    expl_noise: float = 0.2
+    """Exploration noise std in training."""
+    target_noise: float = 0.1
+    """Target-policy smoothing noise std (not on a3)."""
+    policy_delay: int = 2
+    """Critic updates per actor and target update."""
+    buffer_size: int = 20_000
+    """Replay capacity (push transitions); about 28 KB each for depth input."""
+    warmup_pushes: int = 128
+    """Uniform random pushes before the policy acts."""
+    updates_per_push: float = 0.25
+    """Gradient updates per stored push (update-to-data ratio)."""
+    steps_per_interval: int = 8
+    """Decisions of every world per jitted interval (logging and checkpoints in between)."""
+
+
+def parse(argv=None) -> Args:
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n", 2)[2],
+    )
+    defaults = Args()
+    docs = _field_docs()
+    for f in dataclasses.fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        default = getattr(defaults, f.name)
+        if f.type == "bool":
+            p.add_argument(flag, action="store_true", help=docs[f.name])
+            continue
+        kind = {"int": int, "float": float, "str": str}[f.type]
+        extra = {"choices": ["depth", "rgb", "rgbd"]} if f.name == "input" else {}
+        p.add_argument(
+            flag, type=kind, default=default, help=f"{docs[f.name]} (default {default})", **extra
+        )
+    return Args(**vars(p.parse_args(argv)))
+
+
+def _field_docs() -> dict[str, str]:
+    """The docstring under each Args field (the --help text)."""
+    import ast
+    import inspect
+
+    tree = ast.parse(inspect.getsource(Args))
+    body = tree.body[0].body
+    docs = {}
+    for a, b in zip(body, body[1:], strict=False):
+        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr):
+            docs[a.target.id] = b.value.value.strip()
+    return docs
+
+
+def fail(msg: str) -> int:
+    print(f"error: {msg}", file=sys.stderr)
+    return 2
+
+
+def configs(args: Args):
+    """EnvConfig and TD3Config for fresh arguments (ValueError on bad values)."""
+    from mjx_clutter.config import EnvConfig, TD3Config
+
+    env_cfg = EnvConfig(scenario=args.scenario, input=args.input)
+    td3_cfg = TD3Config(
+        num_envs=args.num_envs,
+        total_pushes=args.pushes,
+        seed=args.seed,
+        gamma=args.gamma,
+        actor_lr=args.actor_lr,
+        critic_lr=args.critic_lr,
+        batch_size=args.batch_size,
+        tau=args.tau,
+        expl_noise=args.expl_noise,
+        target_noise=args.target_noise,
+        policy_delay=args.policy_delay,
+        buffer_size=args.buffer_size,
+        warmup_pushes=args.warmup_pushes,
+        updates_per_step=args.updates_per_push,
+        steps_per_interval=args.steps_per_interval,
+    )
+    return env_cfg, td3_cfg
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    if args.num_envs < 1:
+        return fail("--num-envs must be >= 1")
+    if args.pushes < 1:
+        return fail("--pushes must be >= 1")
+    if args.checkpoint_every < 1:
+        return fail("--checkpoint-every must be >= 1")
+    if args.input not in ("depth", "rgb", "rgbd"):
+        return fail(f"--input must be depth, rgb or rgbd, got {args.input!r}")
+    workdir = pathlib.Path(args.workdir)
+
+    from mjx_clutter import checkpoint as ckpt
+    from mjx_clutter.config import EnvConfig, TD3Config, dumps, from_dict
+
+    # Configs: fresh from flags, or the run's own when resuming. Nothing is written until every
+    # check has passed.
+    try:
+        if args.resume:
+            step0 = ckpt.latest_step(str(workdir))
+            if step0 is None:
+                return fail(f"--resume: no checkpoint in {workdir}")
+            td3_cfg = from_dict(TD3Config, json.loads((workdir / ckpt.CONFIG_FILE).read_text()))
+            env_cfg = from_dict(EnvConfig, json.loads((workdir / ckpt.ENV_CONFIG_FILE).read_text()))
+            td3_cfg = dataclasses.replace(
+                td3_cfg, total_pushes=max(args.pushes, td3_cfg.total_pushes)
+            )
+        else:
+            if ckpt.latest_step(str(workdir)) is not None:
+                return fail(f"{workdir} already holds a run: pass --resume or another --workdir")
+            env_cfg, td3_cfg = configs(args)
+    except (OSError, ValueError, TypeError, KeyError, json.JSONDecodeError) as e:
+        return fail(f"{workdir}: {e}")
+
+    import jax
+    import numpy as np
+    from tqdm import tqdm
+
+    from mjx_clutter import td3
+    from mjx_clutter.env import BatchedEnv, ClutterEnv
+
+    try:
+        env = ClutterEnv(env_cfg)
+    except ValueError as e:
+        return fail(str(e))
+    benv = BatchedEnv(env, td3_cfg.num_envs)
+    init, train_interval = td3.make_train(benv, td3_cfg)
+    carry = init(jax.random.PRNGKey(td3_cfg.seed))
+    interval = 0
+    if args.resume:
+        try:
+            carry, interval = ckpt.restore_carry(str(workdir), carry)
+        except (FileNotFoundError, ValueError) as e:
+            return fail(f"--resume: {e}")
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    (workdir / ckpt.CONFIG_FILE).write_text(dumps(td3_cfg))
+    (workdir / ckpt.ENV_CONFIG_FILE).write_text(dumps(env_cfg))
+    rows = _csv_rows(workdir / "metrics.csv", interval)
+    from tensorboardX import SummaryWriter
+
+    tb = SummaryWriter(str(workdir / "tb"), purge_step=interval + 1 if args.resume else None)
+
+    total = td3_cfg.total_pushes
+    pushes = int(carry.train_state.pushes)
+    bar = tqdm(
+        total=total, initial=min(pushes, total), unit="push", dynamic_ncols=True, desc="train"
+    )
+    recent = deque(maxlen=50)  # (cleared) of the last 50 episodes, for the running completion
+    last_ckpt = pushes
+    t_start = time.perf_counter()
+    decisions_per_interval = td3_cfg.num_envs * td3_cfg.steps_per_interval
+    while pushes < total:
+        t0 = time.perf_counter()
+        carry, m = train_interval(carry)
+        m = jax.device_get(m)
+        dt = time.perf_counter() - t0
+        interval += 1
+        pushes = int(m["total_pushes"])
+        n_ep = float(m.get("episodes", 0.0))
+        cleared = float(m.get("episode/cleared", 0.0))
+        recent.extend([1.0] * int(round(cleared)) + [0.0] * int(round(n_ep - cleared)))
+        att = float(m.get("episode/grasp_attempts", 0.0))
+        row = {
+            "interval": interval,
+            "pushes": pushes,
+            "decisions": interval * decisions_per_interval,
+            "episodes": n_ep,
+            "completion": float(np.mean(recent)) if recent else float("nan"),
+            "grasp_rate": float(m.get("episode/grasp_successes", 0.0)) / att
+            if att
+            else float("nan"),
+            "reward_per_push": float(m["push_reward_mean"]),
+            "critic_loss": float(m["critic_loss"]),
+            "actor_loss": float(m["actor_loss"]),
+            "q_mean": float(m["q_mean"]),
+            "pushes_per_s": float(m["pushes"]) / dt,
+            "decisions_per_s": decisions_per_interval / dt,
+            "invalid_resets": float(m.get("episode/invalid_resets", 0.0)),
+            "seconds": time.perf_counter() - t_start,
+        }
+        rows.append(row)
+        for k, v in row.items():
+            if k != "interval" and np.isfinite(v):
+                tb.add_scalar(k, v, interval)
+        bar.update(min(pushes, total) - bar.n)
+        bar.set_postfix(
+            push_s=f"{row['pushes_per_s']:.1f}",
+            ep=int(sum(r["episodes"] for r in rows)),
+            completion=f"{row['completion']:.2f}",
+        )
+        if pushes - last_ckpt >= args.checkpoint_every or pushes >= total:
+            ckpt.save_carry(
+                str(workdir), interval, carry, td3_cfg, env_cfg, obs_shape=env.observation_size
+            )
+            _write_csv(workdir / "metrics.csv", rows)
+            last_ckpt = pushes
+    bar.close()
+    tb.close()
+    _write_csv(workdir / "metrics.csv", rows)
+    print(f"trained {pushes} pushes in {interval} intervals; checkpoint in {workdir}")
+    return 0
+
+
+def _csv_rows(path: pathlib.Path, upto: int) -> list[dict]:
+    """Rows of an existing metrics.csv up to interval `upto` (a resumed run drops the rest)."""
+    if upto == 0 or not path.exists():
+        return []
+    with path.open() as f:
+        return [
+            {k: float(v) for k, v in r.items()}
+            for r in csv.DictReader(f)
+            if int(float(r["interval"])) <= upto
+        ]
+
+
+def _write_csv(path: pathlib.Path, rows: list[dict]) -> None:
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(path)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
