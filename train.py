@@ -67,58 +67,60 @@ class Args:
     """Save a checkpoint every this many stored pushes (and at the end)."""
     resume: bool = False
     """Continue the run in --workdir from its latest checkpoint (its saved configs are used)."""
-    actor_lr: float = 3e-4
-    """Adam learning rate of the actor."""
-    critic_lr: float = 3e-4
-    """Adam learning rate of the critics."""
-    batch_size: int = 128
-    """Minibatch size."""
-    tau: float = 0.01
-    """Polyak rate of the target networks."""
-    expl_noise: float = 0.2
-    """Exploration noise std in training."""
-    target_noise: float = 0.1
-    """Target-policy smoothing noise std (not on a3)."""
-    policy_delay: int = 2
-    """Critic updates per actor and target update."""
-    buffer_size: int = 20_000
-    """Replay capacity (push transitions); about 28 KB each for depth input."""
-    warmup_pushes: int = 128
-    """Uniform random pushes before the policy acts."""
-    updates_per_push: float = 0.25
-    """Gradient updates per stored push (update-to-data ratio)."""
-    steps_per_interval: int = 8
-    """Decisions of every world per jitted interval (logging and checkpoints in between)."""
 
 
-def parse(argv=None) -> Args:
+# TD3 hyperparameters come straight from TD3Config (its defaults and field docs), as flags.
+TD3_FLAGS = (
+    "actor_lr",
+    "critic_lr",
+    "batch_size",
+    "tau",
+    "expl_noise",
+    "target_noise",
+    "target_noise_clip",
+    "policy_delay",
+    "buffer_size",
+    "warmup_pushes",
+    "updates_per_step",
+    "steps_per_interval",
+)
+CPU_DEFAULTS = {"buffer_size": 20_000}  # 20k depth transitions: about 0.56 GB
+
+
+def parse(argv=None) -> tuple[Args, dict]:
+    """(run arguments, TD3 hyperparameters given as flags) from the command line."""
+    from mjx_clutter.config import TD3Config
+
     p = argparse.ArgumentParser(
         description=__doc__.split("\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=__doc__.split("\n", 2)[2],
     )
-    defaults = Args()
-    docs = _field_docs()
-    for f in dataclasses.fields(Args):
+    td3 = TD3Config(**CPU_DEFAULTS)
+    fields = [(f, getattr(Args(), f.name), _field_docs(Args)) for f in dataclasses.fields(Args)]
+    fields += [
+        (f, getattr(td3, f.name), _field_docs(TD3Config))
+        for f in dataclasses.fields(TD3Config)
+        if f.name in TD3_FLAGS
+    ]
+    for f, default, docs in fields:
         flag = "--" + f.name.replace("_", "-")
-        default = getattr(defaults, f.name)
         if f.type == "bool":
             p.add_argument(flag, action="store_true", help=docs[f.name])
             continue
         kind = {"int": int, "float": float, "str": str}[f.type]
-        extra = {"choices": ["depth", "rgb", "rgbd"]} if f.name == "input" else {}
-        p.add_argument(
-            flag, type=kind, default=default, help=f"{docs[f.name]} (default {default})", **extra
-        )
-    return Args(**vars(p.parse_args(argv)))
+        p.add_argument(flag, type=kind, default=default, help=f"{docs[f.name]} (default {default})")
+    ns = vars(p.parse_args(argv))
+    hyper = {k: ns.pop(k) for k in TD3_FLAGS}
+    return Args(**ns), hyper
 
 
-def _field_docs() -> dict[str, str]:
-    """The docstring under each Args field (the --help text)."""
+def _field_docs(cls) -> dict[str, str]:
+    """The docstring under each field of dataclass `cls` (the --help text)."""
     import ast
     import inspect
 
-    tree = ast.parse(inspect.getsource(Args))
+    tree = ast.parse(inspect.getsource(cls))
     body = tree.body[0].body
     docs = {}
     for a, b in zip(body, body[1:], strict=False):
@@ -132,33 +134,19 @@ def fail(msg: str) -> int:
     return 2
 
 
-def configs(args: Args):
+def configs(args: Args, hyper: dict):
     """EnvConfig and TD3Config for fresh arguments (ValueError on bad values)."""
     from mjx_clutter.config import EnvConfig, TD3Config
 
     env_cfg = EnvConfig(scenario=args.scenario, input=args.input)
     td3_cfg = TD3Config(
-        num_envs=args.num_envs,
-        total_pushes=args.pushes,
-        seed=args.seed,
-        gamma=args.gamma,
-        actor_lr=args.actor_lr,
-        critic_lr=args.critic_lr,
-        batch_size=args.batch_size,
-        tau=args.tau,
-        expl_noise=args.expl_noise,
-        target_noise=args.target_noise,
-        policy_delay=args.policy_delay,
-        buffer_size=args.buffer_size,
-        warmup_pushes=args.warmup_pushes,
-        updates_per_step=args.updates_per_push,
-        steps_per_interval=args.steps_per_interval,
+        num_envs=args.num_envs, total_pushes=args.pushes, seed=args.seed, gamma=args.gamma, **hyper
     )
     return env_cfg, td3_cfg
 
 
 def main(argv=None) -> int:
-    args = parse(argv)
+    args, hyper = parse(argv)
     if args.num_envs < 1:
         return fail("--num-envs must be >= 1")
     if args.pushes < 1:
@@ -187,7 +175,7 @@ def main(argv=None) -> int:
         else:
             if ckpt.latest_step(str(workdir)) is not None:
                 return fail(f"{workdir} already holds a run: pass --resume or another --workdir")
-            env_cfg, td3_cfg = configs(args)
+            env_cfg, td3_cfg = configs(args, hyper)
     except (OSError, ValueError, TypeError, KeyError, json.JSONDecodeError) as e:
         return fail(f"{workdir}: {e}")
 

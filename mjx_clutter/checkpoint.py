@@ -67,6 +67,14 @@ def save(
     Returns:
       The step's directory. Synchronous: the files are complete when it returns.
     """
+    items = {"state": ocp.args.StandardSave(train_state)}
+    if buffer is not None:
+        items["buffer"] = ocp.args.StandardSave(buffer)
+    return _save(workdir, step, items, cfg, env_cfg, obs_shape, action_dim, max_to_keep)
+
+
+def _save(workdir, step, items, cfg, env_cfg, obs_shape, action_dim, max_to_keep) -> str:
+    """Write the configs beside the checkpoint, then `items` plus the metadata as `step`."""
     os.makedirs(workdir, exist_ok=True)
     with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
         f.write(config_lib.dumps(cfg))
@@ -79,13 +87,23 @@ def save(
         "td3": config_lib.to_dict(cfg),
         "env": None if env_cfg is None else config_lib.to_dict(env_cfg),
     }
-    items = {"state": ocp.args.StandardSave(train_state), "meta": ocp.args.JsonSave(meta)}
-    if buffer is not None:
-        items["buffer"] = ocp.args.StandardSave(buffer)
+    items = {**items, "meta": ocp.args.JsonSave(meta)}
     with _manager(workdir, create=True, max_to_keep=max_to_keep) as mngr:
         mngr.save(int(step), args=ocp.args.Composite(**items), force=True)
         mngr.wait_until_finished()
     return os.path.join(os.path.abspath(workdir), str(int(step)))
+
+
+def _restore(workdir: str, step: int, items: dict, what: str) -> dict:
+    """Restore `items` of `step`; every orbax failure becomes one ValueError."""
+    try:
+        with _manager(workdir, create=False) as mngr:
+            return mngr.restore(step, args=ocp.args.Composite(**items))
+    except Exception as e:  # orbax raises assorted types for truncated or mismatched files
+        raise ValueError(
+            f"checkpoint {workdir!r} step {step}: cannot restore {what} ({e!r}); the files are "
+            "corrupt or were written with another configuration"
+        ) from e
 
 
 def _existing_step(workdir: str, step: int | None) -> int:
@@ -150,14 +168,7 @@ def restore(
         items["buffer"] = ocp.args.StandardRestore(
             jax.eval_shape(lambda: replay.init(cfg.buffer_size, obs_shape, action_dim))
         )
-    try:
-        with _manager(workdir, create=False) as mngr:
-            out = mngr.restore(step, args=ocp.args.Composite(**items))
-    except Exception as e:  # orbax raises assorted types for truncated or mismatched files
-        raise ValueError(
-            f"checkpoint {workdir!r} step {step}: cannot restore the train state ({e!r}); "
-            "the files are corrupt or were written with another network configuration"
-        ) from e
+    out = _restore(workdir, step, items, "the train state")
     return out["state"], cfg, meta, out["buffer"] if with_buffer else None
 
 
@@ -223,27 +234,12 @@ def save_carry(
     With all three a resumed run continues exactly as an uninterrupted one would (on the same
     machine and software); `restore_policy` reads the same checkpoint for evaluation.
     """
-    os.makedirs(workdir, exist_ok=True)
-    with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
-        f.write(config_lib.dumps(cfg))
-    with open(os.path.join(workdir, ENV_CONFIG_FILE), "w") as f:
-        f.write(config_lib.dumps(env_cfg))
-    meta = {
-        "obs_shape": [int(s) for s in obs_shape],
-        "action_dim": int(action_dim),
-        "td3": config_lib.to_dict(cfg),
-        "env": config_lib.to_dict(env_cfg),
-    }
     items = {
         "state": ocp.args.StandardSave(carry.train_state),
         "buffer": ocp.args.StandardSave(carry.buffer),
         "env": ocp.args.StandardSave(_sized_leaves(carry.env_state)),
-        "meta": ocp.args.JsonSave(meta),
     }
-    with _manager(workdir, create=True, max_to_keep=max_to_keep) as mngr:
-        mngr.save(int(interval), args=ocp.args.Composite(**items), force=True)
-        mngr.wait_until_finished()
-    return os.path.join(os.path.abspath(workdir), str(int(interval)))
+    return _save(workdir, interval, items, cfg, env_cfg, obs_shape, action_dim, max_to_keep)
 
 
 def restore_carry(workdir: str, like: Any, step: int | None = None) -> tuple[Any, int]:
@@ -263,14 +259,7 @@ def restore_carry(workdir: str, like: Any, step: int | None = None) -> tuple[Any
         "buffer": ocp.args.StandardRestore(abstract.buffer),
         "env": ocp.args.StandardRestore(_sized_leaves(abstract.env_state)),
     }
-    try:
-        with _manager(workdir, create=False) as mngr:
-            out = mngr.restore(step, args=ocp.args.Composite(**items))
-    except Exception as e:  # orbax raises assorted types for truncated or mismatched files
-        raise ValueError(
-            f"checkpoint {workdir!r} step {step}: cannot restore ({e!r}); the files are corrupt "
-            "or were written with another configuration"
-        ) from e
+    out = _restore(workdir, step, items, "the training state")
     leaves, treedef = jax.tree.flatten(like.env_state)
     it = iter(out["env"])
     env_state = jax.tree.unflatten(treedef, [next(it) if x.size else x for x in leaves])

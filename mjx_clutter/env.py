@@ -319,8 +319,9 @@ class ClutterEnv(Env):
         """Fingertip height (m) for grasp g: `grasp_depth` below the top at the grasp centre,
         above whatever lies under the fingertip landing patches, never below the minimum."""
         res = height.shape[0]
-        ij = jnp.clip(jnp.round(g.center).astype(jnp.int32), 0, res - 1)
-        top = height[ij[1], ij[0]]
+        ij = jnp.clip(jnp.round(g.center).astype(jnp.int32), 1, res - 2)
+        # The top near the centre, as the detector reads it: max over the 3x3 pixels there.
+        top = jnp.max(jax.lax.dynamic_slice(height, (ij[1] - 1, ij[0] - 1), (3, 3)))
         ends = grasp_lib.finger_heights(height, g, self.cfg.grasp)
         return jnp.maximum(
             jnp.maximum(top - self.cfg.grasp_depth, jnp.max(ends) + 0.003),

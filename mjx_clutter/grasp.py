@@ -536,7 +536,11 @@ def find_regions(height: jnp.ndarray, cfg: GraspConfig) -> tuple[Regions, jnp.nd
 
     # Validity of the fingertip landing patches; for a near square (a cube), the short side is a
     # matter of rounding, so the grasp turned by 90 degrees is checked too.
-    h_c = _sample(height, cen)
+    # The top at the centre: the max over the 3x3 pixels around it, so a seam between two
+    # touching blocks (a sub-pixel gap that shows the table through one pixel) is not read as
+    # a hole.
+    off = jnp.stack(jnp.meshgrid(jnp.arange(-1.0, 2.0), jnp.arange(-1.0, 2.0)), -1).reshape(-1, 2)
+    h_c = jnp.max(_sample(height, cen[:, None, :] + off), axis=-1)
 
     def rule(ang, wid):
         h_patch = jnp.max(_sample(height, _patch_points(cen, ang, wid, cfg)), axis=-1)  # [K, 2]
@@ -614,8 +618,9 @@ def detect(height: jnp.ndarray, cfg: GraspConfig) -> Grasp:
     Validity (pixels and metres): finger k in {+1, -1} lands on a patch centred at
     center + k * (width / 2 + finger_clearance_px + finger_thickness_px / 2) * (cos angle,
     sin angle), finger_thickness_px along the closing direction by finger_width_px across it. With
-    h the nearest-pixel height (m, 0 off the image) and H_k the max of h over a <= 1 px grid of
-    sample points covering patch k, a region is valid when h(center) - H_k > tau for both k.
+    h the nearest-pixel height (m, 0 off the image), h_c its max over the 3 x 3 pixels around the
+    centre (a seam between two touching blocks is no hole) and H_k the max of h over a <= 1 px
+    grid of sample points covering patch k, a region is valid when h_c - H_k > tau for both k.
     A near-square region (long - short side <= cfg.square_tol_px, a cube) that is invalid across
     one side may be grasped across the other: the same rule with the angle turned by 90 degrees
     and width = its long side.

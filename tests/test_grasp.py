@@ -255,8 +255,8 @@ def np_patch_offsets(cfg):
 
 
 def np_valid(h, centre, angle, width, cfg):
-    """The rule in NumPy: h(centre) - max over each finger patch > tau, nearest pixel, 0 off the
-    image."""
+    """The rule in NumPy: max over the 3x3 pixels at the centre - max over each finger patch >
+    tau, nearest pixel, 0 off the image."""
 
     def sample(x, y):
         ix, iy = np.floor(x + 0.5).astype(int), np.floor(y + 0.5).astype(int)
@@ -267,7 +267,8 @@ def np_valid(h, centre, angle, width, cfg):
     nrm = np.array([-u[1], u[0]])
     dist = width / 2 + cfg.finger_clearance_px + cfg.finger_thickness_px / 2
     a, c = np_patch_offsets(cfg)
-    hc = sample(np.array(centre[0]), np.array(centre[1]))
+    d = np.arange(-1.0, 2.0)
+    hc = sample(centre[0] + d[:, None], centre[1] + d[None, :]).max()  # 3x3 around the centre
     ok = True
     for k in (1.0, -1.0):
         p = centre + k * dist * u

@@ -1,0 +1,177 @@
+"""train.py end to end: bad input, checkpoints, exact resume after kill -9, and eval.py on the
+checkpoint it wrote. Runs train.py as a subprocess, as users do."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import eval as eval_cli
+from mjx_clutter import checkpoint as ckpt
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = [
+    "--num-envs",
+    "2",
+    "--pushes",
+    "24",
+    "--warmup-pushes",
+    "8",
+    "--batch-size",
+    "8",
+    "--buffer-size",
+    "64",
+    "--checkpoint-every",
+    "8",
+    "--steps-per-interval",
+    "4",
+    "--seed",
+    "3",
+]
+TIMING = {"pushes_per_s", "decisions_per_s", "seconds"}
+
+
+def train(*args, check=True):
+    return subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=check,
+        timeout=900,
+    )
+
+
+def rows(workdir):
+    with open(Path(workdir) / "metrics.csv") as f:
+        return [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(f)]
+
+
+@pytest.mark.parametrize(
+    "args,why",
+    [
+        (["--num-envs", "0"], "--num-envs"),
+        (["--pushes", "-5"], "--pushes"),
+        (["--input", "lidar"], "--input"),
+        (["--resume"], "no checkpoint"),
+    ],
+)
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, args, why):
+    wd = tmp_path / "run"
+    r = train("--workdir", str(wd), *args, check=False)
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and err and why in err[-1] and err[-1].startswith("error: ")
+    assert not wd.exists()
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("train")
+    ref = base / "ref"
+    train("--workdir", str(ref), *TINY)
+    # The same run, killed with SIGKILL once its first checkpoint exists, then resumed.
+    killed = base / "killed"
+    p = subprocess.Popen(
+        [sys.executable, str(ROOT / "train.py"), "--workdir", str(killed), *TINY],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    t0 = time.time()
+    while ckpt.latest_step(str(killed)) is None and p.poll() is None and time.time() - t0 < 800:
+        time.sleep(0.2)
+    was_running = p.poll() is None
+    if was_running:
+        os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    first = ckpt.latest_step(str(killed))
+    resumed = train("--workdir", str(killed), "--resume", "--pushes", "24")
+    return ref, killed, was_running, first, resumed
+
+
+def test_checkpoint_holds_config_and_restores(runs):
+    ref = runs[0]
+    cfg = json.loads((ref / "config.json").read_text())
+    assert cfg["num_envs"] == 2 and cfg["gamma"] == 0.5
+    assert json.loads((ref / "env_config.json").read_text())["input"] == "depth"
+    pol = ckpt.restore_policy(str(ref))
+    obs = np.zeros((3, 84, 84, 1), np.float32)
+    a = np.asarray(pol.act(obs, jax.random.PRNGKey(0), 0.0))
+    assert a.shape == (3, 4) and np.all(np.abs(a) <= 1)
+    ts, _, _, _ = ckpt.restore(str(ref))
+    jax.tree.map(np.testing.assert_array_equal, ts.actor_params, pol.params)
+    r = rows(ref)
+    assert int(float(r[-1]["pushes"])) >= 24
+
+
+def test_resume_after_kill_matches_uninterrupted(runs):
+    ref, killed, was_running, first, resumed = runs
+    assert was_running and first is not None, "the run ended before it could be killed"
+    assert first < ckpt.latest_step(str(killed))
+    a, _, _, _ = ckpt.restore(str(ref))
+    b, _, _, _ = ckpt.restore(str(killed))
+    jax.tree.map(np.testing.assert_array_equal, a, b)  # every parameter, bit for bit
+    assert rows(ref) == rows(killed)  # same metrics, timing columns aside
+
+
+def test_existing_run_is_not_overwritten(runs):
+    ref = runs[0]
+    before = (ref / "metrics.csv").read_text()
+    r = train("--workdir", str(ref), *TINY, check=False)
+    assert r.returncode == 2 and "--resume" in r.stderr
+    assert (ref / "metrics.csv").read_text() == before
+
+
+def test_corrupt_checkpoint_on_resume(tmp_path, runs):
+    import shutil
+
+    wd = tmp_path / "corrupt"
+    shutil.copytree(runs[0], wd)
+    step = ckpt.latest_step(str(wd))
+    for f in (wd / str(step) / "state").rglob("*"):
+        if f.is_file() and f.stat().st_size > 64:
+            f.write_bytes(b"\0" * 16)
+    r = train("--workdir", str(wd), "--resume", "--pushes", "40", check=False)
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and err[-1].startswith("error: ")
+
+
+def test_eval_on_trained_checkpoint(runs, tmp_path):
+    ref = runs[0]
+    outs = []
+    for k in range(2):
+        out = tmp_path / f"eval{k}"
+        assert (
+            eval_cli.main(
+                [
+                    "--checkpoint",
+                    str(ref),
+                    "--episodes",
+                    "2",
+                    "--num-envs",
+                    "2",
+                    "--seed",
+                    "1",
+                    "--out",
+                    str(out),
+                ]
+            )
+            == 0
+        )
+        outs.append(json.loads((out / "metrics.json").read_text()))
+    m = outs[0]
+    for k in ("completion", "grasp_rate", "reward_per_step", "action_efficiency", "episodes"):
+        assert k in m
+    assert m["episodes"] == 2 and len(m["rows"]) == 2 and 0 <= m["completion"] <= 1
+    assert m["completion"] == sum(r["cleared"] for r in m["rows"]) / 2
+    assert json.dumps(outs[0]["rows"]) == json.dumps(outs[1]["rows"])  # same seed, same numbers
+    assert (tmp_path / "eval0" / "report.md").read_text().startswith("# ")
+    assert json.loads((tmp_path / "eval0" / "config.json").read_text())["args"]["seed"] == 1
