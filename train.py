@@ -27,11 +27,13 @@ if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS
     # A jitted vmap of scanned mjx.step was seen to hang on small CPUs with this scheduler.
     os.environ["XLA_FLAGS"] += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
 
+INT_FIELDS = ("interval", "pushes", "decisions")
 CSV_FIELDS = [
     "interval",
     "pushes",
     "decisions",
     "episodes",
+    "cleared",
     "completion",
     "grasp_rate",
     "reward_per_push",
@@ -214,6 +216,8 @@ def main(argv=None) -> int:
         total=total, initial=min(pushes, total), unit="push", dynamic_ncols=True, desc="train"
     )
     recent = deque(maxlen=50)  # (cleared) of the last 50 episodes, for the running completion
+    for r in rows:  # a resumed run picks the window up where it was
+        recent.extend([1.0] * round(r["cleared"]) + [0.0] * round(r["episodes"] - r["cleared"]))
     last_ckpt = pushes
     t_start = time.perf_counter()
     decisions_per_interval = td3_cfg.num_envs * td3_cfg.steps_per_interval
@@ -233,6 +237,7 @@ def main(argv=None) -> int:
             "pushes": pushes,
             "decisions": interval * decisions_per_interval,
             "episodes": n_ep,
+            "cleared": cleared,
             "completion": float(np.mean(recent)) if recent else float("nan"),
             "grasp_rate": float(m.get("episode/grasp_successes", 0.0)) / att
             if att
@@ -275,7 +280,7 @@ def _csv_rows(path: pathlib.Path, upto: int) -> list[dict]:
         return []
     with path.open() as f:
         return [
-            {k: float(v) for k, v in r.items()}
+            {k: int(float(v)) if k in INT_FIELDS else float(v) for k, v in r.items()}
             for r in csv.DictReader(f)
             if int(float(r["interval"])) <= upto
         ]
