@@ -95,9 +95,20 @@ class SceneConfig:
             v = getattr(self, name)
             _require(len(v) == 3 and all(s > 0 for s in v), name, "needs 3 positive extents")
         for name in (
-            "block_mass", "block_friction", "finger_friction", "max_opening", "finger_thickness",
-            "finger_width", "finger_length", "finger_force", "gripper_mass", "gripper_kp",
-            "yaw_kp", "finger_kp", "timestep", "park_height",
+            "block_mass",
+            "block_friction",
+            "finger_friction",
+            "max_opening",
+            "finger_thickness",
+            "finger_width",
+            "finger_length",
+            "finger_force",
+            "gripper_mass",
+            "gripper_kp",
+            "yaw_kp",
+            "finger_kp",
+            "timestep",
+            "park_height",
         ):
             _require(getattr(self, name) > 0, name, "must be positive")
         _require(self.iterations >= 1, "iterations", "must be >= 1")

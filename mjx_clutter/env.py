@@ -178,7 +178,7 @@ class ClutterEnv(Env):
                 prim.park_schedule(),
             ),
         )
-        data = prim.rollout(self.mjx_model, data, sched, ~active, lay, cfg.decision_steps)
+        data, _ = prim.rollout(self.mjx_model, data, sched, ~active, lay, cfg.decision_steps)
 
         # Outcomes: lifted blocks are removed, blocks off the table lost; both are parked.
         pos = prim.block_positions(data, lay)

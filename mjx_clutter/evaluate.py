@@ -33,7 +33,6 @@ from mjx_clutter.config import EnvConfig
 from mjx_clutter.env import EPISODE_KEYS, ClutterEnv
 
 POLICIES = ("checkpoint", "random-push", "grasp-only")
-CHUNK = 8  # decisions per jitted call; the host checks between chunks whether all are done
 
 
 def metrics_from_episodes(rows: list[dict]) -> dict:
@@ -108,32 +107,56 @@ def run_episodes(
     keys = jax.random.split(world_rng, num_envs)
     state = jax.vmap(lambda k: env.init_state(k, objects, grasp_only))(keys)
     k_rec = min(record, num_envs)
-    fns = _compiled(env, policy, k_rec)
+    step = _step_fn(env)
+    random_actions = jax.jit(
+        lambda r: jax.random.uniform(r, (num_envs, 4), minval=-1.0, maxval=1.0)
+    )
     ep_done = np.zeros(num_envs, int)
     rows: list[dict] = []
     traj: dict[str, list] = {}
     attempts = 0
-    step_rng = policy_rng
+    rng = policy_rng
     # Every episode takes at most max_decisions decisions and one reset step.
-    max_chunks = math.ceil(rounds * (env.cfg.max_decisions + 1) / CHUNK) + 1
-    for _ in range(max_chunks):
-        state, step_rng, out = fns(state, step_rng)
-        out = jax.device_get(out)
-        end = out["episode_end"]  # (CHUNK, num_envs)
-        for t in range(end.shape[0]):
-            for w in np.nonzero(end[t])[0]:
-                if ep_done[w] < rounds:
-                    row = {k: out["episode"][k][t, w].item() for k in EPISODE_KEYS}
-                    row.update(episode=int(ep_done[w] * num_envs + w), world=int(w))
-                    rows.append(row)
-                    attempts += row["grasp_attempts"]
-                ep_done[w] += 1
+    for _ in range(rounds * (env.cfg.max_decisions + 1) + 1):
+        rng, r = jax.random.split(rng)
+        action = random_actions(r) if policy is None else policy(state.obs, r)
+        prev = state
+        state = step(state, action)
+        info = state.info
+        end, episode = jax.device_get((info["episode_end"], info["episode"]))
+        for w in np.nonzero(end)[0]:
+            if ep_done[w] < rounds:
+                row = {k: episode[k][w].item() for k in EPISODE_KEYS}
+                row.update(episode=int(ep_done[w] * num_envs + w), world=int(w))
+                rows.append(row)
+                attempts += row["grasp_attempts"]
+            ep_done[w] += 1
         if k_rec:
-            for k, v in out["record"].items():
-                traj.setdefault(k, []).append(v)
-        n_done = sum(1 for r in rows if r["episode"] < episodes)
+            g = prev.info["grasp"]
+            rec = {
+                "height": prev.info["height"],
+                "center": g.center,
+                "angle": g.angle,
+                "width": g.width,
+                "reward": state.reward,
+            }
+            rec.update(
+                {
+                    k: info[k]
+                    for k in (
+                        "is_push",
+                        "is_grasp",
+                        "grasp_success",
+                        "push_start",
+                        "push_theta",
+                        "episode_end",
+                    )
+                }
+            )
+            for k, v in jax.device_get({k: v[:k_rec] for k, v in rec.items()}).items():
+                traj.setdefault(k, []).append(v[None])
         if progress is not None:
-            progress(n_done, episodes)
+            progress(sum(1 for r in rows if r["episode"] < episodes), episodes)
         if grasp_attempts is not None and attempts >= grasp_attempts:
             break
         if np.all(ep_done >= rounds):
@@ -143,56 +166,16 @@ def run_episodes(
     return Result(rows, metrics_from_episodes(rows), trajectories, time.perf_counter() - t0)
 
 
-_CACHE: dict = {}
+_STEPS: dict = {}
 
 
-def _compiled(env: ClutterEnv, policy, k_rec: int):
-    """One jitted chunk of CHUNK decisions of every world (cached per env, policy, k_rec)."""
-    key = (id(env), id(policy), k_rec)
-    if key in _CACHE:
-        return _CACHE[key]
-    step = jax.vmap(env.step)
-
-    def one(carry, _):
-        state, rng = carry
-        rng, r = jax.random.split(rng)
-        n = state.obs.shape[0]
-        if policy is None:
-            action = jax.random.uniform(r, (n, 4), minval=-1.0, maxval=1.0)
-        else:
-            action = policy(state.obs, r)
-        nxt = step(state, action)
-        i = nxt.info
-        out = {"episode_end": i["episode_end"], "episode": i["episode"]}
-        if k_rec:
-            g = state.info["grasp"]
-            out["record"] = {
-                "height": state.info["height"][:k_rec],
-                "center": g.center[:k_rec],
-                "angle": g.angle[:k_rec],
-                "width": g.width[:k_rec],
-                **{
-                    k: i[k][:k_rec]
-                    for k in (
-                        "is_push",
-                        "is_grasp",
-                        "grasp_success",
-                        "push_start",
-                        "push_theta",
-                        "episode_end",
-                    )
-                },
-                "reward": nxt.reward[:k_rec],
-            }
-        return (nxt, rng), out
-
-    @jax.jit
-    def chunk(state, rng):
-        (state, rng), out = jax.lax.scan(one, (state, rng), None, length=CHUNK)
-        return state, rng, out
-
-    _CACHE[key] = chunk
-    return chunk
+def _step_fn(env: ClutterEnv):
+    """`jax.jit(jax.vmap(env.step))`, one per env. Evaluation steps one decision per call (the
+    host reads the episode ends in between); the same program serves every policy, and the
+    policy runs as its own jitted call."""
+    if id(env) not in _STEPS:
+        _STEPS[id(env)] = (env, jax.jit(jax.vmap(env.step)))
+    return _STEPS[id(env)][1]
 
 
 def strip_for(scenario: str, checkpoint: str | None, seed: int, decisions: int):

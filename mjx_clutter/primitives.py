@@ -166,23 +166,32 @@ def rollout(
     parked: jax.Array,
     lay: Layout,
     n_steps: int,
-) -> mjx.Data:
+) -> tuple[mjx.Data, jax.Array]:
     """Execute one decision: `n_steps` physics steps (static) following `sched` (one world).
 
     The gripper starts at the schedule's first waypoint and is parked out of view at the end.
+
+    Returns:
+      the final mjx.Data (kinematics up to date), and f32[] the deepest contact penetration seen
+      over the steps (m, the minimum signed contact distance; 1 when no contact was active).
     """
     data = place_gripper(data, sched.values[0])
     data = hold_parked(data, parked, lay)
 
-    def body(d, k):
+    def body(carry, k):
+        d, deepest = carry
         ctrl = setpoint(sched, (k + 1.0) / n_steps)
         d = mjx.step(model, d.replace(ctrl=ctrl))
-        return hold_parked(d, parked, lay), None
+        dist = d._impl.contact.dist
+        deepest = jnp.minimum(deepest, jnp.min(jnp.where(dist < 1.0, dist, 1.0)))
+        return (hold_parked(d, parked, lay), deepest), None
 
-    data, _ = jax.lax.scan(body, data, jnp.arange(n_steps, dtype=jnp.float32))
+    steps = jnp.arange(n_steps, dtype=jnp.float32)
+    (data, deepest), _ = jax.lax.scan(body, (data, jnp.ones(())), steps)
     park = jnp.array(GRIPPER_PARK[:5], jnp.float32)
     # Kinematics again, so geom poses (what the camera sees) match the final qpos.
-    return mjx.kinematics(model, place_gripper(data, park).replace(ctrl=park))
+    data = mjx.kinematics(model, place_gripper(data, park).replace(ctrl=park))
+    return data, deepest
 
 
 def block_positions(data: mjx.Data, lay: Layout) -> jax.Array:

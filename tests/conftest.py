@@ -23,3 +23,44 @@ os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def rollout4():
+    """One compiled batched rollout (4 worlds, one decision's physics) of the default scene,
+    shared by the primitive and stability tests: MJX compiles cost most of the suite's time.
+
+    Returns a dict: model (mujoco.MjModel), layout, put (blocks qpos f32[n, 7] -> mjx.Data with
+    the gripper parked), run(data[4], schedule[4], parked bool[4, n]) -> (data, deepest[4]).
+    """
+    import jax.numpy as jnp
+    import mujoco
+    from mujoco import mjx
+
+    from mjx_clutter import primitives as prim
+    from mjx_clutter import scene
+    from mjx_clutter.config import EnvConfig
+
+    cfg = EnvConfig()
+    m = scene.build_model(cfg.scene)
+    mm = mjx.put_model(m)
+    lay = scene.layout(m, cfg.scene)
+
+    def put(block_qpos):
+        d = mujoco.MjData(m)
+        d.qpos[: scene.GRIPPER_NQ] = scene.GRIPPER_PARK
+        d.ctrl[:] = scene.GRIPPER_PARK[:5]
+        for i in range(lay.n_blocks):
+            d.qpos[lay.block_qadr[i] : lay.block_qadr[i] + scene.BLOCK_NQ] = block_qpos[i]
+        return mjx.put_data(m, d)
+
+    run = jax.jit(jax.vmap(lambda d, s, p: prim.rollout(mm, d, s, p, lay, cfg.decision_steps)))
+    return {
+        "model": m,
+        "layout": lay,
+        "put": put,
+        "run": run,
+        "stack": lambda xs: jax.tree.map(lambda *x: jnp.stack(x), *xs),
+    }

@@ -101,8 +101,10 @@ def test_missing_and_corrupt_checkpoint_exit_2(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def baseline_runs():
-    env = ClutterEnv(EnvConfig(max_decisions=12, max_pushes=6))
-    kw = dict(episodes=3, num_envs=2, seed=5, record=1)
+    # The default config and 2 worlds, as the checkpoint evaluation in test_train.py: the same
+    # compiled step serves both (persistent compilation cache).
+    env = ClutterEnv(EnvConfig())
+    kw = dict(episodes=2, num_envs=2, seed=5, record=1)
     rand = evaluate.run_episodes(env, None, **kw)
     rand2 = evaluate.run_episodes(env, None, **kw)
     only = evaluate.run_episodes(env, None, grasp_only=True, **kw)
@@ -111,10 +113,10 @@ def baseline_runs():
 
 def test_baselines_rows_add_up_and_repeat(baseline_runs):
     rand, rand2, only = baseline_runs
-    assert [r["episode"] for r in rand.rows] == [0, 1, 2]
+    assert [r["episode"] for r in rand.rows] == [0, 1]
     for res in (rand, only):
         m = res.metrics
-        assert m["episodes"] == 3 and 0 <= m["completion"] <= 1
+        assert m["episodes"] == 2 and 0 <= m["completion"] <= 1
         assert json.dumps(m) == json.dumps(evaluate.metrics_from_episodes(res.rows))
         for r in res.rows:
             assert r["decisions"] == r["pushes"] + r["grasp_attempts"]

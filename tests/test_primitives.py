@@ -2,10 +2,8 @@
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
-from mujoco import mjx
 
 from mjx_clutter import primitives as prim
 from mjx_clutter import scene
@@ -42,20 +40,14 @@ def test_action_mapping_angles():
 
 
 @pytest.fixture(scope="module")
-def sim():
-    m = scene.build_model(CFG.scene)
-    mm = mjx.put_model(m)
-    lay = scene.layout(m, CFG.scene)
+def sim(rollout4):
+    lay = rollout4["layout"]
 
     def make(objs):
         q = scene.arrangement_qpos(objs, lay, CFG.scene)
-        d = mujoco.MjData(m)
-        d.qpos[:6] = scene.GRIPPER_PARK
-        for i in range(8):
-            d.qpos[lay.block_qadr[i] : lay.block_qadr[i] + 7] = q[i]
-        return mjx.put_data(m, d), jnp.asarray(q[:, 2] > 0.5)
+        return rollout4["put"](q), jnp.asarray(q[:, 2] > 0.5)
 
-    run = jax.jit(jax.vmap(lambda d, s, p: prim.rollout(mm, d, s, p, lay, CFG.decision_steps)))
+    run = lambda d, s, p: rollout4["run"](d, s, p)[0]  # noqa: E731
     return make, run, lay
 
 

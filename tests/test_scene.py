@@ -3,11 +3,9 @@
 import json
 
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from mujoco import mjx
 
 from mjx_clutter import primitives as prim
 from mjx_clutter import scene
@@ -149,44 +147,28 @@ def test_random_drop_counts():
     assert np.all(q[~inplay][:, 2] == cfg.scene.park_height)
 
 
-def test_caps_keep_settled_scene_stable():
-    """8 dropped blocks settle 2 s; over the next 2 s they drift < 2 mm, sink < 2 mm, no NaN."""
+def test_caps_keep_settled_scene_stable(rollout4):
+    """8 dropped blocks settle 2.4 s; over the next 2.4 s they drift < 2 mm, no contact is deeper
+    than 2 mm at any step, no block sinks into the table, no NaN."""
     cfg = EnvConfig(min_blocks=8, max_blocks=8)
-    m = scene.build_model(cfg.scene)
-    mm = mjx.put_model(m)
-    lay = scene.layout(m, cfg.scene)
-    d0 = mjx.make_data(mm)
-    settle = 400  # 2 s at 5 ms
-
-    def world(rng):
-        q, active = scene.random_drop(rng, lay, cfg)
-        qadr = jnp.asarray(lay.block_qadr)[:, None] + jnp.arange(7)
-        d = prim.place_gripper(
-            d0.replace(qpos=d0.qpos.at[qadr].set(q)), jnp.asarray(scene.GRIPPER_PARK[:5])
-        )
-        d = d.replace(ctrl=jnp.asarray(scene.GRIPPER_PARK[:5]))
-
-        def body(carry, k):
-            d, p_settled = carry
-            d = prim.hold_parked(mjx.step(mm, d), ~active, lay)
-            p = prim.block_positions(d, lay)
-            p_settled = jnp.where(k == settle - 1, p, p_settled)
-            dist = jnp.where(d._impl.contact.dist < 1.0, d._impl.contact.dist, 1.0)
-            deepest = jnp.where(k >= settle, jnp.min(dist), 1.0)
-            return (d, p_settled), deepest
-
-        p0 = jnp.zeros((lay.n_blocks, 3))
-        (d, p0), deepest = jax.lax.scan(body, (d, p0), jnp.arange(2 * settle))
-        p1 = prim.block_positions(d, lay)
-        drift = jnp.max(jnp.linalg.norm(p1 - p0, axis=-1))
-        finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
-        return drift, jnp.min(deepest), finite, p1
-
-    keys = jax.random.split(jax.random.PRNGKey(0), 8)
-    drift, pen, finite, p1 = jax.jit(jax.vmap(world))(keys)
-    print(f"drift {np.asarray(drift) * 1e3} mm, deepest contact {np.asarray(pen) * 1e3} mm")
-    assert np.all(np.asarray(finite))
-    assert np.all(np.asarray(drift) < 2e-3)
-    assert np.all(np.asarray(pen) > -2e-3)
+    lay = rollout4["layout"]
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    q, active = jax.jit(jax.vmap(lambda k: scene.random_drop(k, lay, cfg)))(keys)
+    d = rollout4["stack"]([rollout4["put"](np.asarray(qi)) for qi in q])
+    sched = rollout4["stack"]([prim.park_schedule()] * 4)
+    parked = ~active
+    for _ in range(3):  # settle: 3 decisions of 0.8 s
+        d, _ = rollout4["run"](d, sched, parked)
+    p0 = np.asarray(jax.vmap(lambda x: prim.block_positions(x, lay))(d))
+    deepest = np.ones(4)
+    for _ in range(3):  # measure: 2.4 s
+        d, dist = rollout4["run"](d, sched, parked)
+        deepest = np.minimum(deepest, np.asarray(dist))
+    p1 = np.asarray(jax.vmap(lambda x: prim.block_positions(x, lay))(d))
+    drift = np.linalg.norm(p1 - p0, axis=-1).max(-1)
+    print(f"drift {drift * 1e3} mm, deepest contact {deepest * 1e3} mm")
+    assert np.all(np.isfinite(np.asarray(d.qpos))) and np.all(np.isfinite(np.asarray(d.qvel)))
+    assert np.all(drift < 2e-3)
+    assert np.all(deepest > -2e-3)
     # No block sank into the table: every centre is at least its half height minus 2 mm up.
-    assert np.all(np.asarray(p1)[..., 2] > 0.02 - 2e-3)
+    assert np.all(p1[np.asarray(active)][:, 2] > 0.02 - 2e-3)

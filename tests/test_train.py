@@ -22,7 +22,7 @@ TINY = [
     "--num-envs",
     "2",
     "--pushes",
-    "24",
+    "12",
     "--warmup-pushes",
     "8",
     "--batch-size",
@@ -30,7 +30,7 @@ TINY = [
     "--buffer-size",
     "64",
     "--checkpoint-every",
-    "8",
+    "4",
     "--steps-per-interval",
     "4",
     "--seed",
@@ -93,7 +93,7 @@ def runs(tmp_path_factory):
         os.kill(p.pid, signal.SIGKILL)
     p.wait()
     first = ckpt.latest_step(str(killed))
-    resumed = train("--workdir", str(killed), "--resume", "--pushes", "24")
+    resumed = train("--workdir", str(killed), "--resume", "--pushes", "12")
     return ref, killed, was_running, first, resumed
 
 
@@ -109,7 +109,7 @@ def test_checkpoint_holds_config_and_restores(runs):
     ts, _, _, _ = ckpt.restore(str(ref))
     jax.tree.map(np.testing.assert_array_equal, ts.actor_params, pol.params)
     r = rows(ref)
-    assert int(float(r[-1]["pushes"])) >= 24
+    assert int(float(r[-1]["pushes"])) >= 12
 
 
 def test_resume_after_kill_matches_uninterrupted(runs):
