@@ -104,7 +104,13 @@ def baseline_runs():
     # The default config and 2 worlds, as the checkpoint evaluation in test_train.py: the same
     # compiled step serves both (persistent compilation cache).
     env = ClutterEnv(EnvConfig())
-    kw = dict(episodes=2, num_envs=2, seed=5, record=1)
+    # A lone cube and a pair of long blocks side by side: short episodes that need a push.
+    objects = [
+        {"size": "cube", "x": 0.1, "y": 0.1, "yaw": 0.0},
+        {"size": "long", "x": -0.05, "y": -0.02025, "yaw": 0.0},
+        {"size": "long", "x": -0.05, "y": 0.02025, "yaw": 0.0},
+    ]
+    kw = dict(episodes=2, num_envs=2, seed=5, record=1, objects=objects)
     rand = evaluate.run_episodes(env, None, **kw)
     rand2 = evaluate.run_episodes(env, None, **kw)
     only = evaluate.run_episodes(env, None, grasp_only=True, **kw)
@@ -128,8 +134,9 @@ def test_baselines_rows_add_up_and_repeat(baseline_runs):
     # Grasp-only never pushes; its episodes end uncleared where a push would be needed.
     assert all(r["pushes"] == 0 for r in only.rows)
     assert all(r["cleared"] == (r["removed"] == r["n_blocks"]) for r in only.rows)
-    # Both baselines met the same arrangements (same seed): same block counts.
-    assert [r["n_blocks"] for r in rand.rows] == [r["n_blocks"] for r in only.rows]
+    assert all(r["n_blocks"] == 3 for r in rand.rows + only.rows)
+    # Grasp-only takes the lone cube and stops at the pair, which needs a push.
+    assert all(r["removed"] == 1 and r["cleared"] == 0 for r in only.rows)
 
 
 def test_recorded_frames_make_a_strip(baseline_runs):

@@ -18,11 +18,14 @@ import eval as eval_cli
 from mjx_clutter import checkpoint as ckpt
 
 ROOT = Path(__file__).resolve().parent.parent
+# test1 (tight packs) makes most decisions pushes, so a few intervals store enough of them.
 TINY = [
+    "--scenario",
+    "test1",
     "--num-envs",
     "2",
     "--pushes",
-    "12",
+    "24",
     "--warmup-pushes",
     "8",
     "--batch-size",
@@ -37,6 +40,22 @@ TINY = [
     "3",
 ]
 TIMING = {"pushes_per_s", "decisions_per_s", "seconds"}
+# Evaluation layout: a lone cube (grasped at once) and a pair of long blocks side by side (no
+# grasp until a push splits it), so episodes are short but consult the policy.
+LAYOUT = {
+    "objects": [
+        {"size": "cube", "x": 0.1, "y": 0.1, "yaw": 0.0},
+        {"size": "long", "x": -0.05, "y": -0.02025, "yaw": 0.0},
+        {"size": "long", "x": -0.05, "y": 0.02025, "yaw": 0.0},
+    ]
+}
+
+
+@pytest.fixture(scope="module")
+def layout_file(tmp_path_factory):
+    f = tmp_path_factory.mktemp("layout") / "layout.json"
+    f.write_text(json.dumps(LAYOUT))
+    return str(f)
 
 
 def train(*args, check=True):
@@ -64,11 +83,13 @@ def rows(workdir):
         (["--resume"], "no checkpoint"),
     ],
 )
-def test_bad_input_exits_2_and_writes_nothing(tmp_path, args, why):
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, why):
+    import train as train_cli
+
     wd = tmp_path / "run"
-    r = train("--workdir", str(wd), *args, check=False)
-    err = r.stderr.strip().splitlines()
-    assert r.returncode == 2 and err and why in err[-1] and err[-1].startswith("error: ")
+    assert train_cli.main(["--workdir", str(wd), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and why in err[0] and err[0].startswith("error: ")
     assert not wd.exists()
 
 
@@ -93,7 +114,7 @@ def runs(tmp_path_factory):
         os.kill(p.pid, signal.SIGKILL)
     p.wait()
     first = ckpt.latest_step(str(killed))
-    resumed = train("--workdir", str(killed), "--resume", "--pushes", "12")
+    resumed = train("--workdir", str(killed), "--resume", "--pushes", "24")
     return ref, killed, was_running, first, resumed
 
 
@@ -109,7 +130,7 @@ def test_checkpoint_holds_config_and_restores(runs):
     ts, _, _, _ = ckpt.restore(str(ref))
     jax.tree.map(np.testing.assert_array_equal, ts.actor_params, pol.params)
     r = rows(ref)
-    assert int(float(r[-1]["pushes"])) >= 12
+    assert int(float(r[-1]["pushes"])) >= 24
 
 
 def test_resume_after_kill_matches_uninterrupted(runs):
@@ -144,7 +165,7 @@ def test_corrupt_checkpoint_on_resume(tmp_path, runs):
     assert r.returncode == 2 and err[-1].startswith("error: ")
 
 
-def test_eval_on_trained_checkpoint(runs, tmp_path):
+def test_eval_on_trained_checkpoint(runs, tmp_path, layout_file):
     ref = runs[0]
     outs = []
     for k in range(2):
@@ -160,6 +181,8 @@ def test_eval_on_trained_checkpoint(runs, tmp_path):
                     "2",
                     "--seed",
                     "1",
+                    "--arrangement",
+                    layout_file,
                     "--out",
                     str(out),
                 ]
@@ -175,3 +198,36 @@ def test_eval_on_trained_checkpoint(runs, tmp_path):
     assert json.dumps(outs[0]["rows"]) == json.dumps(outs[1]["rows"])  # same seed, same numbers
     assert (tmp_path / "eval0" / "report.md").read_text().startswith("# ")
     assert json.loads((tmp_path / "eval0" / "config.json").read_text())["args"]["seed"] == 1
+
+
+def test_random_push_never_consults_the_policy(runs, tmp_path, monkeypatch, layout_file):
+    """With --policy random-push the checkpoint's actor is loaded (its config is used) but never
+    called: an actor that raises when called changes nothing."""
+    real = ckpt.restore_policy
+
+    def booby_trapped(workdir, step=None):
+        pol = real(workdir, step)
+
+        def act(*a, **k):
+            raise AssertionError("the policy was consulted")
+
+        return ckpt.Policy(pol.params, act, pol.cfg, pol.obs_shape, pol.action_dim, pol.step)
+
+    monkeypatch.setattr(ckpt, "restore_policy", booby_trapped)
+    out = tmp_path / "rp"
+    args = [
+        "--checkpoint",
+        str(runs[0]),
+        "--policy",
+        "random-push",
+        "--episodes",
+        "2",
+        "--num-envs",
+        "2",
+        "--arrangement",
+        layout_file,
+        "--out",
+        str(out),
+    ]
+    assert eval_cli.main(args) == 0
+    assert json.loads((out / "metrics.json").read_text())["policy"] == "random-push"
