@@ -85,6 +85,8 @@ TD3_FLAGS = (
     "warmup_pushes",
     "updates_per_step",
     "steps_per_interval",
+    "trunk_channels",
+    "hidden",
 )
 CPU_DEFAULTS = {"buffer_size": 20_000}  # 20k depth transitions: about 0.56 GB
 
@@ -110,11 +112,21 @@ def parse(argv=None) -> tuple[Args, dict]:
         if f.type == "bool":
             p.add_argument(flag, action="store_true", help=docs[f.name])
             continue
-        kind = {"int": int, "float": float, "str": str}[f.type]
+        kind = {"int": int, "float": float, "str": str, "tuple[int, ...]": _int_tuple}[f.type]
+        if f.type == "tuple[int, ...]":
+            default = ",".join(str(v) for v in default)
         p.add_argument(flag, type=kind, default=default, help=f"{docs[f.name]} (default {default})")
     ns = vars(p.parse_args(argv))
     hyper = {k: ns.pop(k) for k in TD3_FLAGS}
     return Args(**ns), hyper
+
+
+def _int_tuple(text: str) -> tuple[int, ...]:
+    """ "32,64,64" -> (32, 64, 64), for tuple flags."""
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from e
 
 
 def _field_docs(cls) -> dict[str, str]:

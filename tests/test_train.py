@@ -33,11 +33,15 @@ TINY = [
     "--buffer-size",
     "64",
     "--checkpoint-every",
-    "4",
+    "8",
     "--steps-per-interval",
     "4",
     "--seed",
     "3",
+    "--trunk-channels",
+    "8,16",
+    "--hidden",
+    "32",
 ]
 TIMING = {"pushes_per_s", "decisions_per_s", "seconds"}
 # Evaluation layout: a lone cube (grasped at once) and a pair of long blocks side by side (no
