@@ -45,16 +45,6 @@ def timed(f, *args, repeats: int = 5) -> dict:
     return {"median_s": med, "compile_s": max(first - med, 0.0), "repeats": repeats}
 
 
-def _tile(tree, n: int):
-    """Repeat a batch pytree along axis 0 to n rows."""
-
-    def rep(x):
-        k = -(-n // x.shape[0])
-        return jnp.concatenate([x] * k, axis=0)[:n]
-
-    return jax.tree.map(rep, tree)
-
-
 # ---------------------------------------------------------------------------------------------
 # CPU baselines
 

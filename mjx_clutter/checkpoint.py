@@ -215,8 +215,6 @@ def restore_policy(workdir: str, step: int | None = None) -> Policy:
 # ---------------------------------------------------------------------------------------------
 # Whole training loop state, for an exact resume.
 
-CARRY_ITEMS = ("state", "buffer", "env")
-
 
 def save_carry(
     workdir: str,

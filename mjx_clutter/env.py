@@ -24,7 +24,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
@@ -382,8 +381,3 @@ class BatchedEnv(Env):
     @property
     def unwrapped(self) -> ClutterEnv:
         return self.env
-
-
-def n_blocks_on_table(state: State) -> np.ndarray:
-    """Blocks still in play per world (host numpy), for reports."""
-    return np.asarray(jnp.sum(state.info["active"], axis=-1))

@@ -32,8 +32,6 @@ import numpy as np
 from mjx_clutter.config import EnvConfig
 from mjx_clutter.env import EPISODE_KEYS, ClutterEnv
 
-POLICIES = ("checkpoint", "random-push", "grasp-only")
-
 
 def metrics_from_episodes(rows: list[dict]) -> dict:
     """The paper's metrics from per-episode rows (each with the keys of env.EPISODE_KEYS).
