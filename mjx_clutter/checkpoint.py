@@ -7,6 +7,8 @@ Layout of a workdir:
     WORKDIR/<step>/state       the whole `td3.TrainState` (orbax StandardSave)
     WORKDIR/<step>/meta        JSON: obs_shape, action_dim, td3 config dict, env config dict
     WORKDIR/<step>/buffer      the replay buffer, only with `save(..., buffer=...)`
+    WORKDIR/<step>/actor       the actor's parameters alone, in a policy checkpoint
+                               (`save_policy`: what is shipped and evaluated)
 
 The replay buffer is optional because of its size: `replay.bytes_per_transition` times
 `buffer_size` (2.8 GB for the default 100k depth transitions; tens of GB for a full-card
@@ -32,6 +34,7 @@ import orbax.checkpoint as ocp
 from mjx_clutter import config as config_lib
 from mjx_clutter import replay
 from mjx_clutter.config import TD3Config
+from mjx_clutter.networks import make_networks
 from mjx_clutter.td3 import TrainState, create_train_state, make_act
 
 CONFIG_FILE = "config.json"
@@ -185,14 +188,50 @@ class Policy:
     step: int
 
 
+def save_policy(
+    workdir: str,
+    step: int,
+    actor_params: Any,
+    cfg: TD3Config,
+    *,
+    obs_shape: tuple[int, ...],
+    action_dim: int = 4,
+    env_cfg: Any = None,
+) -> str:
+    """Save only the actor's parameters (a policy to ship or evaluate: a few MB, where a full
+    train state with critics, targets and optimiser moments is about 12 times larger).
+
+    `restore_policy` reads it like any checkpoint; `restore` and `restore_carry` do not.
+    """
+    items = {"actor": ocp.args.StandardSave(actor_params)}
+    return _save(workdir, step, items, cfg, env_cfg, obs_shape, action_dim, max_to_keep=1)
+
+
+def _actor_params(workdir: str, step: int, meta: dict) -> Any:
+    """The actor parameters of `step`, from a policy-only or a full checkpoint."""
+    if os.path.isdir(os.path.join(os.path.abspath(workdir), str(step), "actor")):
+        cfg, obs_shape = meta["cfg"], meta["obs_shape"]
+        actor, _ = make_networks(cfg, meta["action_dim"])
+        abstract = jax.eval_shape(
+            lambda: actor.init(jax.random.PRNGKey(0), jnp.zeros((1, *obs_shape)))["params"]
+        )
+        return _restore(workdir, step, {"actor": ocp.args.StandardRestore(abstract)}, "the actor")[
+            "actor"
+        ]
+    return restore(workdir, step)[0].actor_params
+
+
 def restore_policy(workdir: str, step: int | None = None) -> Policy:
     """Rebuild the actor from a checkpoint's config alone and return its params and `act`.
 
+    Works on full training checkpoints and on policy-only ones (`save_policy`).
     Raises FileNotFoundError / ValueError as `restore` does.
     """
-    ts, cfg, meta, _ = restore(workdir, step)
+    step = _existing_step(workdir, step)
+    meta = _read_meta(workdir, step)
+    cfg = meta["cfg"]
     raw_act = make_act(cfg, meta["action_dim"])
-    params = ts.actor_params
+    params = _actor_params(workdir, step, meta)
 
     @jax.jit
     def _act(params, obs, rng, noise_std):
@@ -208,7 +247,7 @@ def restore_policy(workdir: str, step: int | None = None) -> Policy:
         cfg=cfg,
         obs_shape=meta["obs_shape"],
         action_dim=meta["action_dim"],
-        step=_existing_step(workdir, step),
+        step=step,
     )
 
 

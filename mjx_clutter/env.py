@@ -284,7 +284,15 @@ class ClutterEnv(Env):
     # -- helpers --------------------------------------------------------------------------------
     def _initial_info(self, rng: jax.Array, h288: jax.Array, h84: jax.Array) -> dict:
         z = jnp.zeros((), jnp.int32)
-        g = grasp_lib.detect(h288, self.cfg.grasp)
+        # No grasp before the first image: zeros of detect's output structure (traced, never
+        # compiled: a program that only initialises worlds need not contain the detector).
+        shapes = jax.eval_shape(lambda h: grasp_lib.detect(h, self.cfg.grasp), h288)
+        g = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+        g = g.replace(
+            index=jnp.full((), -1, jnp.int32),
+            converged=jnp.ones((), bool),
+            regions=g.regions.replace(root=jnp.full_like(g.regions.root, -1)),
+        )
         return {
             "rng": rng,
             "episode_index": z,

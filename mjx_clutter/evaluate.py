@@ -21,6 +21,7 @@ own key, independent of the actions).
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from collections.abc import Callable
@@ -77,6 +78,7 @@ def run_episodes(
     seed: int,
     grasp_only: bool = False,
     objects: list[dict] | None = None,
+    world_objects: list[list[dict] | None] | None = None,
     record: int = 0,
     grasp_attempts: int | None = None,
     progress: Callable[[int, int], None] | None = None,
@@ -92,6 +94,9 @@ def run_episodes(
       seed: seed of the arrangements and of the policy's noise.
       grasp_only: never push (the grasp-only baseline and the Table I grasp check).
       objects: a fixed arrangement for every world (list of objects), or None.
+      world_objects: instead, one arrangement (or None: the env's scenario) per world, so that
+        several scenarios run in one batch with one compiled step; needs num_envs == episodes
+        (each world runs one episode).
       record: record the decisions of the first `record` worlds for pictures.
       grasp_attempts: stop instead once this many grasps were attempted (Table I); `episodes`
         is then only an upper bound on the episodes.
@@ -103,7 +108,15 @@ def run_episodes(
     rng = jax.random.PRNGKey(seed)
     world_rng, policy_rng = jax.random.split(rng)
     keys = jax.random.split(world_rng, num_envs)
-    state = jax.vmap(lambda k: env.init_state(k, objects, grasp_only))(keys)
+    if world_objects is None:
+        state = jax.vmap(lambda k: env.init_state(k, objects, grasp_only))(keys)
+    else:
+        if len(world_objects) != num_envs or rounds != 1:
+            raise ValueError(
+                f"run_episodes: world_objects needs one arrangement per episode and world "
+                f"({len(world_objects)} for {episodes} episodes in {num_envs} worlds)"
+            )
+        state = init_worlds(env, keys, world_objects, grasp_only)
     k_rec = min(record, num_envs)
     step = _step_fn(env)
     random_actions = jax.jit(
@@ -162,6 +175,52 @@ def run_episodes(
     rows = sorted((r for r in rows if r["episode"] < episodes), key=lambda r: r["episode"])
     trajectories = {k: np.concatenate(v) for k, v in traj.items()} if k_rec else None
     return Result(rows, metrics_from_episodes(rows), trajectories, time.perf_counter() - t0)
+
+
+def init_worlds(env: ClutterEnv, keys: jax.Array, world_objects: list, grasp_only: bool = False):
+    """Initial states (`env.init_state`, batched) of worlds with their own arrangements.
+
+    Args:
+      keys: [N] PRNG keys; world_objects: N arrangements (lists of objects) or None each.
+    Returns:
+      a State with leading axis N, world i built from keys[i] and world_objects[i] (worlds of
+      equal arrangement are built together: one trace per distinct arrangement).
+    """
+    groups: dict[str, list[int]] = {}
+    for i, objs in enumerate(world_objects):
+        groups.setdefault(json.dumps(objs, sort_keys=True), []).append(i)
+    parts, order = [], []
+    for key, idx in groups.items():
+        objs = json.loads(key)
+        parts.append(
+            jax.vmap(lambda k, o=objs: env.init_state(k, o, grasp_only))(keys[np.asarray(idx)])
+        )
+        order += idx
+    state = jax.tree.map(lambda *x: jnp.concatenate(x), *parts)
+    inv = np.argsort(np.asarray(order))
+    return jax.tree.map(lambda x: x[inv], state)
+
+
+def stacked_policy(act: Callable, params_r, noise_std: float) -> Callable:
+    """One policy over worlds grouped by run: worlds [r * W, (r + 1) * W) act with params of
+    run r (`params_r`: a pytree with a leading axis R), in one jitted call.
+
+    Args:
+      act: `td3.make_act(cfg)`'s function; noise_std: its evaluation noise (none on a3).
+    Returns:
+      `policy(obs f32[R * W, H, W, C], rng) -> f32[R * W, 4]`.
+    """
+    n_runs = jax.tree.leaves(params_r)[0].shape[0]
+
+    @jax.jit
+    def policy(obs, rng):
+        o = obs.reshape(n_runs, -1, *obs.shape[1:])
+        a = jax.vmap(lambda p, x, r: act(p, x, r, noise_std))(
+            params_r, o, jax.random.split(rng, n_runs)
+        )
+        return a.reshape(obs.shape[0], -1)
+
+    return policy
 
 
 _STEPS: dict = {}

@@ -298,8 +298,11 @@ def _min_area_rect(verts: jnp.ndarray, nv: jnp.ndarray):
     edge_ok = valid_v & (ln > 0.5)  # zero-length edges come from repeated vertices
     u = d / jnp.maximum(ln, 1e-6)[..., None]
     nrm = jnp.stack([-u[..., 1], u[..., 0]], axis=-1)
-    pu = jnp.einsum("kec,kvc->kev", u, verts)
-    pn = jnp.einsum("kec,kvc->kev", nrm, verts)
+    # Projections as products of the two components: a contraction of size 2 as a dot would
+    # be autotuned by XLA on the GPU (slow to compile) for no gain.
+    vx, vy = verts[:, None, :, 0], verts[:, None, :, 1]
+    pu = u[..., 0:1] * vx + u[..., 1:2] * vy  # [K, E, V]
+    pn = nrm[..., 0:1] * vx + nrm[..., 1:2] * vy
     vv = valid_v[:, None, :]
     umin = jnp.min(jnp.where(vv, pu, jnp.inf), -1)
     umax = jnp.max(jnp.where(vv, pu, -jnp.inf), -1)

@@ -75,6 +75,9 @@ class TrainState:
     update_credit: jnp.ndarray
     """f32[]: gradient updates owed (updates_per_step per stored push), spent in whole units."""
     rng: jnp.ndarray
+    gamma: jnp.ndarray
+    """f32[]: discount of the targets (cfg.gamma at creation). Data, not a compile-time
+    constant, so that runs of different discounts share one program (`make_train_runs`)."""
 
 
 @struct.dataclass
@@ -123,6 +126,7 @@ def create_train_state(
         pushes=jnp.zeros((), jnp.int32),
         update_credit=jnp.zeros((), jnp.float32),
         rng=jax.random.key_data(k_state) if _is_typed(k_state) else k_state,
+        gamma=jnp.asarray(cfg.gamma, jnp.float32),
     )
 
 
@@ -228,7 +232,7 @@ def make_update(cfg: TD3Config, action_dim: int = 4) -> Callable:
 
         y = td3_target(
             batch.reward, batch.done, batch.next_obs, k_noise, policy_t, q_t,
-            gamma=cfg.gamma, noise_std=cfg.target_noise, noise_clip=cfg.target_noise_clip,
+            gamma=ts.gamma, noise_std=cfg.target_noise, noise_clip=cfg.target_noise_clip,
         )  # fmt: skip
 
         def critic_loss(cp):
@@ -440,3 +444,37 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True):
         return _strong(carry), out
 
     return jax.jit(init), jax.jit(train_interval, donate_argnums=(0,) if donate else ())
+
+
+def make_train_runs(env, cfg: TD3Config, runs: int, *, donate: bool = True):
+    """`runs` independent training runs in one program (rejax-style vmapped seeds and settings).
+
+    Every run has its own networks, optimiser states, replay buffer and `cfg.num_envs` worlds;
+    they differ in their PRNG keys and, optionally, in their discount (`TrainState.gamma` is
+    data). One compile serves them all, and the GPU works on all runs' worlds at once.
+
+    Returns:
+      init: `init(rngs[R], gammas f32[R] | None = None) -> Carry` with a leading axis R on every
+        leaf (gammas default to cfg.gamma for every run).
+      train_interval: `train_interval(carry) -> (carry, metrics)`, metrics as `make_train`'s
+        with a leading axis R. Under vmap the update `lax.cond`s become selects: every one of
+        the `updates_per_decision(cfg)` update slots is computed (the credit still decides which
+        count), so the compute per decision is that of the maximum update ratio.
+    """
+    if runs < 1:
+        raise ValueError(f"make_train_runs: runs must be >= 1, got {runs}")
+    init1, interval1 = make_train(env, cfg, donate=False)
+    init_v = jax.vmap(init1)
+
+    @jax.jit
+    def init(rngs: jax.Array, gammas: jax.Array | None = None) -> Carry:
+        if rngs.shape[0] != runs:
+            raise ValueError(f"make_train_runs: {rngs.shape[0]} keys for {runs} runs")
+        carry = init_v(rngs)
+        if gammas is not None:
+            ts = carry.train_state.replace(gamma=jnp.asarray(gammas, jnp.float32))
+            carry = carry.replace(train_state=ts)
+        return carry
+
+    interval = jax.jit(jax.vmap(interval1), donate_argnums=(0,) if donate else ())
+    return init, interval

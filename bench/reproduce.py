@@ -1,0 +1,715 @@
+"""Reproduce the paper's Tables II-IV on one GPU: train, evaluate, write every table and picture.
+
+    python bench/reproduce.py --out results/repro                  # every part (GPU)
+    python bench/reproduce.py --parts main,gamma --out results/a   # some parts
+    python bench/reproduce.py --quick --out /tmp/repro             # tiny sizes, any machine
+    python bench/reproduce.py --report results/a results/b         # tables + plots from runs
+
+Parts (each one compiled program for training, one for evaluation per input type):
+  main   depth input, gamma 0.5, seed 0 on --worlds worlds for --seconds: the learning curve,
+         the time from launch to --target completion (compile included) and the policy that is
+         shipped (OUT/policy_depth, a policy-only checkpoint).
+  gamma  gamma 0.5, 0.9, 0.99 x --seeds seeds, vmapped into one program of --sweep-worlds
+         worlds per run (Table II).
+  input  rgb and rgbd input x --seeds seeds, one vmapped program each (Table III; depth's row
+         comes from the gamma part's gamma-0.5 runs).
+Every trained run is then evaluated with the paper's protocol (evaluation noise 0.1, none on
+a3): 50 random-clutter episodes, 20 of Test 1 and 20 of Test 2, all runs of one input type in one
+batch with one compiled step. The training curve's completion is the share of cleared episodes
+among the last --window episodes that ended in training (exploration noise 0.2 included).
+
+Writes OUT/results.json (every number, the configs, the card, wall-clocks), OUT/curves.csv,
+OUT/strip_test1.png, OUT/strip_test2.png, OUT/policy_depth/. `--report DIR...` merges the
+results.json of several runs into docs/RESULTS.md and docs/learning_curves.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import csv
+import dataclasses
+import datetime
+import json
+import os
+import pathlib
+import sys
+import time
+
+T_LAUNCH = time.perf_counter()  # "from launch": jax is imported later, inside main
+
+os.environ.setdefault("XLA_FLAGS", "")
+if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS"]:
+    os.environ["XLA_FLAGS"] += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+PAPER = {
+    "table2": {0.5: (0.57, 0.94), 0.9: None, 0.99: None},  # (reward/step, completion)
+    "table3": {"rgb": (0.32, 0.76), "depth": (0.57, 0.94), "rgbd": (0.58, 0.92)},
+    "table4": {"test1": (0.742, 0.58, 0.85), "test2": (0.728, 0.62, 0.90)},  # grasp, r, compl.
+}
+GAMMAS = (0.5, 0.9, 0.99)
+EVAL_LAYOUT = (("test1", 20), ("test2", 20), ("random", 50))
+"""Episodes per run and scenario in evaluation (the paper's protocol)."""
+
+
+@dataclasses.dataclass
+class Args:
+    """Command-line arguments of bench/reproduce.py."""
+
+    out: str = "results/repro"
+    """Output directory (results.json, curves.csv, pictures, the policy checkpoint)."""
+    parts: str = "main,gamma,input"
+    """Comma-separated parts to run: main, gamma, input."""
+    worlds: int = 1024
+    """Parallel worlds of the main run."""
+    seconds: float = 150.0
+    """Training wall-clock of the main run (s, compile excluded; stops earlier at --pushes)."""
+    pushes: int = 10_000_000
+    """Most stored pushes of the main run."""
+    sweep_worlds: int = 256
+    """Worlds per run in the gamma and input sweeps."""
+    sweep_seconds: float = 120.0
+    """Training wall-clock of each sweep program (s, compile excluded)."""
+    seeds: int = 3
+    """Seeds per setting in the sweeps."""
+    target: float = 0.94
+    """Training completion whose first crossing is timed from launch."""
+    window: int = 200
+    """Training episodes in the running completion."""
+    updates_per_step: float = 0.25
+    """Gradient updates per stored push (all runs)."""
+    warmup_pushes: int = 4096
+    """Uniform random pushes (per run) before the policy acts."""
+    buffer_size: int = 200_000
+    """Replay capacity of the main run (the sweeps' runs hold a quarter of it each)."""
+    steps_per_interval: int = 4
+    """Decisions of every world per jitted training interval (one host read per interval)."""
+    eval_seed: int = 1000
+    """Seed of the evaluation episodes (arrangements and noise)."""
+    quick: bool = False
+    """Tiny sizes and a small network: checks the script end to end on a CPU."""
+
+
+QUICK = dict(
+    worlds=2,
+    sweep_worlds=2,
+    seeds=1,
+    seconds=1.0,
+    sweep_seconds=1.0,
+    warmup_pushes=4,
+    buffer_size=256,
+    window=1,
+    steps_per_interval=2,
+)
+"""What --quick sets (with a small network and 1 + 1 + 2 evaluation episodes per run)."""
+
+
+def parse(argv=None) -> tuple[Args, tuple[list[str] | None, pathlib.Path]]:
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n", 2)[2],
+    )
+    docs = _field_docs(Args)
+    for f in dataclasses.fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type == "bool":
+            p.add_argument(flag, action="store_true", help=docs[f.name])
+        else:
+            kind = {"int": int, "float": float, "str": str}[f.type]
+            p.add_argument(
+                flag, type=kind, default=f.default, help=f"{docs[f.name]} (default {f.default})"
+            )
+    p.add_argument(
+        "--report",
+        nargs="+",
+        metavar="DIR",
+        help="only write --report-to and learning_curves.png beside it from these output "
+        "directories (reproduce runs and eval.py --grasp-trials runs)",
+    )
+    p.add_argument(
+        "--report-to",
+        default=str(ROOT / "docs" / "RESULTS.md"),
+        help="Markdown file that --report writes (default docs/RESULTS.md)",
+    )
+    ns = vars(p.parse_args(argv))
+    report = ns.pop("report"), pathlib.Path(ns.pop("report_to"))
+    if ns["quick"]:
+        ns.update(QUICK)
+    return Args(**ns), report
+
+
+def _field_docs(cls) -> dict[str, str]:
+    import ast
+    import inspect
+
+    body = ast.parse(inspect.getsource(cls)).body[0].body
+    return {
+        a.target.id: b.value.value.strip()
+        for a, b in zip(body, body[1:], strict=False)
+        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr)
+    }
+
+
+def fail(msg: str) -> int:
+    print(f"error: {msg}", file=sys.stderr)
+    return 2
+
+
+def log(msg: str) -> None:
+    print(f"[{time.perf_counter() - T_LAUNCH:7.1f} s] {msg}", file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Training
+
+
+def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, curves):
+    """Train R runs (R = len(keys)) in one program for `seconds` of wall-clock after compile.
+
+    Returns (actor params with a leading axis R, per-run summaries, the compile seconds).
+    Appends one curve row per run and interval to `curves`.
+    """
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from mjx_clutter import td3
+    from mjx_clutter.env import BatchedEnv, ClutterEnv
+
+    env = ClutterEnv(env_cfg)
+    benv = BatchedEnv(env, td3_cfg.num_envs)
+    n_runs = len(keys)
+    single = n_runs == 1
+    if single:
+        # One run gets the plain program: its update conds skip what they need not compute.
+        init, interval = td3.make_train(benv, td3_cfg)
+        carry = init(keys[0])
+    else:
+        init, interval = td3.make_train_runs(benv, td3_cfg, n_runs)
+        carry = init(jnp.stack(keys), jnp.asarray(gammas, jnp.float32))
+    jax.block_until_ready(carry)
+    log(f"{name}: {n_runs} run(s) x {td3_cfg.num_envs} worlds initialised")
+
+    windows = [collections.deque() for _ in range(n_runs)]
+    summary = [{"gamma": float(g), "crossed_target_s": None} for g in gammas]
+    t_train = None
+    compile_s = 0.0
+    k = 0
+    while True:
+        t0 = time.perf_counter()
+        carry, m = interval(carry)
+        m = jax.device_get(m)
+        dt = time.perf_counter() - t0
+        if t_train is None:  # the first call compiles
+            t_train, compile_s = time.perf_counter(), dt
+            log(f"{name}: first interval (compile included) {dt:.1f} s")
+        k += 1
+        now = time.perf_counter() - T_LAUNCH
+        ms = [m] if single else [jax.tree.map(lambda x, r=r: x[r], m) for r in range(n_runs)]
+        for r, mr in enumerate(ms):
+            eps, clr = float(mr.get("episodes", 0)), float(mr.get("episode/cleared", 0))
+            w = windows[r]
+            w.append((eps, clr))
+            while len(w) > 1 and sum(e for e, _ in list(w)[1:]) >= args.window:
+                w.popleft()
+            e_w = sum(e for e, _ in w)
+            comp = sum(c for _, c in w) / e_w if e_w else float("nan")
+            row = {
+                "part": name,
+                "run": r,
+                "gamma": summary[r]["gamma"],
+                "interval": k,
+                "pushes": int(mr["total_pushes"]),
+                "seconds_from_launch": round(now, 2),
+                "episodes": int(eps),
+                "completion": comp,
+                "reward_per_push": float(mr["push_reward_mean"]),
+                "critic_loss": float(mr["critic_loss"]),
+                "q_mean": float(mr["q_mean"]),
+                "updates": int(mr["updates"]),
+                "interval_s": dt,
+            }
+            curves.append(row)
+            if (
+                summary[r]["crossed_target_s"] is None
+                and e_w >= args.window
+                and comp >= args.target
+            ):
+                summary[r]["crossed_target_s"] = now
+                summary[r]["crossed_target_pushes"] = row["pushes"]
+        pushes = min(int(mr["total_pushes"]) for mr in ms)
+        if k % 5 == 0:
+            last = [c for c in curves[-n_runs:]]
+            log(
+                f"{name}: interval {k}, {pushes} pushes/run, {dt:.2f} s/interval, completion "
+                + " ".join(f"{c['completion']:.2f}" for c in last)
+                + ", reward/push "
+                + " ".join(f"{c['reward_per_push']:.2f}" for c in last)
+            )
+        if time.perf_counter() - t_train >= seconds or pushes >= max_pushes:
+            break
+    train_s = time.perf_counter() - t_train
+    ts = carry.train_state
+    actor = ts.actor_params if not single else jax.tree.map(lambda x: x[None], ts.actor_params)
+    tot_pushes = np.atleast_1d(np.asarray(ts.pushes))
+    tot_upd = np.atleast_1d(np.asarray(ts.critic_steps))
+    for r in range(n_runs):
+        summary[r].update(
+            pushes=int(tot_pushes[r]),
+            updates=int(tot_upd[r]),
+            intervals=k,
+            train_seconds=train_s,
+            compile_and_first_interval_s=compile_s,
+            pushes_per_s=float(tot_pushes[r]) / (train_s + compile_s),
+        )
+    return actor, summary, compile_s, env
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation
+
+
+def evaluate_runs(env, td3_cfg, actor_r, args, record: bool):
+    """The paper's protocol for every run of one input type, in one batch.
+
+    Returns (per run: {scenario: metrics}, trajectories of the first run's first Test 1 and
+    Test 2 worlds when `record`, seconds).
+    """
+    from mjx_clutter import evaluate, scene, td3
+
+    per_run = []
+    layout = (("test1", 1), ("test2", 1), ("random", 2)) if args.quick else EVAL_LAYOUT
+    for scen, n in layout:
+        objs = None if scen == "random" else scene.fixed_arrangement(scen, env.cfg.scene)
+        per_run += [(scen, objs)] * n
+    # The first world of each fixed layout leads, so that `record=2` records one of each.
+    t1 = next(i for i, (s, _) in enumerate(per_run) if s == "test1")
+    t2 = next(i for i, (s, _) in enumerate(per_run) if s == "test2")
+    order = [t1, t2] + [i for i in range(len(per_run)) if i not in (t1, t2)]
+    per_run = [per_run[i] for i in order]
+    n_runs = jax_leading(actor_r)
+    worlds = per_run * n_runs
+    policy = evaluate.stacked_policy(td3.make_act(td3_cfg), actor_r, td3_cfg.eval_noise)
+    res = evaluate.run_episodes(
+        env,
+        policy,
+        episodes=len(worlds),
+        num_envs=len(worlds),
+        seed=args.eval_seed,
+        world_objects=[o for _, o in worlds],
+        record=2 if record else 0,
+    )
+    out = []
+    w_per = len(per_run)
+    for r in range(n_runs):
+        m = {}
+        for scen, _ in layout:
+            rows = [
+                row
+                for row in res.rows
+                if row["world"] // w_per == r and per_run[row["world"] % w_per][0] == scen
+            ]
+            m[scen] = evaluate.metrics_from_episodes(rows)
+            m[scen]["lost"] = sum(row["lost"] for row in rows)
+            m[scen]["invalid_resets"] = sum(row["invalid_resets"] for row in rows)
+            m[scen]["push_limit"] = sum(
+                1 for row in rows if not row["cleared"] and row["pushes"] >= env.cfg.max_pushes
+            )
+        out.append(m)
+    return out, res.trajectories, res.seconds
+
+
+def jax_leading(tree) -> int:
+    import jax
+
+    return int(jax.tree.leaves(tree)[0].shape[0])
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def main(argv=None) -> int:
+    args, (report, report_to) = parse(argv)
+    if report:
+        return write_report(report, report_to)
+    parts = [p for p in args.parts.split(",") if p]
+    bad = [p for p in parts if p not in ("main", "gamma", "input")]
+    if bad or not parts:
+        return fail(f"--parts: unknown part(s) {bad or parts}; choose from main, gamma, input")
+    if min(args.worlds, args.sweep_worlds, args.seeds, args.window) < 1:
+        return fail("--worlds, --sweep-worlds, --seeds and --window must be >= 1")
+    if args.seconds <= 0 or args.sweep_seconds <= 0:
+        return fail("--seconds and --sweep-seconds must be > 0")
+    out = pathlib.Path(args.out)
+    if (out / "results.json").exists():
+        return fail(f"{out} already holds results: choose another --out")
+
+    import jax
+    import mujoco
+
+    from mjx_clutter import checkpoint as ckpt
+    from mjx_clutter import viz
+    from mjx_clutter.config import EnvConfig, TD3Config, to_dict
+
+    small = dict(trunk_channels=(8, 16), hidden=32, batch_size=16) if args.quick else {}
+
+    def td3_cfg(n, buffer, **kw):
+        return TD3Config(
+            num_envs=n,
+            buffer_size=buffer,
+            warmup_pushes=args.warmup_pushes,
+            updates_per_step=args.updates_per_step,
+            steps_per_interval=args.steps_per_interval,
+            **small,
+            **kw,
+        )
+
+    out.mkdir(parents=True, exist_ok=True)
+    results = {
+        "date": datetime.date.today().isoformat(),
+        "device": jax.devices()[0].device_kind,
+        "platform": jax.devices()[0].platform,
+        "jax": jax.__version__,
+        "mujoco": mujoco.__version__,
+        "args": dataclasses.asdict(args),
+        "command": "python bench/reproduce.py " + " ".join(sys.argv[1:] if argv is None else argv),
+        "runs": {},
+    }
+    (out / "config.json").write_text(json.dumps(results["args"], indent=2))
+    curves: list[dict] = []
+
+    def save():
+        (out / "results.json").write_text(json.dumps(results, indent=2, default=float))
+        if curves:
+            with (out / "curves.csv").open("w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=list(curves[0]))
+                w.writeheader()
+                w.writerows(curves)
+
+    key = jax.random.PRNGKey
+    depth_actors, depth_labels, depth_cfg, depth_env = [], [], None, None
+    if "main" in parts:
+        cfg = td3_cfg(args.worlds, args.buffer_size, seed=0, gamma=0.5)
+        env_cfg = EnvConfig(input="depth")
+        actor, summ, _, env = train_runs(
+            "main", env_cfg, cfg, [key(0)], [0.5], args.seconds, args.pushes, args, curves
+        )
+        results["runs"]["main"] = {
+            "input": "depth",
+            "seed": 0,
+            "worlds": args.worlds,
+            "td3": to_dict(cfg),
+            **summ[0],
+        }
+        ckpt.save_policy(
+            str(out / "policy_depth"),
+            summ[0]["pushes"],
+            jax.tree.map(lambda x: x[0], actor),
+            cfg,
+            obs_shape=env.observation_size,
+            env_cfg=env_cfg,
+        )
+        depth_actors.append(actor)
+        depth_labels.append("main")
+        depth_cfg, depth_env = cfg, env
+        save()
+    if "gamma" in parts:
+        cfg = td3_cfg(args.sweep_worlds, args.buffer_size // 4, seed=1)
+        gammas = [g for g in GAMMAS for _ in range(args.seeds)]
+        seeds = [s for _ in GAMMAS for s in range(1, args.seeds + 1)]
+        pairs = list(zip(gammas, seeds, strict=True))
+        keys = [jax.random.fold_in(key(s), int(g * 100)) for g, s in pairs]
+        actor, summ, _, env = train_runs(
+            "gamma", EnvConfig(input="depth"), cfg, keys, gammas, args.sweep_seconds,
+            args.pushes, args, curves,
+        )  # fmt: skip
+        for r, (g, s) in enumerate(pairs):
+            results["runs"][f"gamma{g}_seed{s}"] = {
+                "input": "depth",
+                "seed": s,
+                "worlds": args.sweep_worlds,
+                "td3": to_dict(cfg),
+                **summ[r],
+            }
+        depth_actors.append(actor)
+        depth_labels += [f"gamma{g}_seed{s}" for g, s in pairs]
+        if depth_cfg is None:
+            depth_cfg, depth_env = cfg, env
+        save()
+
+    def run_eval(env, cfg, actor_r, labels, record):
+        log(f"evaluating {len(labels)} run(s): {', '.join(labels)}")
+        per_run, traj, secs = evaluate_runs(env, cfg, actor_r, args, record)
+        for lab, m in zip(labels, per_run, strict=True):
+            results["runs"][lab]["eval"] = m
+            results["runs"][lab]["eval_seconds_all_runs"] = secs
+        log(f"evaluated in {secs:.1f} s")
+        save()
+        return traj
+
+    if depth_actors:
+        # Networks of the main run and the sweeps share a design, so one batch evaluates all.
+        actor_r = jax.tree.map(lambda *x: jax.numpy.concatenate(x), *depth_actors)
+        traj = run_eval(depth_env, depth_cfg, actor_r, depth_labels, record="main" in parts)
+        if traj is not None:
+            for w, name in ((0, "test1"), (1, "test2")):
+                frames = viz.frames_from_trajectory(traj, w)
+                if frames:
+                    viz.save_png(
+                        viz.episode_strip(frames, depth_env.cfg), out / f"strip_{name}.png"
+                    )
+    if "input" in parts:
+        for inp in ("rgb", "rgbd"):
+            cfg = td3_cfg(args.sweep_worlds, args.buffer_size // 4, seed=1)
+            keys = [jax.random.fold_in(key(s), 7) for s in range(1, args.seeds + 1)]
+            actor, summ, _, env = train_runs(
+                inp, EnvConfig(input=inp), cfg, keys, [0.5] * args.seeds, args.sweep_seconds,
+                args.pushes, args, curves,
+            )  # fmt: skip
+            labels = [f"{inp}_seed{s}" for s in range(1, args.seeds + 1)]
+            for r, lab in enumerate(labels):
+                results["runs"][lab] = {
+                    "input": inp,
+                    "seed": r + 1,
+                    "worlds": args.sweep_worlds,
+                    "td3": to_dict(cfg),
+                    **summ[r],
+                }
+            save()
+            run_eval(env, cfg, actor, labels, record=False)
+    results["total_seconds"] = time.perf_counter() - T_LAUNCH
+    save()
+    log(f"done: {out / 'results.json'}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Report
+
+
+def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict]]:
+    """Merged runs, curve rows, run metadata per run and Table I results from output dirs."""
+    runs, curves, meta, table1 = {}, [], {}, []
+    for d in dirs:
+        d = pathlib.Path(d)
+        if (d / "results.json").exists():
+            r = json.loads((d / "results.json").read_text())
+            info = {k: r.get(k) for k in ("date", "device", "jax", "mujoco", "command")}
+            info["total_seconds"] = r.get("total_seconds")
+            for name, run in r["runs"].items():
+                runs[name] = run
+                meta[name] = info
+            if (d / "curves.csv").exists():
+                with (d / "curves.csv").open() as f:
+                    curves += [
+                        {k: (v if k == "part" else float(v)) for k, v in row.items()}
+                        for row in csv.DictReader(f)
+                    ]
+        elif (d / "metrics.json").exists():
+            m = json.loads((d / "metrics.json").read_text())
+            cfg = json.loads((d / "config.json").read_text())
+            table1.append({"metrics": m, "args": cfg["args"]})
+        else:
+            raise FileNotFoundError(f"{d}: neither results.json nor metrics.json")
+    return runs, curves, meta, table1
+
+
+def _ms(values: list[float]) -> str:
+    """'mean +- std (n)' of finite values."""
+    import numpy as np
+
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], float)
+    if v.size == 0:
+        return "n/a"
+    if v.size == 1:
+        return f"{v[0]:.3f}"
+    return f"{v.mean():.3f} +- {v.std(ddof=1):.3f} (n={v.size})"
+
+
+def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
+    """docs/RESULTS.md tables and docs/learning_curves.png from reproduce (and Table I
+    eval.py) output directories."""
+    try:
+        runs, curves, meta, table1 = _load(dirs)
+    except (FileNotFoundError, KeyError, json.JSONDecodeError) as e:
+        return fail(str(e))
+    out_md = out_md or ROOT / "docs" / "RESULTS.md"
+    L = ["# Results", ""]
+    L += [
+        "Every number below was produced by the command beside it; the raw files are the",
+        "`results.json` / `metrics.json` of each run. Evaluation follows the paper: evaluation",
+        "noise 0.1 on every action component but a3, 50 random-clutter episodes, 20 episodes of",
+        "Test 1 and of Test 2. Seeds are given per row; +- is the standard deviation over seeds.",
+        "",
+    ]
+    seen = {}
+    for name, m in meta.items():
+        seen.setdefault(m["command"], (m, []))[1].append(name)
+    L += ["| runs | command | card | date | jax / mujoco | wall-clock of the command |"]
+    L += ["| --- | --- | --- | --- | --- | --- |"]
+    for cmd, (m, names) in seen.items():
+        tot = m.get("total_seconds")
+        L.append(
+            f"| {', '.join(names)} | `{cmd}` | {m['device']} | {m['date']} | "
+            f"{m['jax']} / {m['mujoco']} | {'n/a' if tot is None else f'{tot:.0f} s'} |"
+        )
+    L.append("")
+
+    if table1:
+        L += ["## Table I: grasp rate of the detector alone", ""]
+        L += ["| objects | mode | grasp attempts | grasp rate | paper | command |"]
+        L += ["| --- | --- | --- | --- | --- | --- |"]
+        paper1 = {("single", "original"): 0.96, ("clutter", "original"): 0.54}
+        paper1[("clutter", "optimized")] = 0.84
+        for t in sorted(table1, key=lambda t: (t["args"]["scenario"], t["args"]["grasp_mode"])):
+            a, m = t["args"], t["metrics"]
+            pp = paper1.get((a["scenario"], a["grasp_mode"]))
+            L.append(
+                f"| {a['scenario']} | {a['grasp_mode']} | {m['grasp_attempts']} | "
+                f"{m['grasp_rate']:.3f} | {'-' if pp is None else pp} | `python eval.py "
+                f"--grasp-trials {a['grasp_trials']} --scenario {a['scenario']} --grasp-mode "
+                f"{a['grasp_mode']} --seed {a['seed']}` |"
+            )
+        L.append("")
+
+    def ev(name, scen, key):
+        return runs[name].get("eval", {}).get(scen, {}).get(key)
+
+    if "main" in runs:
+        r = runs["main"]
+        L += ["## The main run: depth, gamma 0.5, seed 0", ""]
+        cross = r.get("crossed_target_s")
+        L += [
+            f"{r['worlds']} worlds, {r['pushes']:,} pushes and {r['updates']:,} gradient updates "
+            f"in {r['train_seconds']:.0f} s of training after "
+            f"{r['compile_and_first_interval_s']:.0f} s for compile and the first interval. "
+            f"Training completion (last episodes, "
+            f"exploration noise on) first reached the target "
+            + (
+                "never"
+                if cross is None
+                else f"{cross:.0f} s after launch, compile included, at "
+                f"{r['crossed_target_pushes']:,} pushes"
+            )
+            + ".",
+            "",
+            "| scenario | episodes | completion | grasp rate | reward/step | action efficiency |"
+            " paper (completion / grasp rate / reward) | uncleared: push limit / lost block |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        paper = {"random": "0.94 / - / 0.57", "test1": "0.85 / 0.742 / 0.58"}
+        paper["test2"] = "0.90 / 0.728 / 0.62"
+        for scen in ("random", "test1", "test2"):
+            e = r.get("eval", {}).get(scen)
+            if not e:
+                continue
+            L.append(
+                f"| {scen} | {e['episodes']} | {e['completion']:.3f} | {e['grasp_rate']:.3f} | "
+                f"{e['reward_per_step']:.3f} | {e['action_efficiency']:.3f} | {paper[scen]} | "
+                f"{e['push_limit']} / {e['lost']} |"
+            )
+        L.append("")
+
+    gam = {g: [n for n in runs if n.startswith(f"gamma{g}_")] for g in GAMMAS}
+    if any(gam.values()):
+        L += ["## Table II: discount factor (depth input, random clutter, 50 episodes a seed)", ""]
+        L += ["| gamma | seeds | completion | reward/step | grasp rate | action efficiency |"]
+        L += ["| --- | --- | --- | --- | --- | --- |"]
+        for g, names in gam.items():
+            if names:
+                L.append(
+                    f"| {g} | {len(names)} | "
+                    + " | ".join(
+                        _ms([ev(n, "random", k) for n in names])
+                        for k in (
+                            "completion",
+                            "reward_per_step",
+                            "grasp_rate",
+                            "action_efficiency",
+                        )
+                    )  # fmt: skip
+                    + " |"
+                )
+        L += ["| 0.5 (paper) | 1 | 0.94 | 0.57 | - | - |", ""]
+    inp = {
+        "rgb": [n for n in runs if n.startswith("rgb_")],
+        "depth": gam.get(0.5, []),
+        "rgbd": [n for n in runs if n.startswith("rgbd_")],
+    }
+    if inp["rgb"] or inp["rgbd"]:
+        L += ["## Table III: input type (gamma 0.5, random clutter, 50 episodes a seed)", ""]
+        L += ["| input | seeds | reward/step | completion | paper (reward / completion) |"]
+        L += ["| --- | --- | --- | --- | --- |"]
+        for k, names in inp.items():
+            pr = PAPER["table3"][k]
+            L.append(
+                f"| {k} | {len(names)} | {_ms([ev(n, 'random', 'reward_per_step') for n in names])}"
+                f" | {_ms([ev(n, 'random', 'completion') for n in names])} | {pr[0]} / {pr[1]} |"
+            )
+        L.append("")
+    depth_names = (["main"] if "main" in runs else []) + gam.get(0.5, [])
+    if depth_names and any(ev(n, "test1", "episodes") for n in depth_names):
+        L += ["## Table IV: Test 1 and Test 2 (depth, gamma 0.5, 20 episodes each a run)", ""]
+        L += ["| layout | runs | grasp rate | reward/step | completion | paper |"]
+        L += ["| --- | --- | --- | --- | --- | --- |"]
+        for scen in ("test1", "test2"):
+            pg, pr, pc = PAPER["table4"][scen]
+            L.append(
+                f"| {scen} | {', '.join(depth_names)} | "
+                + " | ".join(
+                    _ms([ev(n, scen, k) for n in depth_names])
+                    for k in ("grasp_rate", "reward_per_step", "completion")
+                )
+                + f" | {pg} / {pr} / {pc} |"
+            )
+        L.append("")
+    if curves:
+        _plot_curves(curves, out_md.parent / "learning_curves.png")
+        L += ["## Learning curves", "", "![learning curves](learning_curves.png)", ""]
+    out_md.write_text("\n".join(L) + "\n")
+    print(f"wrote {out_md}")
+    return 0
+
+
+def _plot_curves(curves: list[dict], path: pathlib.Path) -> None:
+    """Completion and reward per push against pushes and against seconds from launch."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(2, 2, figsize=(11, 7), constrained_layout=True)
+    groups: dict = {}
+    for row in curves:
+        label = row["part"] if row["part"] != "gamma" else f"gamma {row['gamma']:g}"
+        groups.setdefault((label, int(row["run"])), []).append(row)
+    colours = {}
+    for (label, run), rows in sorted(groups.items()):
+        c = colours.setdefault(label, f"C{len(colours)}")
+        kw = dict(color=c, lw=2 if label == "main" else 0.8, label=label if run == 0 or
+                  label == "main" else None)  # fmt: skip
+        x_p = [r["pushes"] for r in rows]
+        x_s = [r["seconds_from_launch"] for r in rows]
+        for j, key in enumerate(("completion", "reward_per_push")):
+            y = [r[key] for r in rows]
+            ax[j, 0].plot(x_p, y, **kw)
+            ax[j, 1].plot(x_s, y, **kw)
+    for j, key in enumerate(("training completion (running)", "reward per push (interval)")):
+        ax[j, 0].set_ylabel(key)
+        ax[j, 0].set_xlabel("stored pushes (per run)")
+        ax[j, 1].set_xlabel("seconds from launch (compile included)")
+        for a in ax[j]:
+            a.grid(alpha=0.3)
+            a.set_ylim(0, 1.02)
+    ax[0, 0].legend(loc="lower right", fontsize=8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
