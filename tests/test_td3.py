@@ -8,6 +8,7 @@ an update at 84x84 costs about 9x more. Every other test uses 84x84.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 
@@ -339,6 +340,53 @@ def test_checkpoint_round_trip(probe_run, tmp_path):
     )
     want = jax.jit(td3.make_act(PROBE_CFG))(ts.actor_params, obs, jax.random.PRNGKey(9), 0.1)
     np.testing.assert_array_equal(pol.act(obs, jax.random.PRNGKey(9)), want)
+
+    # A policy-only checkpoint acts the same and holds a fraction of the bytes.
+    pd = str(tmp_path / "policy")
+    checkpoint.save_policy(pd, 11, ts.actor_params, PROBE_CFG, obs_shape=shape)
+    pol2 = checkpoint.restore_policy(pd)
+    assert pol2.step == 11 and pol2.obs_shape == shape
+    np.testing.assert_array_equal(pol2.act(obs, jax.random.PRNGKey(9)), want)
+
+    def size(d):
+        return sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(d) for f in fs)
+
+    assert size(os.path.join(pd, "11")) < size(os.path.join(wd, "7")) / 4
+    with pytest.raises(ValueError, match="cannot restore"):
+        checkpoint.restore(pd)  # no train state in a policy checkpoint
+
+
+def test_vmapped_runs_match_separate_runs():
+    """make_train_runs: two runs (own keys, own gammas) in one program give the runs that
+    make_train gives one at a time, and the vmapped interval compiles once."""
+    cfg = TD3Config(
+        num_envs=4, steps_per_interval=4, trunk_channels=(2,), hidden=8, batch_size=8,
+        buffer_size=64, warmup_pushes=8, updates_per_step=1.0,
+    )  # fmt: skip
+    env = pe.ContextBandit(side=PROBE_SIDE)
+    benv = VmapWrapper(env, batch_size=cfg.num_envs)
+    keys = [jax.random.PRNGKey(3), jax.random.PRNGKey(4)]
+    gammas = [0.5, 0.9]
+    init_r, interval_r = td3.make_train_runs(benv, cfg, 2)
+    carry = init_r(jnp.stack(keys), jnp.asarray(gammas))
+    for _ in range(3):
+        carry, m = interval_r(carry)
+    assert env.step_traces == 1
+    assert m["updates"].shape == (2,) and np.all(np.asarray(m["updates"]) > 0)
+    for r, (k, g) in enumerate(zip(keys, gammas, strict=True)):
+        init, interval = td3.make_train(benv, dataclasses.replace(cfg, gamma=g))
+        c1 = init(k)
+        for _ in range(3):
+            c1, _ = interval(c1)
+        ts1 = c1.train_state
+        tsr = jax.tree.map(lambda x, r=r: x[r], carry.train_state)
+        assert float(tsr.gamma) == pytest.approx(g)
+        assert int(tsr.critic_steps) == int(ts1.critic_steps)
+        for a, b in zip(jax.tree.leaves(tsr.actor_params), jax.tree.leaves(ts1.actor_params),
+                        strict=True):  # fmt: skip
+            np.testing.assert_allclose(a, b, rtol=1e-3, atol=2e-4)  # Adam amplifies rounding
+    with pytest.raises(ValueError, match="3 keys for 2 runs"):
+        init_r(jax.random.split(jax.random.PRNGKey(0), 3))
 
 
 # A failed read of the garbled files can leave a tensorstore callback to an asyncio loop that
