@@ -1,394 +1,937 @@
 """Benchmarks of every stage against the alternative a user would otherwise pick, in one run.
 
-    python bench/run.py                 # on the GPU machine; writes docs/PERFORMANCE.md
-    python bench/run.py --quick         # tiny sizes, any machine (a CPU test runs this)
+    python bench/run.py                            # GPU machine: every stage, results in docs/
+    python bench/run.py --stages train,cleanrl     # some stages, merged into the same JSON
+    python bench/run.py --report-only              # Markdown + plot from the JSON alone
+    python bench/run.py --quick                    # tiny sizes, any machine (runs/bench-quick/)
 
-Each figure is the median of several timed calls after a warm-up call, with
-`jax.block_until_ready`; compile time is reported apart. Results also go to a JSON file.
+Stages, run in this order whatever order --stages lists them (baselines in the same call):
+  physics  MJX `primitives.rollout` of one push decision (160 steps; 8 blocks dropped and
+           settled, gripper) at each --worlds, against MuJoCo C (`mujoco.rollout`, all CPU
+           threads) on the same states and per-step set-points.
+  env      the batched env step (decision physics + 288/84 rendering + grasp detection) at each
+           --worlds, against a CPU pipeline doing the same work per world on all cores: MuJoCo
+           C physics of the same set-point schedules, C ray casting (`mj_multiRay`) of both maps,
+           OpenCV detection.
+  detect   `grasp.detect` on 288x288 maps at each --worlds, against OpenCV on all cores.
+  policy   actor inference on max(--worlds) images in one call, against one image a call.
+  depth    the renderer at 84x84 and 288x288 at each --worlds, against `vmap(mjx.ray)` (84 at
+           the largest batch, 288 at the smallest: it does not fit at 4096).
+  cleanrl  the training loop in CleanRL's structure at --cleanrl-worlds (a Python loop per
+           decision around the jitted env step, actor and TD3 update; host numpy replay).
+  train    `td3.make_train` intervals at each --train-worlds.
+
+Every distinct (function, batch) is one XLA compile, done ahead of time (`lower().compile()`) so
+that its time and memory footprint are measured apart; compiled functions are shared between
+stages (the settled scenes, the env step of the env and cleanrl stages). The persistent
+compilation cache (.jax_cache) lets a later call reuse what an earlier one compiled; the report
+marks such cache hits. Each figure is the median of several timed calls after a warm-up call
+(`jax.block_until_ready`). After every stage the results are merged into the JSON (--json) and
+the report is rewritten between the markers of --out (plus a PNG, --plot), so a call cut at its
+time limit keeps what it finished; one progress line per step goes to stderr.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
-import json
-import multiprocessing as mp
+import functools
+import importlib.metadata
 import os
 import pathlib
 import platform
 import sys
 import time
+import traceback
 
 os.environ.setdefault("XLA_FLAGS", "")
 if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS"]:
+    # A jitted vmap of lax.scan(mjx.step) was seen to hang on small CPUs without this.
     os.environ["XLA_FLAGS"] += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
+import bench_cpu  # noqa: E402
+import bench_report  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+STAGES = ("physics", "env", "detect", "policy", "depth", "cleanrl", "train")
+"""All stages, in the order they run: the env stage right after physics so that the process's
+peak memory after it is the env step's (mjx.ray in depth needs far more)."""
 
-def timed(f, *args, repeats: int = 5) -> dict:
-    """Compile time (first call) and median of `repeats` further calls, in seconds."""
-    t = time.perf_counter()
-    jax.block_until_ready(f(*args))
-    first = time.perf_counter() - t
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        ts.append(time.perf_counter() - t)
-    med = float(np.median(ts))
-    return {"median_s": med, "compile_s": max(first - med, 0.0), "repeats": repeats}
+CACHE_DIR = ROOT / ".jax_cache"
+"""Persistent compilation cache (git-ignored; shared with the tests)."""
+
+_T0 = time.perf_counter()
+_CACHE_HITS = [0]
 
 
-# ---------------------------------------------------------------------------------------------
-# CPU baselines
+def log(msg: str) -> None:
+    """One progress line on stderr, with seconds since the start."""
+    print(f"[bench {time.perf_counter() - _T0:7.1f} s] {msg}", file=sys.stderr, flush=True)
 
 
-def _cv_detect(args):
-    """The OpenCV pipeline on one 288x288 map: components, hulls, min-area rects, the rule."""
-    import cv2
-
-    height, thr, tau, delta, clear, thick, fwidth = args
-    binary = (height > thr).astype(np.uint8)
-    n, lab = cv2.connectedComponents(binary, connectivity=8)
-    best = None
-    for r in range(1, n):
-        ys, xs = np.nonzero(lab == r)
-        pts = np.stack([xs, ys], 1).astype(np.float32)
-        hull = cv2.convexHull(pts)
-        (cx, cy), (w, h), ang = cv2.minAreaRect(hull)
-        a = np.radians(ang) if w <= h else np.radians(ang + 90)
-        width = min(w, h) + 1
-        u = np.array([np.cos(a), np.sin(a)])
-        nrm = np.array([-u[1], u[0]])
-        d = width / 2 + clear + thick / 2
-        ci = int(np.clip(round(cy), 0, 287)), int(np.clip(round(cx), 0, 287))
-        top = height[ci]
-        ok = True
-        for s in (-1, 1):
-            fc = np.array([cx, cy]) + s * d * u
-            g = np.linspace(-0.5, 0.5, 5)
-            p = fc + (g[:, None, None] * thick) * u + (g[None, :, None] * fwidth) * nrm
-            p = np.round(p.reshape(-1, 2)).astype(int)
-            inside = (p >= 0).all(1) & (p < 288).all(1)
-            hp = np.where(inside, height[np.clip(p[:, 1], 0, 287), np.clip(p[:, 0], 0, 287)], 0)
-            ok &= top - hp.max() > tau
-        if ok and width < delta and (best is None or width < best):
-            best = width
-    return best
-
-
-def _c_rollout_rate(model, states, nstep: int, threads: int) -> float:
-    """MuJoCo C physics steps/s with `mujoco.rollout` on `threads` threads (gripper parked)."""
-    import mujoco
-    from mujoco import rollout
-
-    from mjx_clutter.scene import GRIPPER_PARK
-
-    datas = [mujoco.MjData(model) for _ in range(threads)]
-    ctrl = np.tile(np.asarray(GRIPPER_PARK[:5]), (states.shape[0], nstep, 1))
-    rollout.rollout(model, datas, states[:threads], ctrl[:threads, :4], nstep=4)  # warm-up
-    t = time.perf_counter()
-    rollout.rollout(model, datas, states, ctrl, nstep=nstep)
-    dt = time.perf_counter() - t
-    return states.shape[0] * nstep / dt
+def _on_event(event: str, **_kw) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _CACHE_HITS[0] += 1
 
 
 # ---------------------------------------------------------------------------------------------
+# Command line
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description="mjx_clutter benchmarks (see module docstring)")
-    p.add_argument("--quick", action="store_true", help="tiny sizes: checks the script runs")
-    p.add_argument(
-        "--out", default=str(ROOT / "docs" / "PERFORMANCE.md"), help="Markdown report to write"
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        # One line, exit status 2 (argparse's own convention), before anything is written.
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _ints(name: str, text: str) -> list[int]:
+    try:
+        vals = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"{name}: expected comma-separated integers, got {text!r}") from None
+    if not vals:
+        raise ValueError(f"{name}: empty")
+    if min(vals) <= 0:
+        raise ValueError(f"{name}: world counts must be positive, got {text!r}")
+    return sorted(set(vals))
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    """Flags, checked; a bad value ends the program with one line on stderr and exit status 2."""
+    p = _Parser(
+        prog="bench/run.py",
+        description="mjx_clutter benchmarks against in-run baselines (see the module docstring).",
     )
-    p.add_argument("--json", default=None, help="also write the raw results here")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="tiny sizes (4 worlds, 2 timed calls) that check the suite runs on any machine; "
+        "results go to runs/bench-quick/ unless --json/--out say otherwise",
+    )
     p.add_argument(
         "--stages",
-        default="depth,detect,policy,env,physics_c,train",
-        help="comma-separated stages to run",
+        default=",".join(STAGES),
+        help=f"comma-separated stages to run, from {', '.join(STAGES)} (default: all); they run "
+        "in that order and replace only their own entries in the JSON",
+    )
+    p.add_argument(
+        "--worlds",
+        default=None,
+        help="comma-separated world counts of the physics, env, detect and depth stages "
+        "(default 1024,4096; --quick 4); policy uses the largest",
     )
     p.add_argument(
         "--train-worlds",
-        default="256,1024",
-        help="comma-separated world counts of the training stage",
+        default=None,
+        help="comma-separated world counts of the train stage (default 256,1024,4096; --quick 4)",
     )
-    args = p.parse_args(argv)
-    stages = set(args.stages.split(","))
+    p.add_argument(
+        "--cleanrl-worlds",
+        default=None,
+        help="comma-separated world counts of the cleanrl stage (default 1024; --quick 4); "
+        "compare with the same count in --train-worlds",
+    )
+    p.add_argument(
+        "--cpu-worlds",
+        type=int,
+        default=None,
+        help="worlds the CPU decision pipeline runs (default 256; --quick 4), taken from the "
+        "env state at the smallest --worlds; reported per decision",
+    )
+    p.add_argument(
+        "--c-worlds",
+        type=int,
+        default=1024,
+        help="worlds of the MuJoCo C physics baseline (at most the largest --worlds; default "
+        "1024); its rate is per physics step, the same at any count above the thread count",
+    )
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="CPU threads / processes of the CPU baselines (default: all, %(default)s here)",
+    )
+    p.add_argument(
+        "--reps",
+        type=int,
+        default=None,
+        help="timed calls after the warm-up, median reported (default 5; --quick 2)",
+    )
+    p.add_argument(
+        "--train-reps",
+        type=int,
+        default=None,
+        help="timed training intervals (and cleanrl decisions / 4) after the warm-up (default "
+        "3; --quick 2): an interval at 4096 worlds takes seconds",
+    )
+    p.add_argument(
+        "--json",
+        default=None,
+        help="results file, loaded if present and updated stage by stage (default "
+        "docs/bench.json; --quick runs/bench-quick/bench.json)",
+    )
+    p.add_argument(
+        "--out",
+        default=None,
+        help="Markdown report; only the part between <!-- bench:begin --> and "
+        "<!-- bench:end --> is replaced (default docs/PERFORMANCE.md; --quick "
+        "runs/bench-quick/PERFORMANCE.md)",
+    )
+    p.add_argument(
+        "--plot",
+        default=None,
+        help="PNG of cost per world against worlds (default bench_scaling.png beside --out)",
+    )
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="measure nothing: regenerate the Markdown and the plot from --json",
+    )
+    p.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="do not use the persistent compilation cache (.jax_cache): every compile is fresh",
+    )
+    a = p.parse_args(argv)
+    names = [s.strip() for s in a.stages.split(",") if s.strip()]
+    bad = [s for s in names if s not in STAGES]
+    if bad or not names:
+        what = f"unknown stage {bad[0]!r}" if bad else "no stage given"
+        p.error(f"--stages: {what} (choose from {', '.join(STAGES)})")
+    a.stage_list = [s for s in STAGES if s in names]
+    q = a.quick
+    try:
+        a.worlds = _ints("--worlds", a.worlds or ("4" if q else "1024,4096"))
+        a.train_worlds = _ints("--train-worlds", a.train_worlds or ("4" if q else "256,1024,4096"))
+        a.cleanrl_worlds = _ints("--cleanrl-worlds", a.cleanrl_worlds or ("4" if q else "1024"))
+    except ValueError as e:
+        p.error(str(e))
+    a.cpu_worlds = a.cpu_worlds if a.cpu_worlds is not None else (4 if q else 256)
+    a.reps = a.reps if a.reps is not None else (2 if q else 5)
+    a.train_reps = a.train_reps if a.train_reps is not None else (2 if q else 3)
+    for flag in ("cpu_worlds", "c_worlds", "threads", "reps", "train_reps"):
+        if getattr(a, flag) <= 0:
+            p.error(f"--{flag.replace('_', '-')}: must be positive, got {getattr(a, flag)}")
+    base = ROOT / "runs" / "bench-quick" if q else ROOT / "docs"
+    a.json = pathlib.Path(a.json) if a.json else base / "bench.json"
+    a.out = pathlib.Path(a.out) if a.out else base / "PERFORMANCE.md"
+    a.plot = pathlib.Path(a.plot) if a.plot else a.out.parent / "bench_scaling.png"
+    if a.report_only and not a.json.exists():
+        p.error(f"--report-only: no results file {a.json}")
+    return a
 
+
+# ---------------------------------------------------------------------------------------------
+# Compiling and timing
+
+
+def _footprint(compiled) -> dict | None:
+    """Bytes of one call of a compiled function (arguments, outputs, temporaries; aliased
+    (donated) buffers counted once), or None where the backend does not say."""
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001 - not every backend implements it
+        return None
+    if m is None:
+        return None
+    arg, out = int(m.argument_size_in_bytes), int(m.output_size_in_bytes)
+    tmp, alias = int(m.temp_size_in_bytes), int(m.alias_size_in_bytes)
+    return {
+        "arguments": arg,
+        "outputs": out,
+        "temp": tmp,
+        "alias": alias,
+        "total": arg + out + tmp - alias,
+    }
+
+
+def timed(f, *args, reps: int, warm: int = 1) -> dict:
+    """Median of `reps` calls of f(*args) after `warm` untimed calls, each waited for with
+    `jax.block_until_ready`. Returns {"median_s": s, "times_s": [s, ...]}."""
+    for _ in range(warm):
+        jax.block_until_ready(f(*args))
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        ts.append(time.perf_counter() - t)
+    return {"median_s": float(np.median(ts)), "times_s": ts}
+
+
+def _head(tree, n: int):
+    """The first n worlds of a batched pytree."""
+    return jax.tree.map(lambda x: x[:n], tree)
+
+
+def decision_schedule(env, state, action):
+    """The set-points and parked blocks of the decision `ClutterEnv.step` makes for one world:
+    a grasp where the current image has one and fewer than max_failed_grasps failed in a row,
+    else a push with `action` (f32[4]), park on a reset step; as env.step chooses them (it does
+    not return them). Returns (primitives.Schedule, parked bool[n_blocks])."""
+    from mjx_clutter import grasp as grasp_lib
+    from mjx_clutter import primitives as prim
+
+    cfg, info = env.cfg, state.info
+    g = info["grasp"]
+    can_grasp = g.found & (info["failed_in_row"] < cfg.max_failed_grasps)
+    needs_reset = info["needs_reset"]
+    do_grasp = ~needs_reset & can_grasp
+    do_push = ~needs_reset & ~can_grasp & ~info["grasp_only"]
+    height = info["height"]
+    xy, yaw, width_m = grasp_lib.grasp_to_table(g, height.shape[0], cfg.scene.table_size)
+    z_tip = env._grasp_depth(g, height)
+    sched = prim.select(
+        do_push,
+        prim.push_schedule(action, height, cfg),
+        prim.select(
+            do_grasp, prim.grasp_schedule(xy, yaw, width_m, z_tip, cfg), prim.park_schedule()
+        ),
+    )
+    return sched, ~info["active"]
+
+
+class Bench:
+    """What the stages share: the env, compiled functions by (name, batch), the settled scenes,
+    and the results being written."""
+
+    def __init__(self, args, res: dict, run_id: str):
+        from mjx_clutter.config import EnvConfig
+        from mjx_clutter.env import ClutterEnv
+
+        self.args = args
+        self.res = res
+        self.run_id = run_id
+        self.env = ClutterEnv(EnvConfig())
+        self.fns: dict = {}
+        self.compiles: dict = {}
+        self._scenes = None
+        self.stage = None
+        self.old: dict | None = None
+        self.partial: dict = {}
+
+    # -- results --------------------------------------------------------------------------------
+    def flush(self, plot: bool = False) -> None:
+        """Save the results with the running stage's figures so far and rewrite the Markdown
+        report (and the plot, at the end of a stage: it takes a second)."""
+        if self.stage is not None:
+            new = {**self.partial, "compile": dict(self.compiles)}
+            self.res["stages"][self.stage] = bench_report.merge_stage(self.old, new, self.run_id)
+        bench_report.save(self.res, self.args.json)
+        write_report(self.res, self.args, plot=plot)
+
+    # -- compiling ------------------------------------------------------------------------------
+    def compile(self, name: str, n: int, fn, *args, donate=()):
+        """`fn` (a jitted function, or one to jit with `donate` argnums) compiled ahead of time
+        for `args` (batch n); compiled once per (name, n) for the whole call, its lowering and
+        compile seconds, cache hit and footprint recorded under the running stage."""
+        key = f"{name}@{n}"
+        if key in self.fns:
+            return self.fns[key]
+        jf = fn if hasattr(fn, "lower") else jax.jit(fn, donate_argnums=donate)
+        hits = _CACHE_HITS[0]
+        t0 = time.perf_counter()
+        lowered = jf.lower(*args)
+        t1 = time.perf_counter()
+        compiled = lowered.compile()
+        t2 = time.perf_counter()
+        info = {
+            "worlds": n,
+            "lower_s": t1 - t0,
+            "compile_s": t2 - t1,
+            "cache_hit": _CACHE_HITS[0] > hits,
+            "bytes": _footprint(compiled),
+        }
+        self.compiles[key] = info
+        self.fns[key] = compiled
+        note = " (persistent cache)" if info["cache_hit"] else ""
+        log(f"  compiled {key}: lower {t1 - t0:.1f} s, compile {t2 - t1:.1f} s{note}")
+        return compiled
+
+    def render_fn(self, res_px: int, n: int, data):
+        rend = self.env.renderer
+        f = jax.vmap(lambda d: rend.height_map(d, res_px))
+        return self.compile(f"render{res_px}", n, f, data)
+
+    def detect_fn(self, n: int, h288):
+        from mjx_clutter import grasp as grasp_lib
+
+        cfg = self.env.cfg.grasp
+        return self.compile("detect", n, jax.vmap(lambda h: grasp_lib.detect(h, cfg)), h288)
+
+    def physics_fn(self, n: int, data, sched, parked):
+        from mjx_clutter import primitives as prim
+
+        env = self.env
+        steps = env.cfg.decision_steps
+
+        def run(d, s, p):
+            return prim.rollout(env.mjx_model, d, s, p, env.layout, steps)
+
+        return self.compile("physics", n, jax.vmap(run), data, sched, parked)
+
+    def env_step_fn(self, n: int, state, action):
+        from mjx_clutter.env import BatchedEnv
+
+        return self.compile("env_step", n, BatchedEnv(self.env, n).step, state, action)
+
+    def env_reset(self, n: int, key):
+        """State of n worlds whose next step is their reset step (env.init_state, batched)."""
+        from mjx_clutter.env import BatchedEnv
+
+        return self.compile("env_reset", n, BatchedEnv(self.env, n).reset, key)(key)
+
+    # -- scenes ---------------------------------------------------------------------------------
+    def scenes(self) -> dict:
+        """Settled 8-block scenes at the largest --worlds (smaller batches take the first
+        worlds): mjx.Data `data`, `parked` bool[n, 8] (none), 288x288 maps `h288`, uniform random
+        push actions `action` f32[n, 4] and their push schedules `sched`."""
+        if self._scenes is not None:
+            return self._scenes
+        import dataclasses
+
+        from mjx_clutter import primitives as prim
+        from mjx_clutter import scene
+
+        env, n = self.env, max(self.args.worlds)
+        cfg8 = dataclasses.replace(env.cfg, min_blocks=8, max_blocks=8)
+        lay = env.layout
+        data0 = env.init_state(jax.random.PRNGKey(0)).pipeline_state
+        qadr = jnp.asarray(lay.block_qadr)[:, None] + jnp.arange(scene.BLOCK_NQ)
+
+        def drop(key):
+            q, active = scene.random_drop(key, lay, cfg8)
+            return data0.replace(qpos=data0.qpos.at[qadr].set(q)), ~active
+
+        keys = jax.random.split(jax.random.PRNGKey(1), n)
+        data, parked = self.compile("drop", n, jax.vmap(drop), keys)(keys)
+        park = jax.vmap(lambda _: prim.park_schedule())(jnp.arange(n))
+        t = time.perf_counter()
+        settle = self.physics_fn(n, data, park, parked)
+        data, _ = jax.block_until_ready(settle(data, park, parked))
+        log(f"  settled {n} scenes of 8 blocks ({time.perf_counter() - t:.1f} s with compile)")
+        h288 = self.render_fn(288, n, data)(data)
+        action = jax.random.uniform(jax.random.PRNGKey(2), (n, 4), minval=-1.0, maxval=1.0)
+        push = jax.vmap(lambda a, h: prim.push_schedule(a, h, env.cfg))
+        sched = self.compile("push_schedule", n, push, action, h288)(action, h288)
+        self._scenes = {
+            "data": data,
+            "parked": parked,
+            "h288": h288,
+            "action": action,
+            "sched": sched,
+        }
+        return self._scenes
+
+    def peak(self, worlds: int | None) -> None:
+        """Record the device's peak bytes in use so far (cumulative), where it reports it."""
+        try:
+            stats = jax.devices()[0].memory_stats() or {}
+        except Exception:  # noqa: BLE001 - CPU devices have none
+            stats = {}
+        if stats.get("peak_bytes_in_use"):
+            self.partial["peak_bytes_in_use"] = int(stats["peak_bytes_in_use"])
+            self.partial["peak_worlds"] = worlds
+
+
+def _train_cfg(n: int, quick: bool):
+    from mjx_clutter.config import TD3Config
+
+    # warmup_pushes=0: every stored push earns updates from the first interval, so the timed
+    # intervals do the steady-state amount of learning. --quick: minibatches of 2, so that the
+    # few pushes of 4 worlds reach the first update.
+    return TD3Config(
+        num_envs=n,
+        steps_per_interval=4,
+        buffer_size=max(2048, 16 * n),
+        warmup_pushes=0,
+        batch_size=2 if quick else 128,
+        updates_per_step=0.25,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Stages. Each fills b.partial (saved with b.flush() as it goes).
+
+
+def stage_physics(b: Bench) -> None:
+    from mjx_clutter.scene import GRIPPER_NQ
+
+    assert GRIPPER_NQ == bench_cpu.GRIPPER_NQ
+    env, a = b.env, b.args
+    sc = b.scenes()
+    steps = env.cfg.decision_steps
+    out = b.partial
+    out.update(steps=steps, worlds={})
+    for n in sorted(a.worlds, reverse=True):
+        args = (_head(sc["data"], n), _head(sc["sched"], n), sc["parked"][:n])
+        f = b.physics_fn(n, *args)
+        t = timed(f, *args, reps=a.reps)
+        out["worlds"][str(n)] = t
+        log(f"  physics {n} worlds: {n * steps / t['median_s']:,.0f} steps/s")
+        b.peak(n)
+        b.flush()
+    # MuJoCo C on the same states and set-points (the first c_worlds worlds).
+    nc = min(a.c_worlds, max(a.worlds))
+    sched = jax.device_get(_head(sc["sched"], nc))
+    ctrl = bench_cpu.schedule_ctrl(sched.times, sched.values, steps)
+    d = jax.device_get(_head(sc["data"], nc))
+    m = env.mj_model
+    states = bench_cpu.initial_states(m, d.qpos, d.qvel, sched.values[:, 0])
+    reps = min(a.reps, 3)
+    c, final = bench_cpu.c_rollout_rate(m, states, ctrl, a.threads, reps)
+    n1 = max(1, nc // a.threads)
+    one, _ = bench_cpu.c_rollout_rate(m, states[:n1], ctrl[:n1], 1, reps)
+    c.update(one_thread_steps_per_s=one["steps_per_s"], one_thread_worlds=n1)
+    # Same work: the blocks end where MJX's do (float64 against float32, a chaotic system).
+    big = (sc["data"], sc["sched"], sc["parked"])
+    end_q = np.asarray(b.physics_fn(max(a.worlds), *big)(*big)[0].qpos[:nc])
+    pos = env.layout.block_qadr[:, None] + np.arange(3)
+    c_pos = final[:, 1 : 1 + m.nq][:, pos]  # FULLPHYSICS state: time, qpos, ...
+    diff = np.linalg.norm(c_pos - end_q[:, pos], axis=-1).max(-1)
+    moved = np.linalg.norm((end_q - d.qpos)[:, pos], axis=-1).max(-1)
+    c["block_diff_m"] = {"median": float(np.median(diff)), "p90": float(np.quantile(diff, 0.9))}
+    c["block_moved_m"] = {"median": float(np.median(moved)), "p90": float(np.quantile(moved, 0.9))}
+    out["c"] = c
+    log(
+        f"  MuJoCo C, {a.threads} threads, {nc} worlds: {c['steps_per_s']:,.0f} steps/s; "
+        f"final block positions within {c['block_diff_m']['median'] * 1e3:.2f} mm of MJX's "
+        f"(median over worlds; blocks moved {c['block_moved_m']['median'] * 1e3:.1f} mm)"
+    )
+
+
+def stage_env(b: Bench) -> None:
+    """The env step at each --worlds; at each, its parts timed alone on the same worlds and
+    decision (physics of the same schedules, both renders of the new state, detection on the new
+    288x288 map: functions the physics, depth and detect stages reuse); then the CPU pipeline on
+    the first --cpu-worlds worlds of the smallest batch."""
+    from mjx_clutter import scene
+
+    env, a = b.env, b.args
+    rc = env.cfg.render
+    out = b.partial
+    out["worlds"] = {}
+    src = None
+    for n in sorted(a.worlds):
+        key = jax.random.PRNGKey(3)
+        s0 = b.env_reset(n, key)
+        zeros = jnp.zeros((n, 4))
+        step = b.env_step_fn(n, s0, zeros)
+        state = jax.block_until_ready(step(s0, zeros))  # every world's reset step: settled drops
+        del s0
+        act = jax.random.uniform(jax.random.PRNGKey(4), (n, 4), minval=-1.0, maxval=1.0)
+        t = timed(step, state, act, reps=a.reps)
+        nxt = step(state, act)
+        info = jax.device_get({k: nxt.info[k] for k in ("is_push", "is_grasp")})
+        t["push_fraction"] = float(np.mean(info["is_push"]))
+        t["grasp_fraction"] = float(np.mean(info["is_grasp"]))
+        log(f"  env step {n} worlds: {n / t['median_s']:,.0f} decisions/s")
+        f = jax.vmap(functools.partial(decision_schedule, env))
+        sched, parked = b.compile("decision_schedule", n, f, state, act)(state, act)
+        d0, d1, h = state.pipeline_state, nxt.pipeline_state, nxt.info["height"]
+        t["parts"] = {
+            "physics": timed(b.physics_fn(n, d0, sched, parked), d0, sched, parked, reps=a.reps),
+            "render288": timed(b.render_fn(rc.grasp_res, n, d1), d1, reps=a.reps),
+            "render84": timed(b.render_fn(rc.policy_res, n, d1), d1, reps=a.reps),
+            "detect": timed(b.detect_fn(n, h), h, reps=a.reps),
+        }
+        log(
+            "  parts: "
+            + ", ".join(f"{k} {v['median_s'] * 1e3:.2f} ms" for k, v in t["parts"].items())
+        )
+        out["worlds"][str(n)] = t
+        if src is None:
+            k = min(a.cpu_worlds, n)
+            src = (
+                n,
+                jax.device_get((_head(d0, k), _head(sched, k), parked[:k])),
+                np.asarray(nxt.info["grasp"].found[:k]),
+            )
+        del state, nxt, d0, d1, h
+        b.peak(n)
+        b.flush()
+
+    # The CPU pipeline on the first worlds of the smallest batch: same states, same schedules.
+    n0, (data, sched, parked), found = src
+    k = found.shape[0]
+    ctrl = bench_cpu.schedule_ctrl(sched.times, sched.values, env.cfg.decision_steps)
+    states = bench_cpu.initial_states(env.mj_model, data.qpos, data.qvel, sched.values[:, 0])
+    m = env.mj_model
+    g = env.cfg.grasp
+    init = (
+        scene.build_xml(env.cfg.scene),
+        [scene_body(m, i) for i in range(env.layout.n_blocks)],
+        env.layout.block_geom,
+        np.array(env.renderer.geomgroup, np.uint8),
+        (
+            g.height_threshold,
+            g.tau,
+            g.delta_px,
+            g.finger_clearance_px,
+            g.finger_thickness_px,
+            g.finger_width_px,
+        ),
+        (rc.grasp_res, rc.policy_res),
+        rc.table_size,
+    )
+    jobs = [(states[w], ctrl[w], np.asarray(parked[w])) for w in range(k)]
+    cpu = bench_cpu.cpu_pipeline(init, jobs, a.threads)
+    cpu["ours_found_fraction"] = float(np.mean(found))
+    cpu["source_worlds"] = n0
+    out["cpu"] = cpu
+    log(
+        f"  CPU pipeline, {a.threads} processes, {k} worlds: "
+        f"{cpu['decisions_per_s']:,.1f} decisions/s"
+    )
+
+
+def scene_body(m, i: int) -> int:
+    """Body id of block i."""
     import mujoco
 
-    from mjx_clutter import grasp as grasp_lib
-    from mjx_clutter import networks, td3
-    from mjx_clutter.config import EnvConfig, TD3Config
-    from mjx_clutter.env import BatchedEnv, ClutterEnv
+    return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"block{i}")
 
-    big = 8 if args.quick else 4096
-    mid = 4 if args.quick else 1024
-    reps = 2 if args.quick else 5
-    res: dict = {
+
+def stage_detect(b: Bench) -> None:
+    env, a = b.env, b.args
+    sc = b.scenes()
+    out = b.partial
+    out["worlds"] = {}
+    for n in sorted(a.worlds, reverse=True):
+        h = sc["h288"][:n]
+        f = b.detect_fn(n, h)
+        t = timed(f, h, reps=a.reps)
+        out["worlds"][str(n)] = t
+        if n == max(a.worlds):
+            out["jax_found_fraction"] = float(np.mean(np.asarray(f(h).found)))
+        log(f"  detect {n} maps: {n / t['median_s']:,.0f} maps/s")
+        b.flush()
+    g = env.cfg.grasp
+    ncv = min(1024, max(a.worlds))
+    maps = np.asarray(sc["h288"][:ncv])
+    args = (
+        g.height_threshold,
+        g.tau,
+        g.delta_px,
+        g.finger_clearance_px,
+        g.finger_thickness_px,
+        g.finger_width_px,
+    )
+    cv = bench_cpu.opencv_all_cores(maps, args, a.threads)
+    k = min(64, ncv)
+    t = time.perf_counter()
+    for m in maps[:k]:
+        bench_cpu.cv_detect((m, *args))
+    cv["one_thread_per_map_s"] = (time.perf_counter() - t) / k
+    out["opencv"] = cv
+    log(
+        f"  OpenCV, {a.threads} processes: {ncv / cv['wall_s']:,.0f} maps/s "
+        f"({cv['one_thread_per_map_s'] * 1e3:.2f} ms a map on one thread)"
+    )
+
+
+def stage_policy(b: Bench) -> None:
+    from mjx_clutter import networks
+    from mjx_clutter.config import TD3Config
+
+    a = b.args
+    sc = b.scenes()
+    n = max(a.worlds)
+    obs = b.render_fn(b.env.cfg.render.policy_res, n, sc["data"])(sc["data"])[..., None]
+    actor, _ = networks.make_networks(TD3Config())
+    params = jax.jit(actor.init)(jax.random.PRNGKey(0), obs[:1])
+    big = b.compile("actor", n, actor.apply, params, obs)
+    one = b.compile("actor", 1, actor.apply, params, obs[:1])
+    b.partial.update(
+        batch=n,
+        batch_t=timed(big, params, obs, reps=a.reps),
+        single_t=timed(one, params, obs[:1], reps=a.reps),
+    )
+    log(
+        f"  policy: {b.partial['batch_t']['median_s'] * 1e3:.3f} ms for {n} images, "
+        f"{b.partial['single_t']['median_s'] * 1e3:.3f} ms for one"
+    )
+
+
+def stage_depth(b: Bench) -> None:
+    env, a = b.env, b.args
+    sc = b.scenes()
+    rend = env.renderer
+    out = b.partial
+    out["worlds"] = {}
+    rc = env.cfg.render
+    for n in sorted(a.worlds, reverse=True):
+        d = _head(sc["data"], n)
+        out["worlds"][str(n)] = {
+            f"r{r}": timed(b.render_fn(r, n, d), d, reps=a.reps)
+            for r in (rc.policy_res, rc.grasp_res)
+        }
+        log(
+            f"  render {n} worlds: "
+            + ", ".join(
+                f"{k} {v['median_s'] * 1e3:.2f} ms" for k, v in out["worlds"][str(n)].items()
+            )
+        )
+        b.flush()
+    big, mid = max(a.worlds), min(a.worlds)
+    for r, n in ((rc.policy_res, big), (rc.grasp_res, mid)):
+        d = _head(sc["data"], n)
+        f = jax.vmap(lambda x, r=r: rend.render_mjx_ray(env.mjx_model, x, r).height)
+        t = timed(b.compile(f"mjx_ray{r}", n, f, d), d, reps=a.reps)
+        out[f"mjx_ray_{r}"] = {"worlds": n, **t}
+        log(f"  vmap(mjx.ray) {r}x{r}, {n} worlds: {t['median_s'] * 1e3:.2f} ms")
+        b.flush()
+
+
+class HostReplay:
+    """A replay buffer in host numpy, as CleanRL (SB3's ReplayBuffer) keeps one: float32
+    observations f32[capacity, H, W, C], FIFO with wraparound, uniform sampling with replacement
+    from the filled part."""
+
+    def __init__(self, capacity: int, obs_shape: tuple, action_dim: int, seed: int = 0):
+        self.cap = capacity
+        self.data = {
+            "obs": np.zeros((capacity, *obs_shape), np.float32),
+            "action": np.zeros((capacity, action_dim), np.float32),
+            "reward": np.zeros(capacity, np.float32),
+            "next_obs": np.zeros((capacity, *obs_shape), np.float32),
+            "done": np.zeros(capacity, bool),
+        }
+        self.pos = self.size = 0
+        self.rng = np.random.default_rng(seed)
+
+    def add(self, mask: np.ndarray, **rows) -> int:
+        """Store the rows of a batch (arrays named as `replay.Transition`'s fields) where mask
+        (bool[n]) holds; returns how many."""
+        sel = np.nonzero(mask)[0]
+        idx = (self.pos + np.arange(sel.size)) % self.cap
+        for k, v in rows.items():
+            self.data[k][idx] = np.asarray(v)[sel]
+        self.pos = (self.pos + sel.size) % self.cap
+        self.size = min(self.cap, self.size + sel.size)
+        return int(sel.size)
+
+    def sample(self, batch: int) -> dict:
+        """batch rows drawn uniformly (with replacement) from the filled part, as numpy arrays."""
+        j = self.rng.integers(0, self.size, batch)
+        return {k: v[j] for k, v in self.data.items()}
+
+
+def stage_cleanrl(b: Bench) -> None:
+    """The training loop as CleanRL's td3_continuous_action_jax.py structures it, around the
+    same jitted pieces: per decision the actor's actions come to the host and go back to the
+    jitted env step, the transition comes to the host into a numpy replay buffer, and every owed
+    update samples a minibatch in numpy and sends it to the jitted TD3 update. Update-to-data
+    ratio and credit as in `td3.make_train`."""
+    from mjx_clutter import replay, td3
+
+    a = b.args
+    out = b.partial
+    out["worlds"] = {}
+    for n in a.cleanrl_worlds:
+        cfg = _train_cfg(n, a.quick)
+        key = jax.random.PRNGKey(5)
+        s0 = b.env_reset(n, key)
+        zeros = jnp.zeros((n, 4))
+        step = b.env_step_fn(n, s0, zeros)
+        obs_shape = tuple(s0.obs.shape[1:])
+        ts = jax.jit(functools.partial(td3.create_train_state, cfg, obs_shape=obs_shape))(key)
+        act_fn = functools.partial(td3.make_act(cfg), noise_std=cfg.expl_noise, noise_a3=True)
+        act = b.compile("act", n, act_fn, ts.actor_params, s0.obs, key)
+        bs = cfg.batch_size
+        example = replay.Transition(
+            obs=jnp.zeros((bs, *obs_shape)),
+            action=jnp.zeros((bs, 4)),
+            reward=jnp.zeros(bs),
+            next_obs=jnp.zeros((bs, *obs_shape)),
+            done=jnp.zeros(bs, bool),
+        )
+        update = b.compile("td3_update", bs, td3.make_update(cfg), ts, example)
+        buf = HostReplay(cfg.buffer_size, obs_shape, 4)
+        state = step(s0, zeros)  # every world's reset step
+        obs = np.asarray(state.obs)
+        credit, pushes, updates = 0.0, 0, 0
+        n_dec = cfg.steps_per_interval * a.train_reps
+        t = None
+        for i in range(n_dec + 1):
+            if i == 1:  # decision 0 was the warm-up (first transfers and updates)
+                jax.block_until_ready(ts)
+                t, pushes, updates = time.perf_counter(), 0, 0
+            key, k = jax.random.split(key)
+            action = np.asarray(act(ts.actor_params, jnp.asarray(obs), k))
+            state = step(state, jnp.asarray(action))
+            next_obs, reward, done, push = jax.device_get(
+                (state.obs, state.reward, state.done, state.info["is_push"])
+            )
+            stored = buf.add(
+                push, obs=obs, action=action, reward=reward, next_obs=next_obs, done=done
+            )
+            pushes += stored
+            if buf.size >= bs:
+                credit += cfg.updates_per_step * stored
+            while credit >= 1.0:
+                batch = replay.Transition(
+                    **{k_: jnp.asarray(v) for k_, v in buf.sample(bs).items()}
+                )
+                ts, _ = update(ts, batch)
+                credit -= 1.0
+                updates += 1
+            obs = next_obs
+        jax.block_until_ready(ts)
+        wall = time.perf_counter() - t
+        out["worlds"][str(n)] = {
+            "steps": n_dec,
+            "wall_s": wall,
+            "decisions_per_s": n * n_dec / wall,
+            "pushes_per_s": pushes / wall,
+            "updates_per_s": updates / wall,
+        }
+        log(
+            f"  CleanRL structure, {n} worlds: {n * n_dec / wall:,.0f} decisions/s, "
+            f"{pushes / wall:,.0f} pushes/s, {updates / wall:,.1f} updates/s"
+        )
+        del s0, state, ts, buf
+        b.peak(n)
+        b.flush()
+
+
+def stage_train(b: Bench) -> None:
+    from mjx_clutter import td3
+    from mjx_clutter.env import BatchedEnv
+
+    env, a = b.env, b.args
+    out = b.partial
+    out["worlds"] = {}
+    for n in a.train_worlds:
+        cfg = _train_cfg(n, a.quick)
+        out["steps_per_interval"] = cfg.steps_per_interval
+        init, interval = td3.make_train(BatchedEnv(env, n), cfg, donate=True)
+        key = jax.random.PRNGKey(6)
+        carry = b.compile("train_init", n, init, key)(key)
+        f = b.compile("train_interval", n, interval, carry)
+        carry, m = f(carry)  # warm-up: includes every world's reset step
+        jax.block_until_ready(m)
+        ts, pushes, upd = [], [], []
+        for _ in range(a.train_reps):
+            t = time.perf_counter()
+            carry, m = f(carry)
+            m = jax.device_get(m)
+            ts.append(time.perf_counter() - t)
+            pushes.append(float(m["pushes"]))
+            upd.append(float(m["updates"]))
+        med = float(np.median(ts))
+        out["worlds"][str(n)] = {
+            "interval_s": med,
+            "times_s": ts,
+            "decisions_per_s": n * cfg.steps_per_interval / med,
+            "pushes_per_s": float(np.median(pushes)) / med,
+            "updates_per_s": float(np.median(upd)) / med,
+        }
+        del carry
+        log(
+            f"  train {n} worlds: {out['worlds'][str(n)]['pushes_per_s']:,.0f} pushes/s, "
+            f"{out['worlds'][str(n)]['updates_per_s']:,.1f} updates/s"
+        )
+        b.peak(n)
+        b.flush()
+
+
+STAGE_FNS = {
+    "physics": stage_physics,
+    "env": stage_env,
+    "detect": stage_detect,
+    "policy": stage_policy,
+    "depth": stage_depth,
+    "cleanrl": stage_cleanrl,
+    "train": stage_train,
+}
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def write_report(res: dict, args, plot: bool = True) -> None:
+    """The Markdown block (between the markers of --out) and, with `plot`, the PNG, from the
+    results."""
+    if plot:
+        bench_report.plot(res, args.plot)
+    rel = os.path.relpath(args.plot, args.out.parent) if args.plot.exists() else None
+    bench_report.write_markdown(args.out, bench_report.render(res, rel))
+
+
+def _meta(args, argv) -> dict:
+    import mujoco
+
+    try:
+        mjx_version = importlib.metadata.version("mujoco-mjx")
+    except importlib.metadata.PackageNotFoundError:
+        mjx_version = "n/a"
+    dev = jax.devices()[0]
+    return {
         "date": datetime.date.today().isoformat(),
-        "device": str(jax.devices()[0].device_kind),
-        "platform": jax.devices()[0].platform,
+        "device": str(dev.device_kind),
+        "platform": dev.platform,
         "jax": jax.__version__,
         "mujoco": mujoco.__version__,
+        "mujoco_mjx": mjx_version,
         "python": platform.python_version(),
         "cpu_threads": os.cpu_count(),
-        "quick": args.quick,
-        "stages": {},
+        "baseline_threads": args.threads,
+        "xla_flags": os.environ.get("XLA_FLAGS", "").strip(),
+        "compilation_cache": None if args.no_cache else str(CACHE_DIR),
+        "argv": list(sys.argv[1:] if argv is None else argv),
     }
-    out_json = pathlib.Path(args.json) if args.json else None
 
-    def save():
-        if out_json:
-            out_json.write_text(json.dumps(res, indent=2))
 
-    env = ClutterEnv(EnvConfig())
-    benv = BatchedEnv(env, big)
-    step = jax.jit(benv.step)
-    # Settled 8-block-or-fewer scenes: one reset step of every world.
-    t = time.perf_counter()
-    state = step(benv.reset(jax.random.PRNGKey(0)), jnp.zeros((big, 4)))
-    jax.block_until_ready(state)
-    res["env_first_step_with_compile_s"] = time.perf_counter() - t
-    data = state.pipeline_state
-    rend = env.renderer
-    S = res["stages"]
-
-    if "depth" in stages:
-        d = {}
-        f84 = jax.jit(jax.vmap(lambda x: rend.height_map(x, 84)))
-        ray84 = jax.jit(jax.vmap(lambda x: rend.render_mjx_ray(env.mjx_model, x, 84).height))
-        d["fast_84_big"] = timed(f84, data, repeats=reps)
-        d["mjx_ray_84_big"] = timed(ray84, data, repeats=reps)
-        dm = jax.tree.map(lambda x: x[:mid], data)
-        f288 = jax.jit(jax.vmap(lambda x: rend.height_map(x, 288)))
-        ray288 = jax.jit(jax.vmap(lambda x: rend.render_mjx_ray(env.mjx_model, x, 288).height))
-        d["fast_288_mid"] = timed(f288, dm, repeats=reps)
-        d["mjx_ray_288_mid"] = timed(ray288, dm, repeats=reps)
-        d["fast_288_big"] = timed(f288, data, repeats=reps)
-        S["depth"] = d
-        save()
-
-    h288 = state.info["height"]
-    if "detect" in stages:
-        det = jax.jit(jax.vmap(lambda h: grasp_lib.detect(h, env.cfg.grasp)))
-        d = {
-            "jax_big": timed(det, h288, repeats=reps),
-            "jax_mid": timed(det, h288[:mid], repeats=reps),
-        }
-        g = env.cfg.grasp
-        maps = np.asarray(h288[:mid])
-        jobs = [
-            (
-                m,
-                g.height_threshold,
-                g.tau,
-                g.delta_px,
-                g.finger_clearance_px,
-                g.finger_thickness_px,
-                g.finger_width_px,
-            )
-            for m in maps
-        ]
-        ncpu = os.cpu_count() or 1
-        with mp.get_context("spawn").Pool(ncpu) as pool:
-            pool.map(_cv_detect, jobs[:ncpu])
-            t = time.perf_counter()
-            pool.map(_cv_detect, jobs, chunksize=max(1, len(jobs) // (4 * ncpu)))
-            d["opencv_mid_all_cores_s"] = time.perf_counter() - t
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.report_only:
+        res = bench_report.load(args.json)
+        write_report(res, args)
+        log(f"report from {args.json} written to {args.out} and {args.plot}")
+        return 0
+    if not args.no_cache:
+        jax.config.update("jax_compilation_cache_dir", str(CACHE_DIR))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    try:
+        jax.monitoring.register_event_listener(_on_event)
+    except AttributeError:  # an older jax: cache hits then go unmarked
+        log("jax.monitoring has no event listeners: cache hits are not marked")
+    res, note = bench_report.merge_base(bench_report.load(args.json), args.quick)
+    if note:
+        log(f"{args.json}: {note}")
+    run_id = datetime.datetime.now().isoformat(timespec="seconds")
+    res["runs"][run_id] = _meta(args, argv)
+    log(
+        f"device {res['runs'][run_id]['device']}; stages {', '.join(args.stage_list)}; "
+        f"worlds {args.worlds}, train {args.train_worlds}, cleanrl {args.cleanrl_worlds}"
+    )
+    b = Bench(args, res, run_id)
+    failed = []
+    for stage in args.stage_list:
         t = time.perf_counter()
-        for j in jobs[: min(64, len(jobs))]:
-            _cv_detect(j)
-        d["opencv_one_thread_per_map_s"] = (time.perf_counter() - t) / min(64, len(jobs))
-        S["detect"] = d
-        save()
-
-    if "policy" in stages:
-        tc = TD3Config()
-        actor, _ = networks.make_networks(tc)
-        obs = state.obs
-        params = actor.init(jax.random.PRNGKey(0), obs[:1])
-        fwd = jax.jit(actor.apply)
-        S["policy"] = {
-            "batch_big": timed(fwd, params, obs, repeats=reps),
-            "single": timed(fwd, params, obs[:1], repeats=reps),
-        }
-        save()
-
-    if "env" in stages:
-        a = jax.random.uniform(jax.random.PRNGKey(1), (big, 4), minval=-1, maxval=1)
-        # A decision from settled scenes: mostly grasps and pushes, as in training.
-        S["env"] = {"step_big": timed(step, state, a, repeats=reps)}
-        save()
-
-    if "physics_c" in stages:
-        m = env.mj_model
-        nstate = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-        dd = mujoco.MjData(m)
-        qpos = np.asarray(data.qpos)
-        n_c = min(big, 1024)
-        states = np.zeros((n_c, nstate))
-        for w in range(n_c):
-            dd.qpos[:] = qpos[w]
-            dd.qvel[:] = 0
-            mujoco.mj_getState(m, dd, states[w], mujoco.mjtState.mjSTATE_FULLPHYSICS)
-        nstep = 8 if args.quick else 160
-        S["physics_c"] = {
-            "steps_per_s_all_threads": _c_rollout_rate(m, states, nstep, os.cpu_count() or 1),
-            "steps_per_s_one_thread": _c_rollout_rate(m, states[: max(1, n_c // 16)], nstep, 1),
-            "worlds": n_c,
-            "nstep": nstep,
-        }
-        save()
-
-    if "train" in stages:
-        tr = {}
-        for n in [4] if args.quick else [int(v) for v in args.train_worlds.split(",")]:
-            cfg = TD3Config(
-                num_envs=n,
-                steps_per_interval=2 if args.quick else 4,
-                buffer_size=max(2048, 16 * n),
-                warmup_pushes=0,
-                batch_size=128,
-                updates_per_step=0.25,
-            )
-            tenv = BatchedEnv(env, n)
-            init, interval = td3.make_train(tenv, cfg, donate=True)
-            carry = init(jax.random.PRNGKey(0))
-            t = time.perf_counter()
-            carry, m = interval(carry)
-            jax.block_until_ready(m)
-            first = time.perf_counter() - t
-            ts, pushes, upd = [], [], []
-            for _ in range(reps):
-                t = time.perf_counter()
-                carry, m = interval(carry)
-                m = jax.device_get(m)
-                ts.append(time.perf_counter() - t)
-                pushes.append(float(m["pushes"]))
-                upd.append(float(m["updates"]))
-            med = float(np.median(ts))
-            tr[str(n)] = {
-                "interval_s": med,
-                "compile_s": max(first - med, 0),
-                "decisions_per_s": n * cfg.steps_per_interval / med,
-                "pushes_per_s": float(np.median(pushes)) / med,
-                "updates_per_s": float(np.median(upd)) / med,
-            }
-            S["train"] = tr
-            save()
-
-    save()
-    report = render_report(res, big, mid)
-    pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    pathlib.Path(args.out).write_text(report)
-    print(report)
-    return 0
-
-
-def render_report(res: dict, big: int, mid: int) -> str:
-    """docs/PERFORMANCE.md from the results."""
-    S = res["stages"]
-    L = [
-        "# Performance",
-        "",
-        f"Measured {res['date']} on {res['device']} ({res['platform']}), jax {res['jax']}, "
-        f"mujoco {res['mujoco']}, {res['cpu_threads']} CPU threads; median of "
-        "several calls after a warm-up, compile apart. `python bench/run.py` regenerates it.",
-        "",
-        "| stage | batch | ours | baseline (same run) | ratio |",
-        "| --- | --- | --- | --- | --- |",
-    ]
-
-    def row(name, batch, ours, base, unit_per_s):
-        r = f"{ours / base:.1f}x" if base else "n/a"
-        L.append(
-            f"| {name} | {batch} | {ours:,.0f} {unit_per_s} | {base:,.0f} {unit_per_s} | {r} |"
-            if base
-            else f"| {name} | {batch} | {ours:,.0f} {unit_per_s} | n/a | n/a |"
-        )
-
-    if "depth" in S:
-        d = S["depth"]
-        row(
-            "depth 84x84",
-            big,
-            big / d["fast_84_big"]["median_s"],
-            big / d["mjx_ray_84_big"]["median_s"],
-            "images/s",
-        )
-        row(
-            "depth 288x288",
-            mid,
-            mid / d["fast_288_mid"]["median_s"],
-            mid / d["mjx_ray_288_mid"]["median_s"],
-            "images/s",
-        )
-        row("depth 288x288", big, big / d["fast_288_big"]["median_s"], 0, "images/s")
-    if "detect" in S:
-        d = S["detect"]
-        row(
-            "grasp detect 288x288",
-            mid,
-            mid / d["jax_mid"]["median_s"],
-            mid / d["opencv_mid_all_cores_s"],
-            "maps/s",
-        )
-        row("grasp detect 288x288", big, big / d["jax_big"]["median_s"], 0, "maps/s")
-    if "policy" in S:
-        d = S["policy"]
-        L.append(
-            f"| policy inference | {big} | {d['batch_big']['median_s'] * 1e3:.3f} ms a batch "
-            f"| {d['single']['median_s'] * 1e3:.3f} ms for one image | "
-            f"{d['single']['median_s'] * big / d['batch_big']['median_s']:.0f}x per image |"
-        )
-    if "env" in S:
-        e = S["env"]["step_big"]["median_s"]
-        steps = 160 * big / e
-        L.append(
-            f"| env decision (physics + render + detect) | {big} | {big / e:,.0f} "
-            f"decisions/s ({steps:,.0f} physics steps/s) | n/a | n/a |"
-        )
-    if "physics_c" in S:
-        c = S["physics_c"]
-        L.append(
-            f"| MuJoCo C rollout, all threads | {c['worlds']} | "
-            f"{c['steps_per_s_all_threads']:,.0f} physics steps/s | one thread: "
-            f"{c['steps_per_s_one_thread']:,.0f} | |"
-        )
-        if "env" in S:
-            ratio = (160 * big / S["env"]["step_big"]["median_s"]) / c["steps_per_s_all_threads"]
-            L.append(
-                f"| MJX decision physics vs MuJoCo C | {big} | | | {ratio:.1f}x "
-                "(MJX figure includes render and detect) |"
-            )
-    if "train" in S:
-        for n, t in S["train"].items():
-            L.append(
-                f"| training, {n} worlds | {n} | {t['pushes_per_s']:,.0f} pushes/s, "
-                f"{t['decisions_per_s']:,.0f} decisions/s, {t['updates_per_s']:,.1f} "
-                f"updates/s | n/a | n/a |"
-            )
-    L += [
-        "",
-        "Compile times (s): "
-        + ", ".join(
-            f"{k}.{kk} {vv['compile_s']:.1f}"
-            for k, v in S.items()
-            if isinstance(v, dict)
-            for kk, vv in v.items()
-            if isinstance(vv, dict) and "compile_s" in vv
-        ),
-        "",
-    ]
-    return "\n".join(L) + "\n"
+        log(f"{stage}: start")
+        b.stage, b.partial, b.compiles = stage, {}, {}
+        b.old = res["stages"].get(stage)
+        try:
+            STAGE_FNS[stage](b)
+        except Exception as e:  # noqa: BLE001 - keep what the other stages can still measure
+            traceback.print_exc()
+            b.partial["error"] = f"{type(e).__name__}: {e}"[:400]
+            failed.append(stage)
+            log(f"{stage}: FAILED after {time.perf_counter() - t:.1f} s: {b.partial['error']}")
+        else:
+            log(f"{stage}: done in {time.perf_counter() - t:.1f} s")
+        b.flush(plot=True)
+        b.stage = None
+    log(f"all done: {args.json}, {args.out}, {args.plot}")
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

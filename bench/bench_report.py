@@ -1,0 +1,664 @@
+"""The results file of `bench/run.py` (JSON, merged across calls) and the report made from it:
+the Markdown block between BEGIN and END in docs/PERFORMANCE.md, and a PNG of cost per world
+against the number of worlds.
+
+This module imports no jax and measures nothing: the report is a function of the JSON alone
+(`bench/run.py --report-only` regenerates it).
+
+JSON layout (FORMAT 1):
+  {"format": 1, "quick": bool,
+   "runs": {run_id: {"date", "device", "platform", "jax", "mujoco", "mujoco_mjx", "python",
+                     "cpu_threads", "xla_flags", "argv"}},
+   "stages": {stage: {"run": run_id, ... stage figures, "compile": {fn@batch: {...}}}}}
+Per-batch figures sit under a stage's "worlds" ({"1024": {...}}), each with the run it came
+from: a later call that measures only some batches of a stage keeps the others
+(`merge_stage`). Timings are {"median_s": s, "times_s": [s, ...]} (every timed call after the
+warm-up)."""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+
+FORMAT = 1
+BEGIN = "<!-- bench:begin -->"
+END = "<!-- bench:end -->"
+FLAT_TOL = 1.1
+"""Training cost per push counts as flat when the larger batch costs at most this many times the
+smaller one's."""
+
+
+def load(path: pathlib.Path) -> dict | None:
+    """The results in `path`, or None when there is no such file."""
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def fresh(quick: bool) -> dict:
+    return {"format": FORMAT, "quick": quick, "runs": {}, "stages": {}}
+
+
+def merge_base(old: dict | None, quick: bool) -> tuple[dict, str | None]:
+    """The results to update: `old` when it is of this format and the same --quick kind, else a
+    fresh dict; and a note saying why `old` was not kept (None when it was or there was none)."""
+    if old is None:
+        return fresh(quick), None
+    if old.get("format") != FORMAT:
+        return fresh(quick), f"results of format {old.get('format')} replaced"
+    if bool(old.get("quick")) != quick:
+        kind = "--quick" if old.get("quick") else "full"
+        return fresh(quick), f"{kind} results replaced (not merged with these)"
+    return old, None
+
+
+def merge_stage(old: dict | None, new: dict, run_id: str) -> dict:
+    """A stage's entry after a call measured `new` (figures of run `run_id`): batches under
+    "worlds" that this call did not measure keep their figures (tagged with their run) from
+    `old`, and so do compile records of functions it did not compile; everything else is
+    `new`'s. A call that measured nothing for the stage (it failed at once) keeps `old`'s
+    figures and records its error."""
+    new = {"run": run_id, **new}
+    for v in new.get("worlds", {}).values():
+        v.setdefault("run", run_id)
+    if not old:
+        return new
+    if "error" in new and not new.get("worlds") and "error" not in old:
+        return {
+            **old,
+            "last_error": new["error"],
+            "compile": {**old.get("compile", {}), **new.get("compile", {})},
+        }
+    if "worlds" in new:
+        for k, v in old.get("worlds", {}).items():
+            new["worlds"].setdefault(k, {**v, "run": v.get("run", old["run"])})
+    for k, v in old.get("compile", {}).items():
+        new["compile"].setdefault(k, v)
+    return new
+
+
+def used_runs(res: dict) -> dict[str, list[str]]:
+    """Run id -> the stages with figures from it (a stage's per-batch entries may come from
+    earlier calls than the stage's latest run, when a later call re-measured only some
+    batches)."""
+    out: dict[str, list[str]] = {}
+    for name, st in res["stages"].items():
+        ids = {st["run"]} | {v.get("run", st["run"]) for v in st.get("worlds", {}).values()}
+        for r in sorted(ids):
+            out.setdefault(r, []).append(name)
+    return out
+
+
+def save(res: dict, path: pathlib.Path) -> None:
+    """Write the results; runs that no stage refers to any more are dropped."""
+    used = used_runs(res)
+    res["runs"] = {k: v for k, v in res["runs"].items() if k in used}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(res, indent=1))
+    tmp.replace(path)  # a cut call never leaves half a file
+
+
+# ---------------------------------------------------------------------------------------------
+# Formatting
+
+
+def _num(x: float) -> str:
+    """A rate with 4 significant digits and thousands separators."""
+    if x == 0 or not math.isfinite(x):
+        return f"{x:g}"
+    mag = int(math.floor(math.log10(abs(x))))
+    return f"{round(x, 3 - mag):,.{max(0, 3 - mag)}f}"
+
+
+def _t(s: float) -> str:
+    """A duration in the unit that reads best."""
+    if s < 0:
+        return "-" + _t(-s)
+    if s >= 1:
+        return f"{s:.2f} s"
+    if s >= 1e-3:
+        return f"{s * 1e3:.3g} ms"
+    return f"{s * 1e6:.3g} us"
+
+
+def _ratio(x: float | None) -> str:
+    return "" if x is None else f"{x:.1f}x" if x >= 1 else f"{x:.2f}x"
+
+
+def _met(ok: bool | None) -> str:
+    return "" if ok is None else "met" if ok else "missed"
+
+
+def _med(t: dict) -> float:
+    return float(t["median_s"])
+
+
+def _by_worlds(d: dict) -> list[tuple[int, dict]]:
+    return sorted(((int(k), v) for k, v in d.items()), key=lambda kv: kv[0])
+
+
+# ---------------------------------------------------------------------------------------------
+# Rows of the main table
+
+
+def rows(res: dict) -> list[dict]:
+    """One dict per table row: stage, batch, ours, base, ratio (float or None), target, met
+    (True / False / None), run (the call the row's own figure comes from) and other_call (its
+    baseline came from another call: a later call re-measured only some batches)."""
+    S = res["stages"]
+    out = []
+
+    def add(stage, batch, ours, base, ratio, target, met, run, base_run=None):
+        other = base_run is not None and base_run != run
+        out.append(
+            {"stage": stage, "batch": batch, "ours": ours, "base": base, "ratio": ratio,
+             "target": target, "met": met, "run": run, "other_call": other}
+        )  # fmt: skip
+
+    def run_of(stage: dict, v: dict) -> str:
+        return v.get("run", stage["run"])
+
+    def rows_depth():
+        d = S["depth"]
+        for res_px, key in ((84, "mjx_ray_84"), (288, "mjx_ray_288")):
+            ray = d.get(key)
+            rk = f"r{res_px}"
+            for n, v in _by_worlds(d["worlds"]):
+                ours = n / _med(v[rk])
+                cell = f"{_num(ours)} images/s ({_t(_med(v[rk]))})"
+                name = f"depth {res_px}x{res_px}"
+                if ray is None:
+                    add(name, n, cell, "n/a", None, ">= 10x", None, run_of(d, v))
+                    continue
+                rate = ray["worlds"] / _med(ray)
+                if n == ray["worlds"]:
+                    base = f"`vmap(mjx.ray)`: {_num(rate)} images/s ({_t(_med(ray))})"
+                    add(name, n, cell, base, ours / rate, ">= 10x", ours / rate >= 10,
+                        run_of(d, v), d["run"])  # fmt: skip
+                elif res_px == 288 and n > ray["worlds"]:
+                    base = (
+                        f"`vmap(mjx.ray)` at {ray['worlds']}: {_num(rate)} images/s (not run "
+                        f"at {n}: 15 GB of intermediates per 1024 worlds)"
+                    )
+                    add(name, n, cell, base, ours / rate, ">= 10x; fits", ours / rate >= 10,
+                        run_of(d, v), d["run"])  # fmt: skip
+
+    def rows_physics():
+        p = S["physics"]
+        c = p.get("c")
+        for n, v in _by_worlds(p["worlds"]):
+            ours = n * p["steps"] / _med(v)
+            cell = f"{_num(ours)} steps/s ({_t(_med(v))})"
+            name = f"physics, one push ({p['steps']} steps)"
+            target = ">= 1M steps/s and >= 3x"
+            if c is None:
+                add(name, n, cell, "n/a", None, target, None, run_of(p, v))
+                continue
+            ratio = ours / c["steps_per_s"]
+            base = (
+                f"MuJoCo C, {c['threads']} threads: {_num(c['steps_per_s'])} steps/s "
+                f"(1 thread: {_num(c['one_thread_steps_per_s'])})"
+            )
+            add(name, n, cell, base, ratio, target, ours >= 1e6 and ratio >= 3, run_of(p, v),
+                p["run"])  # fmt: skip
+
+    def rows_detect():
+        d = S["detect"]
+        cv = d.get("opencv")
+        for n, v in _by_worlds(d["worlds"]):
+            ours = n / _med(v)
+            base, ratio = "n/a", None
+            if cv:
+                rate = cv["maps"] / cv["wall_s"]
+                ratio = ours / rate
+                base = (
+                    f"OpenCV, {cv['procs']} processes: {_num(rate)} maps/s (1 thread: "
+                    f"{_t(cv['one_thread_per_map_s'])} a map)"
+                )
+            add("grasp detect 288x288", n, f"{_num(ours)} maps/s ({_t(_med(v) / n)} a map)",
+                base, ratio, ">= 200k maps/s", ours >= 2e5, run_of(d, v),
+                d["run"] if cv else None)  # fmt: skip
+
+    def rows_policy():
+        d = S["policy"]
+        n = d["batch"]
+        b, s1 = _med(d["batch_t"]), _med(d["single_t"])
+        add("policy inference", n, f"{_t(b)} a batch", f"one image: {_t(s1)} a call",
+            s1 * n / b, "<= 1 ms a batch", b <= 1e-3, d["run"])  # fmt: skip
+
+    def rows_env():
+        e = S["env"]
+        cpu = e.get("cpu")
+        for n, v in _by_worlds(e["worlds"]):
+            ours = n / _med(v)
+            base, ratio, met = "n/a", None, None
+            if cpu:
+                ratio = ours / cpu["decisions_per_s"]
+                base = (
+                    f"CPU pipeline, {cpu['procs']} processes, {cpu['worlds']} worlds: "
+                    f"{_num(cpu['decisions_per_s'])} decisions/s"
+                )
+                met = ratio >= 10
+            add("env decision (physics + render + detect)", n,
+                f"{_num(ours)} decisions/s ({_t(_med(v))})", base, ratio, ">= 10x", met,
+                run_of(e, v), e["run"] if cpu else None)  # fmt: skip
+
+    def rows_train():
+        t = S["train"]
+        cl = S.get("cleanrl")
+        W = _by_worlds(t["worlds"])
+        for n, v in W:
+            ours = (
+                f"{_num(v['pushes_per_s'])} pushes/s, {_num(v['decisions_per_s'])} "
+                f"decisions/s, {_num(v['updates_per_s'])} updates/s"
+            )
+            b = cl["worlds"].get(str(n)) if cl else None
+            if b is None:
+                add("training", n, ours, "", None, "", None, run_of(t, v))
+                continue
+            base = (
+                f"CleanRL structure: {_num(b['pushes_per_s'])} pushes/s, "
+                f"{_num(b['decisions_per_s'])} decisions/s, {_num(b['updates_per_s'])} updates/s"
+            )
+            ratio = v["pushes_per_s"] / b["pushes_per_s"] if b["pushes_per_s"] else None
+            add("training", n, ours, base, ratio, ">= 20x (pushes/s)",
+                ratio is not None and ratio >= 20, run_of(t, v), run_of(cl, b))  # fmt: skip
+        if len(W) >= 2:
+            (n0, v0), (n1, v1) = W[-2], W[-1]
+            c0, c1 = 1 / max(v0["pushes_per_s"], 1e-30), 1 / max(v1["pushes_per_s"], 1e-30)
+            add("training, cost per push", f"{n0} -> {n1}", f"{_t(c0)} -> {_t(c1)}", "",
+                c1 / c0, f"flat or falling (<= {FLAT_TOL}x)", c1 / c0 <= FLAT_TOL,
+                run_of(t, v1), run_of(t, v0))  # fmt: skip
+
+    builders = {
+        "depth": rows_depth,
+        "physics": rows_physics,
+        "detect": rows_detect,
+        "policy": rows_policy,
+        "env": rows_env,
+        "train": rows_train,
+    }
+    order = ("depth", "physics", "detect", "policy", "env", "train", "cleanrl")
+    for name in sorted(S, key=lambda k: order.index(k) if k in order else len(order)):
+        st = S[name]
+        err = st.get("error")
+        if st.get("last_error"):
+            err = (
+                f"the last call failed ({st['last_error']}); figures above are from an earlier one"
+            )
+        try:
+            if name in builders:
+                builders[name]()
+        except (KeyError, TypeError, ValueError, ZeroDivisionError) as e:
+            # An incomplete stage (cut call, failed step) still leaves the others reported.
+            err = err or f"incomplete results ({type(e).__name__}: {e})"
+        if err:
+            add(f"{name}: error", "", err, "", None, "", None, st["run"])
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Derived tables
+
+
+def split(res: dict) -> list[dict]:
+    """A decision's time split at each env batch, from the env stage's parts timed alone on the
+    same worlds and decision: physics (the decision's rollout), rendering (288x288 + 84x84 of the
+    new state), detection (on the new map), the rest of the env step (schedules, outcomes,
+    bookkeeping: the env step minus the three); and learning from the train stage at the same
+    batch (a training interval per decision minus the env step: acting, replay insert, updates).
+    """
+    S = res["stages"]
+    out = []
+    for n, v in _by_worlds(S.get("env", {}).get("worlds", {})):
+        env = _med(v)
+        row = {"worlds": n, "env": env}
+        parts = v.get("parts")
+        if parts:
+            row["physics"] = _med(parts["physics"])
+            row["render"] = _med(parts["render288"]) + _med(parts["render84"])
+            row["detect"] = _med(parts["detect"])
+            row["other"] = env - row["physics"] - row["render"] - row["detect"]
+        tw = S.get("train", {}).get("worlds", {})
+        if str(n) in tw:
+            row["learning"] = tw[str(n)]["interval_s"] / S["train"]["steps_per_interval"] - env
+        out.append(row)
+    return out
+
+
+def _runs_of(res: dict, stages) -> set:
+    return {res["stages"][s]["run"] for s in stages if s in res["stages"]}
+
+
+def compile_rows(res: dict) -> list[tuple[str, str, dict]]:
+    """(stage, function@batch, info) of every compiled function, in stage order."""
+    out = []
+    for stage, d in res["stages"].items():
+        for key, info in d.get("compile", {}).items():
+            out.append((stage, key, info))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Markdown
+
+
+def render(res: dict, plot_name: str | None = None) -> str:
+    """The generated Markdown block (without the BEGIN / END markers)."""
+    S = res["stages"]
+    runs = res["runs"]
+    L = []
+    if not S:
+        return "No results yet: run `python bench/run.py`.\n"
+    devices = sorted({runs[r]["device"] for r in used_runs(res)})
+    dates = sorted({runs[r]["date"] for r in used_runs(res)})
+    first = runs[next(iter(S.values()))["run"]]
+    L.append(
+        f"## {', '.join(dates)}, {' / '.join(devices)}, jax {first['jax']}, mujoco "
+        f"{first['mujoco']} / mujoco-mjx {first['mujoco_mjx']}, {first['cpu_threads']} CPU "
+        "threads"
+    )
+    L.append("")
+    if res.get("quick"):
+        L += [
+            "`--quick` run: tiny sizes, it checks the suite runs; these are not measurements "
+            "of the targets.",
+            "",
+        ]
+    L.append(
+        "Generated by `python bench/run.py` from its JSON results; each figure is the median "
+        "of several timed calls after a warm-up call (`jax.block_until_ready`), compile apart. "
+        "Every baseline ran in the same call as the figure it is compared with, except in rows "
+        "marked *, where a later call re-measured only some batches."
+    )
+    used = used_runs(res)
+    if len(used) > 1:
+        calls = "; ".join(
+            f"{', '.join(st)} on {runs[r]['device']} with jax {runs[r]['jax']} ({r})"
+            for r, st in used.items()
+        )
+        L += ["", f"Figures came from separate calls: {calls}."]
+    card = len(devices) > 1
+    L += [
+        "",
+        "| stage | batch | ours | baseline (same run) | ratio | target | result |"
+        + (" card |" if card else ""),
+    ]
+    L.append("| --- | --- | --- | --- | --- | --- | --- |" + (" --- |" if card else ""))
+    for r in rows(res):
+        mark = " *" if r["other_call"] else ""
+        L.append(
+            f"| {r['stage']}{mark} | {r['batch']} | {r['ours']} | {r['base']} | "
+            f"{_ratio(r['ratio'])} | {r['target']} | {_met(r['met'])} |"
+            + (f" {runs[r['run']]['device']} |" if card else "")
+        )
+    L += _safe(_details, res, [])
+    sp = _safe(split, res, [])
+    if sp:
+        L += ["", "### Where a decision's time goes", ""]
+        L.append(
+            "The env step's parts timed alone on the same worlds and decision (physics: the "
+            "decision's rollout; rendering: the 288x288 and 84x84 maps of the new state; "
+            "detection: on the new 288x288 map; other: the env step minus the three, i.e. "
+            "schedules, outcomes and bookkeeping, negative where the fused step beats its "
+            "parts); learning: a training interval per decision minus the env step (acting, "
+            "replay insert, gradient updates). Shares are of env decision + learning."
+        )
+        if len(_runs_of(res, ("env", "train"))) > 1:
+            L.append("Learning comes from another call than the env step (see above).")
+        L += [
+            "",
+            "| worlds | env decision | physics | rendering | detection | other env work "
+            "| learning |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for row in sp:
+            total = row["env"] + max(row.get("learning", 0.0), 0.0)
+
+            def cell(k, row=row, total=total):
+                if k not in row:
+                    return "n/a"
+                return f"{_t(row[k])} ({100 * row[k] / total:.0f}%)"
+
+            L.append(
+                f"| {row['worlds']} | {_t(row['env'])} | {cell('physics')} | "
+                f"{cell('render')} | {cell('detect')} | {cell('other')} | "
+                f"{cell('learning')} |"
+            )
+    L += _memory(res)
+    L += _compiles(res)
+    if plot_name:
+        L += ["", f"![cost per world against worlds]({plot_name})"]
+    return "\n".join(L) + "\n"
+
+
+def _safe(fn, res: dict, default):
+    """fn(res), or `default` where incomplete results (a cut or failed call) lack a figure."""
+    try:
+        return fn(res)
+    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+        return default
+
+
+def _details(res: dict) -> list[str]:
+    S = res["stages"]
+    L = []
+    e = S.get("env", {})
+    cpu = e.get("cpu")
+    if cpu:
+        pd = cpu["per_decision_s"]
+        L.append(
+            f"CPU pipeline: per world, MuJoCo C physics of the same set-point schedules "
+            f"(`mujoco.rollout`, one thread a process), C ray casting (`mj_multiRay`) of the "
+            f"288x288 and 84x84 maps, OpenCV detection on the 288x288 map; per decision on one "
+            f"thread: physics {_t(pd['physics'])}, rays {_t(pd['rays'])}, detection "
+            f"{_t(pd['detect'])}. A grasp was found after {100 * cpu['found_fraction']:.0f}% of "
+            f"its decisions, {100 * cpu['ours_found_fraction']:.0f}% of ours on the same worlds "
+            "(float64 against float32 physics)."
+        )
+    for n, v in _by_worlds(e.get("worlds", {})):
+        if "push_fraction" in v:
+            L.append(
+                f"Env decisions at {n} worlds: {100 * v['push_fraction']:.0f}% pushes, "
+                f"{100 * v['grasp_fraction']:.0f}% grasps."
+            )
+    cl = S.get("cleanrl")
+    if cl:
+        L.append(
+            "CleanRL structure: the same jitted batched env step and jitted actor and TD3 "
+            "update (`td3.make_act` / `make_update`), a Python loop per decision, actions and "
+            "transitions copied to the host, a numpy replay buffer (float32), minibatches "
+            "sampled in numpy and sent to the device for every update; the same update-to-data "
+            "ratio as `td3.make_train`."
+        )
+    d = S.get("detect", {})
+    if "jax_found_fraction" in d and d.get("opencv"):
+        L.append(
+            f"Grasp found on {100 * d['jax_found_fraction']:.0f}% of the maps by `detect`, "
+            f"{100 * d['opencv']['found_fraction']:.0f}% by OpenCV."
+        )
+    p = S.get("physics", {})
+    if p.get("c"):
+        c = p["c"]
+        agree = ""
+        if "block_diff_m" in c:
+            agree = (
+                f" Final block positions: C's within {c['block_diff_m']['median'] * 1e3:.2g} mm "
+                f"of MJX's (median over worlds of the worst block; 90th percentile "
+                f"{c['block_diff_m']['p90'] * 1e3:.2g} mm); the push moved the farthest block "
+                f"{c['block_moved_m']['median'] * 1e3:.2g} mm (median)."
+            )
+        L.append(
+            "Physics: 8 blocks dropped and settled for one decision, then one push of a uniform "
+            f"random action per world; MuJoCo C ran {c['worlds']} of the same states and "
+            f"per-step set-points (float64, `mujoco.rollout`).{agree}"
+        )
+    return ["", *L] if L else []
+
+
+def _memory(res: dict) -> list[str]:
+    L, seen = [], set()
+    for _stage, key, info in compile_rows(res):
+        b = info.get("bytes")
+        n = info.get("worlds")
+        name = key.split("@")[0]
+        if not b or not n or key in seen or name not in ("physics", "env_step", "train_interval"):
+            continue
+        seen.add(key)
+        L.append(f"| {key} | {_mb(b['total'] / n)} | {_mb(b['temp'] / n)} |")
+    peaks = [
+        (s, d["peak_bytes_in_use"], d.get("peak_worlds"))
+        for s, d in res["stages"].items()
+        if d.get("peak_bytes_in_use")
+    ]
+    if not L and not peaks:
+        return []
+    out = ["", "### Accelerator memory per world", ""]
+    if L:
+        out += [
+            "Compiled footprint of one call (arguments + outputs + temporaries, aliased "
+            "buffers once), per world:",
+            "",
+            "| function@worlds | per world | of which temporaries |",
+            "| --- | --- | --- |",
+            *L,
+        ]
+    if peaks:
+        parts = [
+            f"{s} {_mb(p)}" + (f" ({_mb(p / w)} per world at {w})" if w else "")
+            for s, p, w in peaks
+        ]
+        out += [
+            "",
+            "Process peak (`memory_stats()['peak_bytes_in_use']`; cumulative over a call, so "
+            "it includes the stages before it in the same call) after: " + "; ".join(parts) + ".",
+        ]
+    else:
+        out += ["", "Process peak: n/a (no `memory_stats` on this device)."]
+    return out
+
+
+def _mb(b: float) -> str:
+    return f"{b / 2**20:.2f} MB" if b < 2**30 else f"{b / 2**30:.2f} GB"
+
+
+def _compiles(res: dict) -> list[str]:
+    cr = compile_rows(res)
+    if not cr:
+        return []
+    out = [
+        "",
+        "### Compile time",
+        "",
+        "| stage | function@batch | lower | compile | note |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for stage, key, info in cr:
+        note = "persistent cache hit" if info.get("cache_hit") else ""
+        out.append(
+            f"| {stage} | {key} | {info['lower_s']:.1f} s | {info['compile_s']:.1f} s | {note} |"
+        )
+    per: dict[str, float] = {}
+    for stage, _, i in cr:
+        per[stage] = per.get(stage, 0.0) + i["compile_s"] + i["lower_s"]
+    out += [
+        "",
+        "Lowering + compiling per stage: "
+        + ", ".join(f"{k} {v:.0f} s" for k, v in per.items())
+        + f"; total {sum(per.values()):.0f} s (a function compiled in an earlier stage of the "
+        "same call is not compiled again).",
+    ]
+    return out
+
+
+def write_markdown(path: pathlib.Path, block: str) -> None:
+    """Put `block` between the BEGIN / END markers of `path`, keeping everything outside them;
+    a file without markers gets them appended, a missing file is created."""
+    text = path.read_text() if path.exists() else "# Performance\n"
+    body = f"{BEGIN}\n{block.rstrip()}\n{END}"
+    if BEGIN in text and END in text and text.index(BEGIN) < text.index(END):
+        head, rest = text.split(BEGIN, 1)
+        tail = rest.split(END, 1)[1]
+        text = head + body + tail
+    else:
+        text = text.rstrip() + "\n\n" + body + "\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+# ---------------------------------------------------------------------------------------------
+# Plot
+
+
+BASELINE_CURVES = ("MuJoCo C physics, all threads", "CPU pipeline decision, all cores")
+"""Curves of CPU baselines: measured at one size and throughput-bound, drawn flat."""
+
+
+def series(res: dict) -> dict[str, list[tuple[float, float]]]:
+    """Cost per world and decision (s) against worlds, per curve (points sorted by worlds).
+    The CPU baselines (BASELINE_CURVES), rates of all cores, are flat over the plotted range."""
+    S = res["stages"]
+    out: dict[str, list[tuple[float, float]]] = {}
+
+    def curve(name, pts):
+        if pts:
+            out[name] = sorted(pts)
+
+    def per_world(stage, cost):
+        return [(n, cost(v) / n) for n, v in _by_worlds(S.get(stage, {}).get("worlds", {}))]
+
+    t = S.get("train", {})
+    p = S.get("physics", {})
+    curve("env decision (MJX)", per_world("env", _med))
+    curve("physics, one push (MJX)", per_world("physics", _med))
+    curve("render 288 + 84", per_world("depth", lambda v: _med(v["r288"]) + _med(v["r84"])))
+    curve("grasp detect", per_world("detect", _med))
+    curve(
+        "training, per decision",
+        per_world("train", lambda v: v["interval_s"] / t["steps_per_interval"]),
+    )
+    curve(
+        "CleanRL structure, per decision", per_world("cleanrl", lambda v: v["wall_s"] / v["steps"])
+    )
+    xs = sorted({n for pts in out.values() for n, _ in pts})
+    if xs:
+        span = (xs[0] / 1.3, xs[-1] * 1.3)
+        if p.get("c"):
+            c = p["steps"] / p["c"]["steps_per_s"]
+            out[BASELINE_CURVES[0]] = [(span[0], c), (span[1], c)]
+        cpu = S.get("env", {}).get("cpu")
+        if cpu:
+            c = 1 / cpu["decisions_per_s"]
+            out[BASELINE_CURVES[1]] = [(span[0], c), (span[1], c)]
+    return out
+
+
+def plot(res: dict, path: pathlib.Path) -> bool:
+    """Write the cost-per-world plot to `path` (PNG); False when there is nothing to plot."""
+    data = series(res)
+    if not data:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.8), dpi=110)
+    for name, pts in data.items():
+        xs, ys = zip(*pts, strict=True)
+        style = "--" if name in BASELINE_CURVES else "-o"
+        ax.plot(xs, [y * 1e6 for y in ys], style, label=name, lw=1.5, ms=4)
+    devices = sorted({res["runs"][r]["device"] for r in used_runs(res)})
+    ax.set_xscale("log", base=2)
+    ax.set_yscale("log")
+    ax.set_xlabel("worlds (batch)")
+    ax.set_ylabel("cost per world and decision (us)")
+    quick = " (--quick)" if res.get("quick") else ""
+    ax.set_title(f"mjx_clutter bench/run.py, {' / '.join(devices)}{quick}")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return True

@@ -1,0 +1,306 @@
+"""bench/run.py's helpers, without compiling an env: the CPU baselines do the same work as the
+JAX side (set-points per physics step, ray-cast height maps), the host replay buffer, the report
+from a small fake results file, and the command line's bad-input handling."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import pathlib
+import sys
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from mjx_clutter import primitives as prim
+from mjx_clutter import scene
+from mjx_clutter.config import EnvConfig
+
+BENCH = pathlib.Path(__file__).resolve().parent.parent / "bench"
+sys.path.insert(0, str(BENCH))
+
+import bench_cpu  # noqa: E402
+import bench_report  # noqa: E402
+
+CFG = EnvConfig()
+
+
+def _load_run():
+    spec = importlib.util.spec_from_file_location("bench_run", BENCH / "run.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_schedule_ctrl_matches_rollout_setpoints():
+    """The numpy set-points fed to mujoco.rollout equal those prim.rollout applies at every step
+    (push, grasp and park schedules, batched)."""
+    n = CFG.decision_steps
+
+    @jax.jit
+    def schedules_and_setpoints():
+        h = jnp.zeros((288, 288)).at[100:140, 100:140].set(0.04)
+        scheds = [
+            prim.push_schedule(jnp.array([0.3, -0.2, 0.5, 0.25]), h, CFG),
+            prim.push_schedule(jnp.array([-0.9, 0.7, -0.5, -1.0]), h, CFG),
+            prim.grasp_schedule(jnp.array([0.02, -0.05]), jnp.array(0.4), 0.04, 0.02, CFG),
+            prim.park_schedule(),
+        ]
+        batch = jax.tree.map(lambda *x: jnp.stack(x), *scheds)
+        frac = (jnp.arange(n, dtype=jnp.float32) + 1.0) / n
+        return batch, jax.vmap(lambda s: jax.vmap(lambda f: prim.setpoint(s, f))(frac))(batch)
+
+    batch, want = schedules_and_setpoints()
+    got = bench_cpu.schedule_ctrl(np.asarray(batch.times), np.asarray(batch.values), n)
+    assert got.shape == (4, n, 5)
+    np.testing.assert_allclose(got, np.asarray(want), atol=2e-6)
+
+
+def test_initial_state_places_gripper():
+    m = scene.build_model(CFG.scene)
+    d = mujoco.MjData(m)
+    qpos = np.tile(d.qpos, (2, 1))
+    qvel = np.ones((2, m.nv))
+    first = np.array([[0.1, -0.1, 0.2, 0.3, 0.02], [0.0, 0.0, 0.7, 0.0, 0.0]])
+    st = bench_cpu.initial_states(m, qpos, qvel, first)
+    assert bench_cpu.GRIPPER_NQ == scene.GRIPPER_NQ
+    # FULLPHYSICS: time, then qpos, then qvel.
+    q, v = st[:, 1 : 1 + m.nq], st[:, 1 + m.nq : 1 + m.nq + m.nv]
+    np.testing.assert_allclose(q[0, :6], [0.1, -0.1, 0.2, 0.3, 0.02, 0.02])
+    np.testing.assert_array_equal(v[:, :6], 0.0)
+    np.testing.assert_array_equal(v[:, 6:], 1.0)
+
+
+def test_c_height_map_equals_vertical_mj_ray():
+    """mj_multiRay from far above, parked blocks hidden, gives the orthographic heights of
+    vertical mj_ray calls (which tests/test_render.py ties to the JAX renderer)."""
+    m = scene.build_model(CFG.scene)
+    lay = scene.layout(m, CFG.scene)
+    d = mujoco.MjData(m)
+    objs = scene.fixed_arrangement("test2", CFG.scene)[:6]  # two slots stay parked
+    q = scene.arrangement_qpos(objs, lay, CFG.scene)
+    d.qpos[: scene.GRIPPER_NQ] = scene.GRIPPER_PARK
+    for i in range(lay.n_blocks):
+        d.qpos[lay.block_qadr[i] : lay.block_qadr[i] + 7] = q[i]
+    mujoco.mj_kinematics(m, d)
+    parked = q[:, 2] > 0.5
+    assert parked.any()
+    d.geom_xpos[lay.block_geom[parked]] = bench_cpu.HIDDEN_XPOS
+    res, size = 84, CFG.render.table_size
+    group = np.array([1, 1, 0, 0, 0, 0], np.uint8)
+    h = bench_cpu.c_height_map(m, d, bench_cpu.ray_directions(res, size), res, group)
+    c = -size / 2 + (np.arange(res) + 0.5) * size / res
+    gid = np.zeros(1, np.int32)
+    z0 = CFG.render.ray_origin_z
+    down = np.array([0.0, 0.0, -1.0])
+    ray = lambda x, y: z0 - mujoco.mj_ray(m, d, np.array([x, y, z0]), down, group, 1, -1, gid)  # noqa: E731
+    want = np.array([[ray(x, y) for x in c] for y in -c])
+    assert want.max() > 0.03  # blocks are seen
+    np.testing.assert_allclose(h, want, atol=1e-9)
+
+
+def test_host_replay_wraps_and_samples_filled_rows():
+    run = _load_run()
+    buf = run.HostReplay(5, (2, 2, 1), 4)
+    for k in range(3):
+        rows = {
+            "obs": np.full((3, 2, 2, 1), k, np.float32),
+            "action": np.full((3, 4), k, np.float32),
+            "reward": np.arange(3, dtype=np.float32) + 10 * k,
+            "next_obs": np.zeros((3, 2, 2, 1), np.float32),
+            "done": np.zeros(3, bool),
+        }
+        assert buf.add(np.array([True, False, True]), **rows) == 2
+    assert buf.size == 5 and buf.pos == 1
+    np.testing.assert_array_equal(buf.data["reward"], [22, 2, 10, 12, 20])  # oldest overwritten
+    s = buf.sample(64)
+    assert set(s["reward"].tolist()) <= {22, 2, 10, 12, 20}
+
+
+def _fake_results() -> dict:
+    t = lambda s: {"median_s": s, "times_s": [s, s]}  # noqa: E731
+    run = {
+        "date": "2026-12-14",
+        "device": "NVIDIA H200",
+        "platform": "gpu",
+        "jax": "0.11.2",
+        "mujoco": "4.0.1",
+        "mujoco_mjx": "3.17.0",
+        "python": "3.11",
+        "cpu_threads": 16,
+        "baseline_threads": 16,
+        "xla_flags": "",
+        "argv": [],
+    }
+    comp = {"worlds": 4096, "lower_s": 1.0, "compile_s": 100.0, "cache_hit": False}
+    comp["bytes"] = {"arguments": 1, "outputs": 1, "temp": 2**30, "alias": 0, "total": 2**31}
+    return {
+        "format": 1,
+        "quick": False,
+        "runs": {"r1": run, "r0": dict(run, device="NVIDIA H100 80GB HBM3")},
+        "stages": {
+            "physics": {
+                "run": "r1",
+                "steps": 160,
+                "worlds": {"1024": t(0.2), "4096": t(0.3)},
+                "c": {
+                    "steps_per_s": 190e3,
+                    "one_thread_steps_per_s": 20e3,
+                    "threads": 16,
+                    "worlds": 1024,
+                    "times_s": [1.0],
+                },
+                "compile": {"physics@4096": comp},
+            },
+            "env": {
+                "run": "r1",
+                "worlds": {
+                    "1024": t(0.2),
+                    "4096": {
+                        **t(0.5),
+                        "parts": {
+                            "physics": t(0.3),
+                            "render288": t(2.8e-3),
+                            "render84": t(1e-3),
+                            "detect": t(0.015),
+                        },
+                    },
+                },
+                "cpu": {
+                    "worlds": 256,
+                    "procs": 16,
+                    "wall_s": 0.4,
+                    "decisions_per_s": 640.0,
+                    "per_decision_s": {"physics": 8e-3, "rays": 1e-2, "detect": 2e-3},
+                    "found_fraction": 0.5,
+                    "ours_found_fraction": 0.55,
+                },
+                "compile": {"env_step@4096": dict(comp, cache_hit=True)},
+                "peak_bytes_in_use": 2**33,
+                "peak_worlds": 4096,
+            },
+            "detect": {"run": "r1", "worlds": {"1024": t(0.01), "4096": t(0.015)}},
+            "depth": {
+                "run": "r1",
+                "worlds": {
+                    "1024": {"r84": t(3e-4), "r288": t(1.4e-3)},
+                    "4096": {"r84": t(1e-3), "r288": t(2.8e-3)},
+                },
+                "mjx_ray_84": {"worlds": 4096, **t(1.1e-2)},
+                "mjx_ray_288": {"worlds": 1024, **t(2.9e-2)},
+            },
+            "policy": {"run": "r1", "batch": 4096, "batch_t": t(8e-4), "single_t": t(2e-4)},
+            "train": {
+                "run": "r0",
+                "steps_per_interval": 4,
+                "worlds": {
+                    str(n): {
+                        "interval_s": 4 * s,
+                        "decisions_per_s": n / s,
+                        "pushes_per_s": n / s / 2,
+                        "updates_per_s": n / s / 8,
+                    }
+                    for n, s in ((1024, 0.3), (4096, 0.9))
+                },
+            },
+            "cleanrl": {
+                "run": "r0",
+                "worlds": {
+                    "1024": {
+                        "steps": 12,
+                        "wall_s": 6.0,
+                        "decisions_per_s": 2048.0,
+                        "pushes_per_s": 1000.0,
+                        "updates_per_s": 250.0,
+                    }
+                },
+            },
+        },
+    }
+
+
+def test_report_rows_targets_and_markers(tmp_path):
+    res = _fake_results()
+    rows = {(r["stage"], str(r["batch"])): r for r in bench_report.rows(res)}
+    assert rows[("depth 84x84", "4096")]["met"]  # 11x
+    assert rows[("depth 288x288", "4096")]["target"] == ">= 10x; fits"
+    phys = rows[("physics, one push (160 steps)", "4096")]
+    assert phys["met"] and phys["ratio"] == pytest.approx(4096 * 160 / 0.3 / 190e3)
+    assert not rows[("physics, one push (160 steps)", "1024")]["met"]  # 4.3x, but 819k steps/s
+    assert rows[("grasp detect 288x288", "4096")]["met"]  # 273k maps/s; 102k at 1024
+    assert not rows[("grasp detect 288x288", "1024")]["met"]
+    assert rows[("policy inference", "4096")]["met"]
+    assert rows[("env decision (physics + render + detect)", "4096")]["ratio"] == pytest.approx(
+        4096 / 0.5 / 640
+    )
+    assert not rows[("training", "1024")]["met"]  # 1.67x CleanRL
+    assert rows[("training, cost per push", "1024 -> 4096")]["ratio"] == pytest.approx(0.75)
+    split = {r["worlds"]: r for r in bench_report.split(res)}
+    assert split[4096]["other"] == pytest.approx(0.5 - 0.3 - 3.8e-3 - 0.015)
+    assert split[4096]["learning"] == pytest.approx(0.9 - 0.5)
+
+    md = tmp_path / "PERFORMANCE.md"
+    B, E = bench_report.BEGIN, bench_report.END
+    md.write_text(f"# Perf\n\nintro\n\n{B}\nold table\n{E}\n\n## Prose\nkept\n")
+    bench_report.write_markdown(md, bench_report.render(res, "plot.png"))
+    text = md.read_text()
+    assert "old table" not in text and "intro" in text and "## Prose\nkept" in text
+    assert text.count(bench_report.BEGIN) == 1 and "| stage | batch | ours |" in text
+    assert "missed" in text and "persistent cache hit" in text and "NVIDIA H100" in text
+    assert bench_report.plot(res, tmp_path / "plot.png")
+    assert (tmp_path / "plot.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
+    run = _load_run()
+    out = tmp_path / "r.md"
+    for argv in (
+        ["--stages", "physics,warp"],
+        ["--worlds", "1024,-4"],
+        ["--train-worlds", "0"],
+        ["--cpu-worlds", "0"],
+        ["--report-only", "--json", str(tmp_path / "none.json")],
+    ):
+        with pytest.raises(SystemExit) as e:
+            run.main([*argv, "--out", str(out), "--json", str(tmp_path / "none.json")])
+        assert e.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and "error:" in err
+    assert not any(tmp_path.iterdir())
+
+
+def test_report_only_regenerates_from_json(tmp_path):
+    run = _load_run()
+    j = tmp_path / "bench.json"
+    j.write_text(json.dumps(_fake_results()))
+    assert run.main(["--report-only", "--json", str(j), "--out", str(tmp_path / "p.md")]) == 0
+    assert "| env decision" in (tmp_path / "p.md").read_text()
+    assert (tmp_path / "bench_scaling.png").exists()
+
+
+def test_report_tolerates_incomplete_stages():
+    res = _fake_results()
+    res["stages"]["env"] = {"run": "r1", "error": "XlaRuntimeError: RESOURCE_EXHAUSTED"}
+    del res["stages"]["physics"]["c"]
+    del res["stages"]["detect"]["worlds"]["4096"]["median_s"]
+    text = bench_report.render(res)
+    assert "| env: error |" in text and "RESOURCE_EXHAUSTED" in text
+    assert "| detect: error |" in text and "incomplete results" in text
+    assert "| physics, one push (160 steps) | 4096 |" in text
+
+
+def test_merge_keeps_batches_a_later_call_did_not_measure():
+    t = {"median_s": 1.0, "times_s": [1.0]}
+    old = {"run": "a", "worlds": {"256": dict(t), "1024": dict(t)}, "compile": {"x@256": {}}}
+    new = {"worlds": {"1024": {"median_s": 0.5, "times_s": [0.5]}}, "compile": {"x@1024": {}}}
+    m = bench_report.merge_stage(old, new, "b")
+    assert m["run"] == "b" and set(m["compile"]) == {"x@256", "x@1024"}
+    assert m["worlds"]["256"]["run"] == "a" and m["worlds"]["1024"] == {**new["worlds"]["1024"]}
+    assert m["worlds"]["1024"]["run"] == "b"
+    failed = bench_report.merge_stage(m, {"error": "cut", "compile": {}}, "c")
+    assert failed["run"] == "b" and failed["last_error"] == "cut"
+    res = {"runs": {}, "stages": {"train": m}}
+    assert bench_report.used_runs(res) == {"a": ["train"], "b": ["train"]}
