@@ -89,6 +89,15 @@ class Args:
     """Decisions of every world per jitted training interval (one host read per interval)."""
     eval_seed: int = 1000
     """Seed of the evaluation episodes (arrangements and noise)."""
+    deadline: float = 1e9
+    """Seconds from launch by which training must end: parts that no longer fit are skipped
+    and training is shortened (for machines lent by the minute)."""
+    compile_allowance: float = 180.0
+    """Seconds reserved for a part's compile when fitting it before --deadline."""
+    no_eval: bool = False
+    """Train and save the policies only (evaluate later with --eval-only, e.g. on a CPU)."""
+    eval_only: bool = False
+    """Evaluate the saved policies of an earlier run in --out and add the metrics."""
     quick: bool = False
     """Tiny sizes and a small network: checks the script end to end on a CPU."""
 
@@ -342,17 +351,24 @@ def main(argv=None) -> int:
         return fail(f"--parts: unknown part(s) {bad or parts}; choose from main, gamma, input")
     if min(args.worlds, args.sweep_worlds, args.seeds, args.window) < 1:
         return fail("--worlds, --sweep-worlds, --seeds and --window must be >= 1")
-    if args.seconds <= 0 or args.sweep_seconds <= 0:
-        return fail("--seconds and --sweep-seconds must be > 0")
+    if args.seconds <= 0 or args.sweep_seconds <= 0 or args.deadline <= 0:
+        return fail("--seconds, --sweep-seconds and --deadline must be > 0")
     out = pathlib.Path(args.out)
-    if (out / "results.json").exists():
-        return fail(f"{out} already holds results: choose another --out")
+    if args.eval_only:
+        if not (out / "results.json").exists():
+            return fail(f"--eval-only: no results.json in {out}")
+    elif (out / "results.json").exists():
+        return fail(f"{out} already holds results: choose another --out (or --eval-only)")
 
     import jax
     import mujoco
 
+    if args.eval_only:
+        results = json.loads((out / "results.json").read_text())
+        evaluate_saved(out, results, args)
+        return 0
+
     from mjx_clutter import checkpoint as ckpt
-    from mjx_clutter import viz
     from mjx_clutter.config import EnvConfig, TD3Config, to_dict
 
     small = dict(trunk_channels=(8, 16), hidden=32, batch_size=16) if args.quick else {}
@@ -378,113 +394,128 @@ def main(argv=None) -> int:
         "args": dataclasses.asdict(args),
         "command": "python bench/reproduce.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "runs": {},
+        "skipped": [],
     }
     (out / "config.json").write_text(json.dumps(results["args"], indent=2))
     curves: list[dict] = []
 
     def save():
-        (out / "results.json").write_text(json.dumps(results, indent=2, default=float))
+        _save_results(out, results)
         if curves:
             with (out / "curves.csv").open("w", newline="") as f:
                 w = csv.DictWriter(f, fieldnames=list(curves[0]))
                 w.writeheader()
                 w.writerows(curves)
 
-    key = jax.random.PRNGKey
-    depth_actors, depth_labels, depth_cfg, depth_env = [], [], None, None
-    if "main" in parts:
-        cfg = td3_cfg(args.worlds, args.buffer_size, seed=0, gamma=0.5)
-        env_cfg = EnvConfig(input="depth")
+    def budget(seconds: float) -> float | None:
+        """Training seconds that still fit before --deadline (None: skip the part)."""
+        left = args.deadline - (time.perf_counter() - T_LAUNCH) - args.compile_allowance
+        return None if left < min(seconds, 20.0) else min(seconds, left)
+
+    def train_part(name, inp, cfg, labels, keys, gammas, seconds, seeds):
+        secs = budget(seconds)
+        if secs is None:
+            log(f"{name}: skipped, not enough time before --deadline")
+            results["skipped"].append(name)
+            return
+        env_cfg = EnvConfig(input=inp)
         actor, summ, _, env = train_runs(
-            "main", env_cfg, cfg, [key(0)], [0.5], args.seconds, args.pushes, args, curves
+            name, env_cfg, cfg, keys, gammas, secs, args.pushes, args, curves
         )
-        results["runs"]["main"] = {
-            "input": "depth",
-            "seed": 0,
-            "worlds": args.worlds,
-            "td3": to_dict(cfg),
-            **summ[0],
-        }
-        ckpt.save_policy(
-            str(out / "policy_depth"),
-            summ[0]["pushes"],
-            jax.tree.map(lambda x: x[0], actor),
-            cfg,
-            obs_shape=env.observation_size,
-            env_cfg=env_cfg,
-        )
-        depth_actors.append(actor)
-        depth_labels.append("main")
-        depth_cfg, depth_env = cfg, env
-        save()
-    if "gamma" in parts:
-        cfg = td3_cfg(args.sweep_worlds, args.buffer_size // 4, seed=1)
-        gammas = [g for g in GAMMAS for _ in range(args.seeds)]
-        seeds = [s for _ in GAMMAS for s in range(1, args.seeds + 1)]
-        pairs = list(zip(gammas, seeds, strict=True))
-        keys = [jax.random.fold_in(key(s), int(g * 100)) for g, s in pairs]
-        actor, summ, _, env = train_runs(
-            "gamma", EnvConfig(input="depth"), cfg, keys, gammas, args.sweep_seconds,
-            args.pushes, args, curves,
-        )  # fmt: skip
-        for r, (g, s) in enumerate(pairs):
-            results["runs"][f"gamma{g}_seed{s}"] = {
-                "input": "depth",
-                "seed": s,
-                "worlds": args.sweep_worlds,
+        for r, lab in enumerate(labels):
+            results["runs"][lab] = {
+                "input": inp,
+                "seed": seeds[r],
+                "worlds": cfg.num_envs,
                 "td3": to_dict(cfg),
                 **summ[r],
             }
-        depth_actors.append(actor)
-        depth_labels += [f"gamma{g}_seed{s}" for g, s in pairs]
-        if depth_cfg is None:
-            depth_cfg, depth_env = cfg, env
+            ckpt.save_policy(
+                str(out / "policies" / lab),
+                summ[r]["pushes"],
+                jax.tree.map(lambda x, r=r: x[r], actor),
+                cfg,
+                obs_shape=env.observation_size,
+                env_cfg=env_cfg,
+            )
         save()
 
-    def run_eval(env, cfg, actor_r, labels, record):
-        log(f"evaluating {len(labels)} run(s): {', '.join(labels)}")
-        per_run, traj, secs = evaluate_runs(env, cfg, actor_r, args, record)
-        for lab, m in zip(labels, per_run, strict=True):
-            results["runs"][lab]["eval"] = m
-            results["runs"][lab]["eval_seconds_all_runs"] = secs
-        log(f"evaluated in {secs:.1f} s")
-        save()
-        return traj
-
-    if depth_actors:
-        # Networks of the main run and the sweeps share a design, so one batch evaluates all.
-        actor_r = jax.tree.map(lambda *x: jax.numpy.concatenate(x), *depth_actors)
-        traj = run_eval(depth_env, depth_cfg, actor_r, depth_labels, record="main" in parts)
-        if traj is not None:
-            for w, name in ((0, "test1"), (1, "test2")):
-                frames = viz.frames_from_trajectory(traj, w)
-                if frames:
-                    viz.save_png(
-                        viz.episode_strip(frames, depth_env.cfg), out / f"strip_{name}.png"
-                    )
+    key = jax.random.PRNGKey
+    if "main" in parts:
+        cfg = td3_cfg(args.worlds, args.buffer_size, seed=0, gamma=0.5)
+        train_part("main", "depth", cfg, ["main"], [key(0)], [0.5], args.seconds, [0])
+    if "gamma" in parts:
+        cfg = td3_cfg(args.sweep_worlds, args.buffer_size // 4, seed=1)
+        pairs = [(g, s) for g in GAMMAS for s in range(1, args.seeds + 1)]
+        train_part(
+            "gamma", "depth", cfg, [f"gamma{g}_seed{s}" for g, s in pairs],
+            [jax.random.fold_in(key(s), int(g * 100)) for g, s in pairs],
+            [g for g, _ in pairs], args.sweep_seconds, [s for _, s in pairs],
+        )  # fmt: skip
     if "input" in parts:
         for inp in ("rgb", "rgbd"):
             cfg = td3_cfg(args.sweep_worlds, args.buffer_size // 4, seed=1)
-            keys = [jax.random.fold_in(key(s), 7) for s in range(1, args.seeds + 1)]
-            actor, summ, _, env = train_runs(
-                inp, EnvConfig(input=inp), cfg, keys, [0.5] * args.seeds, args.sweep_seconds,
-                args.pushes, args, curves,
+            seeds = list(range(1, args.seeds + 1))
+            train_part(
+                inp, inp, cfg, [f"{inp}_seed{s}" for s in seeds],
+                [jax.random.fold_in(key(s), 7) for s in seeds], [0.5] * len(seeds),
+                args.sweep_seconds, seeds,
             )  # fmt: skip
-            labels = [f"{inp}_seed{s}" for s in range(1, args.seeds + 1)]
-            for r, lab in enumerate(labels):
-                results["runs"][lab] = {
-                    "input": inp,
-                    "seed": r + 1,
-                    "worlds": args.sweep_worlds,
-                    "td3": to_dict(cfg),
-                    **summ[r],
-                }
-            save()
-            run_eval(env, cfg, actor, labels, record=False)
-    results["total_seconds"] = time.perf_counter() - T_LAUNCH
+    results["train_seconds_total"] = time.perf_counter() - T_LAUNCH
     save()
+    if not args.no_eval:
+        evaluate_saved(out, results, args)
     log(f"done: {out / 'results.json'}")
     return 0
+
+
+def _save_results(out: pathlib.Path, results: dict) -> None:
+    tmp = out / "results.json.tmp"
+    tmp.write_text(json.dumps(results, indent=2, default=float))
+    tmp.replace(out / "results.json")
+
+
+def evaluate_saved(out: pathlib.Path, results: dict, args: Args) -> None:
+    """Evaluate every trained run's saved policy (OUT/policies/<run>), one batch per input
+    type, and write the metrics and the main run's Test 1 / Test 2 strips."""
+    import jax
+
+    from mjx_clutter import checkpoint as ckpt
+    from mjx_clutter import viz
+    from mjx_clutter.env import ClutterEnv
+
+    t0 = time.perf_counter()
+    by_input: dict[str, list[str]] = {}
+    for lab, run in results["runs"].items():
+        by_input.setdefault(run["input"], []).append(lab)
+    for inp, labels in by_input.items():
+        labels = sorted(labels, key=lambda n: n != "main")  # the main run first: it is recorded
+        pols = [ckpt.restore_policy(str(out / "policies" / lab)) for lab in labels]
+        env_cfg = _env_cfg_of(out / "policies" / labels[0])
+        env = ClutterEnv(env_cfg)
+        actor_r = jax.tree.map(lambda *x: jax.numpy.stack(x), *[p.params for p in pols])
+        record = labels[0] == "main"
+        log(f"evaluating {len(labels)} {inp} run(s) on {jax.devices()[0].platform}")
+        per_run, traj, secs = evaluate_runs(env, pols[0].cfg, actor_r, args, record)
+        for lab, m in zip(labels, per_run, strict=True):
+            results["runs"][lab]["eval"] = m
+            results["runs"][lab]["eval_device"] = jax.devices()[0].device_kind
+        results.setdefault("eval_seconds", {})[inp] = secs
+        log(f"evaluated {inp} in {secs:.1f} s")
+        _save_results(out, results)
+        if record and traj is not None:
+            for w, name in ((0, "test1"), (1, "test2")):
+                frames = viz.frames_from_trajectory(traj, w)
+                if frames:
+                    viz.save_png(viz.episode_strip(frames, env.cfg), out / f"strip_{name}.png")
+    log(f"evaluation done in {time.perf_counter() - t0:.0f} s")
+
+
+def _env_cfg_of(policy_dir: pathlib.Path):
+    from mjx_clutter import checkpoint as ckpt
+    from mjx_clutter.config import EnvConfig, from_dict
+
+    return from_dict(EnvConfig, json.loads((policy_dir / ckpt.ENV_CONFIG_FILE).read_text()))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -499,7 +530,12 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict]]:
         if (d / "results.json").exists():
             r = json.loads((d / "results.json").read_text())
             info = {k: r.get(k) for k in ("date", "device", "jax", "mujoco", "command")}
-            info["total_seconds"] = r.get("total_seconds")
+            info["total_seconds"] = r.get("train_seconds_total")
+            info["eval_device"] = next(
+                (run.get("eval_device") for run in r["runs"].values() if "eval_device" in run),
+                None,
+            )
+            info["eval_seconds"] = sum(r.get("eval_seconds", {}).values()) or None
             for name, run in r["runs"].items():
                 runs[name] = run
                 meta[name] = info
@@ -549,13 +585,18 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
     seen = {}
     for name, m in meta.items():
         seen.setdefault(m["command"], (m, []))[1].append(name)
-    L += ["| runs | command | card | date | jax / mujoco | wall-clock of the command |"]
-    L += ["| --- | --- | --- | --- | --- | --- |"]
+    L += [
+        "| runs | command | trained on | date | jax / mujoco | wall-clock of training "
+        "(launch to last interval) | evaluated on (wall-clock) |"
+    ]
+    L += ["| --- | --- | --- | --- | --- | --- | --- |"]
     for cmd, (m, names) in seen.items():
-        tot = m.get("total_seconds")
+        tot, ev_s = m.get("total_seconds"), m.get("eval_seconds")
         L.append(
             f"| {', '.join(names)} | `{cmd}` | {m['device']} | {m['date']} | "
-            f"{m['jax']} / {m['mujoco']} | {'n/a' if tot is None else f'{tot:.0f} s'} |"
+            f"{m['jax']} / {m['mujoco']} | {'n/a' if tot is None else f'{tot:.0f} s'} | "
+            f"{m.get('eval_device') or 'n/a'}"
+            f"{'' if ev_s is None else f' ({ev_s:.0f} s)'} |"
         )
     L.append("")
 
