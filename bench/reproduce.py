@@ -408,9 +408,10 @@ def main(argv=None) -> int:
                 w.writerows(curves)
 
     def budget(seconds: float) -> float | None:
-        """Training seconds that still fit before --deadline (None: skip the part)."""
+        """Training seconds that still fit before --deadline (None, skip the part, when less
+        than half of them do)."""
         left = args.deadline - (time.perf_counter() - T_LAUNCH) - args.compile_allowance
-        return None if left < min(seconds, 20.0) else min(seconds, left)
+        return None if left < 0.5 * seconds else min(seconds, left)
 
     def train_part(name, inp, cfg, labels, keys, gammas, seconds, seeds):
         secs = budget(seconds)
