@@ -270,30 +270,10 @@ def _head(tree, n: int):
 
 
 def decision_schedule(env, state, action):
-    """The set-points and parked blocks of the decision `ClutterEnv.step` makes for one world:
-    a grasp where the current image has one and fewer than max_failed_grasps failed in a row,
-    else a push with `action` (f32[4]), park on a reset step; as env.step chooses them (it does
-    not return them). Returns (primitives.Schedule, parked bool[n_blocks])."""
-    from mjx_clutter import grasp as grasp_lib
-    from mjx_clutter import primitives as prim
-
-    cfg, info = env.cfg, state.info
-    g = info["grasp"]
-    can_grasp = g.found & (info["failed_in_row"] < cfg.max_failed_grasps)
-    needs_reset = info["needs_reset"]
-    do_grasp = ~needs_reset & can_grasp
-    do_push = ~needs_reset & ~can_grasp & ~info["grasp_only"]
-    height = info["height"]
-    xy, yaw, width_m = grasp_lib.grasp_to_table(g, height.shape[0], cfg.scene.table_size)
-    z_tip = env._grasp_depth(g, height)
-    sched = prim.select(
-        do_push,
-        prim.push_schedule(action, height, cfg),
-        prim.select(
-            do_grasp, prim.grasp_schedule(xy, yaw, width_m, z_tip, cfg), prim.park_schedule()
-        ),
-    )
-    return sched, ~info["active"]
+    """The set-points and parked blocks of the decision `ClutterEnv.step` makes for one world
+    (`ClutterEnv.decision_schedule`). Returns (primitives.Schedule, parked bool[n_blocks])."""
+    sched, *_ = env.decision_schedule(state.info, action)
+    return sched, ~state.info["active"]
 
 
 class Bench:

@@ -144,12 +144,7 @@ class ClutterEnv(Env):
         drop_rng = jax.random.fold_in(info["rng"], info["episode_index"])
         episode_index = info["episode_index"] + needs_reset
 
-        g = info["grasp"]
-        can_grasp = g.found & (info["failed_in_row"] < cfg.max_failed_grasps)
-        do_grasp = ~needs_reset & can_grasp
-        wants_push = ~needs_reset & ~can_grasp
-        # A grasp-only policy never pushes: where it would have to, the episode ends uncleared.
-        do_push = wants_push & ~info["grasp_only"]
+        sched, do_push, do_grasp, wants_push = self.decision_schedule(info, action)
 
         # Arrangement for a reset step; a reset also starts from clean solver state.
         drop_q, drop_active = scene.random_drop(drop_rng, lay, cfg)
@@ -163,20 +158,6 @@ class ClutterEnv(Env):
         data = data.replace(qpos=jnp.where(needs_reset, data.qpos.at[qadr].set(drop_q), data.qpos))
         active = jnp.where(needs_reset, drop_active, info["active"])
 
-        # The decision's set-points: push, grasp or park, chosen per world without a branch.
-        height = info["height"]
-        res = height.shape[0]
-        xy, yaw, width_m = grasp_lib.grasp_to_table(g, res, cfg.scene.table_size)
-        z_tip = self._grasp_depth(g, height)
-        sched = prim.select(
-            do_push,
-            prim.push_schedule(action, height, cfg),
-            prim.select(
-                do_grasp,
-                prim.grasp_schedule(xy, yaw, width_m, z_tip, cfg),
-                prim.park_schedule(),
-            ),
-        )
         data, _ = prim.rollout(self.mjx_model, data, sched, ~active, lay, cfg.decision_steps)
 
         # Outcomes: lifted blocks are removed, blocks off the table lost; both are parked.
@@ -280,6 +261,38 @@ class ClutterEnv(Env):
             done=done.astype(jnp.float32),
             info={**info, **new_info},
         )
+
+    def decision_schedule(self, info: dict, action: jax.Array):
+        """The decision that `step` takes in a state with this `info`, and its set-points.
+
+        A grasp where the current image has one and fewer than `max_failed_grasps` grasps failed
+        in a row; else a push with `action` f32[4] (none in grasp-only mode); the gripper parks
+        on a reset step. Chosen per world without a branch.
+
+        Returns:
+          (primitives.Schedule, do_push bool[], do_grasp bool[], wants_push bool[]); wants_push
+          is a push that grasp-only mode refused.
+        """
+        cfg = self.cfg
+        needs_reset = info["needs_reset"]
+        g = info["grasp"]
+        can_grasp = g.found & (info["failed_in_row"] < cfg.max_failed_grasps)
+        do_grasp = ~needs_reset & can_grasp
+        wants_push = ~needs_reset & ~can_grasp
+        # A grasp-only policy never pushes: where it would have to, the episode ends uncleared.
+        do_push = wants_push & ~info["grasp_only"]
+        height = info["height"]
+        xy, yaw, width_m = grasp_lib.grasp_to_table(g, height.shape[0], cfg.scene.table_size)
+        sched = prim.select(
+            do_push,
+            prim.push_schedule(action, height, cfg),
+            prim.select(
+                do_grasp,
+                prim.grasp_schedule(xy, yaw, width_m, self._grasp_depth(g, height), cfg),
+                prim.park_schedule(),
+            ),
+        )
+        return sched, do_push, do_grasp, wants_push
 
     # -- helpers --------------------------------------------------------------------------------
     def _initial_info(self, rng: jax.Array, h288: jax.Array, h84: jax.Array) -> dict:

@@ -8,7 +8,6 @@ an update at 84x84 costs about 9x more. Every other test uses 84x84.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 
@@ -373,9 +372,10 @@ def test_vmapped_runs_match_separate_runs():
         carry, m = interval_r(carry)
     assert env.step_traces == 1
     assert m["updates"].shape == (2,) and np.all(np.asarray(m["updates"]) > 0)
+    init, interval = td3.make_train(benv, cfg)  # gamma is data: one program for both runs
     for r, (k, g) in enumerate(zip(keys, gammas, strict=True)):
-        init, interval = td3.make_train(benv, dataclasses.replace(cfg, gamma=g))
         c1 = init(k)
+        c1 = c1.replace(train_state=c1.train_state.replace(gamma=jnp.float32(g)))
         for _ in range(3):
             c1, _ = interval(c1)
         ts1 = c1.train_state
