@@ -30,8 +30,9 @@ PAPER = {
     "test1": {"completion": 0.85, "grasp_rate": 0.742, "reward_per_step": 0.58, "episodes": 20},
     "test2": {"completion": 0.90, "grasp_rate": 0.728, "reward_per_step": 0.62, "episodes": 20},
 }
+# The paper's Table I gives the single-object rate (96%) in its "original" column only.
 PAPER_TABLE1 = {
-    ("single", "optimized"): 0.96,
+    ("single", "original"): 0.96,
     ("clutter", "original"): 0.54,
     ("clutter", "optimized"): 0.84,
 }

@@ -45,11 +45,10 @@ if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-PAPER = {
-    "table2": {0.5: (0.57, 0.94), 0.9: None, 0.99: None},  # (reward/step, completion)
-    "table3": {"rgb": (0.32, 0.76), "depth": (0.57, 0.94), "rgbd": (0.58, 0.92)},
-    "table4": {"test1": (0.742, 0.58, 0.85), "test2": (0.728, 0.62, 0.90)},  # grasp, r, compl.
-}
+from eval import PAPER, PAPER_TABLE1  # noqa: E402  (the paper's numbers: one copy, eval.py)
+
+PAPER_TABLE3 = {"rgb": (0.32, 0.76), "depth": (0.57, 0.94), "rgbd": (0.58, 0.92)}
+"""The paper's Table III: (reward per step, completion) per input type."""
 GAMMAS = (0.5, 0.9, 0.99)
 EVAL_LAYOUT = (("test1", 20), ("test2", 20), ("random", 50))
 """Episodes per run and scenario in evaluation (the paper's protocol)."""
@@ -586,11 +585,15 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
     seen = {}
     for name, m in meta.items():
         seen.setdefault(m["command"], (m, []))[1].append(name)
-    L += [
-        "| runs | command | trained on | date | jax / mujoco | wall-clock of training "
-        "(launch to last interval) | evaluated on (wall-clock) |"
-    ]
-    L += ["| --- | --- | --- | --- | --- | --- | --- |"]
+    L += (
+        []
+        if not seen
+        else [
+            "| runs | command | trained on | date | jax / mujoco | wall-clock of training "
+            "(launch to last interval) | evaluated on (wall-clock) |"
+        ]
+    )
+    L += [] if not seen else ["| --- | --- | --- | --- | --- | --- | --- |"]
     for cmd, (m, names) in seen.items():
         tot, ev_s = m.get("total_seconds"), m.get("eval_seconds")
         L.append(
@@ -603,13 +606,19 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
 
     if table1:
         L += ["## Table I: grasp rate of the detector alone", ""]
+        L += [
+            "No pushes: `single` drops one random block, `clutter` all eight; a world with no",
+            "grasp left is reset (the paper's protocol). Each run stops after the decision in",
+            "which the 50th grasp attempt began, so its parallel worlds finish their current",
+            "grasps: the attempt counts are at least 50. The detector and the physics are the",
+            "same code on a CPU and a GPU, and Table I has nothing learned in it.",
+            "",
+        ]
         L += ["| objects | mode | grasp attempts | grasp rate | paper | command |"]
         L += ["| --- | --- | --- | --- | --- | --- |"]
-        paper1 = {("single", "original"): 0.96, ("clutter", "original"): 0.54}
-        paper1[("clutter", "optimized")] = 0.84
         for t in sorted(table1, key=lambda t: (t["args"]["scenario"], t["args"]["grasp_mode"])):
             a, m = t["args"], t["metrics"]
-            pp = paper1.get((a["scenario"], a["grasp_mode"]))
+            pp = PAPER_TABLE1.get((a["scenario"], a["grasp_mode"]))
             L.append(
                 f"| {a['scenario']} | {a['grasp_mode']} | {m['grasp_attempts']} | "
                 f"{m['grasp_rate']:.3f} | {'-' if pp is None else pp} | `python eval.py "
@@ -643,8 +652,10 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             " paper (completion / grasp rate / reward) | uncleared: push limit / lost block |",
             "| --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
-        paper = {"random": "0.94 / - / 0.57", "test1": "0.85 / 0.742 / 0.58"}
-        paper["test2"] = "0.90 / 0.728 / 0.62"
+        paper = {
+            k: f"{v['completion']} / {v.get('grasp_rate', '-')} / {v['reward_per_step']}"
+            for k, v in PAPER.items()
+        }
         for scen in ("random", "test1", "test2"):
             e = r.get("eval", {}).get(scen)
             if not e:
@@ -687,7 +698,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
         L += ["| input | seeds | reward/step | completion | paper (reward / completion) |"]
         L += ["| --- | --- | --- | --- | --- |"]
         for k, names in inp.items():
-            pr = PAPER["table3"][k]
+            pr = PAPER_TABLE3[k]
             L.append(
                 f"| {k} | {len(names)} | {_ms([ev(n, 'random', 'reward_per_step') for n in names])}"
                 f" | {_ms([ev(n, 'random', 'completion') for n in names])} | {pr[0]} / {pr[1]} |"
@@ -699,7 +710,8 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
         L += ["| layout | runs | grasp rate | reward/step | completion | paper |"]
         L += ["| --- | --- | --- | --- | --- | --- |"]
         for scen in ("test1", "test2"):
-            pg, pr, pc = PAPER["table4"][scen]
+            pp = PAPER[scen]
+            pg, pr, pc = pp["grasp_rate"], pp["reward_per_step"], pp["completion"]
             L.append(
                 f"| {scen} | {', '.join(depth_names)} | "
                 + " | ".join(
