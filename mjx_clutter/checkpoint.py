@@ -207,6 +207,24 @@ def save_policy(
     return _save(workdir, step, items, cfg, env_cfg, obs_shape, action_dim, max_to_keep=1)
 
 
+def export_policy(workdir: str, out: str, step: int | None = None) -> str:
+    """Write the actor of a checkpoint in `workdir` (the newest step unless `step`) as a
+    policy-only checkpoint in `out` (`save_policy`), with the same configs. Returns its step
+    directory. Raises FileNotFoundError / ValueError as `restore` does."""
+    step = _existing_step(workdir, step)
+    meta = _read_meta(workdir, step)
+    env = meta["env"]
+    return save_policy(
+        out,
+        step,
+        _actor_params(workdir, step, meta),
+        meta["cfg"],
+        obs_shape=meta["obs_shape"],
+        action_dim=meta["action_dim"],
+        env_cfg=None if env is None else config_lib.from_dict(config_lib.EnvConfig, env),
+    )
+
+
 def _actor_params(workdir: str, step: int, meta: dict) -> Any:
     """The actor parameters of `step`, from a policy-only or a full checkpoint."""
     if os.path.isdir(os.path.join(os.path.abspath(workdir), str(step), "actor")):
@@ -308,3 +326,35 @@ def _sized_leaves(tree) -> list:
     """The leaves of `tree` that hold data, as a list: orbax refuses zero-size arrays (an
     mjx.Data has several, e.g. `act` of a model without activations)."""
     return [x for x in jax.tree.leaves(tree) if x.size]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m mjx_clutter.checkpoint export RUN OUT`: a policy-only copy of a run."""
+    import argparse
+    import sys
+
+    p = argparse.ArgumentParser(
+        prog="python -m mjx_clutter.checkpoint",
+        description="Export the actor of a training checkpoint as a small policy checkpoint "
+        "(what eval.py --checkpoint reads; a few MB instead of the full train state).",
+    )
+    sub = p.add_subparsers(dest="cmd", required=True)
+    e = sub.add_parser("export", help="write RUN's actor (and configs) to OUT")
+    e.add_argument("run", help="training workdir (train.py --workdir)")
+    e.add_argument("out", help="new directory for the policy checkpoint")
+    e.add_argument("--step", type=int, default=None, help="checkpoint step (default: newest)")
+    a = p.parse_args(argv)
+    if os.path.exists(a.out):
+        print(f"error: {a.out} exists; choose a new directory", file=sys.stderr)
+        return 2
+    try:
+        path = export_policy(a.run, a.out, a.step)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
