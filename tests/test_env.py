@@ -173,3 +173,15 @@ def test_finger_heights_used_for_descent(sim):
     g = grasp_lib.detect(h, env.cfg.grasp)
     z = env._grasp_depth(g, h)
     assert float(z) == pytest.approx(0.04 - env.cfg.grasp_depth, abs=1e-6)
+
+
+def test_initial_grasp_equals_detect_on_empty_map():
+    """init_state builds the empty grasp without running the detector (so init programs hold
+    none); it must be exactly what the detector says about an empty table."""
+    env = ClutterEnv(EnvConfig())
+    got = env.init_state(jax.random.PRNGKey(0)).info["grasp"]
+    want = jax.jit(lambda h: grasp_lib.detect(h, env.cfg.grasp))(jnp.zeros((288, 288)))
+    assert jax.tree.structure(got) == jax.tree.structure(want)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_array_equal(a, b)
