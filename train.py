@@ -3,11 +3,21 @@
     python train.py                                   # CPU default: 4 worlds, 400 pushes
     python train.py --num-envs 2048 --pushes 200000 --workdir runs/gpu   # on a GPU
     python train.py --workdir runs/cpu --resume --pushes 800              # continue a run
+    python train.py --num-envs 8192 --pushes 2000000 --devices 8 --workdir runs/gpu8  # 8 GPUs
 
 Writes into --workdir: orbax checkpoints (train state, replay buffer and world states, so a
 resumed run continues exactly), config.json and env_config.json beside them, metrics.csv and
 TensorBoard scalars (tb/). Bad input prints one line on stderr, exits with code 2, and
 overwrites nothing.
+
+Several devices (--devices N, default all visible): the worlds, the replay buffer and every
+minibatch are split over N devices and gradients are averaged over them: the training is that
+of one device up to float rounding (td3.make_train's "Several devices"; the physics of fewer
+worlds a device rounds differently, so the trajectories are equivalent, not equal).
+--num-envs, --buffer-size and --batch-size must divide by N. Several hosts: start one process per
+host with JAX_COORDINATOR_ADDRESS (host:port of process 0), JAX_NUM_PROCESSES and JAX_PROCESS_ID
+set (or under srun / mpirun); jax.distributed is then initialised and --devices counts every
+host's devices. Process 0 writes the logs; every process takes part in the checkpoints.
 """
 
 from __future__ import annotations
@@ -69,6 +79,8 @@ class Args:
     """Save a checkpoint every this many stored pushes (and at the end)."""
     resume: bool = False
     """Continue the run in --workdir from its latest checkpoint (its saved configs are used)."""
+    devices: int = 0
+    """Devices for data-parallel training; 0 = every visible device, 1 = one device."""
 
 
 # TD3 hyperparameters come straight from TD3Config (its defaults and field docs), as flags.
@@ -169,7 +181,14 @@ def main(argv=None) -> int:
         return fail("--checkpoint-every must be >= 1")
     if args.input not in ("depth", "rgb", "rgbd"):
         return fail(f"--input must be depth, rgb or rgbd, got {args.input!r}")
+    if args.devices < 0:
+        return fail("--devices must be >= 0 (0: every visible device)")
     workdir = pathlib.Path(args.workdir)
+
+    from mjx_clutter import sharding
+
+    # Before anything asks JAX for devices: join a multi-host job when the environment names one.
+    sharding.maybe_initialize_distributed()
 
     from mjx_clutter import checkpoint as ckpt
     from mjx_clutter.config import EnvConfig, TD3Config, dumps, from_dict
@@ -194,6 +213,19 @@ def main(argv=None) -> int:
         return fail(f"{workdir}: {e}")
 
     import jax
+
+    n_dev = args.devices or jax.device_count()
+    for flag in ("num_envs", "buffer_size", "batch_size"):
+        if getattr(td3_cfg, flag) % n_dev:
+            return fail(
+                f"--{flag.replace('_', '-')} {getattr(td3_cfg, flag)} does not divide by "
+                f"--devices {n_dev}"
+            )
+    if n_dev > jax.device_count():
+        return fail(f"--devices {n_dev}: only {jax.device_count()} devices visible")
+    mesh = None if n_dev == 1 else sharding.make_mesh(n_dev)
+    main_process = jax.process_index() == 0  # writes the logs (every process checkpoints)
+
     import numpy as np
     from tqdm import tqdm
 
@@ -205,7 +237,7 @@ def main(argv=None) -> int:
     except ValueError as e:
         return fail(str(e))
     benv = BatchedEnv(env, td3_cfg.num_envs)
-    init, train_interval = td3.make_train(benv, td3_cfg)
+    init, train_interval = td3.make_train(benv, td3_cfg, mesh=mesh)
     carry = init(jax.random.PRNGKey(td3_cfg.seed))
     interval = 0
     if args.resume:
@@ -214,18 +246,25 @@ def main(argv=None) -> int:
         except (FileNotFoundError, ValueError) as e:
             return fail(f"--resume: {e}")
 
-    workdir.mkdir(parents=True, exist_ok=True)
-    (workdir / ckpt.CONFIG_FILE).write_text(dumps(td3_cfg))
-    (workdir / ckpt.ENV_CONFIG_FILE).write_text(dumps(env_cfg))
     rows = _csv_rows(workdir / "metrics.csv", interval)
-    from tensorboardX import SummaryWriter
+    tb = None
+    if main_process:
+        workdir.mkdir(parents=True, exist_ok=True)
+        (workdir / ckpt.CONFIG_FILE).write_text(dumps(td3_cfg))
+        (workdir / ckpt.ENV_CONFIG_FILE).write_text(dumps(env_cfg))
+        from tensorboardX import SummaryWriter
 
-    tb = SummaryWriter(str(workdir / "tb"), purge_step=interval + 1 if args.resume else None)
+        tb = SummaryWriter(str(workdir / "tb"), purge_step=interval + 1 if args.resume else None)
 
     total = td3_cfg.total_pushes
     pushes = int(carry.train_state.pushes)
     bar = tqdm(
-        total=total, initial=min(pushes, total), unit="push", dynamic_ncols=True, desc="train"
+        total=total,
+        initial=min(pushes, total),
+        unit="push",
+        dynamic_ncols=True,
+        desc="train",
+        disable=not main_process,
     )
     recent = deque(maxlen=50)  # (cleared) of the last 50 episodes, for the running completion
     for r in rows:  # a resumed run picks the window up where it was
@@ -265,7 +304,7 @@ def main(argv=None) -> int:
         }
         rows.append(row)
         for k, v in row.items():
-            if k != "interval" and np.isfinite(v):
+            if tb is not None and k != "interval" and np.isfinite(v):
                 tb.add_scalar(k, v, interval)
         bar.update(min(pushes, total) - bar.n)
         bar.set_postfix(
@@ -277,12 +316,14 @@ def main(argv=None) -> int:
             ckpt.save_carry(
                 str(workdir), interval, carry, td3_cfg, env_cfg, obs_shape=env.observation_size
             )
-            _write_csv(workdir / "metrics.csv", rows)
+            if main_process:
+                _write_csv(workdir / "metrics.csv", rows)
             last_ckpt = pushes
     bar.close()
-    tb.close()
-    _write_csv(workdir / "metrics.csv", rows)
-    print(f"trained {pushes} pushes in {interval} intervals; checkpoint in {workdir}")
+    if main_process:
+        tb.close()
+        _write_csv(workdir / "metrics.csv", rows)
+        print(f"trained {pushes} pushes in {interval} intervals; checkpoint in {workdir}")
     return 0
 
 

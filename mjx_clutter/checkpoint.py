@@ -269,7 +269,11 @@ def save_carry(
     """Save a `td3.Carry` (train state, replay buffer and the worlds' states) as step `interval`.
 
     With all three a resumed run continues exactly as an uninterrupted one would (on the same
-    machine and software); `restore_policy` reads the same checkpoint for evaluation.
+    machine and software); `restore_policy` reads the same checkpoint for evaluation. A sharded
+    carry (`td3.make_train(..., mesh=...)`) is saved as its global arrays (orbax writes each
+    device's block; with several processes every process must call this) and `restore_carry`
+    lays them out as its `like` is, one device or any mesh: a run resumes on another device
+    count.
     """
     items = {
         "state": ocp.args.StandardSave(carry.train_state),

@@ -24,6 +24,12 @@ minibatch's statistics and updates the running averages (apply with `mutable=["b
 `train=False` uses the running averages (targets, actor loss, acting). The actor loss uses
 inference mode on purpose: in training mode a common shift of every action in the batch is
 normalised away, so dQ/da would vanish along it.
+
+Several devices: a critic built with `axis_name` (the mesh axis of `shard_map`) computes its
+training-mode batch statistics over the whole global minibatch (flax BatchNorm's `axis_name`:
+the per-device means of x and x^2 are averaged, one all-reduce of 2 x hidden floats a layer), so
+a minibatch split over devices is normalised exactly as on one device. Parameters and batch
+statistics have the same structure either way.
 """
 
 from __future__ import annotations
@@ -96,7 +102,7 @@ class Critic(nn.Module):
 
     State features (trunk output) and action features (Dense(hidden) of the action) each pass
     BatchNorm before concatenation; `train` (static) selects batch statistics (True) or running
-    averages (False).
+    averages (False); `axis_name` takes the batch statistics over that mesh axis too.
     """
 
     channels: Sequence[int] = (32, 64, 64)
@@ -104,14 +110,18 @@ class Critic(nn.Module):
     bn_momentum: float = 0.99
     train: bool = False
     head_layers: int = 2
+    axis_name: str | None = None
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
         train = self.train
         s = Trunk(self.channels, self.hidden)(obs)
-        s = nn.BatchNorm(use_running_average=not train, momentum=self.bn_momentum)(s)
+        bn = dict(
+            use_running_average=not train, momentum=self.bn_momentum, axis_name=self.axis_name
+        )
+        s = nn.BatchNorm(**bn)(s)
         a = nn.Dense(self.hidden)(action.astype(jnp.float32))
-        a = nn.BatchNorm(use_running_average=not train, momentum=self.bn_momentum)(a)
+        a = nn.BatchNorm(**bn)(a)
         x = jnp.concatenate([s, a], axis=-1)
         for _ in range(self.head_layers):
             x = nn.selu(nn.Dense(self.hidden)(x))
@@ -128,21 +138,26 @@ class TwinCritic(nn.Module):
     channels: Sequence[int] = (32, 64, 64)
     hidden: int = 256
     bn_momentum: float = 0.99
+    axis_name: str | None = None
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray, train: bool = False) -> jnp.ndarray:
         qs = [
-            Critic(self.channels, self.hidden, self.bn_momentum, train, name=f"q{i + 1}")(
-                obs, action
-            )
+            Critic(
+                self.channels, self.hidden, self.bn_momentum, train,
+                axis_name=self.axis_name, name=f"q{i + 1}",
+            )(obs, action)
             for i in range(2)
-        ]
+        ]  # fmt: skip
         return jnp.stack(qs)
 
 
-def make_networks(cfg, action_dim: int = 4) -> tuple[Actor, TwinCritic]:
-    """The actor and twin critic that a `TD3Config` describes."""
+def make_networks(
+    cfg, action_dim: int = 4, axis_name: str | None = None
+) -> tuple[Actor, TwinCritic]:
+    """The actor and twin critic that a `TD3Config` describes (`axis_name`: the critics'
+    BatchNorm statistics span that mesh axis, see the module docstring)."""
     channels = tuple(cfg.trunk_channels)
     actor = Actor(channels, cfg.hidden, action_dim)
-    critic = TwinCritic(channels, cfg.hidden, cfg.bn_momentum)
+    critic = TwinCritic(channels, cfg.hidden, cfg.bn_momentum, axis_name)
     return actor, critic

@@ -8,6 +8,12 @@ Shapes never depend on the mask: each row's slot is the exclusive cumulative sum
 masked-out rows are sent to an out-of-range slot and dropped by the scatter (`mode="drop"`).
 `sample(buf, rng, batch_size)` draws rows uniformly, with replacement, from the filled part.
 
+Several devices (`axis_name`, inside `shard_map`): the buffer is one global FIFO whose rows are
+split into equal blocks, device d holding rows [d n, (d + 1) n); pos and size are global and
+replicated. `insert` writes each stored row on the device that holds its global slot and
+`sample` draws the global indices, so the global buffer and the minibatch are the one-device
+ones (see their docstrings for the cost).
+
 Compact storage. Observations are stored encoded and decoded on sampling:
 - heights (m) as uint16 in units of `HEIGHT_UNIT` = 0.1 mm (range 0-6.5535 m, clipped; error at
   most 0.05 mm, far below the 4.8 mm pixel of the 84x84 map);
@@ -42,6 +48,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+
+from mjx_clutter import sharding
 
 HEIGHT_UNIT = 1e-4
 """Metres per uint16 step of a stored height (0.1 mm)."""
@@ -152,48 +160,62 @@ def init(capacity: int, obs_shape: tuple[int, ...], action_dim: int = 4) -> Repl
     )
 
 
-def insert(buf: ReplayBuffer, batch: Transition, mask: jnp.ndarray) -> ReplayBuffer:
+def insert(
+    buf: ReplayBuffer, batch: Transition, mask: jnp.ndarray, *, axis_name: str | None = None
+) -> ReplayBuffer:
     """Write the rows of `batch` where `mask` is True; fixed shapes, jittable.
 
     Args:
       buf: the buffer (capacity N).
       batch: `Transition` with leading axis B (B <= N), observations f32[B, H, W, C].
       mask: bool[B], rows to store (the env's `info["is_push"]`).
+      axis_name: inside `shard_map` over D devices: `buf` is this device's block of rows
+        [d n, (d + 1) n) of one global buffer of N = D n rows (its `pos` and `size` are the
+        global ones, equal on every device) and `batch`, `mask` are this device's rows of a
+        global batch of D B rows. Every device gathers the whole batch, encoded (2 bytes a
+        height pixel), and writes the rows whose global slot falls in its block: the global
+        buffer is, row for row, the one that one device would hold.
 
     Returns:
       The buffer with the k = sum(mask) rows written, in batch order, at rows
       pos, pos+1, ... (mod N); pos advanced by k (mod N), size = min(size + k, N).
     """
-    n = buf.capacity
+    enc = batch.replace(obs=encode_obs(batch.obs), next_obs=encode_obs(batch.next_obs))
+    n = buf.capacity  # rows held here
+    n_all, row0 = n, 0  # rows of the global buffer, first global row held here
+    if axis_name is not None:
+        # Bools travel as uint8 (not every collective backend takes them); `put` casts back.
+        enc = enc.replace(done=enc.done.astype(jnp.uint8))
+        enc, mask = jax.lax.all_gather((enc, mask.astype(jnp.uint8)), axis_name, tiled=True)
+        mask = mask.astype(bool)
+        n_all = n * sharding.axis_size(axis_name)
+        row0 = jax.lax.axis_index(axis_name) * n
     b = mask.shape[0]
-    if b > n:
-        raise ValueError(f"replay.insert: batch of {b} rows exceeds the capacity {n}")
+    if b > n_all:
+        raise ValueError(f"replay.insert: batch of {b} rows exceeds the capacity {n_all}")
     m = mask.astype(jnp.int32)
     offset = jnp.cumsum(m) - m  # slot of each stored row among this batch's stored rows
-    idx = jnp.where(mask, (buf.pos + offset) % n, n)  # n is out of range: dropped
+    local = (buf.pos + offset) % n_all - row0
+    # n is out of range: dropped (rows not stored, or stored in another device's block)
+    idx = jnp.where(mask & (local >= 0) & (local < n), local, n)
 
     def put(dst, src):
         return dst.at[idx].set(src.astype(dst.dtype), mode="drop")
 
     k = m.sum()
     return buf.replace(
-        obs=jax.tree.map(put, buf.obs, encode_obs(batch.obs)),
-        next_obs=jax.tree.map(put, buf.next_obs, encode_obs(batch.next_obs)),
-        action=put(buf.action, batch.action),
-        reward=put(buf.reward, batch.reward),
-        done=put(buf.done, batch.done),
-        pos=((buf.pos + k) % n).astype(jnp.int32),
-        size=jnp.minimum(buf.size + k, n).astype(jnp.int32),
+        obs=jax.tree.map(put, buf.obs, enc.obs),
+        next_obs=jax.tree.map(put, buf.next_obs, enc.next_obs),
+        action=put(buf.action, enc.action),
+        reward=put(buf.reward, enc.reward),
+        done=put(buf.done, enc.done),
+        pos=((buf.pos + k) % n_all).astype(jnp.int32),
+        size=jnp.minimum(buf.size + k, n_all).astype(jnp.int32),
     )
 
 
-def sample(buf: ReplayBuffer, rng: jax.Array, batch_size: int) -> Transition:
-    """Uniform sample with replacement of `batch_size` rows from the filled part.
-
-    Returns a `Transition` with decoded f32 observations [batch_size, H, W, C]. On an empty
-    buffer it returns row 0 (zeros) repeatedly; callers gate updates on `buf.size`.
-    """
-    idx = jax.random.randint(rng, (batch_size,), 0, jnp.maximum(buf.size, 1))
+def _take(buf: ReplayBuffer, idx: jnp.ndarray) -> Transition:
+    """Rows `idx` i32[B] of `buf`, observations decoded to f32."""
     take = lambda x: jnp.take(x, idx, axis=0)  # noqa: E731
     return Transition(
         obs=decode_obs(jax.tree.map(take, buf.obs)),
@@ -202,3 +224,38 @@ def sample(buf: ReplayBuffer, rng: jax.Array, batch_size: int) -> Transition:
         next_obs=decode_obs(jax.tree.map(take, buf.next_obs)),
         done=take(buf.done),
     )
+
+
+def sample(
+    buf: ReplayBuffer, rng: jax.Array, batch_size: int, *, axis_name: str | None = None
+) -> Transition:
+    """Uniform sample with replacement of `batch_size` rows from the filled part.
+
+    Returns a `Transition` with decoded f32 observations [batch_size, H, W, C]. On an empty
+    buffer it returns row 0 (zeros) repeatedly; callers gate updates on `buf.size`.
+
+    With `axis_name` (inside `shard_map` over D devices, `buf` one block of a global buffer as
+    in `insert`): the global row indices are drawn from `rng` exactly as one device draws them;
+    each device reads the drawn rows that it holds (zeros elsewhere) and a `psum_scatter`
+    leaves device d with minibatch rows [d b, (d + 1) b), b = batch_size / D: together the
+    devices hold the one-device minibatch, and what crosses devices is the minibatch (decoded,
+    f32), never the buffer.
+    """
+    idx = jax.random.randint(rng, (batch_size,), 0, jnp.maximum(buf.size, 1))
+    if axis_name is None:
+        return _take(buf, idx)
+    k = sharding.axis_size(axis_name)
+    if batch_size % k:
+        raise ValueError(f"replay.sample: batch_size {batch_size} does not split over {k}")
+    n = buf.capacity
+    local = idx - jax.lax.axis_index(axis_name) * n
+    own = (local >= 0) & (local < n)
+    rows = _take(buf, jnp.where(own, local, 0))
+    rows = rows.replace(done=rows.done.astype(jnp.int32))  # summed below: no bool psum
+
+    def mine(x):  # x + 0 is exact, so the sum over devices is the owner's row, bit for bit
+        return jnp.where(own.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.zeros_like(x))
+
+    rows = jax.tree.map(mine, rows)
+    rows = jax.lax.psum_scatter(rows, axis_name, scatter_dimension=0, tiled=True)
+    return rows.replace(done=rows.done.astype(bool))

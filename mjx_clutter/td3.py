@@ -12,6 +12,10 @@ critics, running averages for targets, the actor loss and acting.
 worlds under `lax.scan`, each one act -> env.step -> masked replay insert of the pushes ->
 gradient updates, with no host transfer inside.
 
+`make_train(env, cfg, mesh=...)` runs the same loop data-parallel over the devices of a mesh
+(`shard_map`; worlds, replay rows and minibatch rows split, gradients averaged), the one-device
+run up to float rounding: see its docstring.
+
 Env contract (a brax `Env` already batched over `num_envs`, e.g. `VmapWrapper(env, num_envs)`):
 - `reset(key)` (or `reset(keys[num_envs])` when the wrapper has no `batch_size`) and
   `step(state, action f32[num_envs, A])` return a `brax.envs.base.State` with
@@ -36,8 +40,10 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
 
-from mjx_clutter import replay
+from mjx_clutter import replay, sharding
 from mjx_clutter.config import TD3Config
 from mjx_clutter.networks import make_networks
 
@@ -139,8 +145,27 @@ def a3_mask(action_dim: int) -> jnp.ndarray:
     return jnp.ones((action_dim,), jnp.float32).at[A3].set(0.0)
 
 
+def _noise(sampler, rng: jax.Array, shape, axis_name: str | None, **kw) -> jnp.ndarray:
+    """`sampler(rng, shape, f32, **kw)` (a jax.random sampler) for this device's rows.
+
+    With `axis_name` (k devices, `shape[0]` rows each), the draw is made for all k * shape[0]
+    rows of the global batch and this device's block kept: k devices draw, row for row, what one
+    device draws. The redundant draw costs k x rows x A random numbers, nothing beside a step.
+    """
+    if axis_name is None:
+        return sampler(rng, shape, jnp.float32, **kw)
+    k = sharding.axis_size(axis_name)
+    full = sampler(rng, (shape[0] * k, *shape[1:]), jnp.float32, **kw)
+    return sharding.local_rows(full, axis_name)
+
+
 def target_policy_action(
-    action: jnp.ndarray, rng: jax.Array, noise_std: float, noise_clip: float
+    action: jnp.ndarray,
+    rng: jax.Array,
+    noise_std: float,
+    noise_clip: float,
+    *,
+    axis_name: str | None = None,
 ) -> jnp.ndarray:
     """Target-policy smoothing: clip(a + clip(eps, -c, c) * m, -1, 1), eps ~ N(0, std^2), m zero
     at a3.
@@ -148,8 +173,10 @@ def target_policy_action(
     Args:
       action: f32[B, A] target actor output pi'(s').
       rng: key of the noise (`noise_std * jax.random.normal(rng, action.shape)`).
+      axis_name: inside `shard_map`, `action` is this device's block of a global batch and eps
+        its rows of the global draw (see `_noise`).
     """
-    eps = noise_std * jax.random.normal(rng, action.shape, jnp.float32)
+    eps = noise_std * _noise(jax.random.normal, rng, action.shape, axis_name)
     eps = jnp.clip(eps, -noise_clip, noise_clip) * a3_mask(action.shape[-1])
     return jnp.clip(action + eps, -1.0, 1.0)
 
@@ -165,10 +192,12 @@ def td3_target(
     gamma: float,
     noise_std: float,
     noise_clip: float,
+    axis_name: str | None = None,
 ) -> jnp.ndarray:
     """Clipped double-Q target y = r + gamma (1 - done) min(Q1', Q2')(s', a~'), a pure function.
 
-    a~' = `target_policy_action(policy_fn(next_obs), rng, noise_std, noise_clip)` (no noise on a3).
+    a~' = `target_policy_action(policy_fn(next_obs), rng, noise_std, noise_clip, axis_name=...)`
+    (no noise on a3).
 
     Args:
       reward: f32[B]; done: bool/f32[B] (1 = no bootstrap); next_obs: [B, ...].
@@ -178,25 +207,27 @@ def td3_target(
     Returns:
       f32[B], gradient-stopped.
     """
-    a = target_policy_action(policy_fn(next_obs), rng, noise_std, noise_clip)
+    a = target_policy_action(policy_fn(next_obs), rng, noise_std, noise_clip, axis_name=axis_name)
     q = q_fn(next_obs, a)
     y = reward + gamma * (1.0 - done.astype(jnp.float32)) * jnp.minimum(q[0], q[1])
     return jax.lax.stop_gradient(y)
 
 
-def make_act(cfg: TD3Config, action_dim: int = 4) -> Callable:
+def make_act(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = None) -> Callable:
     """The acting function of the actor that `cfg` describes.
 
     Returns `act(actor_params, obs, rng, noise_std, noise_a3=False) -> f32[B, A]`:
     clip(pi(obs) + noise, -1, 1), Gaussian noise of std `noise_std` on every component, a3 only
     when `noise_a3` (training: `expl_noise`, a3 included; evaluation: `eval_noise`, a3 exact).
-    obs is f32[B, H, W, C]. Pure; jit it or call it inside a jitted function.
+    obs is f32[B, H, W, C]. Pure; jit it or call it inside a jitted function. With `axis_name`
+    (inside `shard_map`), obs is this device's block of the worlds and the noise its rows of the
+    draw one device would make for all of them.
     """
     actor, _ = make_networks(cfg, action_dim)
 
     def act(actor_params, obs, rng, noise_std, noise_a3: bool = False):
         a = actor.apply({"params": actor_params}, obs)
-        eps = noise_std * jax.random.normal(rng, a.shape, jnp.float32)
+        eps = noise_std * _noise(jax.random.normal, rng, a.shape, axis_name)
         if not noise_a3:
             eps = eps * a3_mask(action_dim)
         return jnp.clip(a + eps, -1.0, 1.0)
@@ -208,7 +239,7 @@ def _polyak(target, online, tau):
     return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
 
 
-def make_update(cfg: TD3Config, action_dim: int = 4) -> Callable:
+def make_update(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = None) -> Callable:
     """One TD3 gradient step on a minibatch: `update(ts, batch) -> (ts, metrics)`.
 
     batch is a `replay.Transition` of B = cfg.batch_size rows. Always a critic update; when the
@@ -216,9 +247,20 @@ def make_update(cfg: TD3Config, action_dim: int = 4) -> Callable:
     updates of all targets (target batch stats included). metrics: `critic_loss` (sum of both
     critics' MSE), `q_mean` (mean of Q1, Q2 on the batch), `actor_loss` (-mean Q1(s, pi(s)),
     0 when no actor step), `actor_update` (0/1), all f32[].
+
+    With `axis_name` (inside `shard_map` over k devices), batch is this device's block of B / k
+    rows of the global minibatch and `ts` is replicated. Each device takes the mean loss over
+    its rows; the gradients are averaged over devices (`pmean`), which is the gradient of the
+    mean over all B rows; the critics' BatchNorm statistics span all B rows (`networks`); the
+    target noise is the global draw's rows. Every device then applies the same Adam step to the
+    same averaged gradient, so parameters stay replicated, and equal the one-device ones up to
+    float rounding (sums in another order). Metrics are global means.
     """
-    actor, critic = make_networks(cfg, action_dim)
+    actor, critic = make_networks(cfg, action_dim, axis_name)
     actor_opt, critic_opt = _optimizers(cfg)
+
+    def mean(x):  # over all devices' rows (equal row counts: the mean of the per-device means)
+        return x if axis_name is None else jax.lax.pmean(x, axis_name)
 
     def update(ts: TrainState, batch: replay.Transition):
         rng, k_noise = jax.random.split(ts.rng)
@@ -233,6 +275,7 @@ def make_update(cfg: TD3Config, action_dim: int = 4) -> Callable:
         y = td3_target(
             batch.reward, batch.done, batch.next_obs, k_noise, policy_t, q_t,
             gamma=ts.gamma, noise_std=cfg.target_noise, noise_clip=cfg.target_noise_clip,
+            axis_name=axis_name,
         )  # fmt: skip
 
         def critic_loss(cp):
@@ -249,6 +292,10 @@ def make_update(cfg: TD3Config, action_dim: int = 4) -> Callable:
         (closs, (bstats, q_mean)), g = jax.value_and_grad(critic_loss, has_aux=True)(
             ts.critic_params
         )
+        # Each device's gradient covers its own uses of the parameters (the transpose of the
+        # BatchNorm pmean brings every device's loss into them); their mean over devices is the
+        # gradient of the mean loss over all rows.
+        closs, q_mean, g = mean(closs), mean(q_mean), mean(g)
         upd, copt = critic_opt.update(g, ts.critic_opt_state, ts.critic_params)
         ts = ts.replace(
             critic_params=optax.apply_updates(ts.critic_params, upd),
@@ -265,6 +312,7 @@ def make_update(cfg: TD3Config, action_dim: int = 4) -> Callable:
                 return -jnp.mean(critic.apply(cv, batch.obs, a, train=False)[0])
 
             aloss, ga = jax.value_and_grad(actor_loss)(ts.actor_params)
+            aloss, ga = mean(aloss), mean(ga)
             upd, aopt = actor_opt.update(ga, ts.actor_opt_state, ts.actor_params)
             ap = optax.apply_updates(ts.actor_params, upd)
             ts = ts.replace(
@@ -301,8 +349,15 @@ def updates_per_decision(cfg: TD3Config) -> int:
     return int(math.ceil(cfg.updates_per_step * cfg.num_envs - 1e-9))
 
 
-def make_train(env, cfg: TD3Config, *, donate: bool = True):
+def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = None):
     """The training loop over a batched brax env (see the module docstring's env contract).
+
+    Args:
+      env: the batched env (`num_envs` worlds).
+      cfg: the TD3 configuration.
+      donate: donate the input carry's buffers to `train_interval`.
+      mesh: None for one device, or a 1-D `jax.sharding.Mesh` of k devices (e.g.
+        `sharding.make_mesh(k)`) for data-parallel training; see "Several devices" below.
 
     Returns:
       init: `init(rng) -> Carry`, jitted: resets the worlds, fresh `TrainState`, empty buffer.
@@ -320,14 +375,60 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True):
         buffer_size, total_pushes, critic_steps; with `info["episode_done"]` (or
         `"episode_end"`): episodes and `episode/<key>`, sums over finished episodes of
         `info["episode"][key]`.
+
+    Several devices (`mesh` of k devices along one axis): the same loop, under `shard_map`, is
+    the one-device run split over devices, so the same config and seed give the same run up
+    to float rounding (a test checks it at k = 4). `num_envs`, `buffer_size` and `batch_size`
+    must divide by k. The `Carry` holds global arrays, sharded:
+      - worlds: device d steps worlds [d W, (d + 1) W), W = num_envs / k (`env.step` must not
+        depend on the batch size, as `VmapWrapper` and `env.BatchedEnv` do not); every leaf of
+        the env state has the leading world axis;
+      - replay buffer: device d holds rows [d N, (d + 1) N), N = buffer_size / k, of the one
+        global FIFO; the pushes of a decision are gathered to every device (encoded) and each
+        writes those whose global slot it holds (`replay.insert`), so the global buffer is the
+        one-device buffer row for row; its pos and size, like the train state, are replicated;
+      - minibatch: the global row indices are drawn from the one-device key; device d ends with
+        rows [d b, (d + 1) b), b = batch_size / k, of the one-device minibatch
+        (`replay.sample`: a gather and a psum_scatter of b x k rows);
+      - gradients: the mean over devices of the per-device mean-loss gradients (the gradient of
+        the global mean loss); the critics' BatchNorm uses the global minibatch's statistics
+        (flax's synchronised BatchNorm), not the per-device ones: per-device statistics, the
+        usual cheaper approximation, would make the normalisation, hence the run, depend on k,
+        and the exact form costs one all-reduce of 2 x hidden floats per BatchNorm layer;
+      - noise (exploration, warm-up actions, target smoothing): drawn for the whole batch from
+        the one-device key on every device, each keeping its rows;
+      - counters (pushes, update credit, decisions) and metrics: sums over devices, so updates
+        happen when and as often as on one device, and every device takes the same branch of
+        every update `lax.cond`.
+      `init` builds the carry with these shardings (the buffer is allocated block by block,
+      never whole on one device); a carry is a plain pytree of global arrays, so
+      `checkpoint.save_carry` / `restore_carry` work on it as on a one-device carry and a
+      checkpoint restores under either. What differs from one device: sums and means are
+      formed in another order (float rounding, which Adam's normalisation can amplify over
+      many steps), and the networks and `env.step` run on smaller batches. The worlds are the
+      same only for an env whose per-world floats do not depend on the batch size (the test's
+      probe env); XLA rounds MJX physics in a batch of W worlds differently from one of
+      k W (about 1e-5 in qpos after one decision, on CPU) and contacts amplify that, so a
+      clutter run on k devices is a statistically equivalent run, not the same trajectory.
     """
     n_env = cfg.num_envs
     action_dim = int(env.action_size)
-    act = make_act(cfg, action_dim)
-    update = make_update(cfg, action_dim)
+    axis = None if mesh is None else _mesh_axis(mesh)
+    if mesh is not None:
+        k = mesh.devices.size
+        for name in ("num_envs", "buffer_size", "batch_size"):
+            if getattr(cfg, name) % k:
+                raise ValueError(
+                    f"make_train: {name} {getattr(cfg, name)} does not divide by {k} devices"
+                )
+    act = make_act(cfg, action_dim, axis)
+    update = make_update(cfg, action_dim, axis)
     k_max = updates_per_decision(cfg)
     if cfg.buffer_size < n_env:
         raise ValueError(f"make_train: buffer_size {cfg.buffer_size} < num_envs {n_env}")
+
+    def total(x):  # over every device's worlds
+        return x if axis is None else jax.lax.psum(x, axis)
 
     def reset(rng):
         if getattr(env, "batch_size", None) is None:
@@ -345,6 +446,13 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True):
             )
         if "is_push" not in env_state.info:
             raise ValueError("make_train: env state.info must hold 'is_push' bool[num_envs]")
+        if axis is not None:
+            bad = [x.shape for x in jax.tree.leaves(env_state) if x.shape[:1] != (n_env,)]
+            if bad:
+                raise ValueError(
+                    f"make_train: with a mesh every env state leaf needs the leading world axis "
+                    f"{n_env} (split over devices); got leaves of shapes {bad[:3]}"
+                )
         ts = create_train_state(cfg, k_ts, tuple(obs_shape[1:]), action_dim)
         buf = replay.init(cfg.buffer_size, tuple(obs_shape[1:]), action_dim)
         return _strong(Carry(train_state=ts, env_state=env_state, buffer=buf))
@@ -354,7 +462,7 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True):
         rng, k_act, k_rand = jax.random.split(ts.rng, 3)
         obs = env_state.obs
         a_pol = act(ts.actor_params, obs, k_act, cfg.expl_noise, noise_a3=True)
-        a_rand = jax.random.uniform(k_rand, a_pol.shape, jnp.float32, -1.0, 1.0)
+        a_rand = _noise(jax.random.uniform, k_rand, a_pol.shape, axis, minval=-1.0, maxval=1.0)
         warm = ts.pushes < cfg.warmup_pushes
         action = jnp.where(warm, a_rand, a_pol)
 
@@ -367,8 +475,8 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True):
             next_obs=nstate.obs,
             done=nstate.done.astype(bool),
         )
-        buf = replay.insert(buf, trans, is_push)
-        n_push = is_push.sum().astype(jnp.int32)
+        buf = replay.insert(buf, trans, is_push, axis_name=axis)
+        n_push = total(is_push.sum().astype(jnp.int32))
         can_train = buf.size >= cfg.batch_size
         credit = ts.update_credit + jnp.where(can_train, cfg.updates_per_step * n_push, 0.0)
         ts = ts.replace(
@@ -384,7 +492,7 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True):
         def one_update(ts: TrainState, _):
             k_s, k_next = jax.random.split(ts.rng)
             # Sampled outside the cond, so that the (large) buffer is no operand of it.
-            batch = replay.sample(buf, k_s, cfg.batch_size)
+            batch = replay.sample(buf, k_s, cfg.batch_size, axis_name=axis)
 
             def do(ts, batch):
                 ts, m = update(ts.replace(rng=k_next), batch)
@@ -410,16 +518,16 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True):
             "actor_updates": um["actor_update"],
             "updates": n_upd,
             "pushes": n_push,
-            "push_reward_sum": jnp.sum(jnp.where(is_push, trans.reward, 0.0)),
+            "push_reward_sum": total(jnp.sum(jnp.where(is_push, trans.reward, 0.0))),
             "warmup": warm.astype(jnp.float32),
         }
         info = nstate.info
         done_key = next((k for k in EPISODE_DONE_KEYS if k in info), None)
         if done_key is not None:
             ep_done = info[done_key].astype(jnp.float32)
-            m["episodes"] = ep_done.sum()
+            m["episodes"] = total(ep_done.sum())
             for k, v in info.get("episode", {}).items():
-                m[f"episode/{k}"] = jnp.sum(v.astype(jnp.float32) * ep_done)
+                m[f"episode/{k}"] = total(jnp.sum(v.astype(jnp.float32) * ep_done))
         return Carry(train_state=ts, env_state=nstate, buffer=buf), m
 
     def train_interval(carry: Carry):
@@ -443,7 +551,39 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True):
         out.update(s)
         return _strong(carry), out
 
-    return jax.jit(init), jax.jit(train_interval, donate_argnums=(0,) if donate else ())
+    donate_argnums = (0,) if donate else ()
+    if mesh is None:
+        return jax.jit(init), jax.jit(train_interval, donate_argnums=donate_argnums)
+    specs = carry_specs(axis)
+    interval = sharding.shard_map(train_interval, mesh, in_specs=(specs,), out_specs=(specs, P()))
+    shardings = sharding.named(mesh, specs)
+    # The interval's output shardings are pinned to init's: shard_map leaves zero-size leaves
+    # (an mjx.Data has several) replicated, and a carry that comes back with other shardings
+    # than it went in with would compile the interval a second time.
+    return (
+        jax.jit(init, out_shardings=shardings),
+        jax.jit(
+            interval,
+            donate_argnums=donate_argnums,
+            out_shardings=(shardings, sharding.named(mesh, P())),
+        ),
+    )
+
+
+def _mesh_axis(mesh: Mesh) -> str:
+    if len(mesh.axis_names) != 1:
+        raise ValueError(f"make_train: the mesh needs one axis, got {mesh.axis_names}")
+    return mesh.axis_names[0]
+
+
+def carry_specs(axis: str) -> Carry:
+    """`PartitionSpec`s of a sharded `Carry` (a pytree prefix): worlds and replay rows split
+    along `axis`, the train state and the buffer's pos and size replicated."""
+    rows, rep = P(axis), P()
+    buf = replay.ReplayBuffer(
+        obs=rows, next_obs=rows, action=rows, reward=rows, done=rows, pos=rep, size=rep
+    )
+    return Carry(train_state=rep, env_state=rows, buffer=buf)
 
 
 def make_train_runs(env, cfg: TD3Config, runs: int, *, donate: bool = True):
