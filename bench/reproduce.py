@@ -604,6 +604,12 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
         )
     L.append("")
 
+    if not runs:
+        L += [
+            "No training run is reported here yet: `python bench/reproduce.py` on a GPU trains",
+            "and evaluates the runs of Tables II-IV, and `--report` adds them to this file.",
+            "",
+        ]
     if table1:
         L += ["## Table I: grasp rate of the detector alone", ""]
         L += [
