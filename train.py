@@ -105,7 +105,7 @@ CPU_DEFAULTS = {"buffer_size": 20_000}  # 20k depth transitions: about 0.56 GB
 
 def parse(argv=None) -> tuple[Args, dict]:
     """(run arguments, TD3 hyperparameters given as flags) from the command line."""
-    from mjx_clutter.config import TD3Config
+    from mjx_clutter.config import TD3Config, field_docs
 
     p = argparse.ArgumentParser(
         description=__doc__.split("\n")[0],
@@ -113,9 +113,9 @@ def parse(argv=None) -> tuple[Args, dict]:
         epilog=__doc__.split("\n", 2)[2],
     )
     td3 = TD3Config(**CPU_DEFAULTS)
-    fields = [(f, getattr(Args(), f.name), _field_docs(Args)) for f in dataclasses.fields(Args)]
+    fields = [(f, getattr(Args(), f.name), field_docs(Args)) for f in dataclasses.fields(Args)]
     fields += [
-        (f, getattr(td3, f.name), _field_docs(TD3Config))
+        (f, getattr(td3, f.name), field_docs(TD3Config))
         for f in dataclasses.fields(TD3Config)
         if f.name in TD3_FLAGS
     ]
@@ -139,20 +139,6 @@ def _int_tuple(text: str) -> tuple[int, ...]:
         return tuple(int(v) for v in text.split(","))
     except ValueError as e:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from e
-
-
-def _field_docs(cls) -> dict[str, str]:
-    """The docstring under each field of dataclass `cls` (the --help text)."""
-    import ast
-    import inspect
-
-    tree = ast.parse(inspect.getsource(cls))
-    body = tree.body[0].body
-    docs = {}
-    for a, b in zip(body, body[1:], strict=False):
-        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr):
-            docs[a.target.id] = b.value.value.strip()
-    return docs
 
 
 def fail(msg: str) -> int:

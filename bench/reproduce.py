@@ -121,7 +121,9 @@ def parse(argv=None) -> tuple[Args, tuple[list[str] | None, pathlib.Path]]:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=__doc__.split("\n", 2)[2],
     )
-    docs = _field_docs(Args)
+    from mjx_clutter.config import field_docs
+
+    docs = field_docs(Args)
     for f in dataclasses.fields(Args):
         flag = "--" + f.name.replace("_", "-")
         if f.type == "bool":
@@ -148,18 +150,6 @@ def parse(argv=None) -> tuple[Args, tuple[list[str] | None, pathlib.Path]]:
     if ns["quick"]:
         ns.update(QUICK)
     return Args(**ns), report
-
-
-def _field_docs(cls) -> dict[str, str]:
-    import ast
-    import inspect
-
-    body = ast.parse(inspect.getsource(cls)).body[0].body
-    return {
-        a.target.id: b.value.value.strip()
-        for a, b in zip(body, body[1:], strict=False)
-        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr)
-    }
 
 
 def fail(msg: str) -> int:

@@ -329,6 +329,19 @@ class TD3Config:
         _require(0 <= self.bn_momentum < 1, "bn_momentum", "must be in [0, 1)")
 
 
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of dataclass `cls` (what command lines show as --help)."""
+    import ast
+    import inspect
+
+    body = ast.parse(inspect.getsource(cls)).body[0].body
+    return {
+        a.target.id: b.value.value.strip()
+        for a, b in zip(body, body[1:], strict=False)
+        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr)
+    }
+
+
 def to_dict(cfg: Any) -> dict:
     """A config dataclass (nested) as plain JSON-able data."""
     return dataclasses.asdict(cfg)
