@@ -50,13 +50,9 @@ def compile_time(f, *args):
     t = time.perf_counter()
     c = jax.jit(f).lower(*args).compile()
     dt = time.perf_counter() - t
-    jax.block_until_ready(c(*args))
-    ts = []
-    for _ in range(3):
-        t = time.perf_counter()
-        jax.block_until_ready(c(*args))
-        ts.append(time.perf_counter() - t)
-    return dt, float(np.median(ts))
+    from mjx_clutter.evaluate import call_seconds
+
+    return dt, float(np.median(call_seconds(c, *args, repeats=3)))
 
 
 def probe_detect(n: int):

@@ -168,7 +168,7 @@ def log(msg: str) -> None:
 def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, curves):
     """Train R runs (R = len(keys)) in one program for `seconds` of wall-clock after compile.
 
-    Returns (actor params with a leading axis R, per-run summaries, the compile seconds).
+    Returns (actor params with a leading axis R, per-run summaries, the env).
     Appends one curve row per run and interval to `curves`.
     """
     import jax
@@ -241,7 +241,7 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
                 summary[r]["crossed_target_pushes"] = row["pushes"]
         pushes = min(int(mr["total_pushes"]) for mr in ms)
         if k % 5 == 0:
-            last = [c for c in curves[-n_runs:]]
+            last = curves[-n_runs:]
             log(
                 f"{name}: interval {k}, {pushes} pushes/run, {dt:.2f} s/interval, completion "
                 + " ".join(f"{c['completion']:.2f}" for c in last)
@@ -264,7 +264,7 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
             compile_and_first_interval_s=compile_s,
             pushes_per_s=float(tot_pushes[r]) / (train_s + compile_s),
         )
-    return actor, summary, compile_s, env
+    return actor, summary, env
 
 
 # ---------------------------------------------------------------------------------------------
@@ -409,7 +409,7 @@ def main(argv=None) -> int:
             results["skipped"].append(name)
             return
         env_cfg = EnvConfig(input=inp)
-        actor, summ, _, env = train_runs(
+        actor, summ, env = train_runs(
             name, env_cfg, cfg, keys, gammas, secs, args.pushes, args, curves
         )
         for r, lab in enumerate(labels):

@@ -254,13 +254,9 @@ def _footprint(compiled) -> dict | None:
 def timed(f, *args, reps: int, warm: int = 1) -> dict:
     """Median of `reps` calls of f(*args) after `warm` untimed calls, each waited for with
     `jax.block_until_ready`. Returns {"median_s": s, "times_s": [s, ...]}."""
-    for _ in range(warm):
-        jax.block_until_ready(f(*args))
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        ts.append(time.perf_counter() - t)
+    from mjx_clutter.evaluate import call_seconds
+
+    ts = call_seconds(f, *args, repeats=reps, warm=warm)
     return {"median_s": float(np.median(ts)), "times_s": ts}
 
 
@@ -542,20 +538,12 @@ def stage_env(b: Bench) -> None:
     ctrl = bench_cpu.schedule_ctrl(sched.times, sched.values, env.cfg.decision_steps)
     states = bench_cpu.initial_states(env.mj_model, data.qpos, data.qvel, sched.values[:, 0])
     m = env.mj_model
-    g = env.cfg.grasp
     init = (
         scene.build_xml(env.cfg.scene),
         [scene_body(m, i) for i in range(env.layout.n_blocks)],
         env.layout.block_geom,
         np.array(env.renderer.geomgroup, np.uint8),
-        (
-            g.height_threshold,
-            g.tau,
-            g.delta_px,
-            g.finger_clearance_px,
-            g.finger_thickness_px,
-            g.finger_width_px,
-        ),
+        cv_rule_args(env.cfg.grasp),
         (rc.grasp_res, rc.policy_res),
         rc.table_size,
     )
@@ -567,6 +555,19 @@ def stage_env(b: Bench) -> None:
     log(
         f"  CPU pipeline, {a.threads} processes, {k} worlds: "
         f"{cpu['decisions_per_s']:,.1f} decisions/s"
+    )
+
+
+def cv_rule_args(g) -> tuple:
+    """`bench_cpu.cv_detect`'s arguments after the height map, from a GraspConfig: threshold
+    (m), tau (m), delta, finger clearance, thickness and width (px)."""
+    return (
+        g.height_threshold,
+        g.tau,
+        g.delta_px,
+        g.finger_clearance_px,
+        g.finger_thickness_px,
+        g.finger_width_px,
     )
 
 
@@ -591,17 +592,9 @@ def stage_detect(b: Bench) -> None:
             out["jax_found_fraction"] = float(np.mean(np.asarray(f(h).found)))
         log(f"  detect {n} maps: {n / t['median_s']:,.0f} maps/s")
         b.flush()
-    g = env.cfg.grasp
     ncv = min(1024, max(a.worlds))
     maps = np.asarray(sc["h288"][:ncv])
-    args = (
-        g.height_threshold,
-        g.tau,
-        g.delta_px,
-        g.finger_clearance_px,
-        g.finger_thickness_px,
-        g.finger_width_px,
-    )
+    args = cv_rule_args(env.cfg.grasp)
     cv = bench_cpu.opencv_all_cores(maps, args, a.threads)
     k = min(64, ncv)
     t = time.perf_counter()

@@ -275,6 +275,19 @@ def format_report(title: str, results: list[tuple[str, dict]], paper: dict | Non
     return "\n".join(lines) + "\n"
 
 
+def call_seconds(f: Callable, *args, repeats: int, warm: int = 1) -> list[float]:
+    """Wall-clock seconds of `repeats` calls of f(*args), each waited for with
+    `jax.block_until_ready`, after `warm` untimed calls (the first one compiles)."""
+    for _ in range(warm):
+        jax.block_until_ready(f(*args))
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        ts.append(time.perf_counter() - t)
+    return ts
+
+
 def timing(policy_act: Callable | None, env: ClutterEnv, batch: int = 1024, repeats: int = 5):
     """Latency (s, median of `repeats` after a warm-up) of one push decision (policy on one
     84x84 image) and one grasp detection (one 288x288 map), and per image in a batch."""
@@ -287,13 +300,7 @@ def timing(policy_act: Callable | None, env: ClutterEnv, batch: int = 1024, repe
     det = jax.jit(jax.vmap(lambda m: grasp_lib.detect(m, env.cfg.grasp)))
 
     def med(f, *a):
-        jax.block_until_ready(f(*a))
-        ts = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            jax.block_until_ready(f(*a))
-            ts.append(time.perf_counter() - t)
-        return float(np.median(ts))
+        return float(np.median(call_seconds(f, *a, repeats=repeats)))
 
     out = {
         "grasp_detect_single_s": med(det, h[:1]),
