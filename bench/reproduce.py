@@ -512,9 +512,10 @@ def _env_cfg_of(policy_dir: pathlib.Path):
 # Report
 
 
-def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict]]:
-    """Merged runs, curve rows, run metadata per run and Table I results from output dirs."""
-    runs, curves, meta, table1 = {}, [], {}, []
+def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dict]]:
+    """Merged runs, curve rows, run metadata per run, Table I results and baseline episode runs
+    (eval.py without --grasp-trials) from output dirs."""
+    runs, curves, meta, table1, baselines = {}, [], {}, [], []
     for d in dirs:
         d = pathlib.Path(d)
         if (d / "results.json").exists():
@@ -538,10 +539,12 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict]]:
         elif (d / "metrics.json").exists():
             m = json.loads((d / "metrics.json").read_text())
             cfg = json.loads((d / "config.json").read_text())
-            table1.append({"metrics": m, "args": cfg["args"]})
+            # eval.py writes Table I grasp trials and episode runs (baseline policies) alike.
+            dest = table1 if cfg["args"].get("grasp_trials") else baselines
+            dest.append({"metrics": m, "args": cfg["args"]})
         else:
             raise FileNotFoundError(f"{d}: neither results.json nor metrics.json")
-    return runs, curves, meta, table1
+    return runs, curves, meta, table1, baselines
 
 
 def _ms(values: list[float]) -> str:
@@ -560,7 +563,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
     """docs/RESULTS.md tables and docs/learning_curves.png from reproduce (and Table I
     eval.py) output directories."""
     try:
-        runs, curves, meta, table1 = _load(dirs)
+        runs, curves, meta, table1, baselines = _load(dirs)
     except (FileNotFoundError, KeyError, json.JSONDecodeError) as e:
         return fail(str(e))
     out_md = out_md or ROOT / "docs" / "RESULTS.md"
@@ -620,6 +623,30 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                 f"{m['grasp_rate']:.3f} | {'-' if pp is None else pp} | `python eval.py "
                 f"--grasp-trials {a['grasp_trials']} --scenario {a['scenario']} --grasp-mode "
                 f"{a['grasp_mode']} --seed {a['seed']}` |"
+            )
+        L.append("")
+
+    if baselines:
+        L += ["## Baselines: nothing learned", ""]
+        L += [
+            "The same environment and detector with pushes that nothing learned: uniform random",
+            "push actions (`random-push`) or no pushes at all (`grasp-only`: an episode that",
+            "needs a push ends uncleared). A trained policy has to beat these rows.",
+            "",
+            "| policy | scenario | episodes | completion | grasp rate | reward/step |"
+            " action efficiency | command |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        order = {"random": 0, "test1": 1, "test2": 2}
+        for b in sorted(
+            baselines, key=lambda b: (b["args"]["policy"], order.get(b["args"]["scenario"], 3))
+        ):
+            a, m = b["args"], b["metrics"]
+            L.append(
+                f"| {a['policy']} | {a['scenario']} | {m['episodes']} | {m['completion']:.3f} | "
+                f"{m['grasp_rate']:.3f} | {m['reward_per_step']:.3f} | "
+                f"{m['action_efficiency']:.3f} | `python eval.py --policy {a['policy']} "
+                f"--scenario {a['scenario']} --episodes {a['episodes']} --seed {a['seed']}` |"
             )
         L.append("")
 

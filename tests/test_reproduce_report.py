@@ -1,0 +1,145 @@
+"""bench/reproduce.py's report, from small hand-written result files (no JAX work): every table
+shows the numbers of its runs beside the paper's, and bad input fails with one line."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import pathlib
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def repro():
+    spec = importlib.util.spec_from_file_location(
+        "bench_reproduce", ROOT / "bench" / "reproduce.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # its dataclass looks its module up while being built
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _metrics(completion, grasp_rate, reward, eff, episodes):
+    return {
+        "completion": completion,
+        "grasp_rate": grasp_rate,
+        "reward_per_step": reward,
+        "action_efficiency": eff,
+        "episodes": episodes,
+        "push_limit": 1,
+        "lost": 0,
+    }
+
+
+def _results(tmp_path):
+    """A reproduce output dir with the main run and two gamma runs (0.5 and 0.9)."""
+    d = tmp_path / "repro"
+    d.mkdir()
+    ev = {
+        "random": _metrics(0.98, 0.95, 0.6, 0.8, 50),
+        "test1": _metrics(0.95, 0.9, 0.7, 0.5, 20),
+        "test2": _metrics(1.0, 0.85, 0.65, 0.6, 20),
+    }
+    run = {
+        "input": "depth",
+        "worlds": 1024,
+        "pushes": 123456,
+        "updates": 30864,
+        "train_seconds": 120.0,
+        "compile_and_first_interval_s": 70.0,
+        "crossed_target_s": 95.5,
+        "crossed_target_pushes": 40960,
+    }
+    runs = {
+        "main": {**run, "seed": 0, "gamma": 0.5, "eval": ev},
+        "gamma0.5_seed1": {
+            **run,
+            "seed": 1,
+            "gamma": 0.5,
+            "eval": {**ev, "random": _metrics(0.90, 0.9, 0.5, 0.7, 50)},
+        },
+        "gamma0.9_seed1": {
+            **run,
+            "seed": 1,
+            "gamma": 0.9,
+            "eval": {**ev, "random": _metrics(0.80, 0.9, 0.4, 0.7, 50)},
+        },
+    }
+    res = {
+        "date": "2026-12-14",
+        "device": "NVIDIA H100 80GB HBM3",
+        "jax": "0.8.0",
+        "mujoco": "4.0.1",
+        "command": "python bench/reproduce.py --parts main,gamma",
+        "train_seconds_total": 400.0,
+        "eval_seconds": {"depth": 60.0},
+        "runs": runs,
+    }
+    (d / "results.json").write_text(json.dumps(res))
+    return d
+
+
+def _eval_dir(tmp_path, name, args, metrics):
+    d = tmp_path / name
+    d.mkdir()
+    (d / "metrics.json").write_text(json.dumps(metrics))
+    (d / "config.json").write_text(json.dumps({"args": args}))
+    return d
+
+
+def test_report_tables(tmp_path, repro):
+    res = _results(tmp_path)
+    t1 = _eval_dir(
+        tmp_path,
+        "t1",
+        {"grasp_trials": 50, "scenario": "single", "grasp_mode": "original", "seed": 0},
+        {"grasp_attempts": 50, "grasp_rate": 0.98},
+    )
+    base = _eval_dir(
+        tmp_path,
+        "base",
+        {"grasp_trials": None, "policy": "random-push", "scenario": "test1", "episodes": 20,
+         "seed": 1000},
+        _metrics(0.0, 0.963, 0.088, 0.098, 20),
+    )  # fmt: skip
+    md = tmp_path / "RESULTS.md"
+    assert repro.write_report([str(res), str(t1), str(base)], md) == 0
+    text = md.read_text()
+    lines = text.splitlines()
+
+    def row(prefix):
+        hits = [ln for ln in lines if ln.startswith(prefix)]
+        assert len(hits) == 1, (prefix, hits)
+        return [c.strip() for c in hits[0].strip("|").split("|")]
+
+    # Table I: the paper's 96% sits beside the single-object original-mode row.
+    assert row("| single | original |")[2:5] == ["50", "0.980", "0.96"]
+    # The baseline row, with the command that reproduces it.
+    b = row("| random-push | test1 |")
+    assert b[2:7] == ["20", "0.000", "0.963", "0.088", "0.098"]
+    assert "--policy random-push --scenario test1 --episodes 20 --seed 1000" in b[7]
+    # The main run: the crossing time from launch and its evaluation beside the paper's.
+    assert "96 s after launch, compile included, at 40,960 pushes" in text
+    m = row("| test1 | 20 |")
+    assert m[2:6] == ["0.950", "0.900", "0.700", "0.500"]
+    assert m[6] == "0.85 / 0.742 / 0.58"
+    # Table II: gamma 0.5 pools its seed runs (one here, so no spread); 0.9 has its own row.
+    assert row("| 0.5 | 1 |")[2] == "0.900"
+    assert row("| 0.9 | 1 |")[2] == "0.800"
+    # Table IV pools the main run and the gamma-0.5 runs: mean +- sample std over 2 runs.
+    t4 = row("| test1 | main, gamma0.5_seed1 |")
+    assert t4[2] == "0.900 +- 0.000 (n=2)" and t4[4] == "0.950 +- 0.000 (n=2)"
+    # The run's card and wall-clocks.
+    assert "| NVIDIA H100 80GB HBM3 | 2026-12-14 |" in text and "400 s" in text
+
+
+def test_report_bad_dir(tmp_path, repro, capsys):
+    md = tmp_path / "RESULTS.md"
+    assert repro.write_report([str(tmp_path / "missing")], md) == 2
+    assert not md.exists()
+    assert "neither results.json nor metrics.json" in capsys.readouterr().err
