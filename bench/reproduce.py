@@ -631,7 +631,8 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
         L += [
             "The same environment and detector with pushes that nothing learned: uniform random",
             "push actions (`random-push`) or no pushes at all (`grasp-only`: an episode that",
-            "needs a push ends uncleared). A trained policy has to beat these rows.",
+            "needs a push ends uncleared). A trained policy has to beat these rows. They ran on",
+            "a CPU: the same code as on a GPU, and nothing in them is learned.",
             "",
             "| policy | scenario | episodes | completion | grasp rate | reward/step |"
             " action efficiency | command |",
@@ -642,10 +643,13 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             baselines, key=lambda b: (b["args"]["policy"], order.get(b["args"]["scenario"], 3))
         ):
             a, m = b["args"], b["metrics"]
+            vals = " | ".join(
+                _ms([m[k]]) if m[k] == m[k] else "-"  # NaN: no grasp or no push to count
+                for k in ("completion", "grasp_rate", "reward_per_step", "action_efficiency")
+            )
             L.append(
-                f"| {a['policy']} | {a['scenario']} | {m['episodes']} | {m['completion']:.3f} | "
-                f"{m['grasp_rate']:.3f} | {m['reward_per_step']:.3f} | "
-                f"{m['action_efficiency']:.3f} | `python eval.py --policy {a['policy']} "
+                f"| {a['policy']} | {a['scenario']} | {m['episodes']} | {vals} | "
+                f"`python eval.py --policy {a['policy']} "
                 f"--scenario {a['scenario']} --episodes {a['episodes']} --seed {a['seed']}` |"
             )
         L.append("")
