@@ -650,7 +650,10 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             L.append(
                 f"| {a['policy']} | {a['scenario']} | {m['episodes']} | {vals} | "
                 f"`python eval.py --policy {a['policy']} "
-                f"--scenario {a['scenario']} --episodes {a['episodes']} --seed {a['seed']}` |"
+                f"--scenario {a['scenario']} --episodes {a['episodes']} --seed {a['seed']}"
+                # The worlds' keys come from the seed split over the worlds: part of the recipe.
+                + ("" if a.get("num_envs") is None else f" --num-envs {a['num_envs']}")
+                + "` |"
             )
         L.append("")
 

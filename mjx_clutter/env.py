@@ -141,8 +141,10 @@ class ClutterEnv(Env):
         needs_reset = info["needs_reset"]
         # Arrangement k of a world comes from its own key and k alone, so the same seed gives
         # the same arrangements whatever the actions (and policies compare on equal ground).
+        # A world's episodes are episode_index, + episode_stride, ...: evaluation numbers the
+        # episodes of all its worlds in one sequence, so they do not depend on the world count.
         drop_rng = jax.random.fold_in(info["rng"], info["episode_index"])
-        episode_index = info["episode_index"] + needs_reset
+        episode_index = info["episode_index"] + needs_reset * info["episode_stride"]
 
         sched, do_push, do_grasp, wants_push = self.decision_schedule(info, action)
 
@@ -309,6 +311,7 @@ class ClutterEnv(Env):
         return {
             "rng": rng,
             "episode_index": z,
+            "episode_stride": z + 1,
             "height": h288,
             "h84": h84,
             "grasp": g,

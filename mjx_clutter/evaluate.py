@@ -91,7 +91,8 @@ def run_episodes(
         uniform random pushes (never consulted, there is nothing to consult).
       episodes: how many episodes count.
       num_envs: parallel worlds.
-      seed: seed of the arrangements and of the policy's noise.
+      seed: seed of the arrangements (episode e is drawn from the seed and e alone, whatever
+        num_envs) and of the policy's noise.
       grasp_only: never push (the grasp-only baseline and the Table I grasp check).
       objects: a fixed arrangement for every world (list of objects), or None.
       world_objects: instead, one arrangement (or None: the env's scenario) per world, so that
@@ -117,6 +118,13 @@ def run_episodes(
                 f"({len(world_objects)} for {episodes} episodes in {num_envs} worlds)"
             )
         state = init_worlds(env, keys, world_objects, grasp_only)
+    # Episode e (= round * num_envs + world) is drawn from the seed and e alone: the same seed
+    # gives the same arrangements whatever the world count (so on a CPU and on a GPU).
+    info = dict(state.info)
+    info["rng"] = jnp.broadcast_to(world_rng, (num_envs, *world_rng.shape))
+    info["episode_index"] = jnp.arange(num_envs, dtype=jnp.int32)
+    info["episode_stride"] = jnp.full(num_envs, num_envs, jnp.int32)
+    state = state.replace(info=info)
     k_rec = min(record, num_envs)
     step = _step_fn(env)
     random_actions = jax.jit(

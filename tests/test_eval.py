@@ -3,10 +3,11 @@
 import json
 import math
 
+import jax
 import pytest
 
 import eval as eval_cli
-from mjx_clutter import evaluate
+from mjx_clutter import evaluate, scene
 from mjx_clutter.config import EnvConfig
 from mjx_clutter.env import EPISODE_KEYS, ClutterEnv
 
@@ -113,11 +114,28 @@ def baseline_runs():
     kw = dict(episodes=2, num_envs=2, seed=5, record=1, objects=objects)
     rand = evaluate.run_episodes(env, None, **kw)
     only = evaluate.run_episodes(env, None, grasp_only=True, **kw)
-    return rand, only
+    # Random clutter, two rounds of the two worlds (grasp-only: short episodes).
+    drops = evaluate.run_episodes(env, None, episodes=4, num_envs=2, seed=7, grasp_only=True)
+    return rand, only, drops
+
+
+def test_episode_arrangements_follow_the_seed_alone(baseline_runs):
+    """Episode e of a run with seed s is the random drop of fold_in(split(PRNGKey(s))[0], e),
+    whatever the world count: its block count matches that drop's."""
+    env = ClutterEnv(EnvConfig())
+    world_rng = jax.random.split(jax.random.PRNGKey(7))[0]
+    rows = baseline_runs[2].rows
+    assert [r["episode"] for r in rows] == [0, 1, 2, 3]
+    want = [
+        int(scene.random_drop(jax.random.fold_in(world_rng, e), env.layout, env.cfg)[1].sum())
+        for e in range(4)
+    ]
+    assert [r["n_blocks"] for r in rows] == want
+    assert len(set(want)) > 1  # the seed draws different arrangements
 
 
 def test_baselines_rows_add_up_and_repeat(baseline_runs):
-    rand, only = baseline_runs
+    rand, only, _ = baseline_runs
     assert [r["episode"] for r in rand.rows] == [0, 1]
     for res in (rand, only):
         m = res.metrics
