@@ -109,6 +109,14 @@ def _restore(workdir: str, step: int, items: dict, what: str) -> dict:
         ) from e
 
 
+def _here(abstract: Any) -> Any:
+    """`abstract` (ShapeDtypeStructs) placed on this process's first device: without a target
+    sharding orbax restores onto the devices that saved, so a GPU checkpoint would not load on
+    a CPU."""
+    dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=dev), abstract)
+
+
 def _existing_step(workdir: str, step: int | None) -> int:
     if not os.path.isdir(workdir):
         raise FileNotFoundError(f"checkpoint directory {workdir!r} does not exist")
@@ -161,15 +169,17 @@ def restore(
     step = _existing_step(workdir, step)
     meta = _read_meta(workdir, step)
     cfg, obs_shape, action_dim = meta["cfg"], meta["obs_shape"], meta["action_dim"]
-    abstract = jax.eval_shape(
-        lambda: create_train_state(cfg, jax.random.PRNGKey(0), obs_shape, action_dim)
+    abstract = _here(
+        jax.eval_shape(
+            lambda: create_train_state(cfg, jax.random.PRNGKey(0), obs_shape, action_dim)
+        )
     )
     items = {"state": ocp.args.StandardRestore(abstract)}
     if with_buffer:
         if not os.path.isdir(os.path.join(os.path.abspath(workdir), str(step), "buffer")):
             raise FileNotFoundError(f"checkpoint {workdir!r} step {step} has no saved buffer")
         items["buffer"] = ocp.args.StandardRestore(
-            jax.eval_shape(lambda: replay.init(cfg.buffer_size, obs_shape, action_dim))
+            _here(jax.eval_shape(lambda: replay.init(cfg.buffer_size, obs_shape, action_dim)))
         )
     out = _restore(workdir, step, items, "the train state")
     return out["state"], cfg, meta, out["buffer"] if with_buffer else None
@@ -230,8 +240,10 @@ def _actor_params(workdir: str, step: int, meta: dict) -> Any:
     if os.path.isdir(os.path.join(os.path.abspath(workdir), str(step), "actor")):
         cfg, obs_shape = meta["cfg"], meta["obs_shape"]
         actor, _ = make_networks(cfg, meta["action_dim"])
-        abstract = jax.eval_shape(
-            lambda: actor.init(jax.random.PRNGKey(0), jnp.zeros((1, *obs_shape)))["params"]
+        abstract = _here(
+            jax.eval_shape(
+                lambda: actor.init(jax.random.PRNGKey(0), jnp.zeros((1, *obs_shape)))["params"]
+            )
         )
         return _restore(workdir, step, {"actor": ocp.args.StandardRestore(abstract)}, "the actor")[
             "actor"

@@ -124,7 +124,7 @@ def test_report_tables(tmp_path, repro):
     assert b[2:7] == ["20", "0.000", "0.963", "0.088", "0.098"]
     assert "--policy random-push --scenario test1 --episodes 20 --seed 1000" in b[7]
     # The main run: the crossing time from launch and its evaluation beside the paper's.
-    assert "96 s after launch, compile included, at 40,960 pushes" in text
+    assert "first reached 0.94 96 s after launch, compile included, at 40,960 pushes" in text
     m = row("| test1 | 20 |")
     assert m[2:6] == ["0.950", "0.900", "0.700", "0.500"]
     assert m[6] == "0.85 / 0.742 / 0.58"

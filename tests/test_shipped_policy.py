@@ -1,0 +1,79 @@
+"""The trained depth policy shipped in the package: it loads from its directory alone, is small,
+and acts on a rendered image on the CPU (docs/RESULTS.md says how it was trained and how well it
+clears tables; tests/test_train.py evaluates it with eval.py)."""
+
+import json
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from mjx_clutter import checkpoint as ckpt
+from mjx_clutter import scene
+from mjx_clutter.config import EnvConfig, TD3Config, from_dict
+from mjx_clutter.env import ClutterEnv
+
+POLICY = Path(__file__).resolve().parent.parent / "mjx_clutter" / "policies" / "depth"
+# A lone cube (grasped at once) and two long blocks side by side (no grasp until a push splits
+# them): short episodes that consult the policy.
+LAYOUT = [
+    {"size": "cube", "x": 0.1, "y": 0.1, "yaw": 0.0},
+    {"size": "long", "x": -0.05, "y": -0.02025, "yaw": 0.0},
+    {"size": "long", "x": -0.05, "y": 0.02025, "yaw": 0.0},
+]
+
+
+def _image(env: ClutterEnv, layout: str) -> jnp.ndarray:
+    """f32[84, 84, 1]: the policy's observation of a hand-placed layout (blocks resting)."""
+    m, lay = env.mj_model, env.layout
+    q = scene.arrangement_qpos(scene.fixed_arrangement(layout, env.cfg.scene), lay, env.cfg.scene)
+    d = mujoco.MjData(m)
+    d.qpos[: scene.GRIPPER_NQ] = scene.GRIPPER_PARK
+    for i in range(lay.n_blocks):
+        d.qpos[lay.block_qadr[i] : lay.block_qadr[i] + scene.BLOCK_NQ] = q[i]
+    mujoco.mj_kinematics(m, d)
+    h = env.renderer.height_map(mjx.put_data(m, d), env.cfg.render.policy_res)
+    return h[..., None]
+
+
+def test_shipped_policy_loads_and_acts():
+    size = sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(POLICY) for f in fs)
+    assert size < 5e6, f"shipped policy is {size / 1e6:.1f} MB"
+    pol = ckpt.restore_policy(str(POLICY))
+    # The paper's network and input: depth 84x84, trunk (32, 64, 64), 256 hidden units.
+    assert pol.obs_shape == (84, 84, 1) and pol.action_dim == 4
+    assert pol.cfg.trunk_channels == TD3Config().trunk_channels
+    assert pol.cfg.hidden == TD3Config().hidden
+    env_cfg = from_dict(EnvConfig, json.loads((POLICY / ckpt.ENV_CONFIG_FILE).read_text()))
+    assert env_cfg.input == "depth"
+    env = ClutterEnv(env_cfg)
+    obs = jnp.stack([_image(env, "test1"), _image(env, "test2")])
+    assert float(obs.max()) > 0.03  # the blocks are in the image
+    key = jax.random.PRNGKey(0)
+    a = np.asarray(pol.act(obs, key, noise_std=0.0))
+    assert a.shape == (2, 4) and np.all(np.isfinite(a)) and np.all(np.abs(a) <= 1.0)
+    np.testing.assert_array_equal(a, pol.act(obs, key, noise_std=0.0))  # deterministic
+    assert np.abs(a[0] - a[1]).max() > 1e-3  # it reads the image
+    # Evaluation noise (0.1) moves every component but a3, the push side.
+    an = np.asarray(pol.act(obs, jax.random.PRNGKey(1)))
+    np.testing.assert_array_equal(an[:, 2], a[:, 2])
+    assert np.abs(an - a)[:, [0, 1, 3]].min() > 0
+
+
+def test_eval_cli_on_shipped_policy(tmp_path):
+    """The README's command for the shipped policy, at 2 worlds on a hand-placed layout (the
+    compiled env step is the one tests/test_train.py's evaluation uses)."""
+    import eval as eval_cli
+
+    layout = tmp_path / "layout.json"
+    layout.write_text(json.dumps({"objects": LAYOUT}))
+    out = tmp_path / "eval"
+    args = ["--checkpoint", str(POLICY), "--episodes", "2", "--num-envs", "2", "--seed", "1"]
+    assert eval_cli.main([*args, "--arrangement", str(layout), "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["episodes"] == 2 and len(m["rows"]) == 2 and 0 <= m["completion"] <= 1
+    assert all(r["n_blocks"] == len(LAYOUT) for r in m["rows"])
