@@ -33,6 +33,7 @@ import datetime
 import json
 import os
 import pathlib
+import shutil
 import sys
 import time
 
@@ -75,7 +76,8 @@ class Args:
     seeds: int = 3
     """Seeds per setting in the sweeps."""
     target: float = 0.94
-    """Training completion whose first crossing is timed from launch."""
+    """Training completion whose first crossing is timed from launch (running, over episodes
+    begun after the warm-up)."""
     window: int = 200
     """Training episodes in the running completion."""
     updates_per_step: float = 0.25
@@ -193,10 +195,21 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
     log(f"{name}: {n_runs} run(s) x {td3_cfg.num_envs} worlds initialised")
 
     windows = [collections.deque() for _ in range(n_runs)]
-    summary = [{"gamma": float(g), "crossed_target_s": None} for g in gammas]
+    # The target crossing counts only episodes that began after the policy took over: the first
+    # intervals end the short (mostly cleared) episodes of the start first, and warm-up episodes
+    # are random pushes. An episode lasts at most max_decisions + 1 decisions (its reset step).
+    policy_windows = [collections.deque() for _ in range(n_runs)]
+    policy_from = [None] * n_runs  # interval at whose end the warm-up was over
+    ep_len = env.cfg.max_decisions + 1
+    summary = [
+        {"gamma": float(g), "crossed_target_s": None, "target": args.target,
+         "target_window": args.window}
+        for g in gammas
+    ]  # fmt: skip
     t_train = None
     compile_s = 0.0
     k = 0
+    spi = td3_cfg.steps_per_interval
     while True:
         t0 = time.perf_counter()
         carry, m = interval(carry)
@@ -210,12 +223,12 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
         ms = [m] if single else [jax.tree.map(lambda x, r=r: x[r], m) for r in range(n_runs)]
         for r, mr in enumerate(ms):
             eps, clr = float(mr.get("episodes", 0)), float(mr.get("episode/cleared", 0))
-            w = windows[r]
-            w.append((eps, clr))
-            while len(w) > 1 and sum(e for e, _ in list(w)[1:]) >= args.window:
-                w.popleft()
-            e_w = sum(e for e, _ in w)
-            comp = sum(c for _, c in w) / e_w if e_w else float("nan")
+            comp, _ = _running(windows[r], eps, clr, args.window)
+            if policy_from[r] is None and int(mr["total_pushes"]) >= td3_cfg.warmup_pushes:
+                policy_from[r] = k
+            comp_pol, e_w = float("nan"), 0.0
+            if policy_from[r] is not None and (k - 1 - policy_from[r]) * spi >= ep_len:
+                comp_pol, e_w = _running(policy_windows[r], eps, clr, args.window)
             row = {
                 "part": name,
                 "run": r,
@@ -224,7 +237,9 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
                 "pushes": int(mr["total_pushes"]),
                 "seconds_from_launch": round(now, 2),
                 "episodes": int(eps),
+                "cleared": int(round(clr)),
                 "completion": comp,
+                "completion_policy": comp_pol,
                 "reward_per_push": float(mr["push_reward_mean"]),
                 "critic_loss": float(mr["critic_loss"]),
                 "q_mean": float(mr["q_mean"]),
@@ -235,7 +250,7 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
             if (
                 summary[r]["crossed_target_s"] is None
                 and e_w >= args.window
-                and comp >= args.target
+                and comp_pol >= args.target
             ):
                 summary[r]["crossed_target_s"] = now
                 summary[r]["crossed_target_pushes"] = row["pushes"]
@@ -265,6 +280,16 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
             pushes_per_s=float(tot_pushes[r]) / (train_s + compile_s),
         )
     return actor, summary, env
+
+
+def _running(window: collections.deque, episodes: float, cleared: float, size: int):
+    """Append one interval's (episodes, cleared) to `window`, drop the oldest intervals while
+    the rest still hold `size` episodes; returns (completion of the window, its episodes)."""
+    window.append((episodes, cleared))
+    while len(window) > 1 and sum(e for e, _ in list(window)[1:]) >= size:
+        window.popleft()
+    e_w = sum(e for e, _ in window)
+    return (sum(c for _, c in window) / e_w if e_w else float("nan")), e_w
 
 
 # ---------------------------------------------------------------------------------------------
@@ -567,6 +592,19 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
     except (FileNotFoundError, KeyError, json.JSONDecodeError) as e:
         return fail(str(e))
     out_md = out_md or ROOT / "docs" / "RESULTS.md"
+    # The main run's episode strips, copied beside the report.
+    strips: dict[str, list[str]] = {}
+    for d in dirs:
+        d = pathlib.Path(d)
+        if (d / "results.json").exists() and "main" in json.loads((d / "results.json").read_text())[
+            "runs"
+        ]:
+            for name in ("strip_test1.png", "strip_test2.png"):
+                if (d / name).exists():
+                    out_md.parent.mkdir(parents=True, exist_ok=True)
+                    if (d / name).resolve() != (out_md.parent / name).resolve():
+                        shutil.copyfile(d / name, out_md.parent / name)
+                    strips.setdefault("main", []).append(name)
     L = ["# Results", ""]
     L += [
         "Every number below was produced by the command beside it; the raw files are the",
@@ -668,13 +706,13 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             f"{r['worlds']} worlds, {r['pushes']:,} pushes and {r['updates']:,} gradient updates "
             f"in {r['train_seconds']:.0f} s of training after "
             f"{r['compile_and_first_interval_s']:.0f} s for compile and the first interval. "
-            f"Training completion (last episodes, "
-            f"exploration noise on) first reached the target "
+            f"Training completion (the last {r.get('target_window', 200)} episodes begun after the "
+            f"warm-up, exploration noise on) "
             + (
-                "never"
+                f"never reached {r.get('target', 0.94)}"
                 if cross is None
-                else f"{cross:.0f} s after launch, compile included, at "
-                f"{r['crossed_target_pushes']:,} pushes"
+                else f"first reached {r.get('target', 0.94)} {cross:.0f} s after launch, compile "
+                f"included, at {r['crossed_target_pushes']:,} pushes"
             )
             + ".",
             "",
@@ -690,20 +728,48 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             e = r.get("eval", {}).get(scen)
             if not e:
                 continue
+            vals = " | ".join(
+                _ms([e[k]])
+                for k in ("completion", "grasp_rate", "reward_per_step", "action_efficiency")
+            )
             L.append(
-                f"| {scen} | {e['episodes']} | {e['completion']:.3f} | {e['grasp_rate']:.3f} | "
-                f"{e['reward_per_step']:.3f} | {e['action_efficiency']:.3f} | {paper[scen]} | "
+                f"| {scen} | {e['episodes']} | {vals} | {paper[scen]} | "
                 f"{e['push_limit']} / {e['lost']} |"
             )
         L.append("")
+        if strips.get("main"):
+            L += [
+                "Episode strips of the main run's policy (the first evaluation episode of each):",
+                "",
+            ]
+            L += [f"![{n}]({n})" for n in strips["main"]] + [""]
 
     gam = {g: [n for n in runs if n.startswith(f"gamma{g}_")] for g in GAMMAS}
+    short = [
+        n for n, run in runs.items()
+        if run["pushes"] < run.get("td3", {}).get("warmup_pushes", 0)
+    ]  # fmt: skip
     if any(gam.values()):
         L += ["## Table II: discount factor (depth input, random clutter, 50 episodes a seed)", ""]
-        L += ["| gamma | seeds | completion | reward/step | grasp rate | action efficiency |"]
-        L += ["| --- | --- | --- | --- | --- | --- |"]
+        if short:
+            L += [
+                f"**Not a measurement of gamma:** {len(short)} of these runs stopped before their "
+                "warm-up ended (fewer stored pushes than `warmup_pushes`, all of them uniform "
+                "random), so their actors never acted in training.",
+                "",
+            ]
+        L += [
+            "| gamma | seeds | completion | reward/step | grasp rate | action efficiency |"
+            " pushes a run (warm-up) |"
+        ]
+        L += ["| --- | --- | --- | --- | --- | --- | --- |"]
         for g, names in gam.items():
             if names:
+                warm = runs[names[0]].get("td3", {}).get("warmup_pushes", "?")
+                ps = [runs[n]["pushes"] for n in names]
+                pushes = (
+                    f"{min(ps):,}-{max(ps):,} ({warm})" if len(ps) > 1 else f"{ps[0]:,} ({warm})"
+                )
                 L.append(
                     f"| {g} | {len(names)} | "
                     + " | ".join(
@@ -715,9 +781,9 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                             "action_efficiency",
                         )
                     )  # fmt: skip
-                    + " |"
+                    + f" | {pushes} |"
                 )
-        L += ["| 0.5 (paper) | 1 | 0.94 | 0.57 | - | - |", ""]
+        L += ["| 0.5 (paper) | 1 | 0.94 | 0.57 | - | - | - |", ""]
     inp = {
         "rgb": [n for n in runs if n.startswith("rgb_")],
         "depth": gam.get(0.5, []),
@@ -734,7 +800,9 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                 f" | {_ms([ev(n, 'random', 'completion') for n in names])} | {pr[0]} / {pr[1]} |"
             )
         L.append("")
-    depth_names = (["main"] if "main" in runs else []) + gam.get(0.5, [])
+    # Runs that never left the warm-up are not trained policies: Table IV leaves them out.
+    depth_names = [n for n in (["main"] if "main" in runs else []) + gam.get(0.5, [])
+                   if n not in short]  # fmt: skip
     if depth_names and any(ev(n, "test1", "episodes") for n in depth_names):
         L += ["## Table IV: Test 1 and Test 2 (depth, gamma 0.5, 20 episodes each a run)", ""]
         L += ["| layout | runs | grasp rate | reward/step | completion | paper |"]
@@ -778,11 +846,16 @@ def _plot_curves(curves: list[dict], path: pathlib.Path) -> None:
                   label == "main" else None)  # fmt: skip
         x_p = [r["pushes"] for r in rows]
         x_s = [r["seconds_from_launch"] for r in rows]
-        for j, key in enumerate(("completion", "reward_per_push")):
+        # Completion over episodes begun after the warm-up where recorded (the raw running value
+        # starts high: the first episodes to end are the short ones).
+        ckey = "completion_policy" if "completion_policy" in rows[0] else "completion"
+        for j, key in enumerate((ckey, "reward_per_push")):
             y = [r[key] for r in rows]
             ax[j, 0].plot(x_p, y, **kw)
             ax[j, 1].plot(x_s, y, **kw)
-    for j, key in enumerate(("training completion (running)", "reward per push (interval)")):
+    for j, key in enumerate(
+        ("training completion (running, after warm-up)", "reward per push (interval)")
+    ):
         ax[j, 0].set_ylabel(key)
         ax[j, 0].set_xlabel("stored pushes (per run)")
         ax[j, 1].set_xlabel("seconds from launch (compile included)")

@@ -65,6 +65,8 @@ def _results(tmp_path):
         },
         "gamma0.9_seed1": {
             **run,
+            "pushes": 1700,
+            "td3": {"warmup_pushes": 4096},
             "seed": 1,
             "gamma": 0.9,
             "eval": {**ev, "random": _metrics(0.80, 0.9, 0.4, 0.7, 50)},
@@ -130,7 +132,8 @@ def test_report_tables(tmp_path, repro):
     assert m[6] == "0.85 / 0.742 / 0.58"
     # Table II: gamma 0.5 pools its seed runs (one here, so no spread); 0.9 has its own row.
     assert row("| 0.5 | 1 |")[2] == "0.900"
-    assert row("| 0.9 | 1 |")[2] == "0.800"
+    assert row("| 0.9 | 1 |")[2] == "0.800" and row("| 0.9 | 1 |")[6] == "1,700 (4096)"
+    assert "1 of these runs stopped before their warm-up ended" in text
     # Table IV pools the main run and the gamma-0.5 runs: mean +- sample std over 2 runs.
     t4 = row("| test1 | main, gamma0.5_seed1 |")
     assert t4[2] == "0.900 +- 0.000 (n=2)" and t4[4] == "0.950 +- 0.000 (n=2)"
