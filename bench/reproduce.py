@@ -664,6 +664,8 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             )
         L.append("")
 
+    learned = [b for b in baselines if b["metrics"].get("policy") == "checkpoint"]
+    baselines = [b for b in baselines if b["metrics"].get("policy") != "checkpoint"]
     if baselines:
         L += ["## Baselines: nothing learned", ""]
         L += [
@@ -692,6 +694,30 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                 # The worlds' keys come from the seed split over the worlds: part of the recipe.
                 + ("" if a.get("num_envs") is None else f" --num-envs {a['num_envs']}")
                 + "` |"
+            )
+        L.append("")
+
+    if learned:
+        L += ["## Trained policies evaluated with eval.py", ""]
+        L += [
+            "`eval.py --checkpoint` on a CPU, with the baselines' seed where they share it: the",
+            "same arrangements as the baseline rows of that seed (episode e is drawn from the seed",
+            "and e alone).",
+            "",
+            "| checkpoint | scenario | episodes | completion | grasp rate | reward/step |"
+            " action efficiency | command |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for b in sorted(learned, key=lambda b: (b["args"]["checkpoint"], b["args"]["scenario"])):
+            a, m = b["args"], b["metrics"]
+            vals = " | ".join(
+                _ms([m[k]]) if m[k] == m[k] else "-"
+                for k in ("completion", "grasp_rate", "reward_per_step", "action_efficiency")
+            )
+            L.append(
+                f"| `{a['checkpoint']}` | {a['scenario']} | {m['episodes']} | {vals} | "
+                f"`python eval.py --checkpoint {a['checkpoint']} --scenario {a['scenario']} "
+                f"--episodes {a['episodes']} --seed {a['seed']}` |"
             )
         L.append("")
 

@@ -109,8 +109,15 @@ def test_report_tables(tmp_path, repro):
          "seed": 1000},
         _metrics(0.0, 0.963, 0.088, 0.098, 20),
     )  # fmt: skip
+    shipped = _eval_dir(
+        tmp_path,
+        "shipped",
+        {"grasp_trials": None, "policy": None, "checkpoint": "mjx_clutter/policies/depth",
+         "scenario": "random", "episodes": 50, "seed": 1000},
+        {**_metrics(0.9, 1.0, 0.4, 0.8, 50), "policy": "checkpoint"},
+    )  # fmt: skip
     md = tmp_path / "RESULTS.md"
-    assert repro.write_report([str(res), str(t1), str(base)], md) == 0
+    assert repro.write_report([str(res), str(t1), str(base), str(shipped)], md) == 0
     text = md.read_text()
     lines = text.splitlines()
 
@@ -125,6 +132,10 @@ def test_report_tables(tmp_path, repro):
     b = row("| random-push | test1 |")
     assert b[2:7] == ["20", "0.000", "0.963", "0.088", "0.098"]
     assert "--policy random-push --scenario test1 --episodes 20 --seed 1000" in b[7]
+    # A trained checkpoint's eval.py run has its own table, not the baselines'.
+    c = row("| `mjx_clutter/policies/depth` | random |")
+    assert c[2:4] == ["50", "0.900"]
+    assert "--checkpoint mjx_clutter/policies/depth --scenario random --episodes 50" in c[7]
     # The main run: the crossing time from launch and its evaluation beside the paper's.
     assert "first reached 0.94 96 s after launch, compile included, at 40,960 pushes" in text
     m = row("| test1 | 20 |")
