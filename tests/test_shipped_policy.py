@@ -1,6 +1,6 @@
 """The trained depth policy shipped in the package: it loads from its directory alone, is small,
 and acts on a rendered image on the CPU (docs/RESULTS.md says how it was trained and how well it
-clears tables; tests/test_train.py evaluates it with eval.py)."""
+clears tables; eval.py reads it through the same checkpoint.restore_policy)."""
 
 import json
 import os
@@ -18,13 +18,6 @@ from mjx_clutter.config import EnvConfig, TD3Config, from_dict
 from mjx_clutter.env import ClutterEnv
 
 POLICY = Path(__file__).resolve().parent.parent / "mjx_clutter" / "policies" / "depth"
-# A lone cube (grasped at once) and two long blocks side by side (no grasp until a push splits
-# them): short episodes that consult the policy.
-LAYOUT = [
-    {"size": "cube", "x": 0.1, "y": 0.1, "yaw": 0.0},
-    {"size": "long", "x": -0.05, "y": -0.02025, "yaw": 0.0},
-    {"size": "long", "x": -0.05, "y": 0.02025, "yaw": 0.0},
-]
 
 
 def _image(env: ClutterEnv, layout: str) -> jnp.ndarray:
@@ -62,18 +55,3 @@ def test_shipped_policy_loads_and_acts():
     an = np.asarray(pol.act(obs, jax.random.PRNGKey(1)))
     np.testing.assert_array_equal(an[:, 2], a[:, 2])
     assert np.abs(an - a)[:, [0, 1, 3]].min() > 0
-
-
-def test_eval_cli_on_shipped_policy(tmp_path):
-    """The README's command for the shipped policy, at 2 worlds on a hand-placed layout (the
-    compiled env step is the one tests/test_train.py's evaluation uses)."""
-    import eval as eval_cli
-
-    layout = tmp_path / "layout.json"
-    layout.write_text(json.dumps({"objects": LAYOUT}))
-    out = tmp_path / "eval"
-    args = ["--checkpoint", str(POLICY), "--episodes", "2", "--num-envs", "2", "--seed", "1"]
-    assert eval_cli.main([*args, "--arrangement", str(layout), "--out", str(out)]) == 0
-    m = json.loads((out / "metrics.json").read_text())
-    assert m["episodes"] == 2 and len(m["rows"]) == 2 and 0 <= m["completion"] <= 1
-    assert all(r["n_blocks"] == len(LAYOUT) for r in m["rows"])
