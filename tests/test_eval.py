@@ -114,8 +114,9 @@ def baseline_runs():
     kw = dict(episodes=2, num_envs=2, seed=5, record=1, objects=objects)
     rand = evaluate.run_episodes(env, None, **kw)
     only = evaluate.run_episodes(env, None, grasp_only=True, **kw)
-    # Random clutter, two rounds of the two worlds (grasp-only: short episodes).
-    drops = evaluate.run_episodes(env, None, episodes=4, num_envs=2, seed=7, grasp_only=True)
+    # Random clutter, two rounds of the two worlds (grasp-only; seed 48 drops 1, 3, 4 and 1
+    # blocks: short episodes).
+    drops = evaluate.run_episodes(env, None, episodes=4, num_envs=2, seed=48, grasp_only=True)
     return rand, only, drops
 
 
@@ -123,7 +124,7 @@ def test_episode_arrangements_follow_the_seed_alone(baseline_runs):
     """Episode e of a run with seed s is the random drop of fold_in(split(PRNGKey(s))[0], e),
     whatever the world count: its block count matches that drop's."""
     env = ClutterEnv(EnvConfig())
-    world_rng = jax.random.split(jax.random.PRNGKey(7))[0]
+    world_rng = jax.random.split(jax.random.PRNGKey(48))[0]
     rows = baseline_runs[2].rows
     assert [r["episode"] for r in rows] == [0, 1, 2, 3]
     want = [
