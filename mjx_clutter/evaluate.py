@@ -108,7 +108,10 @@ def run_episodes(
     rounds = math.ceil(episodes / num_envs)
     rng = jax.random.PRNGKey(seed)
     world_rng, policy_rng = jax.random.split(rng)
-    keys = jax.random.split(world_rng, num_envs)
+    # Episode e (= round * num_envs + world) is drawn from the seed and e alone: every world
+    # holds the same key and numbers its episodes world, world + num_envs, ..., so the same seed
+    # gives the same arrangements whatever the world count (so on a CPU and on a GPU).
+    keys = jnp.broadcast_to(world_rng, (num_envs, *world_rng.shape))
     if world_objects is None:
         state = jax.vmap(lambda k: env.init_state(k, objects, grasp_only))(keys)
     else:
@@ -118,10 +121,7 @@ def run_episodes(
                 f"({len(world_objects)} for {episodes} episodes in {num_envs} worlds)"
             )
         state = init_worlds(env, keys, world_objects, grasp_only)
-    # Episode e (= round * num_envs + world) is drawn from the seed and e alone: the same seed
-    # gives the same arrangements whatever the world count (so on a CPU and on a GPU).
     info = dict(state.info)
-    info["rng"] = jnp.broadcast_to(world_rng, (num_envs, *world_rng.shape))
     info["episode_index"] = jnp.arange(num_envs, dtype=jnp.int32)
     info["episode_stride"] = jnp.full(num_envs, num_envs, jnp.int32)
     state = state.replace(info=info)
