@@ -546,6 +546,7 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dic
         if (d / "results.json").exists():
             r = json.loads((d / "results.json").read_text())
             info = {k: r.get(k) for k in ("date", "device", "jax", "mujoco", "command")}
+            info["dir"] = d
             info["total_seconds"] = r.get("train_seconds_total")
             info["eval_device"] = next(
                 (run.get("eval_device") for run in r["runs"].values() if "eval_device" in run),
@@ -572,6 +573,13 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dic
     return runs, curves, meta, table1, baselines
 
 
+def _cells(m: dict, blank: str = "-") -> str:
+    """Table cells of the four metrics of one evaluation; `blank` where a metric is NaN (no
+    grasp or no push to count)."""
+    keys = ("completion", "grasp_rate", "reward_per_step", "action_efficiency")
+    return " | ".join(_ms([m[k]]) if m[k] == m[k] else blank for k in keys)
+
+
 def _ms(values: list[float]) -> str:
     """'mean +- std (n)' of finite values."""
     import numpy as np
@@ -594,17 +602,14 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
     out_md = out_md or ROOT / "docs" / "RESULTS.md"
     # The main run's episode strips, copied beside the report.
     strips: dict[str, list[str]] = {}
-    for d in dirs:
-        d = pathlib.Path(d)
-        if (d / "results.json").exists() and "main" in json.loads((d / "results.json").read_text())[
-            "runs"
-        ]:
-            for name in ("strip_test1.png", "strip_test2.png"):
-                if (d / name).exists():
-                    out_md.parent.mkdir(parents=True, exist_ok=True)
-                    if (d / name).resolve() != (out_md.parent / name).resolve():
-                        shutil.copyfile(d / name, out_md.parent / name)
-                    strips.setdefault("main", []).append(name)
+    if "main" in meta:
+        d = meta["main"]["dir"]
+        for name in ("strip_test1.png", "strip_test2.png"):
+            if (d / name).exists():
+                out_md.parent.mkdir(parents=True, exist_ok=True)
+                if (d / name).resolve() != (out_md.parent / name).resolve():
+                    shutil.copyfile(d / name, out_md.parent / name)
+                strips.setdefault("main", []).append(name)
     L = ["# Results", ""]
     L += [
         "Every number below was produced by the command beside it; the raw files are the",
@@ -683,10 +688,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             baselines, key=lambda b: (b["args"]["policy"], order.get(b["args"]["scenario"], 3))
         ):
             a, m = b["args"], b["metrics"]
-            vals = " | ".join(
-                _ms([m[k]]) if m[k] == m[k] else "-"  # NaN: no grasp or no push to count
-                for k in ("completion", "grasp_rate", "reward_per_step", "action_efficiency")
-            )
+            vals = _cells(m)
             L.append(
                 f"| {a['policy']} | {a['scenario']} | {m['episodes']} | {vals} | "
                 f"`python eval.py --policy {a['policy']} "
@@ -710,10 +712,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
         ]
         for b in sorted(learned, key=lambda b: (b["args"]["checkpoint"], b["args"]["scenario"])):
             a, m = b["args"], b["metrics"]
-            vals = " | ".join(
-                _ms([m[k]]) if m[k] == m[k] else "-"
-                for k in ("completion", "grasp_rate", "reward_per_step", "action_efficiency")
-            )
+            vals = _cells(m)
             L.append(
                 f"| `{a['checkpoint']}` | {a['scenario']} | {m['episodes']} | {vals} | "
                 f"`python eval.py --checkpoint {a['checkpoint']} --scenario {a['scenario']} "
@@ -754,10 +753,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             e = r.get("eval", {}).get(scen)
             if not e:
                 continue
-            vals = " | ".join(
-                _ms([e[k]])
-                for k in ("completion", "grasp_rate", "reward_per_step", "action_efficiency")
-            )
+            vals = _cells(e, blank="n/a")
             L.append(
                 f"| {scen} | {e['episodes']} | {vals} | {paper[scen]} | "
                 f"{e['push_limit']} / {e['lost']} |"
