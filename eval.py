@@ -65,6 +65,13 @@ def parse(argv=None) -> argparse.Namespace:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of arrangements and noise")
     p.add_argument(
+        "--drop-region-min",
+        type=float,
+        default=None,
+        help="smallest side (m) of random drop squares, each drawn up to 0.24 m (default: 0.24, "
+        "the evaluation protocol, whatever the checkpoint was trained on)",
+    )
+    p.add_argument(
         "--num-envs",
         type=int,
         default=None,
@@ -157,7 +164,14 @@ def main(argv=None) -> int:
             env_cfg = dataclasses.replace(
                 env_cfg, grasp=dataclasses.replace(env_cfg.grasp, mode=args.grasp_mode)
             )
-        env_cfg = dataclasses.replace(env_cfg, scenario=scenario)
+        # Random clutter is the protocol's unless asked: a policy trained on other drops is
+        # still scored on the same arrangements as every other policy.
+        region_min = args.drop_region_min
+        env_cfg = dataclasses.replace(
+            env_cfg,
+            scenario=scenario,
+            drop_region_min=EnvConfig().drop_region_min if region_min is None else region_min,
+        )
         env = ClutterEnv(env_cfg)
     except ValueError as e:
         return fail(str(e))

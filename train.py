@@ -73,6 +73,9 @@ class Args:
     """Policy input: depth, rgb or rgbd."""
     scenario: str = "random"
     """Training arrangements: random, test1, test2 or an arrangement JSON file."""
+    drop_region_min: float = 0.24
+    """Smallest side (m) of the random drop squares: each drop spreads its blocks over a square
+    of side uniform in [this, 0.24 m]; smaller trains on tighter clutter too."""
     workdir: str = "runs/default"
     """Directory for checkpoints, configs and logs."""
     checkpoint_every: int = 200
@@ -150,7 +153,9 @@ def configs(args: Args, hyper: dict):
     """EnvConfig and TD3Config for fresh arguments (ValueError on bad values)."""
     from mjx_clutter.config import EnvConfig, TD3Config
 
-    env_cfg = EnvConfig(scenario=args.scenario, input=args.input)
+    env_cfg = EnvConfig(
+        scenario=args.scenario, input=args.input, drop_region_min=args.drop_region_min
+    )
     td3_cfg = TD3Config(
         num_envs=args.num_envs, total_pushes=args.pushes, seed=args.seed, gamma=args.gamma, **hyper
     )

@@ -86,6 +86,9 @@ class Args:
     """Uniform random pushes (per run) before the policy acts."""
     buffer_size: int = 200_000
     """Replay capacity of the main run (the sweeps' runs hold a quarter of it each)."""
+    train_drop_region_min: float = 0.24
+    """Smallest side (m) of training's random drop squares (each drawn up to 0.24 m); smaller
+    also trains on tight clutter. Evaluation always uses the protocol's 0.24 m drops."""
     steps_per_interval: int = 4
     """Decisions of every world per jitted training interval (one host read per interval)."""
     eval_seed: int = 1000
@@ -433,7 +436,7 @@ def main(argv=None) -> int:
             log(f"{name}: skipped, not enough time before --deadline")
             results["skipped"].append(name)
             return
-        env_cfg = EnvConfig(input=inp)
+        env_cfg = EnvConfig(input=inp, drop_region_min=args.train_drop_region_min)
         actor, summ, env = train_runs(
             name, env_cfg, cfg, keys, gammas, secs, args.pushes, args, curves
         )
@@ -497,6 +500,7 @@ def evaluate_saved(out: pathlib.Path, results: dict, args: Args) -> None:
 
     from mjx_clutter import checkpoint as ckpt
     from mjx_clutter import viz
+    from mjx_clutter.config import EnvConfig
     from mjx_clutter.env import ClutterEnv
 
     t0 = time.perf_counter()
@@ -506,8 +510,9 @@ def evaluate_saved(out: pathlib.Path, results: dict, args: Args) -> None:
     for inp, labels in by_input.items():
         labels = sorted(labels, key=lambda n: n != "main")  # the main run first: it is recorded
         pols = [ckpt.restore_policy(str(out / "policies" / lab)) for lab in labels]
+        # Evaluated on the protocol's random drops, whatever training drew.
         env_cfg = _env_cfg_of(out / "policies" / labels[0])
-        env = ClutterEnv(env_cfg)
+        env = ClutterEnv(dataclasses.replace(env_cfg, drop_region_min=EnvConfig().drop_region_min))
         actor_r = jax.tree.map(lambda *x: jax.numpy.stack(x), *[p.params for p in pols])
         record = labels[0] == "main"
         log(f"evaluating {len(labels)} {inp} run(s) on {jax.devices()[0].platform}")

@@ -207,7 +207,12 @@ class EnvConfig:
     max_blocks: int = 8
     """Upper end of k for random drops (at most scene.n_blocks)."""
     drop_region: float = 0.24
-    """Side (m) of the central square over which random drops are spread."""
+    """Side (m) of the central square over which random drops are spread (its largest side when
+    `drop_region_min` is smaller)."""
+    drop_region_min: float = 0.24
+    """Smallest side (m) of the drop square: each random drop draws its side uniformly in
+    [drop_region_min, drop_region]. Equal to drop_region (the default), every drop spreads over
+    the same square; smaller, some drops pile their blocks into tight, touching clutter."""
     drop_height: float = 0.03
     """Height (m) of the lowest dropped block's centre; each further block is 0.045 m higher."""
     settle_steps: int = 200
@@ -234,6 +239,10 @@ class EnvConfig:
     """A pixel of the 84x84 map changed when its height moved by more than this (m)."""
     change_fraction: float = 0.005
     """A push earns 0.5 when more than this fraction of the 84x84 pixels changed."""
+    lost_push_reward: float = 0.0
+    """Reward of a push that knocks a block off the table, in place of the paper's rule (whose
+    image-change term would pay 0.5 for it): a lost block makes the episode uncleared. The paper
+    only says that start points are limited so as not to push objects off the table."""
     max_pushes: int = 15
     """An episode ends after this many pushes."""
     max_failed_grasps: int = 2
@@ -256,6 +265,11 @@ class EnvConfig:
             _require(getattr(self, name) >= 1, name, "must be >= 1")
         for name in ("push_distance", "push_zone", "drop_region", "hover_height", "lift_height"):
             _require(getattr(self, name) > 0, name, "must be positive")
+        _require(
+            0 < self.drop_region_min <= self.drop_region,
+            "drop_region_min",
+            "must be in (0, drop_region]",
+        )
         _require(
             abs(self.render.table_size - self.scene.table_size) < 1e-9,
             "render.table_size",

@@ -13,10 +13,12 @@ than `change_fraction` of the 84x84 pixels changed height by more than `change_t
 else 0.
 
 A block is removed when a grasp lifts it above `lift_success_height`; it is lost when its centre
-leaves the table top (pushed or knocked off); both are parked. An episode ends when no block is
-left on the table, after `max_pushes` pushes, after `max_decisions` decisions, or when the world's
-state became invalid (non-finite, a block far outside the workspace, exploding speed), which is
-counted in the episode's metrics and answered by the usual reset.
+leaves the table top (pushed or knocked off); both are parked. A push that loses a block earns
+`lost_push_reward` (0) instead. A block that falls off while a fresh drop settles was never in
+play: the episode's `n_blocks` counts the blocks on the table after the settle. An episode ends
+when no block is left on the table, after `max_pushes` pushes, after `max_decisions` decisions, or
+when the world's state became invalid (non-finite, a block far outside the workspace, exploding
+speed), which is counted in the episode's metrics and answered by the usual reset.
 """
 
 from __future__ import annotations
@@ -188,6 +190,9 @@ class ClutterEnv(Env):
             jnp.where(new_g.found, 1.0, jnp.where(changed > cfg.change_fraction, 0.5, 0.0)),
             0.0,
         )
+        # A push that knocks a block off the table has changed the image, but it has lost the
+        # episode (a lost block is never cleared): it earns cfg.lost_push_reward instead.
+        reward = jnp.where(do_push & jnp.any(lost), cfg.lost_push_reward, reward)
 
         # Counters and episode end.
         z = jnp.zeros((), jnp.int32)
@@ -197,24 +202,31 @@ class ClutterEnv(Env):
         attempts = keep("grasp_attempts") + do_grasp
         successes = keep("grasp_successes") + success
         removed = keep("removed") + jnp.sum(lifted)
-        n_lost = keep("lost") + jnp.sum(lost)
+        # A block that falls off while a fresh drop settles was never in play: the episode is
+        # the blocks left on the table after the settle (n_blocks), and nothing is lost.
+        n_lost = keep("lost") + jnp.where(needs_reset, 0, jnp.sum(lost))
         total_reward = jnp.where(needs_reset, 0.0, info["total_reward"]) + reward
         failed = jnp.where(
             do_grasp,
             jnp.where(success, 0, info["failed_in_row"] + 1),
             jnp.where(do_push, 0, keep("failed_in_row")),
         )
-        n_blocks = jnp.where(needs_reset, jnp.sum(drop_active), info["n_blocks"])
+        n_blocks = jnp.where(needs_reset, jnp.sum(active), info["n_blocks"])
         clear = ~jnp.any(active)
-        done = ~needs_reset & (
-            clear
-            | (pushes >= cfg.max_pushes)
-            | (decisions >= cfg.max_decisions)
-            | invalid
-            | (wants_push & info["grasp_only"])
+        # A drop whose every block fell off while settling ends at its reset step, uncleared
+        # (the next step draws again), so no decision is taken on an empty table.
+        done = (needs_reset & clear) | (
+            ~needs_reset
+            & (
+                clear
+                | (pushes >= cfg.max_pushes)
+                | (decisions >= cfg.max_decisions)
+                | invalid
+                | (wants_push & info["grasp_only"])
+            )
         )
         episode = {
-            "cleared": (clear & (n_lost == 0) & ~invalid).astype(jnp.float32),
+            "cleared": (clear & (n_lost == 0) & ~invalid & ~needs_reset).astype(jnp.float32),
             "pushes": pushes,
             "grasp_attempts": attempts,
             "grasp_successes": successes,

@@ -235,12 +235,14 @@ _STEPS: dict = {}
 
 
 def _step_fn(env: ClutterEnv):
-    """`jax.jit(jax.vmap(env.step))`, one per env. Evaluation steps one decision per call (the
-    host reads the episode ends in between); the same program serves every policy, and the
-    policy runs as its own jitted call."""
-    if id(env) not in _STEPS:
-        _STEPS[id(env)] = (env, jax.jit(jax.vmap(env.step)))
-    return _STEPS[id(env)][1]
+    """`jax.jit(jax.vmap(env.step))`, one per env class and config. Evaluation steps one
+    decision per call (the host reads the episode ends in between); the same program serves
+    every policy, and the policy runs as its own jitted call. `step` reads the arrangement from
+    the state, so envs of equal config share one traced and compiled step."""
+    key = (type(env), env.cfg)
+    if key not in _STEPS:
+        _STEPS[key] = jax.jit(jax.vmap(env.step))
+    return _STEPS[key]
 
 
 def strip_for(scenario: str, checkpoint: str | None, seed: int, decisions: int):

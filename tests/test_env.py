@@ -57,8 +57,15 @@ def np_(x):
 def test_grasps_rewards_and_clearing(sim):
     env, step, init = sim
     s = init([[CUBE(0.05, -0.03, 0.4)], [LONG(-0.06, 0.05, 1.0)], PAIR, PAIR])
+    # World 1 also drops a cube (slot 0) past the table's edge: it falls off while settling, so
+    # it was never in play (n_blocks 1, nothing lost).
+    lq, la = s.info["layout_q"], s.info["layout_active"]
+    lq = lq.at[1, 0].set(jnp.array([0.25, 0.0, 0.03, 1.0, 0.0, 0.0, 0.0]))
+    s = s.replace(info={**s.info, "layout_q": lq, "layout_active": la.at[1, 0].set(True)})
     s = step(s, jnp.zeros((N, 4)))  # reset step: the layouts settle
     i = s.info
+    assert not np_(s.done).any() and np_(i["n_blocks"]).tolist() == [1, 1, 2, 2]
+    assert np_(i["lost"]).tolist() == [0, 0, 0, 0]
     assert not np_(i["is_push"]).any() and not np_(i["is_grasp"]).any()
     assert np_(i["active"].sum(-1)).tolist() == [1, 1, 2, 2]
     # Lone blocks are graspable at their true width; side-by-side pairs (8 cm) are not.
@@ -86,6 +93,7 @@ def test_grasps_rewards_and_clearing(sim):
     # Lone blocks: grasped off, table clear, episode over and counted as cleared.
     assert np_(s.done)[:2].tolist() == [1, 1] and ep["cleared"][:2].tolist() == [1, 1]
     assert ep["removed"][:2].tolist() == [1, 1] and ep["grasp_successes"][:2].tolist() == [1, 1]
+    assert ep["n_blocks"][:2].tolist() == [1, 1] and ep["lost"][:2].tolist() == [0, 0]
     # Push rewards: a grasp appeared after the pair was split (1); the other pair moved but no
     # grasp exists on it (0.5).
     assert np_(s.reward)[2:].tolist() == [1.0, 0.5]
@@ -100,11 +108,15 @@ def test_grasps_rewards_and_clearing(sim):
 
 def test_rules_failures_push_limit_and_invalid_state(sim):
     env, step, init = sim
-    s = init([[CUBE(0.05, 0.05)], [CUBE(-0.05, -0.05)], SLAB, [CUBE(0.0, 0.08)]])
+    # World 0's second cube lies in the path of its push (3.7 cm past the push's start).
+    w0 = [CUBE(0.05, 0.05), CUBE(0.165, 0.108)]
+    s = init([w0, [CUBE(-0.05, -0.05)], SLAB, [CUBE(0.0, 0.08)]])
     s = step(s, jnp.zeros((N, 4)))
     assert np_(s.info["grasp"].found).tolist() == [True, True, False, True]
     info = dict(s.info)
-    # World 0: two failures in a row: it must push although a grasp is found.
+    # World 0: two failures in a row: it must push although a grasp is found; the push knocks
+    # its second cube off the table, which earns lost_push_reward (0) although a grasp is still
+    # detected after it (the paper's rule alone would pay 1).
     # World 1: a grasp aimed at an empty spot of the table: it lifts nothing and fails honestly.
     # World 2: 14 pushes already: its next push ends the episode, uncleared.
     # World 3: an earlier failure does not stop a good grasp, which resets the count.
@@ -122,6 +134,8 @@ def test_rules_failures_push_limit_and_invalid_state(sim):
     assert np_(s.done).tolist() == [0, 0, 1, 1]
     assert np_(i["episode"]["pushes"])[2] == 15 and np_(i["episode"]["cleared"])[2] == 0
     assert np_(i["active"].sum(-1))[1] == 1  # the failed grasp left the cube on the table
+    assert np_(i["lost"]).tolist() == [1, 0, 0, 0] and np_(i["active"].sum(-1))[0] == 1
+    assert np_(i["grasp"].found)[0] and np_(s.reward)[0] == env.cfg.lost_push_reward == 0.0
 
     # A world whose physics turned non-finite ends its episode, is counted, and is reset.
     ps = s.pipeline_state
@@ -167,20 +181,28 @@ def test_brax_wrappers_and_single_compile(sim):
     assert CountingEnv.traces == 1, "step retraced"
 
 
-def test_finger_heights_used_for_descent(sim):
-    env, _, _ = sim
+@pytest.fixture(scope="module")
+def detect_and_depth(sim):
+    """jit((h f32[288, 288]) -> (grasp, fingertip height m)): one compile for the two tests
+    below (the detector run op by op is slow)."""
+    env = sim[0]
+    return jax.jit(lambda h: (g := grasp_lib.detect(h, env.cfg.grasp), env._grasp_depth(g, h)))
+
+
+def test_finger_heights_used_for_descent(sim, detect_and_depth):
+    env = sim[0]
     h = jnp.zeros((288, 288)).at[100:130, 100:130].set(0.04)
-    g = grasp_lib.detect(h, env.cfg.grasp)
-    z = env._grasp_depth(g, h)
+    g, z = detect_and_depth(h)
+    assert bool(g.found)
     assert float(z) == pytest.approx(0.04 - env.cfg.grasp_depth, abs=1e-6)
 
 
-def test_initial_grasp_equals_detect_on_empty_map():
+def test_initial_grasp_equals_detect_on_empty_map(sim, detect_and_depth):
     """init_state builds the empty grasp without running the detector (so init programs hold
     none); it must be exactly what the detector says about an empty table."""
-    env = ClutterEnv(EnvConfig())
+    env = sim[0]
     got = env.init_state(jax.random.PRNGKey(0)).info["grasp"]
-    want = jax.jit(lambda h: grasp_lib.detect(h, env.cfg.grasp))(jnp.zeros((288, 288)))
+    want = detect_and_depth(jnp.zeros((288, 288)))[0]
     assert jax.tree.structure(got) == jax.tree.structure(want)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         assert a.dtype == b.dtype and a.shape == b.shape

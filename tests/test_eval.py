@@ -1,12 +1,16 @@
-"""Evaluation: metric definitions by hand, baselines, and eval.py's handling of bad input."""
+"""Evaluation: metric definitions by hand, baselines, eval.py on a train.py checkpoint (the
+shipped policy), and eval.py's handling of bad input. Every run here has the default config and
+2 worlds, so one compiled step serves them all."""
 
 import json
 import math
+from pathlib import Path
 
 import jax
 import pytest
 
 import eval as eval_cli
+from mjx_clutter import checkpoint as ckpt
 from mjx_clutter import evaluate, scene
 from mjx_clutter.config import EnvConfig
 from mjx_clutter.env import EPISODE_KEYS, ClutterEnv
@@ -100,18 +104,27 @@ def test_missing_and_corrupt_checkpoint_exit_2(tmp_path, capsys):
     assert len(err) == 3 and all(e.startswith("error: ") for e in err) and not out.exists()
 
 
+POLICY = str(Path(__file__).resolve().parent.parent / "mjx_clutter" / "policies" / "depth")
+# A lone cube (grasped at once) and a pair of long blocks side by side (no grasp until a push
+# splits it): short episodes that consult the policy.
+OBJECTS = [
+    {"size": "cube", "x": 0.1, "y": 0.1, "yaw": 0.0},
+    {"size": "long", "x": -0.05, "y": -0.02025, "yaw": 0.0},
+    {"size": "long", "x": -0.05, "y": 0.02025, "yaw": 0.0},
+]
+
+
+@pytest.fixture(scope="module")
+def layout_file(tmp_path_factory):
+    f = tmp_path_factory.mktemp("layout") / "layout.json"
+    f.write_text(json.dumps({"objects": OBJECTS}))
+    return str(f)
+
+
 @pytest.fixture(scope="module")
 def baseline_runs():
-    # The default config and 2 worlds, as the checkpoint evaluation in test_train.py: the same
-    # compiled step serves both (persistent compilation cache).
     env = ClutterEnv(EnvConfig())
-    # A lone cube and a pair of long blocks side by side: short episodes that need a push.
-    objects = [
-        {"size": "cube", "x": 0.1, "y": 0.1, "yaw": 0.0},
-        {"size": "long", "x": -0.05, "y": -0.02025, "yaw": 0.0},
-        {"size": "long", "x": -0.05, "y": 0.02025, "yaw": 0.0},
-    ]
-    kw = dict(episodes=2, num_envs=2, seed=5, record=1, objects=objects)
+    kw = dict(episodes=2, num_envs=2, seed=5, record=1, objects=OBJECTS)
     rand = evaluate.run_episodes(env, None, **kw)
     only = evaluate.run_episodes(env, None, grasp_only=True, **kw)
     # Random clutter, two rounds of the two worlds (grasp-only; seed 48 drops 1, 3, 4 and 1
@@ -164,3 +177,44 @@ def test_recorded_frames_make_a_strip(baseline_runs):
     assert frames and frames[0]["height"].shape == (288, 288)
     img = viz.episode_strip(frames, EnvConfig())
     assert img.ndim == 3 and img.shape[2] == 3 and img.shape[0] >= 288
+
+
+def _eval(args):
+    assert eval_cli.main(args) == 0
+    return json.loads((Path(args[args.index("--out") + 1]) / "metrics.json").read_text())
+
+
+def test_eval_on_a_trained_checkpoint(baseline_runs, tmp_path, layout_file):
+    """eval.py on a train.py workdir (the shipped policy): metrics, report and config written,
+    and the same seed gives the same episodes."""
+    args = ["--checkpoint", POLICY, "--episodes", "2", "--num-envs", "2", "--seed", "1"]
+    args += ["--arrangement", layout_file]
+    outs = [_eval([*args, "--out", str(tmp_path / f"eval{k}")]) for k in range(2)]
+    m = outs[0]
+    for k in ("completion", "grasp_rate", "reward_per_step", "action_efficiency", "episodes"):
+        assert k in m
+    assert m["episodes"] == 2 and len(m["rows"]) == 2 and 0 <= m["completion"] <= 1
+    assert m["completion"] == sum(r["cleared"] for r in m["rows"]) / 2
+    assert sum(r["pushes"] for r in m["rows"]) > 0  # the pair needs the policy's pushes
+    assert json.dumps(outs[0]["rows"]) == json.dumps(outs[1]["rows"])  # same seed, same numbers
+    assert (tmp_path / "eval0" / "report.md").read_text().startswith("# ")
+    assert json.loads((tmp_path / "eval0" / "config.json").read_text())["args"]["seed"] == 1
+
+
+def test_random_push_never_consults_the_policy(baseline_runs, tmp_path, monkeypatch, layout_file):
+    """With --policy random-push the checkpoint's actor is loaded (its config is used) but never
+    called: an actor that raises when called changes nothing."""
+    real = ckpt.restore_policy
+
+    def booby_trapped(workdir, step=None):
+        pol = real(workdir, step)
+
+        def act(*a, **k):
+            raise AssertionError("the policy was consulted")
+
+        return ckpt.Policy(pol.params, act, pol.cfg, pol.obs_shape, pol.action_dim, pol.step)
+
+    monkeypatch.setattr(ckpt, "restore_policy", booby_trapped)
+    args = ["--checkpoint", POLICY, "--policy", "random-push", "--episodes", "2"]
+    args += ["--num-envs", "2", "--arrangement", layout_file, "--out", str(tmp_path / "rp")]
+    assert _eval(args)["policy"] == "random-push"

@@ -1,5 +1,6 @@
-"""train.py end to end: bad input, checkpoints, exact resume after kill -9, and eval.py on the
-checkpoint it wrote. Runs train.py as a subprocess, as users do."""
+"""train.py end to end: bad input, checkpoints, exact resume after kill -9. Runs train.py as a
+subprocess, as users do. (eval.py on a train.py checkpoint, the shipped policy, is in
+test_eval.py, where it shares the evaluation's compiled step.)"""
 
 import csv
 import json
@@ -14,7 +15,6 @@ import jax
 import numpy as np
 import pytest
 
-import eval as eval_cli
 from mjx_clutter import checkpoint as ckpt
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -44,22 +44,6 @@ TINY = [
     "32",
 ]
 TIMING = {"pushes_per_s", "decisions_per_s", "seconds"}
-# Evaluation layout: a lone cube (grasped at once) and a pair of long blocks side by side (no
-# grasp until a push splits it), so episodes are short but consult the policy.
-LAYOUT = {
-    "objects": [
-        {"size": "cube", "x": 0.1, "y": 0.1, "yaw": 0.0},
-        {"size": "long", "x": -0.05, "y": -0.02025, "yaw": 0.0},
-        {"size": "long", "x": -0.05, "y": 0.02025, "yaw": 0.0},
-    ]
-}
-
-
-@pytest.fixture(scope="module")
-def layout_file(tmp_path_factory):
-    f = tmp_path_factory.mktemp("layout") / "layout.json"
-    f.write_text(json.dumps(LAYOUT))
-    return str(f)
 
 
 def train(*args, check=True):
@@ -167,71 +151,3 @@ def test_corrupt_checkpoint_on_resume(tmp_path, runs):
     r = train("--workdir", str(wd), "--resume", "--pushes", "40", check=False)
     err = r.stderr.strip().splitlines()
     assert r.returncode == 2 and err[-1].startswith("error: ")
-
-
-def test_eval_on_trained_checkpoint(runs, tmp_path, layout_file):
-    ref = runs[0]
-    outs = []
-    for k in range(2):
-        out = tmp_path / f"eval{k}"
-        assert (
-            eval_cli.main(
-                [
-                    "--checkpoint",
-                    str(ref),
-                    "--episodes",
-                    "2",
-                    "--num-envs",
-                    "2",
-                    "--seed",
-                    "1",
-                    "--arrangement",
-                    layout_file,
-                    "--out",
-                    str(out),
-                ]
-            )
-            == 0
-        )
-        outs.append(json.loads((out / "metrics.json").read_text()))
-    m = outs[0]
-    for k in ("completion", "grasp_rate", "reward_per_step", "action_efficiency", "episodes"):
-        assert k in m
-    assert m["episodes"] == 2 and len(m["rows"]) == 2 and 0 <= m["completion"] <= 1
-    assert m["completion"] == sum(r["cleared"] for r in m["rows"]) / 2
-    assert json.dumps(outs[0]["rows"]) == json.dumps(outs[1]["rows"])  # same seed, same numbers
-    assert (tmp_path / "eval0" / "report.md").read_text().startswith("# ")
-    assert json.loads((tmp_path / "eval0" / "config.json").read_text())["args"]["seed"] == 1
-
-
-def test_random_push_never_consults_the_policy(runs, tmp_path, monkeypatch, layout_file):
-    """With --policy random-push the checkpoint's actor is loaded (its config is used) but never
-    called: an actor that raises when called changes nothing."""
-    real = ckpt.restore_policy
-
-    def booby_trapped(workdir, step=None):
-        pol = real(workdir, step)
-
-        def act(*a, **k):
-            raise AssertionError("the policy was consulted")
-
-        return ckpt.Policy(pol.params, act, pol.cfg, pol.obs_shape, pol.action_dim, pol.step)
-
-    monkeypatch.setattr(ckpt, "restore_policy", booby_trapped)
-    out = tmp_path / "rp"
-    args = [
-        "--checkpoint",
-        str(runs[0]),
-        "--policy",
-        "random-push",
-        "--episodes",
-        "2",
-        "--num-envs",
-        "2",
-        "--arrangement",
-        layout_file,
-        "--out",
-        str(out),
-    ]
-    assert eval_cli.main(args) == 0
-    assert json.loads((out / "metrics.json").read_text())["policy"] == "random-push"
