@@ -1,0 +1,176 @@
+"""Physics levers: one push decision's MJX rollout under variants of the solver and contact
+settings, on the same 8-block scenes, timed and checked against the default settings.
+
+    python bench/levers.py                          # GPU machine: 4096 worlds, docs/levers.json
+    python bench/levers.py --worlds 4 --reps 1 --json runs/levers.json    # any machine
+
+For each variant (`SceneConfig` fields over the defaults) the scenes are dropped from the same
+keys and settled under that variant's own physics, then one push decision (160 steps, uniform
+random actions from the same key) is timed: median of --reps calls after a warm-up, compile
+apart. What the variant changes in the outcome is measured on the same worlds: the deepest
+contact penetration over the decision (m), and how far each block ends from where the default
+settings leave it (mm; float32 physics of stacked blocks is chaotic, so the default settings
+run twice from scenes differing by 1e-6 m give the noise floor of that figure, `noise`).
+
+Writes --json: {"meta": ..., "variants": {name: {"overrides", "steps_per_s", "median_s",
+"compile_s", "deepest_m", "block_diff_mm": {"median", "p90"}}}} and prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import pathlib
+import sys
+import time
+
+os.environ.setdefault("XLA_FLAGS", "")
+if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS"]:
+    # A jitted vmap of lax.scan(mjx.step) was seen to hang on small CPUs without this.
+    os.environ["XLA_FLAGS"] += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+VARIANTS = {
+    "default": {},
+    "noise": {},  # the default settings again, from scenes moved by 1e-6 m
+    "ls_iterations 4": {"ls_iterations": 4},
+    "iterations 6": {"iterations": 6},
+    "iterations 6, ls 4": {"iterations": 6, "ls_iterations": 4},
+    "contacts 48, pairs 8": {"max_contact_points": 48, "max_geom_pairs": 8},
+    "elliptic cone": {"cone": "elliptic"},
+}
+"""Variant name -> SceneConfig fields that differ from the defaults."""
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--worlds", type=int, default=4096, help="worlds per rollout (default 4096)")
+    p.add_argument("--reps", type=int, default=5, help="timed calls after a warm-up (default 5)")
+    p.add_argument(
+        "--variants",
+        default=",".join(VARIANTS),
+        help="comma-separated variant names (default: all): " + ", ".join(VARIANTS),
+    )
+    p.add_argument("--json", default="docs/levers.json", help="results file (default docs/)")
+    args = p.parse_args(argv)
+    args.variant_list = [v.strip() for v in args.variants.split(",") if v.strip()]
+    bad = [v for v in args.variant_list if v not in VARIANTS]
+    if bad or args.worlds < 1 or args.reps < 1:
+        p.exit(2, f"error: unknown variants {bad}; --worlds and --reps must be >= 1\n")
+    if "default" not in args.variant_list:
+        args.variant_list.insert(0, "default")  # the reference every other variant is checked on
+    return args
+
+
+def variant_rollout(overrides: dict, n: int, shift: float):
+    """The jitted push decision of a variant on its own settled scenes.
+
+    Returns (run() -> (mjx.Data, deepest f32[n]), compile seconds, env).
+    """
+    from mjx_clutter import primitives as prim
+    from mjx_clutter import scene
+    from mjx_clutter.config import EnvConfig, SceneConfig
+    from mjx_clutter.env import ClutterEnv
+
+    cfg = EnvConfig(scene=SceneConfig(**overrides), min_blocks=8, max_blocks=8)
+    env = ClutterEnv(cfg)
+    lay, steps = env.layout, cfg.decision_steps
+    data0 = env.init_state(jax.random.PRNGKey(0)).pipeline_state
+    qadr = jnp.asarray(lay.block_qadr)[:, None] + jnp.arange(scene.BLOCK_NQ)
+
+    def drop(key):
+        q, active = scene.random_drop(key, lay, cfg)
+        q = q.at[:, 0].add(shift)
+        return data0.replace(qpos=data0.qpos.at[qadr].set(q)), ~active
+
+    def roll(d, s, p):
+        return prim.rollout(env.mjx_model, d, s, p, lay, steps)
+
+    keys = jax.random.split(jax.random.PRNGKey(1), n)
+    data, parked = jax.jit(jax.vmap(drop))(keys)
+    park = jax.vmap(lambda _: prim.park_schedule())(jnp.arange(n))
+    physics = jax.jit(jax.vmap(roll))
+    t0 = time.perf_counter()
+    compiled = physics.lower(data, park, parked).compile()
+    compile_s = time.perf_counter() - t0
+    data, _ = compiled(data, park, parked)  # settle (one decision, gripper parked)
+    h = jax.jit(jax.vmap(lambda d: env.renderer.height_map(d, cfg.render.grasp_res)))(data)
+    action = jax.random.uniform(jax.random.PRNGKey(2), (n, 4), minval=-1.0, maxval=1.0)
+    sched = jax.jit(jax.vmap(lambda a, hh: prim.push_schedule(a, hh, cfg)))(action, h)
+    jax.block_until_ready(sched)
+    return (lambda: compiled(data, sched, parked)), compile_s, env
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from mjx_clutter.evaluate import call_seconds
+
+    n = args.worlds
+    out = {
+        "meta": {
+            "date": datetime.date.today().isoformat(),
+            "device": jax.devices()[0].device_kind,
+            "jax": jax.__version__,
+            "worlds": n,
+            "reps": args.reps,
+        },
+        "variants": {},
+    }
+    ref_pos = None
+    for name in args.variant_list:
+        ov = VARIANTS[name]
+        run, compile_s, env = variant_rollout(ov, n, 1e-6 if name == "noise" else 0.0)
+        times = call_seconds(run, repeats=args.reps, warm=1)
+        data, deepest = run()
+        qadr = env.layout.block_qadr[:, None] + np.arange(3)
+        pos = np.asarray(data.qpos)[:, qadr]
+        med = float(np.median(times))
+        row = {
+            "overrides": ov,
+            "median_s": med,
+            "times_s": times,
+            "steps_per_s": n * env.cfg.decision_steps / med,
+            "compile_s": compile_s,
+            "deepest_m": float(np.min(np.asarray(deepest))),
+            "finite": bool(np.isfinite(pos).all()),
+        }
+        if ref_pos is None:
+            ref_pos = pos
+        else:
+            diff = np.linalg.norm(pos - ref_pos, axis=-1).max(-1) * 1e3
+            row["block_diff_mm"] = {
+                "median": float(np.median(diff)),
+                "p90": float(np.quantile(diff, 0.9)),
+            }
+        out["variants"][name] = row
+        print(f"{name}: {row['steps_per_s']:,.0f} steps/s, compile {compile_s:.1f} s", flush=True)
+    path = pathlib.Path(args.json)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2))
+    base = out["variants"]["default"]["steps_per_s"]
+    print(f"\n{out['meta']['device']}, {n} worlds, median of {args.reps} (one push, 160 steps)\n")
+    print(
+        "| variant | steps/s | vs default | deepest contact (mm) "
+        "| block end vs default (mm, median / p90) |"
+    )
+    print("| --- | --- | --- | --- | --- |")
+    for name, r in out["variants"].items():
+        d = r.get("block_diff_mm")
+        dd = f"{d['median']:.2f} / {d['p90']:.2f}" if d else "-"
+        print(
+            f"| {name} | {r['steps_per_s']:,.0f} | {r['steps_per_s'] / base:.2f}x | "
+            f"{-r['deepest_m'] * 1e3:.2f} | {dd} |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
