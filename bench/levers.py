@@ -43,8 +43,8 @@ VARIANTS = {
     "noise": {},  # the default settings again, from scenes moved by 1e-6 m
     "ls_iterations 4": {"ls_iterations": 4},
     "iterations 6": {"iterations": 6},
-    "iterations 6, ls 4": {"iterations": 6, "ls_iterations": 4},
-    "contacts 48, pairs 8": {"max_contact_points": 48, "max_geom_pairs": 8},
+    "iterations 6 + ls 4": {"iterations": 6, "ls_iterations": 4},
+    "contacts 48 + pairs 8": {"max_contact_points": 48, "max_geom_pairs": 8},
     "elliptic cone": {"cone": "elliptic"},
 }
 """Variant name -> SceneConfig fields that differ from the defaults."""
