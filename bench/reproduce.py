@@ -31,6 +31,7 @@ import csv
 import dataclasses
 import datetime
 import json
+import math
 import os
 import pathlib
 import shutil
@@ -65,7 +66,7 @@ class Args:
     """Comma-separated parts to run: main, gamma, input."""
     worlds: int = 1024
     """Parallel worlds of the main run."""
-    seconds: float = 150.0
+    seconds: float = 180.0
     """Training wall-clock of the main run (s, compile excluded; stops earlier at --pushes)."""
     pushes: int = 10_000_000
     """Most stored pushes of the main run."""
@@ -80,9 +81,11 @@ class Args:
     begun after the warm-up)."""
     window: int = 200
     """Training episodes in the running completion."""
-    updates_per_step: float = 0.25
-    """Gradient updates per stored push (all runs)."""
-    warmup_pushes: int = 4096
+    updates_per_step: float = 0.5
+    """Gradient updates per stored push (all runs). 0.5 and 2048 warm-up pushes, with the env's
+    lost-block rules, took random clutter from 0.82 (0.25 and 4096 before them) to 0.94
+    (README, "Choices")."""
+    warmup_pushes: int = 2048
     """Uniform random pushes (per run) before the policy acts."""
     buffer_size: int = 200_000
     """Replay capacity of the main run (the sweeps' runs hold a quarter of it each)."""
@@ -550,7 +553,7 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dic
         d = pathlib.Path(d)
         if (d / "results.json").exists():
             r = json.loads((d / "results.json").read_text())
-            info = {k: r.get(k) for k in ("date", "device", "jax", "mujoco", "command")}
+            info = {k: r.get(k) for k in ("date", "device", "jax", "mujoco", "command", "note")}
             info["dir"] = d
             info["total_seconds"] = r.get("train_seconds_total")
             info["eval_device"] = next(
@@ -576,6 +579,19 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dic
         else:
             raise FileNotFoundError(f"{d}: neither results.json nor metrics.json")
     return runs, curves, meta, table1, baselines
+
+
+def _policy_window_measured(curves: list[dict], part: str) -> bool:
+    """Whether any interval of `part` had a running completion over episodes begun after the
+    warm-up (curves.csv leaves it NaN until then)."""
+    for c in curves:
+        if c.get("part") == part:
+            try:
+                if math.isfinite(float(c.get("completion_policy", "nan"))):
+                    return True
+            except ValueError:
+                pass
+    return False
 
 
 def _cells(m: dict, blank: str = "-") -> str:
@@ -644,6 +660,9 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             f"{'' if ev_s is None else f' ({ev_s:.0f} s)'} |"
         )
     L.append("")
+    # A results.json may carry a "note" (how the card was shared, what changed since): shown.
+    L += [f"Note on {', '.join(names)}: {m['note']}" for m, names in seen.values() if m.get("note")]
+    L += [""] if any(m.get("note") for m, _ in seen.values()) else []
 
     if not runs:
         L += [
@@ -740,6 +759,9 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             f"warm-up, exploration noise on) "
             + (
                 f"never reached {r.get('target', 0.94)}"
+                if cross is None and _policy_window_measured(curves, "main")
+                else "was not measured: training ended before an episode begun after the warm-up "
+                f"could end ({r['pushes']:,} pushes)"
                 if cross is None
                 else f"first reached {r.get('target', 0.94)} {cross:.0f} s after launch, compile "
                 f"included, at {r['crossed_target_pushes']:,} pushes"

@@ -157,3 +157,25 @@ def test_report_bad_dir(tmp_path, repro, capsys):
     assert repro.write_report([str(tmp_path / "missing")], md) == 2
     assert not md.exists()
     assert "neither results.json nor metrics.json" in capsys.readouterr().err
+
+
+def test_report_says_when_the_crossing_was_not_measured(tmp_path, repro):
+    """A main run that never crossed the target says "never reached" only when its curve had a
+    running completion over episodes begun after the warm-up; with none, "was not measured"."""
+    res = _results(tmp_path)
+    data = json.loads((res / "results.json").read_text())
+    data["runs"] = {"main": {**data["runs"]["main"], "crossed_target_s": None}}
+    (res / "results.json").write_text(json.dumps(data))
+    head = "part,run,gamma,interval,pushes,seconds_from_launch,completion,completion_policy,"
+    head += "reward_per_push\n"
+    texts = []
+    for pol in ("nan", "0.91"):
+        (res / "curves.csv").write_text(
+            head + f"main,0,0.5,1,100,80,0.99,nan,0.1\nmain,0,0.5,2,200,90,0.9,{pol},0.3\n"
+        )
+        md = tmp_path / f"RESULTS_{pol}.md"
+        assert repro.write_report([str(res)], md) == 0
+        texts.append(md.read_text())
+    assert "was not measured: training ended before an episode begun" in texts[0]
+    assert "never reached 0.94" not in texts[0]
+    assert "never reached 0.94" in texts[1] and "was not measured" not in texts[1]
