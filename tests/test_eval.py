@@ -92,6 +92,13 @@ def test_bad_arrangement_exits_2_and_writes_nothing(tmp_path, capsys, content, w
     assert rc == 2 and len(err) == 1 and why in err[0] and not out.exists()
 
 
+def test_bad_drop_region_exits_2_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "out"
+    rc = eval_cli.main(["--policy", "grasp-only", "--drop-region-min", "0.3", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "drop_region_min" in err[0] and not out.exists()
+
+
 def test_missing_and_corrupt_checkpoint_exit_2(tmp_path, capsys):
     out = tmp_path / "out"
     assert eval_cli.main(["--checkpoint", str(tmp_path / "nope"), "--out", str(out)]) == 2

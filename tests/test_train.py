@@ -68,6 +68,7 @@ def rows(workdir):
         (["--num-envs", "0"], "--num-envs"),
         (["--pushes", "-5"], "--pushes"),
         (["--input", "lidar"], "--input"),
+        (["--drop-region-min", "0.3"], "drop_region_min"),
         (["--resume"], "no checkpoint"),
     ],
 )
