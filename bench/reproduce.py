@@ -888,22 +888,29 @@ def _plot_curves(curves: list[dict], path: pathlib.Path) -> None:
     for row in curves:
         label = row["part"] if row["part"] != "gamma" else f"gamma {row['gamma']:g}"
         groups.setdefault((label, int(row["run"])), []).append(row)
-    colours = {}
-    for (label, run), rows in sorted(groups.items()):
+    colours: dict = {}
+    for (label, _run), rows in sorted(groups.items()):
+        new = label not in colours  # one legend entry per label (a gamma's seeds share it)
         c = colours.setdefault(label, f"C{len(colours)}")
-        kw = dict(color=c, lw=2 if label == "main" else 0.8, label=label if run == 0 or
-                  label == "main" else None)  # fmt: skip
+        kw = dict(color=c, lw=2 if label == "main" else 0.8, label=label if new else None)
         x_p = [r["pushes"] for r in rows]
         x_s = [r["seconds_from_launch"] for r in rows]
-        # Completion over episodes begun after the warm-up where recorded (the raw running value
-        # starts high: the first episodes to end are the short ones).
-        ckey = "completion_policy" if "completion_policy" in rows[0] else "completion"
-        for j, key in enumerate((ckey, "reward_per_push")):
+        # Solid: completion over episodes begun after the warm-up, where recorded (NaN until an
+        # episode begun then can have ended). Dotted: the raw running value over every episode,
+        # which starts high because the first episodes to end are the short ones.
+        lines = [(0, "completion", dict(kw, ls=":", label=None))]
+        if "completion_policy" in rows[0]:
+            lines.append((0, "completion_policy", kw))
+        lines.append((1, "reward_per_push", kw))
+        for j, key, style in lines:
             y = [r[key] for r in rows]
-            ax[j, 0].plot(x_p, y, **kw)
-            ax[j, 1].plot(x_s, y, **kw)
+            ax[j, 0].plot(x_p, y, **style)
+            ax[j, 1].plot(x_s, y, **style)
     for j, key in enumerate(
-        ("training completion (running, after warm-up)", "reward per push (interval)")
+        (
+            "training completion (running)",
+            "reward per push (interval)",
+        )
     ):
         ax[j, 0].set_ylabel(key)
         ax[j, 0].set_xlabel("stored pushes (per run)")
@@ -912,6 +919,10 @@ def _plot_curves(curves: list[dict], path: pathlib.Path) -> None:
             a.grid(alpha=0.3)
             a.set_ylim(0, 1.02)
     ax[0, 0].legend(loc="lower right", fontsize=8)
+    fig.suptitle(
+        "completion: solid over episodes begun after the warm-up, dotted over every episode",
+        fontsize=9,
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
