@@ -344,6 +344,8 @@ def evaluate_runs(env, td3_cfg, actor_r, args, record: bool):
             ]
             m[scen] = evaluate.metrics_from_episodes(rows)
             m[scen]["lost"] = sum(row["lost"] for row in rows)
+            m[scen]["pushes"] = sum(row["pushes"] for row in rows)
+            m[scen]["pushes_on_objects"] = sum(row.get("pushes_on_objects", 0) for row in rows)
             m[scen]["invalid_resets"] = sum(row["invalid_resets"] for row in rows)
             m[scen]["push_limit"] = sum(
                 1 for row in rows if not row["cleared"] and row["pushes"] >= env.cfg.max_pushes
@@ -769,8 +771,9 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             + ".",
             "",
             "| scenario | episodes | completion | grasp rate | reward/step | action efficiency |"
-            " paper (completion / grasp rate / reward) | uncleared: push limit / lost block |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+            " paper (completion / grasp rate / reward) | uncleared: push limit / lost block |"
+            " pushes started on a block / pushes |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
         paper = {
             k: f"{v['completion']} / {v.get('grasp_rate', '-')} / {v['reward_per_step']}"
@@ -781,9 +784,14 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             if not e:
                 continue
             vals = _cells(e, blank="n/a")
+            on = (
+                f"{e['pushes_on_objects']} / {e['pushes']}"
+                if "pushes_on_objects" in e and "pushes" in e
+                else "-"  # evaluated before the count existed
+            )
             L.append(
                 f"| {scen} | {e['episodes']} | {vals} | {paper[scen]} | "
-                f"{e['push_limit']} / {e['lost']} |"
+                f"{e['push_limit']} / {e['lost']} | {on} |"
             )
         L.append("")
         if strips.get("main"):

@@ -41,12 +41,15 @@ EPISODE_KEYS = (
     "grasp_successes",
     "removed",
     "lost",
+    "pushes_on_objects",
     "total_reward",
     "decisions",
     "invalid_resets",
     "n_blocks",
 )
-"""Per-episode metrics, reported in `info["episode"]` on the step an episode ends."""
+"""Per-episode metrics, reported in `info["episode"]` on the step an episode ends.
+`pushes_on_objects` counts pushes whose start point lay on an object (the height map above the
+grasp threshold under the fingers): their descent stops on its top, and they may skim over it."""
 
 
 class ClutterEnv(Env):
@@ -198,6 +201,8 @@ class ClutterEnv(Env):
         z = jnp.zeros((), jnp.int32)
         keep = lambda k: jnp.where(needs_reset, z, info[k])  # noqa: E731
         pushes = keep("pushes") + do_push
+        on_top = prim.push_start_height(action, info["height"], cfg) > cfg.grasp.height_threshold
+        pushes_on = keep("pushes_on_objects") + (do_push & on_top)
         decisions = keep("decisions") + (do_push | do_grasp)
         attempts = keep("grasp_attempts") + do_grasp
         successes = keep("grasp_successes") + success
@@ -232,6 +237,7 @@ class ClutterEnv(Env):
             "grasp_successes": successes,
             "removed": removed,
             "lost": n_lost,
+            "pushes_on_objects": pushes_on,
             "total_reward": total_reward,
             "decisions": decisions,
             "invalid_resets": invalid.astype(jnp.int32),
@@ -258,6 +264,7 @@ class ClutterEnv(Env):
             "grasp_successes": successes.astype(jnp.int32),
             "removed": removed.astype(jnp.int32),
             "lost": n_lost.astype(jnp.int32),
+            "pushes_on_objects": pushes_on.astype(jnp.int32),
             "total_reward": total_reward,
             "n_blocks": n_blocks.astype(jnp.int32),
             "is_push": do_push,
@@ -336,6 +343,7 @@ class ClutterEnv(Env):
             "grasp_successes": z,
             "removed": z,
             "lost": z,
+            "pushes_on_objects": z,
             "total_reward": jnp.zeros(()),
             "n_blocks": z,
             "is_push": jnp.zeros((), bool),

@@ -74,6 +74,15 @@ def _footprint_max(height: jax.Array, xy: jax.Array, radius: float, cfg: EnvConf
     return jnp.max(jnp.where(inside, height, 0.0))
 
 
+def push_start_height(action: jax.Array, height: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """Highest point (f32[], m above the table) of the height map (f32[H, W], m) under the closed
+    fingers' footprint at the push start of `action` (f32[4]): where the push's descent stops."""
+    start, _ = action_to_push(action, cfg)
+    sc = cfg.scene
+    foot = jnp.hypot(sc.finger_thickness, sc.finger_width / 2)  # closed fingers' half-diagonal
+    return _footprint_max(height, start, foot, cfg)
+
+
 def push_schedule(action: jax.Array, height: jax.Array, cfg: EnvConfig) -> Schedule:
     """The push for `action` (f32[4]) over the current height map (f32[H, W], m).
 
@@ -82,9 +91,7 @@ def push_schedule(action: jax.Array, height: jax.Array, cfg: EnvConfig) -> Sched
     contact with the top of an object), pushes `push_distance` along theta, and lifts.
     """
     start, theta = action_to_push(action, cfg)
-    sc = cfg.scene
-    foot = jnp.hypot(sc.finger_thickness, sc.finger_width / 2)  # closed fingers' half-diagonal
-    z = jnp.maximum(cfg.push_min_height, _footprint_max(height, start, foot, cfg) + 0.001)
+    z = jnp.maximum(cfg.push_min_height, push_start_height(action, height, cfg) + 0.001)
     hover = jnp.maximum(cfg.hover_height, z + 0.02)
     end = start + cfg.push_distance * jnp.stack([jnp.cos(theta), jnp.sin(theta)])
     # The closing axis (local x) points along the push: the leading finger's face pushes.

@@ -125,7 +125,9 @@ def test_rules_failures_push_limit_and_invalid_state(sim):
     info["grasp"] = g.replace(center=g.center.at[1].set(jnp.array([250.0, 250.0])))
     info["pushes"] = jnp.array([0, 0, 14, 0], jnp.int32)
     s = s.replace(info=info)
-    s = step(s, jnp.tile(jnp.array([[0.9, 0.9, 0.5, 0.0]]), (N, 1)))
+    # World 2's push starts at the table centre, on top of its slab: counted as on an object.
+    actions = jnp.tile(jnp.array([[0.9, 0.9, 0.5, 0.0]]), (N, 1)).at[2, :2].set(0.0)
+    s = step(s, actions)
     i = s.info
     assert np_(i["is_push"]).tolist() == [True, False, True, False]
     assert np_(i["is_grasp"]).tolist() == [False, True, False, True]
@@ -133,6 +135,8 @@ def test_rules_failures_push_limit_and_invalid_state(sim):
     assert np_(i["failed_in_row"]).tolist() == [0, 1, 0, 0]
     assert np_(s.done).tolist() == [0, 0, 1, 1]
     assert np_(i["episode"]["pushes"])[2] == 15 and np_(i["episode"]["cleared"])[2] == 0
+    assert np_(i["pushes_on_objects"]).tolist() == [0, 0, 1, 0]
+    assert np_(i["episode"]["pushes_on_objects"])[2] == 1
     assert np_(i["active"].sum(-1))[1] == 1  # the failed grasp left the cube on the table
     assert np_(i["lost"]).tolist() == [1, 0, 0, 0] and np_(i["active"].sum(-1))[0] == 1
     assert np_(i["grasp"].found)[0] and np_(s.reward)[0] == env.cfg.lost_push_reward == 0.0

@@ -42,7 +42,7 @@ def _results(tmp_path):
     d.mkdir()
     ev = {
         "random": _metrics(0.98, 0.95, 0.6, 0.8, 50),
-        "test1": _metrics(0.95, 0.9, 0.7, 0.5, 20),
+        "test1": {**_metrics(0.95, 0.9, 0.7, 0.5, 20), "pushes": 30, "pushes_on_objects": 12},
         "test2": _metrics(1.0, 0.85, 0.65, 0.6, 20),
     }
     run = {
@@ -141,6 +141,7 @@ def test_report_tables(tmp_path, repro):
     m = row("| test1 | 20 |")
     assert m[2:6] == ["0.950", "0.900", "0.700", "0.500"]
     assert m[6] == "0.85 / 0.742 / 0.58"
+    assert m[8] == "12 / 30" and row("| test2 | 20 |")[8] == "-"  # counted / not recorded
     # Table II: gamma 0.5 pools its seed runs (one here, so no spread); 0.9 has its own row.
     assert row("| 0.5 | 1 |")[2] == "0.900"
     assert row("| 0.9 | 1 |")[2] == "0.800" and row("| 0.9 | 1 |")[6] == "1,700 (4096)"
