@@ -304,3 +304,25 @@ def test_merge_keeps_batches_a_later_call_did_not_measure():
     assert failed["run"] == "b" and failed["last_error"] == "cut"
     res = {"runs": {}, "stages": {"train": m}}
     assert bench_report.used_runs(res) == {"a": ["train"], "b": ["train"]}
+
+
+def test_levers_variants_and_bad_input(capsys):
+    """bench/levers.py: every variant is a valid scene config differing from the defaults where it
+    says (the reference and the noise floor: nowhere); unknown variants exit 2 with one line."""
+    from mjx_clutter.config import SceneConfig
+
+    spec = importlib.util.spec_from_file_location("bench_levers", BENCH / "levers.py")
+    lev = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(lev)
+    base = SceneConfig()
+    for name, ov in lev.VARIANTS.items():
+        cfg = SceneConfig(**ov)
+        changed = {k for k in ov if getattr(cfg, k) != getattr(base, k)}
+        assert changed == set(ov) and ("," not in name), name
+    assert lev.VARIANTS["default"] == lev.VARIANTS["noise"] == {}
+    args = lev.parse_args(["--variants", "ls_iterations 4"])
+    assert args.variant_list == ["default", "ls_iterations 4"]  # the reference always runs
+    with pytest.raises(SystemExit) as e:
+        lev.parse_args(["--variants", "warp"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "warp" in err[0]
