@@ -164,13 +164,8 @@ def main(argv=None) -> int:
             env_cfg = dataclasses.replace(
                 env_cfg, grasp=dataclasses.replace(env_cfg.grasp, mode=args.grasp_mode)
             )
-        # Random clutter is the protocol's unless asked: a policy trained on other drops is
-        # still scored on the same arrangements as every other policy.
-        region_min = args.drop_region_min
-        env_cfg = dataclasses.replace(
-            env_cfg,
-            scenario=scenario,
-            drop_region_min=EnvConfig().drop_region_min if region_min is None else region_min,
+        env_cfg = evaluate.protocol_config(
+            dataclasses.replace(env_cfg, scenario=scenario), args.drop_region_min
         )
         env = ClutterEnv(env_cfg)
     except ValueError as e:

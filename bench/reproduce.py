@@ -343,10 +343,8 @@ def evaluate_runs(env, td3_cfg, actor_r, args, record: bool):
                 if row["world"] // w_per == r and per_run[row["world"] % w_per][0] == scen
             ]
             m[scen] = evaluate.metrics_from_episodes(rows)
-            m[scen]["lost"] = sum(row["lost"] for row in rows)
-            m[scen]["pushes"] = sum(row["pushes"] for row in rows)
-            m[scen]["pushes_on_objects"] = sum(row.get("pushes_on_objects", 0) for row in rows)
-            m[scen]["invalid_resets"] = sum(row["invalid_resets"] for row in rows)
+            for key in ("lost", "pushes", "pushes_on_objects", "invalid_resets"):
+                m[scen][key] = sum(row[key] for row in rows)
             m[scen]["push_limit"] = sum(
                 1 for row in rows if not row["cleared"] and row["pushes"] >= env.cfg.max_pushes
             )
@@ -504,8 +502,7 @@ def evaluate_saved(out: pathlib.Path, results: dict, args: Args) -> None:
     import jax
 
     from mjx_clutter import checkpoint as ckpt
-    from mjx_clutter import viz
-    from mjx_clutter.config import EnvConfig
+    from mjx_clutter import evaluate, viz
     from mjx_clutter.env import ClutterEnv
 
     t0 = time.perf_counter()
@@ -516,8 +513,7 @@ def evaluate_saved(out: pathlib.Path, results: dict, args: Args) -> None:
         labels = sorted(labels, key=lambda n: n != "main")  # the main run first: it is recorded
         pols = [ckpt.restore_policy(str(out / "policies" / lab)) for lab in labels]
         # Evaluated on the protocol's random drops, whatever training drew.
-        env_cfg = _env_cfg_of(out / "policies" / labels[0])
-        env = ClutterEnv(dataclasses.replace(env_cfg, drop_region_min=EnvConfig().drop_region_min))
+        env = ClutterEnv(evaluate.protocol_config(_env_cfg_of(out / "policies" / labels[0])))
         actor_r = jax.tree.map(lambda *x: jax.numpy.stack(x), *[p.params for p in pols])
         record = labels[0] == "main"
         log(f"evaluating {len(labels)} {inp} run(s) on {jax.devices()[0].platform}")
@@ -586,14 +582,9 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dic
 def _policy_window_measured(curves: list[dict], part: str) -> bool:
     """Whether any interval of `part` had a running completion over episodes begun after the
     warm-up (curves.csv leaves it NaN until then)."""
-    for c in curves:
-        if c.get("part") == part:
-            try:
-                if math.isfinite(float(c.get("completion_policy", "nan"))):
-                    return True
-            except ValueError:
-                pass
-    return False
+    return any(
+        math.isfinite(c.get("completion_policy", math.nan)) for c in curves if c["part"] == part
+    )
 
 
 def _cells(m: dict, blank: str = "-") -> str:
@@ -663,8 +654,8 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
         )
     L.append("")
     # A results.json may carry a "note" (how the card was shared, what changed since): shown.
-    L += [f"Note on {', '.join(names)}: {m['note']}" for m, names in seen.values() if m.get("note")]
-    L += [""] if any(m.get("note") for m, _ in seen.values()) else []
+    notes = [f"Note on {', '.join(n)}: {m['note']}" for m, n in seen.values() if m.get("note")]
+    L += notes + ([""] if notes else [])
 
     if not runs:
         L += [

@@ -234,6 +234,15 @@ def stacked_policy(act: Callable, params_r, noise_std: float) -> Callable:
 _STEPS: dict = {}
 
 
+def protocol_config(cfg: EnvConfig, drop_region_min: float | None = None) -> EnvConfig:
+    """`cfg` with the evaluation protocol's random drops (EnvConfig's drop square) unless
+    `drop_region_min` (m) is given: a policy trained on other drops is scored on the same
+    arrangements as every other policy."""
+    if drop_region_min is None:
+        drop_region_min = EnvConfig().drop_region_min
+    return dataclasses.replace(cfg, drop_region_min=drop_region_min)
+
+
 def _step_fn(env: ClutterEnv):
     """`jax.jit(jax.vmap(env.step))`, one per env class and config. Evaluation steps one
     decision per call (the host reads the episode ends in between); the same program serves
