@@ -4,13 +4,14 @@ settings, on the same 8-block scenes, timed and checked against the default sett
     python bench/levers.py                          # GPU machine: 4096 worlds, docs/levers.json
     python bench/levers.py --worlds 4 --reps 1 --json runs/levers.json    # any machine
 
-For each variant (`SceneConfig` fields over the defaults) the scenes are dropped from the same
-keys and settled under that variant's own physics, then one push decision (160 steps, uniform
-random actions from the same key) is timed: median of --reps calls after a warm-up, compile
-apart. What the variant changes in the outcome is measured on the same worlds: the deepest
-contact penetration over the decision (m), and how far each block ends from where the default
-settings leave it (mm; float32 physics of stacked blocks is chaotic, so the default settings
-run twice from scenes differing by 1e-6 m give the noise floor of that figure, `noise`).
+For each variant (`SceneConfig` fields over the defaults) bench/run.py's scenes (`Bench.scenes`)
+are dropped from the same keys and settled under that variant's own physics, then one push
+decision (160 steps, uniform random actions from the same key) is timed: median of --reps calls
+after a warm-up, compile apart. What the variant changes in the outcome is measured on the same
+worlds: the deepest contact penetration over the decision (m), and how far each block ends from
+where the default settings leave it (mm; float32 physics of stacked blocks is chaotic, so the
+default settings run again with the settled blocks moved by 1e-6 m give the noise floor of that
+figure, `noise`).
 
 Writes --json: {"meta": ..., "variants": {name: {"overrides", "steps_per_s", "median_s",
 "compile_s", "deepest_m", "block_diff_mm": {"median", "p90"}}}} and prints a Markdown table.
@@ -24,7 +25,6 @@ import json
 import os
 import pathlib
 import sys
-import time
 
 os.environ.setdefault("XLA_FLAGS", "")
 if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS"]:
@@ -33,14 +33,16 @@ if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+import run as bench_run  # noqa: E402  (bench/run.py: the settled scenes and the physics call)
 
 VARIANTS = {
     "default": {},
-    "noise": {},  # the default settings again, from scenes moved by 1e-6 m
+    "noise": {},  # the default settings again, the settled blocks moved by 1e-6 m
     "ls_iterations 4": {"ls_iterations": 4},
     "iterations 6": {"iterations": 6},
     "iterations 6 + ls 4": {"iterations": 6, "ls_iterations": 4},
@@ -71,42 +73,23 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def variant_rollout(overrides: dict, n: int, shift: float):
-    """The jitted push decision of a variant on its own settled scenes.
+    """A variant's push decision on its own settled scenes: bench/run.py's settled 8-block scenes
+    and push schedules (`Bench.scenes`), under the variant's physics, with the blocks of the
+    settled scenes moved by `shift` (m, along x).
 
     Returns (run() -> (mjx.Data, deepest f32[n]), compile seconds, env).
     """
-    from mjx_clutter import primitives as prim
-    from mjx_clutter import scene
     from mjx_clutter.config import EnvConfig, SceneConfig
     from mjx_clutter.env import ClutterEnv
 
-    cfg = EnvConfig(scene=SceneConfig(**overrides), min_blocks=8, max_blocks=8)
-    env = ClutterEnv(cfg)
-    lay, steps = env.layout, cfg.decision_steps
-    data0 = env.init_state(jax.random.PRNGKey(0)).pipeline_state
-    qadr = jnp.asarray(lay.block_qadr)[:, None] + jnp.arange(scene.BLOCK_NQ)
-
-    def drop(key):
-        q, active = scene.random_drop(key, lay, cfg)
-        q = q.at[:, 0].add(shift)
-        return data0.replace(qpos=data0.qpos.at[qadr].set(q)), ~active
-
-    def roll(d, s, p):
-        return prim.rollout(env.mjx_model, d, s, p, lay, steps)
-
-    keys = jax.random.split(jax.random.PRNGKey(1), n)
-    data, parked = jax.jit(jax.vmap(drop))(keys)
-    park = jax.vmap(lambda _: prim.park_schedule())(jnp.arange(n))
-    physics = jax.jit(jax.vmap(roll))
-    t0 = time.perf_counter()
-    compiled = physics.lower(data, park, parked).compile()
-    compile_s = time.perf_counter() - t0
-    data, _ = compiled(data, park, parked)  # settle (one decision, gripper parked)
-    h = jax.jit(jax.vmap(lambda d: env.renderer.height_map(d, cfg.render.grasp_res)))(data)
-    action = jax.random.uniform(jax.random.PRNGKey(2), (n, 4), minval=-1.0, maxval=1.0)
-    sched = jax.jit(jax.vmap(lambda a, hh: prim.push_schedule(a, hh, cfg)))(action, h)
-    jax.block_until_ready(sched)
-    return (lambda: compiled(data, sched, parked)), compile_s, env
+    env = ClutterEnv(EnvConfig(scene=SceneConfig(**overrides)))
+    b = bench_run.Bench(argparse.Namespace(worlds=[n]), {}, "levers", env=env)
+    sc = b.scenes()
+    physics = b.physics_fn(n, sc["data"], sc["sched"], sc["parked"])  # compiled for the settle
+    qx = jnp.asarray(env.layout.block_qadr)  # each block's x coordinate in qpos
+    data = sc["data"].replace(qpos=sc["data"].qpos.at[:, qx].add(shift))
+    compile_s = b.compiles[f"physics@{n}"]["compile_s"]
+    return (lambda: physics(data, sc["sched"], sc["parked"])), compile_s, env
 
 
 def main(argv=None) -> int:

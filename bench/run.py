@@ -276,14 +276,15 @@ class Bench:
     """What the stages share: the env, compiled functions by (name, batch), the settled scenes,
     and the results being written."""
 
-    def __init__(self, args, res: dict, run_id: str):
+    def __init__(self, args, res: dict, run_id: str, env=None):
+        """`env`: the ClutterEnv to measure (default: the default config's)."""
         from mjx_clutter.config import EnvConfig
         from mjx_clutter.env import ClutterEnv
 
         self.args = args
         self.res = res
         self.run_id = run_id
-        self.env = ClutterEnv(EnvConfig())
+        self.env = ClutterEnv(EnvConfig()) if env is None else env
         self.fns: dict = {}
         self.compiles: dict = {}
         self._scenes = None
