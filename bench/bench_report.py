@@ -263,8 +263,11 @@ def rows(res: dict) -> list[dict]:
             ratio = v["pushes_per_s"] / b["pushes_per_s"] if b["pushes_per_s"] else None
             add("training", n, ours, base, ratio, ">= 20x (pushes/s)",
                 ratio is not None and ratio >= 20, run_of(t, v), run_of(cl, b))  # fmt: skip
-        if len(W) >= 2:
-            (n0, v0), (n1, v1) = W[-2], W[-1]
+        # Cost per push of the two largest batches timed on one card (cards differ in speed).
+        dev = lambda v: res["runs"][run_of(t, v)]["device"]  # noqa: E731
+        same = [w for w in W if dev(w[1]) == dev(W[-1][1])]
+        if len(same) >= 2:
+            (n0, v0), (n1, v1) = same[-2], same[-1]
             c0, c1 = 1 / max(v0["pushes_per_s"], 1e-30), 1 / max(v1["pushes_per_s"], 1e-30)
             add("training, cost per push", f"{n0} -> {n1}", f"{_t(c0)} -> {_t(c1)}", "",
                 c1 / c0, f"flat or falling (<= {FLAT_TOL}x)", c1 / c0 <= FLAT_TOL,
@@ -320,7 +323,9 @@ def split(res: dict) -> list[dict]:
             row["detect"] = _med(parts["detect"])
             row["other"] = env - row["physics"] - row["render"] - row["detect"]
         tw = S.get("train", {}).get("worlds", {})
-        if str(n) in tw:
+        env_dev = res["runs"][v.get("run", S["env"]["run"])]["device"]
+        t_run = tw.get(str(n), {}).get("run", S.get("train", {}).get("run"))
+        if str(n) in tw and res["runs"][t_run]["device"] == env_dev:  # one card's times only
             row["learning"] = tw[str(n)]["interval_s"] / S["train"]["steps_per_interval"] - env
         out.append(row)
     return out
@@ -402,7 +407,8 @@ def render(res: dict, plot_name: str | None = None) -> str:
             "detection: on the new 288x288 map; other: the env step minus the three, i.e. "
             "schedules, outcomes and bookkeeping, negative where the fused step beats its "
             "parts); learning: a training interval per decision minus the env step (acting, "
-            "replay insert, gradient updates). Shares are of env decision + learning."
+            "replay insert, gradient updates), n/a where the two were timed on different "
+            "cards. Shares are of env decision + learning."
         )
         if len(_runs_of(res, ("env", "train"))) > 1:
             L.append("Learning comes from another call than the env step (see above).")

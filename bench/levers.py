@@ -4,17 +4,18 @@ settings, on the same 8-block scenes, timed and checked against the default sett
     python bench/levers.py                          # GPU machine: 4096 worlds, docs/levers.json
     python bench/levers.py --worlds 4 --reps 1 --json runs/levers.json    # any machine
 
-For each variant (`SceneConfig` fields over the defaults) bench/run.py's scenes (`Bench.scenes`)
-are dropped from the same keys and settled under that variant's own physics, then one push
-decision (160 steps, uniform random actions from the same key) is timed: median of --reps calls
-after a warm-up, compile apart. What the variant changes in the outcome is measured on the same
-worlds: the deepest contact penetration over the decision (m), and how far each block ends from
-where the default settings leave it (mm; float32 physics of stacked blocks is chaotic, so the
-default settings run again with the settled blocks moved by 1e-6 m give the noise floor of that
-figure, `noise`).
+For each variant (`SceneConfig` fields, and `EnvConfig`'s step counts, over the defaults)
+bench/run.py's scenes (`Bench.scenes`) are dropped from the same keys and settled under that
+variant's own physics, then one push decision (0.8 s: 160 steps at the default 5 ms, uniform
+random actions from the same key) is timed: median of --reps calls after a warm-up, compile
+apart. What the variant changes in the outcome is measured on the same worlds: the deepest
+contact penetration over the decision (m), and how far each block ends from where the default
+settings leave it (mm; float32 physics of stacked blocks is chaotic, so the default settings run
+again with the settled blocks moved by 1e-6 m give the noise floor of that figure, `noise`).
 
-Writes --json: {"meta": ..., "variants": {name: {"overrides", "steps_per_s", "median_s",
-"compile_s", "deepest_m", "block_diff_mm": {"median", "p90"}}}} and prints a Markdown table.
+Writes --json: {"meta": ..., "variants": {name: {"overrides", "steps_per_s", "decisions_per_s",
+"median_s", "compile_s", "deepest_m", "block_diff_mm": {"median", "p90"}}}} and prints a Markdown
+table.
 """
 
 from __future__ import annotations
@@ -48,7 +49,13 @@ VARIANTS = {
     "iterations 6 + ls 4": {"iterations": 6, "ls_iterations": 4},
     "contacts 48 + pairs 8": {"max_contact_points": 48, "max_geom_pairs": 8},
     "elliptic cone": {"cone": "elliptic"},
+    # The same 0.8 s decision (and 1 s settle) in half the steps.
+    "timestep 10 ms": {"timestep": 0.01, "decision_steps": 80, "settle_steps": 100},
 }
+ENV_FIELDS = (
+    "decision_steps",
+    "settle_steps",
+)  # EnvConfig's; every other override is SceneConfig's
 """Variant name -> SceneConfig fields that differ from the defaults."""
 
 
@@ -72,6 +79,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+def variant_configs(overrides: dict):
+    """A variant's overrides as (SceneConfig, EnvConfig): the step counts are EnvConfig's."""
+    from mjx_clutter.config import EnvConfig, SceneConfig
+
+    scene = SceneConfig(**{k: v for k, v in overrides.items() if k not in ENV_FIELDS})
+    steps = {k: v for k, v in overrides.items() if k in ENV_FIELDS}
+    return scene, EnvConfig(scene=scene, **steps)
+
+
 def variant_rollout(overrides: dict, n: int, shift: float):
     """A variant's push decision on its own settled scenes: bench/run.py's settled 8-block scenes
     and push schedules (`Bench.scenes`), under the variant's physics, with the blocks of the
@@ -79,10 +95,9 @@ def variant_rollout(overrides: dict, n: int, shift: float):
 
     Returns (run() -> (mjx.Data, deepest f32[n]), compile seconds, env).
     """
-    from mjx_clutter.config import EnvConfig, SceneConfig
     from mjx_clutter.env import ClutterEnv
 
-    env = ClutterEnv(EnvConfig(scene=SceneConfig(**overrides)))
+    env = ClutterEnv(variant_configs(overrides)[1])
     b = bench_run.Bench(argparse.Namespace(worlds=[n]), {}, "levers", env=env)
     sc = b.scenes()
     physics = b.physics_fn(n, sc["data"], sc["sched"], sc["parked"])  # compiled for the settle
@@ -121,6 +136,7 @@ def main(argv=None) -> int:
             "median_s": med,
             "times_s": times,
             "steps_per_s": n * env.cfg.decision_steps / med,
+            "decisions_per_s": n / med,
             "compile_s": compile_s,
             "deepest_m": float(np.min(np.asarray(deepest))),
             "finite": bool(np.isfinite(pos).all()),
@@ -138,18 +154,19 @@ def main(argv=None) -> int:
     path = pathlib.Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2))
-    base = out["variants"]["default"]["steps_per_s"]
-    print(f"\n{out['meta']['device']}, {n} worlds, median of {args.reps} (one push, 160 steps)\n")
+    base = out["variants"]["default"]["median_s"]
+    print(f"\n{out['meta']['device']}, {n} worlds, median of {args.reps} (one push decision)\n")
     print(
-        "| variant | steps/s | vs default | deepest contact (mm) "
+        "| variant | steps/s | decision (s) | speed vs default | deepest contact (mm) "
         "| block end vs default (mm, median / p90) |"
     )
-    print("| --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- |")
     for name, r in out["variants"].items():
         d = r.get("block_diff_mm")
         dd = f"{d['median']:.2f} / {d['p90']:.2f}" if d else "-"
         print(
-            f"| {name} | {r['steps_per_s']:,.0f} | {r['steps_per_s'] / base:.2f}x | "
+            f"| {name} | {r['steps_per_s']:,.0f} | {r['median_s']:.3g} | "
+            f"{base / r['median_s']:.2f}x | "
             f"{-r['deepest_m'] * 1e3:.2f} | {dd} |"
         )
     return 0

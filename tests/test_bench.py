@@ -240,7 +240,15 @@ def test_report_rows_targets_and_markers(tmp_path):
     assert rows[("training, cost per push", "1024 -> 4096")]["ratio"] == pytest.approx(0.75)
     split = {r["worlds"]: r for r in bench_report.split(res)}
     assert split[4096]["other"] == pytest.approx(0.5 - 0.3 - 3.8e-3 - 0.015)
+    assert "learning" not in split[4096]  # train (H100) and env (H200) times are not mixed
+    res["runs"]["r0"]["device"] = res["runs"]["r1"]["device"]
+    split = {r["worlds"]: r for r in bench_report.split(res)}
     assert split[4096]["learning"] == pytest.approx(0.9 - 0.5)
+    res["runs"]["r0"]["device"] = "NVIDIA H100 80GB HBM3"
+    res["stages"]["train"]["worlds"]["4096"]["run"] = "r1"  # a later call on another card
+    stages = {r["stage"] for r in bench_report.rows(res)}
+    assert "training, cost per push" not in stages  # no two batches timed on one card
+    del res["stages"]["train"]["worlds"]["4096"]["run"]
 
     md = tmp_path / "PERFORMANCE.md"
     B, E = bench_report.BEGIN, bench_report.END
@@ -307,18 +315,26 @@ def test_merge_keeps_batches_a_later_call_did_not_measure():
 
 
 def test_levers_variants_and_bad_input(capsys):
-    """bench/levers.py: every variant is a valid scene config differing from the defaults where it
-    says (the reference and the noise floor: nowhere); unknown variants exit 2 with one line."""
-    from mjx_clutter.config import SceneConfig
+    """bench/levers.py: every variant is a valid scene/env config differing from the defaults where
+    it says (the reference and the noise floor: nowhere) and keeping the decision and settle
+    durations (0.8 s, 1 s); unknown variants exit 2 with one line."""
+    from mjx_clutter.config import EnvConfig
 
     spec = importlib.util.spec_from_file_location("bench_levers", BENCH / "levers.py")
     lev = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(lev)
-    base = SceneConfig()
+    base = EnvConfig()
     for name, ov in lev.VARIANTS.items():
-        cfg = SceneConfig(**ov)
-        changed = {k for k in ov if getattr(cfg, k) != getattr(base, k)}
+        scene, env = lev.variant_configs(ov)
+        changed = {
+            k
+            for k in ov
+            if getattr(scene if hasattr(scene, k) else env, k)
+            != getattr(base.scene if hasattr(scene, k) else base, k)
+        }
         assert changed == set(ov) and ("," not in name), name
+        assert env.decision_steps * scene.timestep == pytest.approx(0.8), name
+        assert env.settle_steps * scene.timestep == pytest.approx(1.0), name
     assert lev.VARIANTS["default"] == lev.VARIANTS["noise"] == {}
     args = lev.parse_args(["--variants", "ls_iterations 4"])
     assert args.variant_list == ["default", "ls_iterations 4"]  # the reference always runs
