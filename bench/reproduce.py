@@ -853,19 +853,26 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                    if n not in short]  # fmt: skip
     if depth_names and any(ev(n, "test1", "episodes") for n in depth_names):
         L += ["## Table IV: Test 1 and Test 2 (depth, gamma 0.5, 20 episodes each a run)", ""]
-        L += ["| layout | runs | grasp rate | reward/step | completion | paper |"]
-        L += ["| --- | --- | --- | --- | --- | --- |"]
+        L += ["| layout | runs | pushes a run | grasp rate | reward/step | completion | paper |"]
+        L += ["| --- | --- | --- | --- | --- | --- | --- |"]
+        # The main run and the sweep's shorter runs trained on very different amounts of data:
+        # one row each rather than one mean over both.
+        groups = [[n] for n in depth_names if n == "main"]
+        groups += [[n for n in depth_names if n != "main"]]
         for scen in ("test1", "test2"):
             pp = PAPER[scen]
             pg, pr, pc = pp["grasp_rate"], pp["reward_per_step"], pp["completion"]
-            L.append(
-                f"| {scen} | {', '.join(depth_names)} | "
-                + " | ".join(
-                    _ms([ev(n, scen, k) for n in depth_names])
-                    for k in ("grasp_rate", "reward_per_step", "completion")
+            for names in (g for g in groups if g):
+                ps = [runs[n]["pushes"] for n in names]
+                pushes = f"{min(ps):,}-{max(ps):,}" if len(ps) > 1 else f"{ps[0]:,}"
+                L.append(
+                    f"| {scen} | {', '.join(names)} | {pushes} | "
+                    + " | ".join(
+                        _ms([ev(n, scen, k) for n in names])
+                        for k in ("grasp_rate", "reward_per_step", "completion")
+                    )
+                    + f" | {pg} / {pr} / {pc} |"
                 )
-                + f" | {pg} / {pr} / {pc} |"
-            )
         L.append("")
     if curves:
         _plot_curves(curves, out_md.parent / "learning_curves.png")

@@ -146,9 +146,11 @@ def test_report_tables(tmp_path, repro):
     assert row("| 0.5 | 1 |")[2] == "0.900"
     assert row("| 0.9 | 1 |")[2] == "0.800" and row("| 0.9 | 1 |")[6] == "1,700 (4096)"
     assert "1 of these runs stopped before their warm-up ended" in text
-    # Table IV pools the main run and the gamma-0.5 runs: mean +- sample std over 2 runs.
-    t4 = row("| test1 | main, gamma0.5_seed1 |")
-    assert t4[2] == "0.900 +- 0.000 (n=2)" and t4[4] == "0.950 +- 0.000 (n=2)"
+    # Table IV: one row for the main run, one for the gamma-0.5 sweep runs, with their pushes.
+    t4 = row("| test1 | main |")
+    assert t4[3] == "0.900" and t4[5] == "0.950"
+    t4 = row("| test1 | gamma0.5_seed1 |")
+    assert t4[2] == "123,456" and t4[5] == "0.950"
     # The run's card and wall-clocks.
     assert "| NVIDIA H100 80GB HBM3 | 2026-12-14 |" in text and "400 s" in text
 
