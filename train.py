@@ -76,6 +76,9 @@ class Args:
     drop_region_min: float = 0.24
     """Smallest side (m) of the random drop squares: each drop spreads its blocks over a square
     of side uniform in [this, 0.24 m]; smaller trains on tighter clutter too."""
+    pack_fraction: float = 0.0
+    """Fraction of training resets that place random tight packs of touching blocks instead of a
+    random drop (the kind of clutter of Test 1 and Test 2); 0 is the paper's protocol."""
     workdir: str = "runs/default"
     """Directory for checkpoints, configs and logs."""
     checkpoint_every: int = 200
@@ -154,7 +157,10 @@ def configs(args: Args, hyper: dict):
     from mjx_clutter.config import EnvConfig, TD3Config
 
     env_cfg = EnvConfig(
-        scenario=args.scenario, input=args.input, drop_region_min=args.drop_region_min
+        scenario=args.scenario,
+        input=args.input,
+        drop_region_min=args.drop_region_min,
+        pack_fraction=args.pack_fraction,
     )
     td3_cfg = TD3Config(
         num_envs=args.num_envs, total_pushes=args.pushes, seed=args.seed, gamma=args.gamma, **hyper

@@ -44,9 +44,9 @@ import run as bench_run  # noqa: E402  (bench/run.py: the settled scenes and the
 VARIANTS = {
     "default": {},
     "noise": {},  # the default settings again, the settled blocks moved by 1e-6 m
-    "ls_iterations 4": {"ls_iterations": 4},
+    # ls_iterations was 8 until the 2026-12-16 levers run measured 4 (now the default).
+    "ls_iterations 8": {"ls_iterations": 8},
     "iterations 6": {"iterations": 6},
-    "iterations 6 + ls 4": {"iterations": 6, "ls_iterations": 4},
     "contacts 48 + pairs 8": {"max_contact_points": 48, "max_geom_pairs": 8},
     "elliptic cone": {"cone": "elliptic"},
     # The same 0.8 s decision (and 1 s settle) in half the steps.

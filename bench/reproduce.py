@@ -92,6 +92,9 @@ class Args:
     train_drop_region_min: float = 0.24
     """Smallest side (m) of training's random drop squares (each drawn up to 0.24 m); smaller
     also trains on tight clutter. Evaluation always uses the protocol's 0.24 m drops."""
+    train_pack_fraction: float = 0.0
+    """Fraction of training resets that place random tight packs of touching blocks instead of a
+    random drop; evaluation never does (the paper's protocol)."""
     steps_per_interval: int = 4
     """Decisions of every world per jitted training interval (one host read per interval)."""
     eval_seed: int = 1000
@@ -373,6 +376,14 @@ def main(argv=None) -> int:
         return fail("--worlds, --sweep-worlds, --seeds and --window must be >= 1")
     if args.seconds <= 0 or args.sweep_seconds <= 0 or args.deadline <= 0:
         return fail("--seconds, --sweep-seconds and --deadline must be > 0")
+    from mjx_clutter.config import EnvConfig
+
+    try:  # the training env's settings, checked before anything is written
+        EnvConfig(
+            drop_region_min=args.train_drop_region_min, pack_fraction=args.train_pack_fraction
+        )
+    except ValueError as e:
+        return fail(str(e))
     out = pathlib.Path(args.out)
     if args.eval_only:
         if not (out / "results.json").exists():
@@ -389,7 +400,7 @@ def main(argv=None) -> int:
         return 0
 
     from mjx_clutter import checkpoint as ckpt
-    from mjx_clutter.config import EnvConfig, TD3Config, to_dict
+    from mjx_clutter.config import TD3Config, to_dict
 
     small = dict(trunk_channels=(8, 16), hidden=32, batch_size=16) if args.quick else {}
 
@@ -439,7 +450,11 @@ def main(argv=None) -> int:
             log(f"{name}: skipped, not enough time before --deadline")
             results["skipped"].append(name)
             return
-        env_cfg = EnvConfig(input=inp, drop_region_min=args.train_drop_region_min)
+        env_cfg = EnvConfig(
+            input=inp,
+            drop_region_min=args.train_drop_region_min,
+            pack_fraction=args.train_pack_fraction,
+        )
         actor, summ, env = train_runs(
             name, env_cfg, cfg, keys, gammas, secs, args.pushes, args, curves
         )

@@ -74,8 +74,9 @@ class SceneConfig:
     iterations: int = 10
     """Solver iterations: 4 flipped a landing long block (float32); 6 let a block leaning on
     another creep 2 mm/s; 10 holds it below 0.2 mm/s."""
-    ls_iterations: int = 8
-    """Solver line-search iterations."""
+    ls_iterations: int = 4
+    """Solver line-search iterations: 4 runs a push decision 1.16x faster than 8 at 4096 worlds and
+    leaves the blocks where 8 does, to within float32 noise (docs/PERFORMANCE.md, "levers")."""
     cone: str = "pyramidal"
     """Friction cone, "pyramidal" or "elliptic" (elliptic keeps slanted pushes on their line, at
     about 22% more physics cost)."""
@@ -213,6 +214,13 @@ class EnvConfig:
     """Smallest side (m) of the drop square: each random drop draws its side uniformly in
     [drop_region_min, drop_region]. Equal to drop_region (the default), every drop spreads over
     the same square; smaller, some drops pile their blocks into tight, touching clutter."""
+    pack_fraction: float = 0.0
+    """Fraction of random-scenario resets that place a random tight pack of touching blocks
+    (`scene.random_packs`, one or two packs on a 4 cm grid, like the hand-placed Test 1 and
+    Test 2 layouts) instead of a random drop: training on the pushes that such packs need. 0 is
+    the paper's protocol, and evaluation always uses 0."""
+    pack_bank: int = 1024
+    """Distinct random packs drawn at env construction (seed 0) when `pack_fraction` > 0."""
     drop_height: float = 0.03
     """Height (m) of the lowest dropped block's centre; each further block is 0.045 m higher."""
     settle_steps: int = 200
@@ -270,6 +278,8 @@ class EnvConfig:
             "drop_region_min",
             "must be in (0, drop_region]",
         )
+        _require(0 <= self.pack_fraction <= 1, "pack_fraction", "must be in [0, 1]")
+        _require(self.pack_bank >= 1, "pack_bank", "must be >= 1")
         _require(
             abs(self.render.table_size - self.scene.table_size) < 1e-9,
             "render.table_size",

@@ -76,6 +76,9 @@ class ClutterEnv(Env):
         self._data0 = mjx.put_data(self.mj_model, d)
         self.renderer = render.Renderer.from_model(self.mj_model, cfg.render)
         self._fixed = None
+        self._packs = None  # (q f32[K, n_blocks, 7], active bool[K, n_blocks]) of random packs
+        if cfg.pack_fraction > 0:
+            self._packs = scene.pack_bank(lay, cfg)
         if cfg.scenario != "random":
             if cfg.scenario in ("test1", "test2"):
                 objs = scene.fixed_arrangement(cfg.scenario, cfg.scene)
@@ -154,7 +157,7 @@ class ClutterEnv(Env):
         sched, do_push, do_grasp, wants_push = self.decision_schedule(info, action)
 
         # Arrangement for a reset step; a reset also starts from clean solver state.
-        drop_q, drop_active = scene.random_drop(drop_rng, lay, cfg)
+        drop_q, drop_active = scene.reset_arrangement(drop_rng, lay, cfg, self._packs)
         fixed = info["fixed_layout"]
         drop_q = jnp.where(fixed, info["layout_q"], drop_q)
         drop_active = jnp.where(fixed, info["layout_active"], drop_active)

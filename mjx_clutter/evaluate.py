@@ -235,12 +235,12 @@ _STEPS: dict = {}
 
 
 def protocol_config(cfg: EnvConfig, drop_region_min: float | None = None) -> EnvConfig:
-    """`cfg` with the evaluation protocol's random drops (EnvConfig's drop square) unless
-    `drop_region_min` (m) is given: a policy trained on other drops is scored on the same
-    arrangements as every other policy."""
+    """`cfg` with the evaluation protocol's random drops (EnvConfig's drop square, no random
+    packs) unless `drop_region_min` (m) is given: a policy trained on other drops or on packs
+    is scored on the same arrangements as every other policy."""
     if drop_region_min is None:
         drop_region_min = EnvConfig().drop_region_min
-    return dataclasses.replace(cfg, drop_region_min=drop_region_min)
+    return dataclasses.replace(cfg, drop_region_min=drop_region_min, pack_fraction=0.0)
 
 
 def _step_fn(env: ClutterEnv):

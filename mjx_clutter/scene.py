@@ -326,6 +326,115 @@ def fixed_arrangement(name: str, cfg: SceneConfig) -> list[dict]:
     return validate_arrangement(objs, cfg)
 
 
+def _grow_pack(rng: np.random.Generator, kinds: list[str], max_cells: int) -> list[tuple]:
+    """One pack on a unit grid: each block (a cube is 1 cell, a long block 2) is put where it
+    shares an edge with the blocks already placed, the pack at most `max_cells` cells across.
+    Returns (kind, cells) per block; cells are (i, j) grid squares."""
+    taken: set = set()
+    out = []
+    for kind in kinds:
+        shapes = [((0, 0),)] if kind == CUBE else [((0, 0), (1, 0)), ((0, 0), (0, 1))]
+        if taken:
+            free = {
+                (a + da, b + db) for a, b in taken for da, db in ((1, 0), (-1, 0), (0, 1), (0, -1))
+            } - taken  # cells that share an edge with the pack
+        else:
+            free = {(0, 0)}
+        every = taken or {(0, 0)}
+        lo = (min(c[0] for c in every), min(c[1] for c in every))
+        hi = (max(c[0] for c in every), max(c[1] for c in every))
+        cands = set()
+        for f in free:  # every placement that covers a free cell and overlaps nothing
+            for shape in shapes:
+                for anchor in shape:
+                    cells = tuple((f[0] + a - anchor[0], f[1] + b - anchor[1]) for a, b in shape)
+                    if taken.intersection(cells):
+                        continue
+                    if all(
+                        max(hi[d], *(c[d] for c in cells)) - min(lo[d], *(c[d] for c in cells))
+                        < max_cells
+                        for d in (0, 1)
+                    ):
+                        cands.add(cells)
+        cands = sorted(cands)  # a fixed order, so a seed gives one pack
+        cells = cands[rng.integers(len(cands))]
+        taken |= set(cells)
+        out.append((kind, cells))
+    return out
+
+
+def random_packs(n: int, cfg: EnvConfig, seed: int = 0) -> list[list[dict]]:
+    """`n` random arrangements of tightly packed blocks (deterministic in `seed`).
+
+    Each takes k blocks (k uniform in [max(min_blocks, 2), max_blocks], kinds drawn from the
+    scene's slots) and grows them into one or two packs of touching blocks on the cube's grid
+    (at most 4 cells, 16 cm, across), like the hand-placed Test 1 and Test 2 layouts but random.
+    Each pack is turned by a random yaw about its centre, which lands uniformly in the centred
+    square of 0.75 x the push zone; every corner stays 3 cm inside the table's edge and two packs
+    at least 4 cm apart (the layout is drawn again otherwise). Every arrangement passes
+    `validate_arrangement`.
+    """
+    sc = cfg.scene
+    cell = sc.cube_size[0] + PLACE_GAP
+    slots = [LONG] * sc.n_long + [CUBE] * (sc.n_blocks - sc.n_long)
+    reach = 0.75 * cfg.push_zone * sc.table_size / 2  # 9 cm: the packs' centres
+    edge = sc.table_size / 2 - 0.03
+    out = []
+    for p in range(n):
+        rng = np.random.default_rng([seed, p])
+        k = int(rng.integers(max(cfg.min_blocks, 2), cfg.max_blocks + 1))
+        kinds = [slots[i] for i in rng.permutation(len(slots))[:k]]
+        n_packs = 1 if k < 4 else int(rng.integers(1, 3))
+        cut = k if n_packs == 1 else int(rng.integers(2, k - 1))
+        groups = [kinds[:cut], kinds[cut:]] if n_packs == 2 else [kinds]
+        placed = None
+        while placed is None:
+            shapes = [_grow_pack(rng, g, 4) for g in groups]
+            for _ in range(20):  # placements of these packs before growing others
+                placed = _place_packs(rng, shapes, cell, reach, edge, sc)
+                if placed is not None:
+                    break
+        out.append(validate_arrangement(placed, sc))
+    return out
+
+
+def _place_packs(
+    rng: np.random.Generator, shapes: list, cell: float, reach: float, edge: float, sc: SceneConfig
+) -> list[dict] | None:
+    """Packs from `_grow_pack` turned by a random yaw each, centred uniformly within `reach` (m)
+    of the table centre; None unless every corner is within `edge` (m) of the centre lines and
+    two packs are at least 4 cm apart."""
+    objs, hulls = [], []
+    for blocks in shapes:
+        centres = [np.mean(cells, axis=0) * cell for _, cells in blocks]
+        mid = (np.min(centres, axis=0) + np.max(centres, axis=0)) / 2
+        yaw = rng.uniform(-np.pi, np.pi)
+        rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+        shift = rng.uniform(-reach, reach, 2)
+        pack = []
+        for (kind, cells), c in zip(blocks, centres, strict=True):
+            along_y = kind == LONG and cells[0][0] == cells[1][0]
+            x, y = rot @ (c - mid) + shift
+            pack.append({"size": kind, "x": x, "y": y, "yaw": yaw + along_y * np.pi / 2})
+        objs += pack
+        hulls.append(np.concatenate([_corners(o, sc) for o in pack]))
+    inside = all(np.abs(h).max() <= edge for h in hulls)
+    apart = len(hulls) == 1 or _hull_gap(hulls[0], hulls[1]) >= 0.04
+    return objs if inside and apart else None
+
+
+def _hull_gap(a: np.ndarray, b: np.ndarray) -> float:
+    """Distance (m) between the convex hulls of two point sets (f32[N, 2], f32[M, 2]), from
+    below: the largest gap between their projections over 16 directions (the exact distance is
+    the largest over all directions)."""
+    gaps = []
+    for ang in np.linspace(0, np.pi, 16, endpoint=False):
+        n = np.array([np.cos(ang), np.sin(ang)])
+        pa, pb = a @ n, b @ n
+        gaps.append(max(pb.min() - pa.max(), pa.min() - pb.max()))
+    return float(max(gaps))
+
+
 def arrangement_qpos(objects: list[dict], lay: Layout, cfg: SceneConfig) -> np.ndarray:
     """Block part of qpos (f32[n_blocks, 7]) placing `objects` at rest on the table.
 
@@ -369,3 +478,29 @@ def random_drop(rng: jax.Array, lay: Layout, cfg: EnvConfig) -> tuple[jax.Array,
     pose = jnp.concatenate([xy, z[:, None], yaw_quat(yaw)], axis=-1)
     qpos = jnp.where(active[:, None], pose, jnp.asarray(lay.park_qpos))
     return qpos, active
+
+
+def pack_bank(lay: Layout, cfg: EnvConfig) -> tuple[np.ndarray, np.ndarray]:
+    """`cfg.pack_bank` random packs (`random_packs`, seed 0) as block qpos f32[K, n_blocks, 7]
+    and in-play masks bool[K, n_blocks], for `reset_arrangement`."""
+    q = np.stack([arrangement_qpos(o, lay, cfg.scene) for o in random_packs(cfg.pack_bank, cfg)])
+    return q, q[..., 2] < cfg.scene.park_height / 2
+
+
+def reset_arrangement(
+    rng: jax.Array, lay: Layout, cfg: EnvConfig, packs: tuple | None = None
+) -> tuple[jax.Array, jax.Array]:
+    """The arrangement of a random-scenario reset (jittable): `random_drop(rng)`, or with
+    probability `cfg.pack_fraction` one of `packs` (q f32[K, n_blocks, 7], active
+    bool[K, n_blocks]: `random_packs` through `arrangement_qpos`). The choice and the pack come
+    from streams of their own (fold_in 2 and 3), so the drops of a seed stay as they were.
+
+    Returns qpos f32[n_blocks, 7] and active bool[n_blocks], as `random_drop`.
+    """
+    q, active = random_drop(rng, lay, cfg)
+    if packs is None:
+        return q, active
+    use = jax.random.uniform(jax.random.fold_in(rng, 2)) < cfg.pack_fraction
+    k = jax.random.randint(jax.random.fold_in(rng, 3), (), 0, len(packs[0]))
+    q = jnp.where(use, jnp.asarray(packs[0])[k], q)
+    return q, jnp.where(use, jnp.asarray(packs[1])[k], active)

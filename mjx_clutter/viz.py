@@ -7,6 +7,7 @@ landing patches (as in the paper's Figures 1, 4 and 6). Green marks a successful
 rewarded push, red a failed grasp or a push with reward 0.
 
     python -m mjx_clutter.viz --scenario test1 --out strip.png
+    python -m mjx_clutter.viz --packs 12 --out docs/random_packs.png   # training's random packs
 """
 
 from __future__ import annotations
@@ -140,6 +141,40 @@ def frames_from_trajectory(traj: dict, world: int) -> list[dict]:
     return frames
 
 
+def arrangement_picture(objects: list[dict], cfg: EnvConfig, px: int = 200) -> np.ndarray:
+    """Top view (BGR uint8 [px, px, 3]) of an arrangement on the table: each block's footprint
+    filled, the push zone outlined."""
+    from mjx_clutter import scene
+
+    size = cfg.scene.table_size
+    to_px = lambda xy: np.stack([(xy[:, 0] / size + 0.5), (0.5 - xy[:, 1] / size)], -1) * px  # noqa: E731
+    img = np.full((px, px, 3), (40, 30, 30), np.uint8)
+    z = cfg.push_zone * size / 2
+    zone = to_px(np.array([[-z, -z], [z, -z], [z, z], [-z, z]]))
+    cv2.polylines(img, [np.round(zone).astype(np.int32)], True, (90, 90, 90), 1, cv2.LINE_AA)
+    for o in objects:
+        colour = (60, 180, 230) if o["size"] == "long" else (90, 200, 120)
+        poly = np.round(to_px(scene._corners(o, cfg.scene))).astype(np.int32)
+        cv2.fillPoly(img, [poly], colour, cv2.LINE_AA)
+        cv2.polylines(img, [poly], True, (20, 20, 20), 1, cv2.LINE_AA)
+    return img
+
+
+def packs_picture(n: int, cfg: EnvConfig, columns: int = 4) -> np.ndarray:
+    """The first `n` arrangements of the env's random-pack bank (`scene.random_packs`, seed 0),
+    `columns` a row, each captioned with its index (BGR uint8)."""
+    from mjx_clutter import scene
+
+    panels = [
+        _caption(arrangement_picture(o, cfg), f"pack {i}: {len(o)} blocks")
+        for i, o in enumerate(scene.random_packs(n, cfg))
+    ]
+    blank = np.full_like(panels[0], 255)
+    panels += [blank] * (-len(panels) % columns)
+    rows = [np.concatenate(panels[r : r + columns], 1) for r in range(0, len(panels), columns)]
+    return np.concatenate(rows, 0)
+
+
 def save_png(img: np.ndarray, path: str | pathlib.Path) -> None:
     """Write a BGR uint8 image as PNG."""
     path = pathlib.Path(path)
@@ -167,11 +202,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--decisions", type=int, default=24, help="decisions to simulate at most (default 24)"
     )
+    p.add_argument(
+        "--packs",
+        type=int,
+        default=0,
+        help="instead of a strip, draw this many of the random packs that --pack-fraction "
+        "training mixes into its resets (default 0: a strip)",
+    )
     p.add_argument("--out", required=True, help="PNG file to write")
     args = p.parse_args(argv)
-    if args.decisions < 1:
-        print("error: --decisions must be >= 1", file=sys.stderr)
+    if args.decisions < 1 or args.packs < 0:
+        print("error: --decisions must be >= 1 and --packs >= 0", file=sys.stderr)
         return 2
+    if args.packs:
+        save_png(packs_picture(args.packs, EnvConfig()), args.out)
+        print(f"wrote {args.out}")
+        return 0
     from mjx_clutter import evaluate
 
     try:

@@ -336,8 +336,8 @@ def test_levers_variants_and_bad_input(capsys):
         assert env.decision_steps * scene.timestep == pytest.approx(0.8), name
         assert env.settle_steps * scene.timestep == pytest.approx(1.0), name
     assert lev.VARIANTS["default"] == lev.VARIANTS["noise"] == {}
-    args = lev.parse_args(["--variants", "ls_iterations 4"])
-    assert args.variant_list == ["default", "ls_iterations 4"]  # the reference always runs
+    args = lev.parse_args(["--variants", "ls_iterations 8"])
+    assert args.variant_list == ["default", "ls_iterations 8"]  # the reference always runs
     with pytest.raises(SystemExit) as e:
         lev.parse_args(["--variants", "warp"])
     err = capsys.readouterr().err.strip().splitlines()

@@ -4,6 +4,8 @@ Every test drives the same jitted, batched step (4 worlds, through brax's VmapWr
 EpisodeWrapper, unmodified); arrangements and counters are state, so nothing recompiles.
 """
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -173,6 +175,44 @@ def test_fixed_layouts_need_pushes(sim):
         s = step(s, jax.random.uniform(r, (N, 4), minval=-1, maxval=1))
         removed += np_(s.info["grasp_success"]).astype(int)
     assert removed[0::2].sum() > 0 and removed[1::2].sum() > 0
+
+
+def _push_action(x: float, y: float, theta: float, cfg) -> list[float]:
+    """The action whose push starts at table point (x, y) (m) along theta (rad): the inverse of
+    `primitives.action_to_push` (right side a3 >= 0, theta in [-90, 90) deg; left otherwise)."""
+    half = cfg.push_zone * cfg.scene.table_size / 2
+    th = math.remainder(theta, 2 * math.pi)
+    if -math.pi / 2 <= th < math.pi / 2:
+        return [x / half, y / half, 0.5, th / (math.pi / 2)]
+    return [x / half, y / half, -0.5, (th % (2 * math.pi) - math.pi) / (math.pi / 2)]
+
+
+def test_scripted_pushes_clear_test1(sim):
+    """Test 1 can be cleared with the paper's push: four pushes placed by hand (each long block of
+    the slab slid out along its length in turn, then each column of the cube square), with the
+    detector's grasps in between, clear every world. Each push frees a grasp (reward 1)."""
+    env, step, init = sim
+    from mjx_clutter import scene
+
+    cfg = env.cfg
+    # The slab's long blocks end at x = -3 cm; a start 1.6 cm past it clears the fingers'
+    # footprint (1.4 cm), so the descent reaches the table. The cubes' square starts at y = 1 cm.
+    pushes = [(-0.014, y, math.pi) for y in (0.0605, 0.020, -0.020)] + [(0.06, -0.007, math.pi / 2)]
+    acts = np.array([_push_action(*p, cfg) for p in pushes] + [[0.0, 0.0, 0.5, 0.0]], np.float32)
+    s = init([scene.fixed_arrangement("test1", cfg.scene)] * N)
+    k = np.zeros(N, int)  # pushes made so far, per world: a grasp decision ignores its action
+    ended = {}  # world -> its episode's (cleared, pushes, lost) at its first end
+    for _ in range(14):
+        s = step(s, jnp.asarray(acts[np.minimum(k, len(pushes))]))
+        push = np_(s.info["is_push"]).astype(bool)
+        assert (np_(s.reward)[push & (k < len(pushes))] == 1.0).all()  # each freed a grasp
+        k += push
+        ep = {key: np_(s.info["episode"][key]) for key in ("cleared", "pushes", "lost")}
+        for w in np.flatnonzero(np_(s.done)):
+            ended.setdefault(int(w), tuple(float(ep[key][w]) for key in ep))
+        if len(ended) == N:
+            break
+    assert ended == {w: (1.0, 4.0, 0.0) for w in range(N)}
 
 
 def test_brax_wrappers_and_single_compile(sim):

@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import jax
+import numpy as np
 import pytest
 
 import eval as eval_cli
@@ -97,6 +98,15 @@ def test_bad_drop_region_exits_2_and_writes_nothing(tmp_path, capsys):
     rc = eval_cli.main(["--policy", "grasp-only", "--drop-region-min", "0.3", "--out", str(out)])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "drop_region_min" in err[0] and not out.exists()
+
+
+def test_protocol_config_restores_the_papers_drops():
+    """A policy trained on tight drops and random packs is evaluated on the protocol's drops."""
+    trained = EnvConfig(drop_region_min=0.06, pack_fraction=0.5, scenario="test1")
+    assert evaluate.protocol_config(trained) == EnvConfig(scenario="test1")
+    assert evaluate.protocol_config(trained, 0.1) == EnvConfig(
+        scenario="test1", drop_region_min=0.1
+    )
 
 
 def test_missing_and_corrupt_checkpoint_exit_2(tmp_path, capsys):
@@ -225,3 +235,24 @@ def test_random_push_never_consults_the_policy(baseline_runs, tmp_path, monkeypa
     args = ["--checkpoint", POLICY, "--policy", "random-push", "--episodes", "2"]
     args += ["--num-envs", "2", "--arrangement", layout_file, "--out", str(tmp_path / "rp")]
     assert _eval(args)["policy"] == "random-push"
+
+
+def test_packs_picture(tmp_path, capsys):
+    """viz --packs draws the training packs' footprints; a negative count exits 2, writing
+    nothing."""
+    import cv2
+
+    from mjx_clutter import viz
+
+    out = tmp_path / "packs.png"
+    assert viz.main(["--packs", "3", "--out", str(out)]) == 0
+    img = cv2.imread(str(out))
+    assert img.shape == (222, 800, 3)  # one row of 4 panels (the last blank), 22 px captions
+    packs = scene.random_packs(3, EnvConfig())
+    for k, objs in enumerate(packs):  # each panel shows as many blocks as its pack holds
+        panel = img[22:, 200 * k : 200 * (k + 1)]
+        fill = np.all(panel == (60, 180, 230), -1) | np.all(panel == (90, 200, 120), -1)
+        n, _ = cv2.connectedComponents(cv2.erode(fill.astype(np.uint8), np.ones((3, 3))))
+        assert n - 1 == len(objs)
+    bad = tmp_path / "bad.png"
+    assert viz.main(["--packs", "-1", "--out", str(bad)]) == 2 and not bad.exists()

@@ -69,6 +69,8 @@ def test_block_mix(model):
         (EnvConfig, {"max_blocks": 12}, "max_blocks"),
         (EnvConfig, {"input": "lidar"}, "input"),
         (EnvConfig, {"drop_region_min": 0.3}, "drop_region_min"),
+        (EnvConfig, {"pack_fraction": 1.5}, "pack_fraction"),
+        (EnvConfig, {"pack_bank": 0}, "pack_bank"),
     ],
 )
 def test_bad_config_names_field(cls, kwargs, field):
@@ -180,3 +182,79 @@ def test_caps_keep_settled_scene_stable(rollout4):
     assert np.all(deepest > -2e-3)
     # No block sank into the table: every centre is at least its half height minus 2 mm up.
     assert np.all(p1[np.asarray(active)][:, 2] > 0.02 - 2e-3)
+
+
+def _rect(o: dict, cfg: SceneConfig, grow: float) -> tuple:
+    """An object's footprint as an OpenCV rotated rectangle in mm (OpenCV's tolerances suit
+    pixel-sized units), each side grown by `grow` (m)."""
+    ext = cfg.long_size if o["size"] == "long" else cfg.cube_size
+    w, h = (1e3 * (e + 2 * grow) for e in ext[:2])
+    return ((1e3 * o["x"], 1e3 * o["y"]), (w, h), np.degrees(o["yaw"]))
+
+
+def test_random_packs_are_tight_and_on_the_table():
+    """Random packs, checked with OpenCV's rotated-rectangle intersection: no two blocks overlap
+    (shrunk by 1 mm they do not meet), every block touches another (grown by 1 mm they meet),
+    the touching blocks form one or two packs, two packs are over 2 cm apart, and every corner
+    is 3 cm inside the table. The same seed gives the same packs."""
+    import cv2
+
+    cfg = EnvConfig()
+    sc = cfg.scene
+    packs = scene.random_packs(48, cfg, seed=5)
+    assert packs == scene.random_packs(48, cfg, seed=5) and packs != scene.random_packs(48, cfg)
+    sizes = [len(p) for p in packs]
+    assert min(sizes) >= 2 and max(sizes) <= 8 and len(set(sizes)) >= 5
+
+    def meet(a, b) -> bool:
+        # A shared area over 1 mm^2: OpenCV reports some near, parallel pairs as "partial"
+        # with an empty intersection.
+        kind, pts = cv2.rotatedRectangleIntersection(a, b)
+        return kind != cv2.INTERSECT_NONE and cv2.contourArea(pts) > 1.0
+
+    n_packs = []
+    for objs in packs:
+        n = len(objs)
+        small = [_rect(o, sc, -1e-3) for o in objs]
+        big = [_rect(o, sc, 1e-3) for o in objs]
+        far = [_rect(o, sc, 1e-2) for o in objs]
+        touch = np.array([[i != j and meet(big[i], big[j]) for j in range(n)] for i in range(n)])
+        assert not any(meet(small[i], small[j]) for i in range(n) for j in range(i + 1, n))
+        assert touch.any(axis=1).all()
+        # Packs: connected groups of touching blocks.
+        group = list(range(n))
+        for _ in range(n):
+            group = [min(group[j] for j in range(n) if j == i or touch[i, j]) for i in range(n)]
+            group = [group[g] for g in group]
+        ids = sorted(set(group))
+        n_packs.append(len(ids))
+        if len(ids) == 2:
+            a = [i for i in range(n) if group[i] == ids[0]]
+            b = [i for i in range(n) if group[i] == ids[1]]
+            assert not any(meet(far[i], far[j]) for i in a for j in b)
+        corners = np.concatenate([cv2.boxPoints(r) for r in small])
+        assert np.abs(corners).max() <= 1e3 * (sc.table_size / 2 - 0.03)
+    assert set(n_packs) == {1, 2}
+
+
+def test_reset_arrangement_mixes_packs_into_drops():
+    """pack_fraction of the resets take a bank pack (at rest on the table, as placed); the rest
+    are the random drop of the same key, which packs leave unchanged."""
+    cfg = EnvConfig(pack_fraction=0.5, pack_bank=16)
+    m = scene.build_model(cfg.scene)
+    lay = scene.layout(m, cfg.scene)
+    bank = scene.pack_bank(lay, cfg)
+    assert bank[0].shape == (16, lay.n_blocks, 7) and bank[1].sum(1).min() >= 2
+    keys = jax.random.split(jax.random.PRNGKey(4), 200)
+    q, active = jax.jit(jax.vmap(lambda r: scene.reset_arrangement(r, lay, cfg, bank)))(keys)
+    q0, a0 = jax.jit(jax.vmap(lambda r: scene.random_drop(r, lay, cfg)))(keys)
+    q, active, q0, a0 = map(np.asarray, (q, active, q0, a0))
+    is_pack = np.array([any(np.array_equal(qi, b) for b in bank[0]) for qi in q])
+    assert 0.35 < is_pack.mean() < 0.65
+    assert np.array_equal(q[~is_pack], q0[~is_pack]) and np.array_equal(
+        active[~is_pack], a0[~is_pack]
+    )
+    half_z = np.asarray(lay.block_half)[:, 2]
+    assert np.all(np.abs(q[is_pack][..., 2] - (half_z + 1e-4))[active[is_pack]] < 1e-6)
+    none = scene.reset_arrangement(keys[0], lay, cfg, None)
+    assert np.array_equal(np.asarray(none[0]), q0[0])

@@ -69,6 +69,7 @@ def rows(workdir):
         (["--pushes", "-5"], "--pushes"),
         (["--input", "lidar"], "--input"),
         (["--drop-region-min", "0.3"], "drop_region_min"),
+        (["--pack-fraction", "-0.1"], "pack_fraction"),
         (["--resume"], "no checkpoint"),
     ],
 )
