@@ -182,3 +182,19 @@ def test_report_says_when_the_crossing_was_not_measured(tmp_path, repro):
     assert "was not measured: training ended before an episode begun" in texts[0]
     assert "never reached 0.94" not in texts[0]
     assert "never reached 0.94" in texts[1] and "was not measured" not in texts[1]
+
+
+@pytest.mark.parametrize(
+    "args,why",
+    [
+        (["--parts", "main,tables"], "--parts"),
+        (["--seconds", "0"], "--seconds"),
+        (["--train-pack-fraction", "2"], "pack_fraction"),
+        (["--train-drop-region-min", "0.5"], "drop_region_min"),
+    ],
+)
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, repro, capsys, args, why):
+    out = tmp_path / "run"
+    assert repro.main([*args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and why in err[0] and not out.exists()
