@@ -52,11 +52,9 @@ VARIANTS = {
     # The same 0.8 s decision (and 1 s settle) in half the steps.
     "timestep 10 ms": {"timestep": 0.01, "decision_steps": 80, "settle_steps": 100},
 }
-ENV_FIELDS = (
-    "decision_steps",
-    "settle_steps",
-)  # EnvConfig's; every other override is SceneConfig's
-"""Variant name -> SceneConfig fields that differ from the defaults."""
+"""Variant name -> config fields that differ from the defaults."""
+ENV_FIELDS = ("decision_steps", "settle_steps")
+"""Override fields that are EnvConfig's; every other one is SceneConfig's."""
 
 
 def parse_args(argv=None) -> argparse.Namespace:

@@ -378,8 +378,8 @@ def main(argv=None) -> int:
         return fail("--seconds, --sweep-seconds and --deadline must be > 0")
     from mjx_clutter.config import EnvConfig
 
-    try:  # the training env's settings, checked before anything is written
-        EnvConfig(
+    try:  # the training env's settings (each part sets its input), checked before any write
+        train_env = EnvConfig(
             drop_region_min=args.train_drop_region_min, pack_fraction=args.train_pack_fraction
         )
     except ValueError as e:
@@ -450,11 +450,7 @@ def main(argv=None) -> int:
             log(f"{name}: skipped, not enough time before --deadline")
             results["skipped"].append(name)
             return
-        env_cfg = EnvConfig(
-            input=inp,
-            drop_region_min=args.train_drop_region_min,
-            pack_fraction=args.train_pack_fraction,
-        )
+        env_cfg = dataclasses.replace(train_env, input=inp)
         actor, summ, env = train_runs(
             name, env_cfg, cfg, keys, gammas, secs, args.pushes, args, curves
         )

@@ -4,6 +4,7 @@ from a small fake results file, and the command line's bad-input handling."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import pathlib
@@ -326,12 +327,8 @@ def test_levers_variants_and_bad_input(capsys):
     base = EnvConfig()
     for name, ov in lev.VARIANTS.items():
         scene, env = lev.variant_configs(ov)
-        changed = {
-            k
-            for k in ov
-            if getattr(scene if hasattr(scene, k) else env, k)
-            != getattr(base.scene if hasattr(scene, k) else base, k)
-        }
+        changed = {k for k, v in dataclasses.asdict(scene).items() if v != getattr(base.scene, k)}
+        changed |= {k for k in lev.ENV_FIELDS if getattr(env, k) != getattr(base, k)}
         assert changed == set(ov) and ("," not in name), name
         assert env.decision_steps * scene.timestep == pytest.approx(0.8), name
         assert env.settle_steps * scene.timestep == pytest.approx(1.0), name

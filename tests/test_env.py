@@ -189,7 +189,7 @@ def _push_action(x: float, y: float, theta: float, cfg) -> list[float]:
 
 def test_scripted_pushes_clear_test1(sim):
     """Test 1 can be cleared with the paper's push: four pushes placed by hand (each long block of
-    the slab slid out along its length in turn, then each column of the cube square), with the
+    the slab slid out along its length in turn, then one column of the cube square), with the
     detector's grasps in between, clear every world. Each push frees a grasp (reward 1)."""
     env, step, init = sim
     from mjx_clutter import scene

@@ -237,7 +237,7 @@ def test_random_push_never_consults_the_policy(baseline_runs, tmp_path, monkeypa
     assert _eval(args)["policy"] == "random-push"
 
 
-def test_packs_picture(tmp_path, capsys):
+def test_packs_picture(tmp_path):
     """viz --packs draws the training packs' footprints; a negative count exits 2, writing
     nothing."""
     import cv2
