@@ -269,8 +269,16 @@ def rows(res: dict) -> list[dict]:
         if len(same) >= 2:
             (n0, v0), (n1, v1) = same[-2], same[-1]
             c0, c1 = 1 / max(v0["pushes_per_s"], 1e-30), 1 / max(v1["pushes_per_s"], 1e-30)
-            add("training, cost per push", f"{n0} -> {n1}", f"{_t(c0)} -> {_t(c1)}", "",
-                c1 / c0, f"flat or falling (<= {FLAT_TOL}x)", c1 / c0 <= FLAT_TOL,
+            # Pushes are the decisions without a grasp on the image, so their share follows
+            # the scenes the timed intervals met: cost per decision is the scene-free figure.
+            s0, s1 = (v["pushes_per_s"] / max(v["decisions_per_s"], 1e-30) for v in (v0, v1))
+            add("training, cost per push", f"{n0} -> {n1}",
+                f"{_t(c0)} -> {_t(c1)} (pushes {100 * s0:.0f}% -> {100 * s1:.0f}% of decisions)",
+                "", c1 / c0, f"flat or falling (<= {FLAT_TOL}x)", c1 / c0 <= FLAT_TOL,
+                run_of(t, v1), run_of(t, v0))  # fmt: skip
+            d0, d1 = (1 / max(v["decisions_per_s"], 1e-30) for v in (v0, v1))
+            add("training, cost per decision", f"{n0} -> {n1}", f"{_t(d0)} -> {_t(d1)}", "",
+                d1 / d0, f"flat or falling (<= {FLAT_TOL}x)", d1 / d0 <= FLAT_TOL,
                 run_of(t, v1), run_of(t, v0))  # fmt: skip
 
     builders = {

@@ -11,8 +11,9 @@ Parts (each one compiled program for training, one for evaluation per input type
          shipped (OUT/policy_depth, a policy-only checkpoint).
   gamma  gamma 0.5, 0.9, 0.99 x --seeds seeds, vmapped into one program of --sweep-worlds
          worlds per run (Table II).
-  input  rgb and rgbd input x --seeds seeds, one vmapped program each (Table III; depth's row
-         comes from the gamma part's gamma-0.5 runs).
+  input  each of --inputs (rgb, rgbd by default) x --seeds seeds, one vmapped program each
+         (Table III; depth's row comes from the gamma part's gamma-0.5 runs unless --inputs
+         names depth, which trains it here for --sweep-seconds like the others).
 Every trained run is then evaluated with the paper's protocol (evaluation noise 0.1, none on
 a3): 50 random-clutter episodes, 20 of Test 1 and 20 of Test 2, all runs of one input type in one
 batch with one compiled step. The training curve's completion is the share of cleared episodes
@@ -76,6 +77,9 @@ class Args:
     """Training wall-clock of each sweep program (s, compile excluded)."""
     seeds: int = 3
     """Seeds per setting in the sweeps."""
+    inputs: str = "rgb,rgbd"
+    """Comma-separated input types the input part trains (rgb, rgbd, depth). Without depth,
+    Table III's depth row is the gamma part's gamma-0.5 runs."""
     target: float = 0.94
     """Training completion whose first crossing is timed from launch (running, over episodes
     begun after the warm-up)."""
@@ -372,6 +376,10 @@ def main(argv=None) -> int:
     bad = [p for p in parts if p not in ("main", "gamma", "input")]
     if bad or not parts:
         return fail(f"--parts: unknown part(s) {bad or parts}; choose from main, gamma, input")
+    inputs = [i for i in args.inputs.split(",") if i]
+    bad = [i for i in inputs if i not in PAPER_TABLE3]
+    if bad or not inputs:
+        return fail(f"--inputs: unknown input(s) {bad or inputs}; choose from rgb, rgbd, depth")
     if min(args.worlds, args.sweep_worlds, args.seeds, args.window) < 1:
         return fail("--worlds, --sweep-worlds, --seeds and --window must be >= 1")
     if args.seconds <= 0 or args.sweep_seconds <= 0 or args.deadline <= 0:
@@ -485,7 +493,7 @@ def main(argv=None) -> int:
             [g for g, _ in pairs], args.sweep_seconds, [s for _, s in pairs],
         )  # fmt: skip
     if "input" in parts:
-        for inp in ("rgb", "rgbd"):
+        for inp in inputs:
             cfg = td3_cfg(args.sweep_worlds, args.buffer_size // 4, seed=1)
             seeds = list(range(1, args.seeds + 1))
             train_part(
@@ -570,13 +578,20 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dic
                 None,
             )
             info["eval_seconds"] = sum(r.get("eval_seconds", {}).values()) or None
+            info["args"] = r.get("args", {})
+            # A run named like one of an earlier directory (another "main", say) is a variant:
+            # it is kept as "<name> (<directory>)", and so are its curves' parts.
+            renamed = {}
             for name, run in r["runs"].items():
-                runs[name] = run
-                meta[name] = info
+                label = name if name not in runs else f"{name} ({d.name})"
+                renamed[name] = label
+                runs[label] = run
+                meta[label] = info
+            parts = {n.split("_seed")[0]: renamed[n].split("_seed")[0] for n in renamed}
             if (d / "curves.csv").exists():
                 with (d / "curves.csv").open() as f:
                     curves += [
-                        {k: (v if k == "part" else float(v)) for k, v in row.items()}
+                        {k: (parts.get(v, v) if k == "part" else float(v)) for k, v in row.items()}
                         for row in csv.DictReader(f)
                     ]
         elif (d / "metrics.json").exists():
@@ -803,6 +818,41 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             ]
             L += [f"![{n}]({n})" for n in strips["main"]] + [""]
 
+    variants = [n for n in runs if n.endswith(")") and " (" in n]
+    if variants:
+        L += ["## More runs (one seed each, each beside the settings it varies)", ""]
+        L += [
+            "Runs named like an earlier directory's, reported with that directory's name. "
+            "The command above gives each one's settings; the training arrangements are "
+            "repeated here. Evaluation is the protocol's (the same episodes as every row).",
+            "",
+            "| run | training arrangements | worlds | pushes | random: completion | "
+            "test1: completion / grasp rate | test2: completion / grasp rate | "
+            "reward/step (random / test1 / test2) |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for n in variants:
+            r, a = runs[n], meta[n]["args"]
+            arr = (
+                f"packs {a.get('train_pack_fraction', 0.0):g}, drop squares from "
+                f"{a.get('train_drop_region_min', 0.24):g} m"
+            )
+
+            def f3(x):
+                return "n/a" if x is None or not math.isfinite(x) else f"{x:.3f}"
+
+            L.append(
+                f"| {n} | {arr} | {r['worlds']} | {r['pushes']:,} | "
+                f"{f3(ev(n, 'random', 'completion'))} | "
+                f"{f3(ev(n, 'test1', 'completion'))} / {f3(ev(n, 'test1', 'grasp_rate'))} | "
+                f"{f3(ev(n, 'test2', 'completion'))} / {f3(ev(n, 'test2', 'grasp_rate'))} | "
+                + " / ".join(
+                    f3(ev(n, sc, "reward_per_step")) for sc in ("random", "test1", "test2")
+                )
+                + " |"
+            )
+        L.append("")
+
     gam = {g: [n for n in runs if n.startswith(f"gamma{g}_")] for g in GAMMAS}
     short = [
         n for n, run in runs.items()
@@ -845,19 +895,35 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
         L += ["| 0.5 (paper) | 1 | 0.94 | 0.57 | - | - | - |", ""]
     inp = {
         "rgb": [n for n in runs if n.startswith("rgb_")],
-        "depth": gam.get(0.5, []),
+        # Depth trained in the input part (the same seconds as rgb and rgbd) when it was.
+        "depth": [n for n in runs if n.startswith("depth_")] or gam.get(0.5, []),
         "rgbd": [n for n in runs if n.startswith("rgbd_")],
     }
     if inp["rgb"] or inp["rgbd"]:
         L += ["## Table III: input type (gamma 0.5, random clutter, 50 episodes a seed)", ""]
-        L += ["| input | seeds | reward/step | completion | paper (reward / completion) |"]
-        L += ["| --- | --- | --- | --- | --- |"]
+        L += [
+            "| input | seeds | reward/step | completion | paper (reward / completion) "
+            "| pushes a run | uncleared at the push limit (all seeds) |"
+        ]
+        L += ["| --- | --- | --- | --- | --- | --- | --- |"]
         for k, names in inp.items():
             pr = PAPER_TABLE3[k]
+            ps = [runs[n]["pushes"] for n in names]
+            stuck = sum(ev(n, "random", "push_limit") or 0 for n in names)
             L.append(
                 f"| {k} | {len(names)} | {_ms([ev(n, 'random', 'reward_per_step') for n in names])}"
-                f" | {_ms([ev(n, 'random', 'completion') for n in names])} | {pr[0]} / {pr[1]} |"
+                f" | {_ms([ev(n, 'random', 'completion') for n in names])} | {pr[0]} / {pr[1]} | "
+                + (f"{min(ps):,}-{max(ps):,}" if ps else "-")
+                + f" | {stuck} |"
             )
+        # What nothing learned clears on the same arrangements: the bar a trained row must pass.
+        go = [
+            b["metrics"]["completion"]
+            for b in baselines
+            if b["args"].get("policy") == "grasp-only" and b["args"].get("scenario") == "random"
+        ]
+        if go:
+            L += ["", f"The grasp-only baseline clears {go[0]:.3f} of the same 50 arrangements."]
         L.append("")
     # Runs that never left the warm-up are not trained policies: Table IV leaves them out.
     depth_names = [n for n in (["main"] if "main" in runs else []) + gam.get(0.5, [])
