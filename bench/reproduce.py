@@ -605,6 +605,14 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dic
     return runs, curves, meta, table1, baselines
 
 
+def _span(xs: list[int]) -> str:
+    """'a-b' of integer counts, one count alone, or '-' for none."""
+    if not xs:
+        return "-"
+    lo, hi = min(xs), max(xs)
+    return f"{lo:,}" if lo == hi else f"{lo:,}-{hi:,}"
+
+
 def _policy_window_measured(curves: list[dict], part: str) -> bool:
     """Whether any interval of `part` had a running completion over episodes begun after the
     warm-up (curves.csv leaves it NaN until then)."""
@@ -876,9 +884,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             if names:
                 warm = runs[names[0]].get("td3", {}).get("warmup_pushes", "?")
                 ps = [runs[n]["pushes"] for n in names]
-                pushes = (
-                    f"{min(ps):,}-{max(ps):,} ({warm})" if len(ps) > 1 else f"{ps[0]:,} ({warm})"
-                )
+                pushes = f"{_span(ps)} ({warm})"
                 L.append(
                     f"| {g} | {len(names)} | "
                     + " | ".join(
@@ -913,7 +919,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             L.append(
                 f"| {k} | {len(names)} | {_ms([ev(n, 'random', 'reward_per_step') for n in names])}"
                 f" | {_ms([ev(n, 'random', 'completion') for n in names])} | {pr[0]} / {pr[1]} | "
-                + (f"{min(ps):,}-{max(ps):,}" if ps else "-")
+                + _span(ps)
                 + f" | {stuck} |"
             )
         # What nothing learned clears on the same arrangements: the bar a trained row must pass.
@@ -941,7 +947,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             pg, pr, pc = pp["grasp_rate"], pp["reward_per_step"], pp["completion"]
             for names in (g for g in groups if g):
                 ps = [runs[n]["pushes"] for n in names]
-                pushes = f"{min(ps):,}-{max(ps):,}" if len(ps) > 1 else f"{ps[0]:,}"
+                pushes = _span(ps)
                 L.append(
                     f"| {scen} | {', '.join(names)} | {pushes} | "
                     + " | ".join(

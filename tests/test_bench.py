@@ -238,7 +238,10 @@ def test_report_rows_targets_and_markers(tmp_path):
         4096 / 0.5 / 640
     )
     assert not rows[("training", "1024")]["met"]  # 1.67x CleanRL
-    assert rows[("training, cost per push", "1024 -> 4096")]["ratio"] == pytest.approx(0.75)
+    cpp = rows[("training, cost per push", "1024 -> 4096")]
+    assert cpp["ratio"] == pytest.approx(0.75) and "(pushes 50% -> 50% of decisions)" in cpp["ours"]
+    cpd = rows[("training, cost per decision", "1024 -> 4096")]
+    assert cpd["ratio"] == pytest.approx((0.9 / 4096) / (0.3 / 1024)) and cpd["met"]
     split = {r["worlds"]: r for r in bench_report.split(res)}
     assert split[4096]["other"] == pytest.approx(0.5 - 0.3 - 3.8e-3 - 0.015)
     assert "learning" not in split[4096]  # train (H100) and env (H200) times are not mixed

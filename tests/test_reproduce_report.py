@@ -155,6 +155,60 @@ def test_report_tables(tmp_path, repro):
     assert "| NVIDIA H100 80GB HBM3 | 2026-12-14 |" in text and "400 s" in text
 
 
+def test_report_variants_and_table3(tmp_path, repro):
+    """A second directory's "main" run is reported as a variant (its own row, its own curve
+    part) and does not replace the first; Table III takes depth from the input part's depth
+    runs when there are any, with pushes, push-limit counts and the grasp-only bar."""
+    first = _results(tmp_path)
+    data = json.loads((first / "results.json").read_text())
+    ev = data["runs"]["main"]["eval"]
+    second = tmp_path / "packs"
+    second.mkdir()
+    runs = {
+        "main": {**data["runs"]["main"], "pushes": 999,
+                 "eval": {**ev, "random": _metrics(0.5, 1.0, 0.25, 0.9, 50)}},
+        "depth_seed1": {**data["runs"]["main"], "pushes": 1300,
+                        "eval": {**ev, "random": {**_metrics(0.7, 1.0, 0.2, 0.8, 50),
+                                                  "push_limit": 4}}},
+        "rgb_seed1": {**data["runs"]["main"], "input": "rgb", "pushes": 1100,
+                      "eval": {**ev, "random": {**_metrics(0.6, 1.0, 0.1, 0.8, 50),
+                                                "push_limit": 7}}},
+    }  # fmt: skip
+    args = {"train_pack_fraction": 0.5, "train_drop_region_min": 0.24}
+    (second / "results.json").write_text(json.dumps({**data, "runs": runs, "args": args}))
+    head = "part,run,gamma,interval,pushes,seconds_from_launch,completion,completion_policy,"
+    (second / "curves.csv").write_text(head + "reward_per_push\nmain,0,0.5,1,100,80,0.5,0.5,0.1\n")
+    go = _eval_dir(
+        tmp_path,
+        "go",
+        {"grasp_trials": None, "policy": "grasp-only", "scenario": "random", "episodes": 50,
+         "seed": 1000},
+        _metrics(0.88, 0.995, 0.0, 0.995, 50),
+    )  # fmt: skip
+    md = tmp_path / "RESULTS.md"
+    assert repro.write_report([str(first), str(second), str(go)], md) == 0
+    lines = md.read_text().splitlines()
+
+    def row(prefix):
+        hits = [ln for ln in lines if ln.startswith(prefix)]
+        assert len(hits) == 1, (prefix, hits)
+        return [c.strip() for c in hits[0].strip("|").split("|")]
+
+    # The first directory's main run stays the main run (its 123,456 pushes in Table IV).
+    assert row("| test1 | main |")[2] == "123,456"
+    v = row("| main (packs) |")
+    assert v[1] == "packs 0.5, drop squares from 0.24 m" and v[3] == "999" and v[4] == "0.500"
+    assert v[7] == "0.250 / 0.700 / 0.650"
+    # Table III: depth from depth_seed1 (not the gamma-0.5 run's 0.900), pushes and push limits.
+    d = row("| depth | 1 |")
+    assert d[3] == "0.700" and d[5] == "1,300" and d[6] == "4"
+    assert row("| rgb | 1 |")[3] == "0.600" and row("| rgb | 1 |")[6] == "7"
+    assert "The grasp-only baseline clears 0.880 of the same 50 arrangements." in lines
+    # The variant's curve is its own part: the learning curves plot reads it apart from main.
+    _, curves, *_ = repro._load([str(first), str(second)])
+    assert [c["part"] for c in curves] == ["main (packs)"]
+
+
 def test_report_bad_dir(tmp_path, repro, capsys):
     md = tmp_path / "RESULTS.md"
     assert repro.write_report([str(tmp_path / "missing")], md) == 2
@@ -191,6 +245,7 @@ def test_report_says_when_the_crossing_was_not_measured(tmp_path, repro):
         (["--seconds", "0"], "--seconds"),
         (["--train-pack-fraction", "2"], "pack_fraction"),
         (["--train-drop-region-min", "0.5"], "drop_region_min"),
+        (["--inputs", "rgb,lidar"], "--inputs"),
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, repro, capsys, args, why):
