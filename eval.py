@@ -127,7 +127,7 @@ def main(argv=None) -> int:
     import jax
 
     from mjx_clutter import evaluate, scene, viz
-    from mjx_clutter.config import EnvConfig, GraspConfig, from_dict
+    from mjx_clutter.config import EnvConfig, GraspConfig
     from mjx_clutter.env import ClutterEnv
 
     # Everything that can fail on bad input is checked before anything is written.
@@ -138,9 +138,7 @@ def main(argv=None) -> int:
 
         try:
             pol = ckpt.restore_policy(args.checkpoint)
-            env_file = pathlib.Path(args.checkpoint) / ckpt.ENV_CONFIG_FILE
-            if env_file.exists():
-                env_cfg = from_dict(EnvConfig, json.loads(env_file.read_text()))
+            env_cfg = ckpt.restore_env_config(args.checkpoint)
         except (FileNotFoundError, ValueError, TypeError, KeyError) as e:
             return fail(f"checkpoint {args.checkpoint}: {e}")
     objects = None

@@ -251,6 +251,17 @@ def _actor_params(workdir: str, step: int, meta: dict) -> Any:
     return restore(workdir, step)[0].actor_params
 
 
+def restore_env_config(workdir: str) -> config_lib.EnvConfig:
+    """The EnvConfig a checkpoint was trained with (`ENV_CONFIG_FILE`), or the default
+    EnvConfig when the workdir has none (checkpoints saved without `env_cfg`).
+    Raises ValueError / TypeError / KeyError on a file that does not describe an EnvConfig."""
+    path = os.path.join(workdir, ENV_CONFIG_FILE)
+    if not os.path.exists(path):
+        return config_lib.EnvConfig()
+    with open(path) as f:
+        return config_lib.from_dict(config_lib.EnvConfig, json.load(f))
+
+
 def restore_policy(workdir: str, step: int | None = None) -> Policy:
     """Rebuild the actor from a checkpoint's config alone and return its params and `act`.
 

@@ -1,0 +1,282 @@
+"""Does a push policy look at the image? Its pushes on many scenes that need one.
+
+    python bench/policy_probe.py --checkpoint mjx_clutter/policies/depth --out docs/probe_depth
+    python bench/policy_probe.py --checkpoint A --checkpoint B --scenes 64 --out /tmp/probe
+
+Each scene is a settled arrangement on which the detector finds no grasp, so the env would
+push: random tight packs (`scene.random_packs`, the kind Test 1 and Test 2 are) and random drops
+(the paper's protocol) that happen to need a push. For every scene the policy's push without
+noise is mapped to its start point and direction (`primitives.action_to_push`) and compared
+with what uniform random actions do on the same scenes:
+
+- start spread: the standard deviation of the start points over scenes (cm, the root of the
+  summed per-axis variances). A policy that reads the image moves its start with the blocks; a
+  collapsed one pushes from about the same point whatever the scene.
+- distance to the nearest block: from the start point to the closest block centre (cm, median
+  over scenes), against the same for uniform random starts.
+- starts on a block: the share of starts where the fingers' footprint is over a block (their
+  descent stops on its top and the push skims over it; `pushes_on_objects` in the env).
+- starts on the zone edge: the share with |a1| or |a2| >= `EDGE` (the actor's tanh saturated),
+  so the start sits on the push zone's border whatever the blocks.
+
+Writes OUT/probe.json (every figure, the checkpoints, the scene counts, the config) and
+OUT/probe.png (each policy's start points and directions over the scenes, beside random's).
+Runs on a CPU in a few minutes; nothing is learned or changed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+# Before jax is imported: on small CPUs the concurrency-optimised scheduler was seen to hang a
+# jitted vmap of the physics scan (as in train.py and eval.py).
+os.environ.setdefault("XLA_FLAGS", "")
+if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS"]:
+    os.environ["XLA_FLAGS"] += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+@dataclasses.dataclass
+class Args:
+    """Command-line arguments of bench/policy_probe.py."""
+
+    checkpoint: list[str] = dataclasses.field(default_factory=list)
+    """Policy checkpoint directory (train.py workdir or a policy-only one); repeat for several."""
+    scenes: int = 48
+    """Candidate scenes of each kind (packs, drops); those with a grasp on the image are dropped."""
+    seed: int = 0
+    """Seed of the arrangements and of the random actions."""
+    out: str = "results/probe"
+    """Output directory (probe.json, probe.png)."""
+
+
+def parse(argv=None) -> Args:
+    from mjx_clutter.config import field_docs
+
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0].splitlines()[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+    )
+    docs = field_docs(Args)
+    p.add_argument("--checkpoint", action="append", required=True, help=docs["checkpoint"])
+    for f in dataclasses.fields(Args)[1:]:
+        kind = {"int": int, "str": str}[f.type]
+        p.add_argument(
+            f"--{f.name}",
+            type=kind,
+            default=f.default,
+            help=f"{docs[f.name]} (default {f.default})",
+        )
+    return Args(**vars(p.parse_args(argv)))
+
+
+def fail(msg: str) -> int:
+    print(f"error: {msg}", file=sys.stderr)
+    return 2
+
+
+EDGE = 0.98
+"""|a1| or |a2| at least this puts a push start on the push zone's border (within 1%)."""
+
+
+def push_geometry(actions: np.ndarray, blocks_xy: list[np.ndarray], cfg) -> dict:
+    """Start points, directions and distances to blocks of push actions on their scenes.
+
+    Args:
+      actions: f32[S, 4] in [-1, 1], one per scene.
+      blocks_xy: S arrays f32[n_s, 2], the centres (m) of the blocks on the table in scene s.
+      cfg: the EnvConfig of the actions' mapping.
+    Returns:
+      dict: start f32[S, 2] (m), theta f32[S] (rad), nearest f32[S] (m, start to the closest
+      block centre), spread (m, root of the summed per-axis variances of the starts).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from mjx_clutter import primitives as prim
+
+    start, theta = jax.vmap(lambda a: prim.action_to_push(a, cfg))(jnp.asarray(actions))
+    start, theta = np.asarray(start), np.asarray(theta)
+    nearest = np.array(
+        [np.min(np.linalg.norm(b - s, axis=1)) for s, b in zip(start, blocks_xy, strict=True)]
+    )
+    return {
+        "start": start,
+        "theta": theta,
+        "nearest": nearest,
+        "spread": float(np.sqrt(np.sum(np.var(start, axis=0)))),
+    }
+
+
+def _scenes(env_cfg, n: int, seed: int):
+    """Settled scenes that need a push: (obs f32[S, 84, 84, C], h84 f32[S, 84, 84] (m), blocks
+    centres list of f32[n_s, 2] (m), kind list of str)."""
+    import jax
+
+    from mjx_clutter import evaluate
+    from mjx_clutter.env import ClutterEnv
+    from mjx_clutter.primitives import block_positions
+
+    out = []
+    for kind, frac in (("packs", 1.0), ("drops", 0.0)):
+        # A bank of n packs is enough for n scenes (the default bank holds 1024).
+        env = ClutterEnv(dataclasses.replace(env_cfg, pack_fraction=frac, pack_bank=n))
+        keys = jax.random.split(jax.random.PRNGKey(seed + (0 if frac else 1)), n)
+        st = evaluate.init_worlds(env, keys, [None] * n)
+        st = jax.jit(jax.vmap(env.step))(st, np.zeros((n, 4), np.float32))
+        found = np.asarray(st.info["grasp"].found)
+        pos = np.asarray(
+            jax.vmap(lambda d, lay=env.layout: block_positions(d, lay))(st.pipeline_state)
+        )
+        active = np.asarray(st.info["active"])
+        for i in np.flatnonzero(~found & active.any(axis=1)):
+            out.append((np.asarray(st.obs[i]), np.asarray(st.info["h84"][i]),
+                        pos[i, active[i], :2], kind))  # fmt: skip
+    if not out:
+        return None
+    obs, h84, blocks, kinds = zip(*out, strict=True)
+    return np.stack(obs), np.stack(h84), list(blocks), list(kinds)
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    if args.scenes < 1:
+        return fail("--scenes must be >= 1")
+    from mjx_clutter import checkpoint as ckpt
+
+    policies = []
+    for c in args.checkpoint:
+        try:
+            policies.append(ckpt.restore_policy(c))
+        except (FileNotFoundError, ValueError) as e:
+            return fail(f"--checkpoint {c}: {e}")
+    try:
+        envs = [ckpt.restore_env_config(c) for c in args.checkpoint]
+    except (ValueError, TypeError, KeyError) as e:
+        return fail(f"--checkpoint: {e}")
+    if len({(e.input, e.render.policy_res) for e in envs}) > 1:
+        return fail("--checkpoint: the policies take different observations; probe them apart")
+    out = pathlib.Path(args.out)
+    if (out / "probe.json").exists():
+        return fail(f"{out} already holds a probe: choose another --out")
+
+    import jax
+    import jax.numpy as jnp
+
+    from mjx_clutter import primitives as prim
+    from mjx_clutter.evaluate import protocol_config
+
+    t0 = time.perf_counter()
+    env_cfg = protocol_config(envs[0])
+    got = _scenes(env_cfg, args.scenes, args.seed)
+    if got is None:
+        return fail("no scene needed a push: raise --scenes")
+    obs, h84, blocks, kinds = got
+    kinds = np.asarray(kinds)
+    print(f"[{time.perf_counter() - t0:6.1f} s] {len(kinds)} scenes need a push "
+          f"({np.sum(kinds == 'packs')} packs, {np.sum(kinds == 'drops')} drops)")  # fmt: skip
+    rng = np.random.default_rng(args.seed)
+    acts = {"uniform random": rng.uniform(-1, 1, (len(kinds), 4)).astype(np.float32)}
+    for c, p in zip(args.checkpoint, policies, strict=True):
+        acts[c] = np.asarray(p.act(jnp.asarray(obs), jax.random.PRNGKey(0), 0.0))
+    on_top = jax.jit(jax.vmap(lambda a, h: prim.push_start_height(a, h, env_cfg)))
+    results = {}
+    for name, a in acts.items():
+        g = push_geometry(a, blocks, env_cfg)
+        top = np.asarray(on_top(jnp.asarray(a), jnp.asarray(h84)))
+        row = {}
+        for kind in ("packs", "drops", "all"):
+            m = np.ones(len(kinds), bool) if kind == "all" else kinds == kind
+            if not m.any():
+                continue
+            gk = push_geometry(a[m], [b for b, k in zip(blocks, m, strict=True) if k], env_cfg)
+            row[kind] = {
+                "scenes": int(m.sum()),
+                "start_spread_cm": 100 * gk["spread"],
+                "nearest_block_cm_median": 100 * float(np.median(gk["nearest"])),
+                "starts_on_a_block": float(np.mean(top[m] > env_cfg.grasp.height_threshold)),
+                # tanh saturated: the start sits on the push zone's border whatever the scene.
+                "starts_on_the_zone_edge": float(np.mean(np.any(np.abs(a[m, :2]) >= EDGE, axis=1))),
+            }
+        row["_geometry"] = g
+        results[name] = row
+        a_ = row["all"]
+        print(f"  {name}: start spread {a_['start_spread_cm']:.1f} cm, nearest block "
+              f"{a_['nearest_block_cm_median']:.1f} cm, on a block "
+              f"{100 * a_['starts_on_a_block']:.0f}%, on the zone edge "
+              f"{100 * a_['starts_on_the_zone_edge']:.0f}%")  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+    _plot(results, env_cfg, out / "probe.png")
+    (out / "probe.json").write_text(
+        json.dumps(
+            {
+                "args": dataclasses.asdict(args),
+                "scenes": {k: int(np.sum(kinds == k)) for k in ("packs", "drops")},
+                "env": dataclasses.asdict(env_cfg),
+                "results": {
+                    n: {k: v for k, v in r.items() if k != "_geometry"} for n, r in results.items()
+                },
+            },
+            indent=2,
+            default=float,
+        )  # fmt: skip
+    )
+    print(f"[{time.perf_counter() - t0:6.1f} s] wrote {out / 'probe.json'}, {out / 'probe.png'}")
+    return 0
+
+
+def _plot(results: dict, cfg, path: pathlib.Path) -> None:
+    """One panel per policy: the table, the push zone, each scene's start point and a short
+    arrow along its direction."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(results)
+    fig, axes = plt.subplots(1, n, figsize=(4 * n, 4.3), squeeze=False)
+    half = cfg.scene.table_size / 2
+    zone = cfg.push_zone * half
+    for ax, (name, r) in zip(axes[0], results.items(), strict=True):
+        g = r["_geometry"]
+        ax.add_patch(plt.Rectangle((-half, -half), 2 * half, 2 * half, fill=False, color="k"))
+        ax.add_patch(
+            plt.Rectangle((-zone, -zone), 2 * zone, 2 * zone, fill=False, ls="--", color="0.6")
+        )
+        s, t = g["start"], g["theta"]
+        ax.quiver(s[:, 0], s[:, 1], np.cos(t), np.sin(t), angles="xy", scale=25, width=0.004,
+                  color="tab:red", alpha=0.6)  # fmt: skip
+        ax.plot(s[:, 0], s[:, 1], "o", ms=3, color="tab:red")
+        ax.set_xlim(-half * 1.05, half * 1.05)
+        ax.set_ylim(-half * 1.05, half * 1.05)
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        label = name if len(name) < 34 else "..." + name[-31:]
+        a = r["all"]
+        ax.set_title(
+            f"{label}\nspread {a['start_spread_cm']:.1f} cm, on a block "
+            f"{100 * a['starts_on_a_block']:.0f}%, on the edge "
+            f"{100 * a['starts_on_the_zone_edge']:.0f}%",
+            fontsize=9,
+        )
+    fig.suptitle("push start and direction on scenes that need a push (dashed: push zone)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,64 @@
+"""bench/policy_probe.py: the push geometry it reports, against hand-computed values, and its
+bad-input path (one line, exit 2, nothing written)."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+from mjx_clutter.config import EnvConfig
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def probe():
+    spec = importlib.util.spec_from_file_location(
+        "policy_probe", ROOT / "bench" / "policy_probe.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # its dataclass looks its module up while being built
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_push_geometry_by_hand(probe):
+    cfg = EnvConfig()
+    half = cfg.push_zone * cfg.scene.table_size / 2  # a1 = a2 = 1 is the zone's +x, +y corner
+    actions = np.array(
+        [
+            [0.0, 0.0, 0.5, 0.0],  # the table centre, pushing along +x
+            [1.0, -0.5, -0.5, 0.5],  # (half, -half / 2), left side: 180 + 45 degrees
+        ],
+        np.float32,
+    )
+    blocks = [np.array([[0.03, 0.04], [-0.1, 0.0]]), np.array([[half, 0.0]])]
+    g = probe.push_geometry(actions, blocks, cfg)
+    np.testing.assert_allclose(g["start"], [[0.0, 0.0], [half, -half / 2]], atol=1e-7)
+    np.testing.assert_allclose(g["theta"], [0.0, math.radians(225)], atol=1e-6)
+    # Nearest block centre: 5 cm (3-4-5) in scene 0, half / 2 straight below in scene 1.
+    np.testing.assert_allclose(g["nearest"], [0.05, half / 2], atol=1e-6)
+    # Two starts: per-axis variances (half / 2)^2 and (half / 4)^2.
+    assert g["spread"] == pytest.approx(math.hypot(half / 2, half / 4), rel=1e-5)
+
+
+@pytest.mark.parametrize(
+    "args,why",
+    [
+        (["--checkpoint", "no/such/dir"], "--checkpoint no/such/dir"),
+        (
+            ["--checkpoint", str(ROOT / "mjx_clutter" / "policies" / "depth"), "--scenes", "0"],
+            "--scenes",
+        ),
+    ],
+)
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, probe, capsys, args, why):
+    out = tmp_path / "probe"
+    assert probe.main([*args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and why in err[0] and not out.exists()
