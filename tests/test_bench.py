@@ -5,7 +5,6 @@ from a small fake results file, and the command line's bad-input handling."""
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import pathlib
 import sys
@@ -27,13 +26,6 @@ import bench_cpu  # noqa: E402
 import bench_report  # noqa: E402
 
 CFG = EnvConfig()
-
-
-def _load_run():
-    spec = importlib.util.spec_from_file_location("bench_run", BENCH / "run.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_schedule_ctrl_matches_rollout_setpoints():
@@ -103,8 +95,8 @@ def test_c_height_map_equals_vertical_mj_ray():
     np.testing.assert_allclose(h, want, atol=1e-9)
 
 
-def test_host_replay_wraps_and_samples_filled_rows():
-    run = _load_run()
+def test_host_replay_wraps_and_samples_filled_rows(bench_script):
+    run = bench_script("run")
     buf = run.HostReplay(5, (2, 2, 1), 4)
     for k in range(3):
         rows = {
@@ -266,8 +258,8 @@ def test_report_rows_targets_and_markers(tmp_path):
     assert (tmp_path / "plot.png").read_bytes()[:4] == b"\x89PNG"
 
 
-def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
-    run = _load_run()
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, bench_script):
+    run = bench_script("run")
     out = tmp_path / "r.md"
     for argv in (
         ["--stages", "physics,warp"],
@@ -284,8 +276,8 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     assert not any(tmp_path.iterdir())
 
 
-def test_report_only_regenerates_from_json(tmp_path):
-    run = _load_run()
+def test_report_only_regenerates_from_json(tmp_path, bench_script):
+    run = bench_script("run")
     j = tmp_path / "bench.json"
     j.write_text(json.dumps(_fake_results()))
     assert run.main(["--report-only", "--json", str(j), "--out", str(tmp_path / "p.md")]) == 0
@@ -318,15 +310,13 @@ def test_merge_keeps_batches_a_later_call_did_not_measure():
     assert bench_report.used_runs(res) == {"a": ["train"], "b": ["train"]}
 
 
-def test_levers_variants_and_bad_input(capsys):
+def test_levers_variants_and_bad_input(capsys, bench_script):
     """bench/levers.py: every variant is a valid scene/env config differing from the defaults where
     it says (the reference and the noise floor: nowhere) and keeping the decision and settle
     durations (0.8 s, 1 s); unknown variants exit 2 with one line."""
     from mjx_clutter.config import EnvConfig
 
-    spec = importlib.util.spec_from_file_location("bench_levers", BENCH / "levers.py")
-    lev = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(lev)
+    lev = bench_script("levers")
     base = EnvConfig()
     for name, ov in lev.VARIANTS.items():
         scene, env = lev.variant_configs(ov)

@@ -3,10 +3,8 @@ bad-input path (one line, exit 2, nothing written)."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import pathlib
-import sys
 
 import numpy as np
 import pytest
@@ -17,14 +15,8 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
-def probe():
-    spec = importlib.util.spec_from_file_location(
-        "policy_probe", ROOT / "bench" / "policy_probe.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # its dataclass looks its module up while being built
-    spec.loader.exec_module(mod)
-    return mod
+def probe(bench_script):
+    return bench_script("policy_probe")
 
 
 def test_push_geometry_by_hand(probe):

@@ -3,25 +3,14 @@ shows the numbers of its runs beside the paper's, and bad input fails with one l
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import pathlib
-import sys
 
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
-
 
 @pytest.fixture(scope="module")
-def repro():
-    spec = importlib.util.spec_from_file_location(
-        "bench_reproduce", ROOT / "bench" / "reproduce.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # its dataclass looks its module up while being built
-    spec.loader.exec_module(mod)
-    return mod
+def repro(bench_script):
+    return bench_script("reproduce")
 
 
 def _metrics(completion, grasp_rate, reward, eff, episodes):
