@@ -75,6 +75,13 @@ def _results(tmp_path):
     return d
 
 
+def _row(lines: list[str], prefix: str) -> list[str]:
+    """The cells of the one Markdown table row starting with `prefix`."""
+    hits = [ln for ln in lines if ln.startswith(prefix)]
+    assert len(hits) == 1, (prefix, hits)
+    return [c.strip() for c in hits[0].strip("|").split("|")]
+
+
 def _eval_dir(tmp_path, name, args, metrics):
     d = tmp_path / name
     d.mkdir()
@@ -111,9 +118,7 @@ def test_report_tables(tmp_path, repro):
     lines = text.splitlines()
 
     def row(prefix):
-        hits = [ln for ln in lines if ln.startswith(prefix)]
-        assert len(hits) == 1, (prefix, hits)
-        return [c.strip() for c in hits[0].strip("|").split("|")]
+        return _row(lines, prefix)
 
     # Table I: the paper's 96% sits beside the single-object original-mode row.
     assert row("| single | original |")[2:5] == ["50", "0.980", "0.96"]
@@ -179,9 +184,7 @@ def test_report_variants_and_table3(tmp_path, repro):
     lines = md.read_text().splitlines()
 
     def row(prefix):
-        hits = [ln for ln in lines if ln.startswith(prefix)]
-        assert len(hits) == 1, (prefix, hits)
-        return [c.strip() for c in hits[0].strip("|").split("|")]
+        return _row(lines, prefix)
 
     # The first directory's main run stays the main run (its 123,456 pushes in Table IV).
     assert row("| test1 | main |")[2] == "123,456"
