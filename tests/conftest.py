@@ -30,6 +30,22 @@ import sys  # noqa: E402
 import pytest  # noqa: E402
 
 _BENCH = pathlib.Path(__file__).resolve().parent.parent / "bench"
+# The costly modules on a cold compilation cache (as CI starts) first, the rest after them in
+# their own order: pytest-xdist's loadfile hands whole modules to the workers in collection order,
+# and a long module handed out last keeps one worker busy after the other has finished.
+# test_scene is early so that test_primitives, late, loads their shared rollout from the cache.
+_SLOW_FIRST = ("test_train", "test_eval", "test_scene", "test_td3", "test_env", "test_sharding")
+
+
+def pytest_configure(config):
+    # Else xdist orders the modules by their number of tests, which says nothing of their cost.
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: k for k, name in enumerate(_SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))  # stable: tests keep order
 
 
 @pytest.fixture(scope="session")

@@ -36,7 +36,15 @@ class CountingEnv(ClutterEnv):
 def sim():
     env = CountingEnv(EnvConfig())
     wrapped = VmapWrapper(EpisodeWrapper(env, episode_length=1000, action_repeat=1))
-    step = jax.jit(wrapped.step)
+    jitted = jax.jit(wrapped.step)
+    dev = jax.devices()[0]
+
+    def step(s, a):
+        # Inputs committed to the device: fresh states and literal actions are uncommitted, and
+        # each mix of committed and uncommitted arguments lowers to another program (a compile).
+        return jitted(*jax.device_put((s, a), dev))
+
+    step.jitted = jitted
 
     def init(layouts, grasp_only=False):
         keys = jax.random.split(jax.random.PRNGKey(7), len(layouts))
@@ -223,6 +231,7 @@ def test_brax_wrappers_and_single_compile(sim):
     assert s.obs.shape == (N, 84, 84, 1) and env.observation_size == (84, 84, 1)
     assert env.action_size == 4
     assert CountingEnv.traces == 1, "step retraced"
+    assert step.jitted._cache_size() == 1, "step compiled again"
 
 
 @pytest.fixture(scope="module")

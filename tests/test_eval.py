@@ -1,6 +1,7 @@
 """Evaluation: metric definitions by hand, baselines, eval.py on a train.py checkpoint (the
-shipped policy), and eval.py's handling of bad input. Every run here has the default config and
-2 worlds, so one compiled step serves them all."""
+shipped policy), and eval.py's handling of bad input. Every episode here runs on the config eval.py
+gives the shipped policy, in 2 worlds: the baselines and eval.py's random-push run share one
+compiled step (the checkpoint run, whose actions come from the actor, compiles its own)."""
 
 import json
 import math
@@ -129,6 +130,9 @@ OBJECTS = [
     {"size": "long", "x": -0.05, "y": -0.02025, "yaw": 0.0},
     {"size": "long", "x": -0.05, "y": 0.02025, "yaw": 0.0},
 ]
+# What eval.py runs the shipped policy on: its training config (whose physics settings may differ
+# from EnvConfig's defaults) with the protocol's drops.
+EVAL_CFG = evaluate.protocol_config(ckpt.restore_env_config(POLICY))
 
 
 @pytest.fixture(scope="module")
@@ -140,7 +144,7 @@ def layout_file(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def baseline_runs():
-    env = ClutterEnv(EnvConfig())
+    env = ClutterEnv(EVAL_CFG)
     kw = dict(episodes=2, num_envs=2, seed=5, record=1, objects=OBJECTS)
     rand = evaluate.run_episodes(env, None, **kw)
     only = evaluate.run_episodes(env, None, grasp_only=True, **kw)
@@ -153,7 +157,7 @@ def baseline_runs():
 def test_episode_arrangements_follow_the_seed_alone(baseline_runs):
     """Episode e of a run with seed s is the random drop of fold_in(split(PRNGKey(s))[0], e),
     whatever the world count: its block count matches that drop's."""
-    env = ClutterEnv(EnvConfig())
+    env = ClutterEnv(EVAL_CFG)
     world_rng = jax.random.split(jax.random.PRNGKey(48))[0]
     rows = baseline_runs[2].rows
     assert [r["episode"] for r in rows] == [0, 1, 2, 3]

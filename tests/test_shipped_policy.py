@@ -20,8 +20,9 @@ from mjx_clutter.env import ClutterEnv
 POLICY = Path(__file__).resolve().parent.parent / "mjx_clutter" / "policies" / "depth"
 
 
-def _image(env: ClutterEnv, layout: str) -> jnp.ndarray:
-    """f32[84, 84, 1]: the policy's observation of a hand-placed layout (blocks resting)."""
+def _image(env: ClutterEnv, layout: str, render) -> jnp.ndarray:
+    """f32[84, 84, 1]: the policy's observation of a hand-placed layout (blocks resting), by
+    `render`, a jitted `env.renderer.height_map`."""
     m, lay = env.mj_model, env.layout
     q = scene.arrangement_qpos(scene.fixed_arrangement(layout, env.cfg.scene), lay, env.cfg.scene)
     d = mujoco.MjData(m)
@@ -29,8 +30,7 @@ def _image(env: ClutterEnv, layout: str) -> jnp.ndarray:
     for i in range(lay.n_blocks):
         d.qpos[lay.block_qadr[i] : lay.block_qadr[i] + scene.BLOCK_NQ] = q[i]
     mujoco.mj_kinematics(m, d)
-    h = env.renderer.height_map(mjx.put_data(m, d), env.cfg.render.policy_res)
-    return h[..., None]
+    return render(mjx.put_data(m, d), env.cfg.render.policy_res)[..., None]
 
 
 def test_shipped_policy_loads_and_acts():
@@ -44,7 +44,9 @@ def test_shipped_policy_loads_and_acts():
     env_cfg = from_dict(EnvConfig, json.loads((POLICY / ckpt.ENV_CONFIG_FILE).read_text()))
     assert env_cfg.input == "depth"
     env = ClutterEnv(env_cfg)
-    obs = jnp.stack([_image(env, "test1"), _image(env, "test2")])
+    # Jitted, as the env renders: op by op, the renderer's many small ops each compile (seconds).
+    render = jax.jit(env.renderer.height_map, static_argnums=1)
+    obs = jnp.stack([_image(env, "test1", render), _image(env, "test2", render)])
     assert float(obs.max()) > 0.03  # the blocks are in the image
     key = jax.random.PRNGKey(0)
     a = np.asarray(pol.act(obs, key, noise_std=0.0))

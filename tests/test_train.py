@@ -1,6 +1,8 @@
-"""train.py end to end: bad input, checkpoints, exact resume after kill -9. Runs train.py as a
-subprocess, as users do. (eval.py on a train.py checkpoint, the shipped policy, is in
-test_eval.py, where it shares the evaluation's compiled step.)"""
+"""train.py end to end: bad input, checkpoints, exact resume after kill -9. The training runs
+are train.py subprocesses, as users start them; the runs that must stop at a check (exit 2) call
+its main() in this process, which spares them a process's imports. (eval.py on a train.py
+checkpoint, the shipped policy, is in test_eval.py, where it shares the evaluation's compiled
+step.)"""
 
 import csv
 import json
@@ -18,14 +20,19 @@ import pytest
 from mjx_clutter import checkpoint as ckpt
 
 ROOT = Path(__file__).resolve().parent.parent
-# test1 (tight packs) makes most decisions pushes, so a few intervals store enough of them.
+PUSHES = "16"
+# test1 (tight packs) makes most decisions pushes: two intervals of 16 decisions (2 of them
+# reset steps), the first checkpointed (11 pushes here, at least 4 needed), the second ending the
+# run (20). A resumed run compiles its interval anew for each of its first two calls (its carry
+# is committed to the device, first in part, then whole; a fresh run's is not), so the run resumed
+# below takes one interval: one compile instead of two.
 TINY = [
     "--scenario",
     "test1",
     "--num-envs",
     "2",
     "--pushes",
-    "24",
+    PUSHES,
     "--warmup-pushes",
     "8",
     "--batch-size",
@@ -33,9 +40,9 @@ TINY = [
     "--buffer-size",
     "64",
     "--checkpoint-every",
-    "8",
-    "--steps-per-interval",
     "4",
+    "--steps-per-interval",
+    "8",
     "--seed",
     "3",
     "--trunk-channels",
@@ -46,13 +53,13 @@ TINY = [
 TIMING = {"pushes_per_s", "decisions_per_s", "seconds"}
 
 
-def train(*args, check=True):
+def train(*args):
     return subprocess.run(
         [sys.executable, str(ROOT / "train.py"), *args],
         cwd=ROOT,
         capture_output=True,
         text=True,
-        check=check,
+        check=True,
         timeout=900,
     )
 
@@ -104,7 +111,7 @@ def runs(tmp_path_factory):
         os.kill(p.pid, signal.SIGKILL)
     p.wait()
     first = ckpt.latest_step(str(killed))
-    resumed = train("--workdir", str(killed), "--resume", "--pushes", "24")
+    resumed = train("--workdir", str(killed), "--resume", "--pushes", PUSHES)
     return ref, killed, was_running, first, resumed
 
 
@@ -120,7 +127,7 @@ def test_checkpoint_holds_config_and_restores(runs):
     ts, _, _, _ = ckpt.restore(str(ref))
     jax.tree.map(np.testing.assert_array_equal, ts.actor_params, pol.params)
     r = rows(ref)
-    assert int(float(r[-1]["pushes"])) >= 24
+    assert int(float(r[-1]["pushes"])) >= int(PUSHES)
 
 
 def test_resume_after_kill_matches_uninterrupted(runs):
@@ -133,16 +140,23 @@ def test_resume_after_kill_matches_uninterrupted(runs):
     assert rows(ref) == rows(killed)  # same metrics, timing columns aside
 
 
-def test_existing_run_is_not_overwritten(runs):
+def test_existing_run_is_not_overwritten(runs, capsys):
+    import train as train_cli
+
     ref = runs[0]
     before = (ref / "metrics.csv").read_text()
-    r = train("--workdir", str(ref), *TINY, check=False)
-    assert r.returncode == 2 and "--resume" in r.stderr
+    assert train_cli.main(["--workdir", str(ref), *TINY]) == 2
+    assert "--resume" in capsys.readouterr().err
     assert (ref / "metrics.csv").read_text() == before
 
 
-def test_corrupt_checkpoint_on_resume(tmp_path, runs):
+# A failed read of the garbled files can leave a tensorstore callback to an asyncio loop that
+# orbax has closed; Python reports it as "unraisable" (harmless, intermittent).
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_corrupt_checkpoint_on_resume(tmp_path, runs, capsys):
     import shutil
+
+    import train as train_cli
 
     wd = tmp_path / "corrupt"
     shutil.copytree(runs[0], wd)
@@ -150,6 +164,6 @@ def test_corrupt_checkpoint_on_resume(tmp_path, runs):
     for f in (wd / str(step) / "state").rglob("*"):
         if f.is_file() and f.stat().st_size > 64:
             f.write_bytes(b"\0" * 16)
-    r = train("--workdir", str(wd), "--resume", "--pushes", "40", check=False)
-    err = r.stderr.strip().splitlines()
-    assert r.returncode == 2 and err[-1].startswith("error: ")
+    assert train_cli.main(["--workdir", str(wd), "--resume", "--pushes", "40"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("error: ")
