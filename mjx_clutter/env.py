@@ -191,11 +191,13 @@ class ClutterEnv(Env):
         h288, h84, rgb84 = self._images(data)
         new_g = grasp_lib.detect(h288, cfg.grasp)
         changed = jnp.mean(jnp.abs(h84 - info["h84"]) > cfg.change_threshold)
+        # Strongly typed f32 (Python-float branches alone give a weak type): the state a step
+        # returns must have the avals of the one it got, or the next call traces it again.
         reward = jnp.where(
             do_push,
             jnp.where(new_g.found, 1.0, jnp.where(changed > cfg.change_fraction, 0.5, 0.0)),
             0.0,
-        )
+        ).astype(jnp.float32)
         # A push that knocks a block off the table has changed the image, but it has lost the
         # episode (a lost block is never cleared): it earns cfg.lost_push_reward instead.
         reward = jnp.where(do_push & jnp.any(lost), cfg.lost_push_reward, reward)

@@ -135,12 +135,17 @@ def run_episodes(
     traj: dict[str, list] = {}
     attempts = 0
     rng = policy_rng
+    # The step's inputs committed to one device: a fresh state and an action from another jitted
+    # call differ in that, and each mix of committed and uncommitted arguments is another
+    # compile of the whole step.
+    dev = jax.devices()[0]
+    state = jax.device_put(state, dev)
     # Every episode takes at most max_decisions decisions and one reset step.
     for _ in range(rounds * (env.cfg.max_decisions + 1) + 1):
         rng, r = jax.random.split(rng)
         action = random_actions(r) if policy is None else policy(state.obs, r)
         prev = state
-        state = step(state, action)
+        state = step(state, jax.device_put(action, dev))
         info = state.info
         end, episode = jax.device_get((info["episode_end"], info["episode"]))
         for w in np.nonzero(end)[0]:

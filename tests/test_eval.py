@@ -1,7 +1,7 @@
 """Evaluation: metric definitions by hand, baselines, eval.py on a train.py checkpoint (the
 shipped policy), and eval.py's handling of bad input. Every episode here runs on the config eval.py
-gives the shipped policy, in 2 worlds: the baselines and eval.py's random-push run share one
-compiled step (the checkpoint run, whose actions come from the actor, compiles its own)."""
+gives the shipped policy, in 2 worlds: the baselines, eval.py's random-push run and its
+checkpoint run share one compiled step (asserted)."""
 
 import json
 import math
@@ -220,6 +220,9 @@ def test_eval_on_a_trained_checkpoint(baseline_runs, tmp_path, layout_file):
     assert json.dumps(outs[0]["rows"]) == json.dumps(outs[1]["rows"])  # same seed, same numbers
     assert (tmp_path / "eval0" / "report.md").read_text().startswith("# ")
     assert json.loads((tmp_path / "eval0" / "config.json").read_text())["args"]["seed"] == 1
+    # Random actions (the baselines) and the actor's run one compiled step: a step returns a
+    # state with its input's avals, and every input is committed to the device.
+    assert evaluate._step_fn(ClutterEnv(EVAL_CFG))._cache_size() == 1
 
 
 def test_random_push_never_consults_the_policy(baseline_runs, tmp_path, monkeypatch, layout_file):
