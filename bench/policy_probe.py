@@ -116,8 +116,13 @@ def push_geometry(actions: np.ndarray, blocks_xy: list[np.ndarray], cfg) -> dict
         "start": start,
         "theta": theta,
         "nearest": nearest,
-        "spread": float(np.sqrt(np.sum(np.var(start, axis=0)))),
+        "spread": _spread(start),
     }
+
+
+def _spread(start: np.ndarray) -> float:
+    """Root of the summed per-axis variances of start points f32[S, 2] (m)."""
+    return float(np.sqrt(np.sum(np.var(start, axis=0))))
 
 
 def _scenes(env_cfg, n: int, seed: int):
@@ -201,11 +206,10 @@ def main(argv=None) -> int:
             m = np.ones(len(kinds), bool) if kind == "all" else kinds == kind
             if not m.any():
                 continue
-            gk = push_geometry(a[m], [b for b, k in zip(blocks, m, strict=True) if k], env_cfg)
             row[kind] = {
                 "scenes": int(m.sum()),
-                "start_spread_cm": 100 * gk["spread"],
-                "nearest_block_cm_median": 100 * float(np.median(gk["nearest"])),
+                "start_spread_cm": 100 * _spread(g["start"][m]),
+                "nearest_block_cm_median": 100 * float(np.median(g["nearest"][m])),
                 "starts_on_a_block": float(np.mean(top[m] > env_cfg.grasp.height_threshold)),
                 # tanh saturated: the start sits on the push zone's border whatever the scene.
                 "starts_on_the_zone_edge": float(np.mean(np.any(np.abs(a[m, :2]) >= EDGE, axis=1))),

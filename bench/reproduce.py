@@ -579,21 +579,24 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dic
             )
             info["eval_seconds"] = sum(r.get("eval_seconds", {}).values()) or None
             info["args"] = r.get("args", {})
-            # A run named like one of an earlier directory (another "main", say) is a variant:
-            # it is kept as "<name> (<directory>)", and so are its curves' parts.
-            renamed = {}
+            # A run or curve part named like one of an earlier directory (another "main", say)
+            # is a variant: it is kept as "<name> (<directory>)".
+            # A part is named by its runs' prefix ("main", "rgb" of "rgb_seed1") or was logged
+            # by an earlier directory ("gamma", whose runs are "gamma0.5_seed1", ...).
+            seen = {c["part"] for c in curves}
             for name, run in r["runs"].items():
                 label = name if name not in runs else f"{name} ({d.name})"
-                renamed[name] = label
+                if label != name:
+                    seen.add(name.split("_seed")[0])
                 runs[label] = run
                 meta[label] = info
-            parts = {n.split("_seed")[0]: renamed[n].split("_seed")[0] for n in renamed}
             if (d / "curves.csv").exists():
                 with (d / "curves.csv").open() as f:
-                    curves += [
-                        {k: (parts.get(v, v) if k == "part" else float(v)) for k, v in row.items()}
-                        for row in csv.DictReader(f)
-                    ]
+                    for row in csv.DictReader(f):
+                        c = {k: (v if k == "part" else float(v)) for k, v in row.items()}
+                        if c["part"] in seen:
+                            c["part"] = f"{c['part']} ({d.name})"
+                        curves.append(c)
         elif (d / "metrics.json").exists():
             m = json.loads((d / "metrics.json").read_text())
             cfg = json.loads((d / "config.json").read_text())
