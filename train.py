@@ -105,6 +105,9 @@ TD3_FLAGS = (
     "steps_per_interval",
     "trunk_channels",
     "hidden",
+    "action_octaves",
+    "candidates",
+    "candidate_pull",
 )
 CPU_DEFAULTS = {"buffer_size": 20_000}  # 20k depth transitions: about 0.56 GB
 

@@ -101,6 +101,11 @@ class Args:
     random drop; evaluation never does (the paper's protocol)."""
     steps_per_interval: int = 4
     """Decisions of every world per jitted training interval (one host read per interval)."""
+    action_octaves: int = 0
+    """Sine/cosine octaves of the action in the critics' input (all runs; 0: the paper's)."""
+    candidates: int = 0
+    """Random actions the critics score beside the actor's in training (all runs; 0: the
+    paper's TD3)."""
     eval_seed: int = 1000
     """Seed of the evaluation episodes (arrangements and noise)."""
     deadline: float = 1e9
@@ -384,12 +389,13 @@ def main(argv=None) -> int:
         return fail("--worlds, --sweep-worlds, --seeds and --window must be >= 1")
     if args.seconds <= 0 or args.sweep_seconds <= 0 or args.deadline <= 0:
         return fail("--seconds, --sweep-seconds and --deadline must be > 0")
-    from mjx_clutter.config import EnvConfig
+    from mjx_clutter.config import EnvConfig, TD3Config
 
-    try:  # the training env's settings (each part sets its input), checked before any write
+    try:  # the training env's and TD3 settings (each part sets its input), before any write
         train_env = EnvConfig(
             drop_region_min=args.train_drop_region_min, pack_fraction=args.train_pack_fraction
         )
+        TD3Config(action_octaves=args.action_octaves, candidates=args.candidates)
     except ValueError as e:
         return fail(str(e))
     out = pathlib.Path(args.out)
@@ -419,6 +425,8 @@ def main(argv=None) -> int:
             warmup_pushes=args.warmup_pushes,
             updates_per_step=args.updates_per_step,
             steps_per_interval=args.steps_per_interval,
+            action_octaves=args.action_octaves,
+            candidates=args.candidates,
             **small,
             **kw,
         )

@@ -337,6 +337,19 @@ class TD3Config:
     action features and of its layer after the concatenation."""
     bn_momentum: float = 0.99
     """Decay of the critics' BatchNorm running averages per critic update (flax `momentum`)."""
+    action_octaves: int = 0
+    """Sine and cosine features of the action at 2^k pi, k < action_octaves, beside the action
+    itself, as the critics' action input (`networks.fourier_features`); 0: the action alone
+    (the paper's critic)."""
+    candidates: int = 0
+    """Uniform random actions that the twin critic scores (min of Q1, Q2) beside the actor's own,
+    in training only: a world pushes with the best-scored one (exploration noise added), and the
+    actor's update also pulls it toward its minibatch rows' best-scored candidate where that
+    scores above the actor's action (weight `candidate_pull`). 0: the paper's TD3, the actor's
+    action alone. The actor alone acts in evaluation either way."""
+    candidate_pull: float = 1.0
+    """Weight of the actor's squared-distance pull toward the best-scored candidate (action
+    units; against -Q1), used when `candidates` > 0."""
 
     def __post_init__(self) -> None:
         _require(self.num_envs >= 1, "num_envs", "must be >= 1")
@@ -351,6 +364,9 @@ class TD3Config:
         _require(len(self.trunk_channels) >= 1, "trunk_channels", "needs at least one layer")
         _require(self.hidden >= 1, "hidden", "must be >= 1")
         _require(0 <= self.bn_momentum < 1, "bn_momentum", "must be in [0, 1)")
+        _require(self.candidates >= 0, "candidates", "must be >= 0")
+        _require(self.action_octaves >= 0, "action_octaves", "must be >= 0")
+        _require(self.candidate_pull >= 0, "candidate_pull", "must be >= 0")
 
 
 def field_docs(cls: type) -> dict[str, str]:

@@ -68,6 +68,18 @@ def preprocess(obs: jnp.ndarray) -> jnp.ndarray:
     return obs
 
 
+def fourier_features(action: jnp.ndarray, octaves: int) -> jnp.ndarray:
+    """f32[..., A] -> f32[..., A (1 + 2 octaves)]: the action, then sin and cos of
+    2^k pi a for k = 0 .. octaves - 1 (so a feature of period 2 / 2^k action units), which lets
+    a Dense layer express a Q that changes over a short distance in the action (a push start
+    a centimetre off a block's edge against one on its top); octaves 0: the action alone."""
+    if octaves == 0:
+        return action
+    w = jnp.pi * 2.0 ** jnp.arange(octaves, dtype=jnp.float32)
+    x = (action[..., None] * w).reshape(action.shape[:-1] + (-1,))
+    return jnp.concatenate([action, jnp.sin(x), jnp.cos(x)], axis=-1)
+
+
 class Trunk(nn.Module):
     """Convolutional trunk + Dense(hidden) + SeLU: f32[B, H, W, C] -> f32[B, hidden]."""
 
@@ -98,7 +110,8 @@ class Actor(nn.Module):
 
 
 class Critic(nn.Module):
-    """One Q network: (f32[B, H, W, C], f32[B, A]) -> f32[B].
+    """One Q network: (f32[B, H, W, C], f32[B, A]) -> f32[B], or (f32[B, H, W, C],
+    f32[B, N, A]) -> f32[B, N] for N actions per observation (the trunk runs once per image).
 
     State features (trunk output) and action features (Dense(hidden) of the action) each pass
     BatchNorm before concatenation; `train` (static) selects batch statistics (True) or running
@@ -111,6 +124,7 @@ class Critic(nn.Module):
     train: bool = False
     head_layers: int = 2
     axis_name: str | None = None
+    octaves: int = 0
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
@@ -120,8 +134,10 @@ class Critic(nn.Module):
             use_running_average=not train, momentum=self.bn_momentum, axis_name=self.axis_name
         )
         s = nn.BatchNorm(**bn)(s)
-        a = nn.Dense(self.hidden)(action.astype(jnp.float32))
+        a = nn.Dense(self.hidden)(fourier_features(action.astype(jnp.float32), self.octaves))
         a = nn.BatchNorm(**bn)(a)
+        if a.ndim > s.ndim:  # N candidate actions per observation: one trunk pass for all N
+            s = jnp.broadcast_to(s[:, None, :], a.shape[:-1] + s.shape[-1:])
         x = jnp.concatenate([s, a], axis=-1)
         for _ in range(self.head_layers):
             x = nn.selu(nn.Dense(self.hidden)(x))
@@ -129,7 +145,8 @@ class Critic(nn.Module):
 
 
 class TwinCritic(nn.Module):
-    """Two independent critics "q1", "q2": (f32[B, H, W, C], f32[B, A]) -> f32[2, B] (Q1, Q2).
+    """Two independent critics "q1", "q2": (f32[B, H, W, C], f32[B, A]) -> f32[2, B] (Q1, Q2);
+    with actions f32[B, N, A], f32[2, B, N].
 
     Two explicit submodules rather than `nn.vmap`: a vmapped convolution becomes a grouped
     convolution, which XLA on CPU ran 4.5x slower (46 vs 10 ms for a gradient, batch 64).
@@ -139,13 +156,14 @@ class TwinCritic(nn.Module):
     hidden: int = 256
     bn_momentum: float = 0.99
     axis_name: str | None = None
+    octaves: int = 0
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray, train: bool = False) -> jnp.ndarray:
         qs = [
             Critic(
                 self.channels, self.hidden, self.bn_momentum, train,
-                axis_name=self.axis_name, name=f"q{i + 1}",
+                axis_name=self.axis_name, octaves=self.octaves, name=f"q{i + 1}",
             )(obs, action)
             for i in range(2)
         ]  # fmt: skip
@@ -159,5 +177,7 @@ def make_networks(
     BatchNorm statistics span that mesh axis, see the module docstring)."""
     channels = tuple(cfg.trunk_channels)
     actor = Actor(channels, cfg.hidden, action_dim)
-    critic = TwinCritic(channels, cfg.hidden, cfg.bn_momentum, axis_name)
+    critic = TwinCritic(
+        channels, cfg.hidden, cfg.bn_momentum, axis_name, getattr(cfg, "action_octaves", 0)
+    )
     return actor, critic

@@ -213,6 +213,45 @@ def td3_target(
     return jax.lax.stop_gradient(y)
 
 
+PULL_CLIP = 0.95
+"""Candidates are clipped to [-PULL_CLIP, PULL_CLIP] as the actor's pull targets: a tanh output
+pulled toward +-1 would saturate, and a saturated unit's gradient vanishes."""
+
+
+def best_candidate(
+    obs: jnp.ndarray,
+    fixed: jnp.ndarray,
+    rng: jax.Array,
+    n_random: int,
+    q_fn: Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray],
+    *,
+    axis_name: str | None = None,
+) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """The best of F given and `n_random` uniform random actions per observation, scored by the
+    twin critic's min(Q1, Q2) (ties go to the first, so to fixed[:, 0]).
+
+    Args:
+      obs: [B, H, W, C] observations.
+      fixed: f32[B, F, A] actions to score in any case (fixed[:, 0]: the actor's).
+      rng: key of the random actions (uniform in [-1, 1]^A).
+      n_random: static count of random actions (>= 0).
+      q_fn: (obs, actions f32[B, K, A]) -> f32[2, B, K].
+      axis_name: inside `shard_map`, obs is this device's block and the draws its rows of the
+        global draw (see `_noise`).
+
+    Returns:
+      best f32[B, A]; its score f32[B]; the score of fixed[:, 0] f32[B].
+    """
+    b, _, a_dim = fixed.shape
+    rand = _noise(jax.random.uniform, rng, (b, n_random, a_dim), axis_name, minval=-1.0, maxval=1.0)
+    cands = jnp.concatenate([fixed, rand], axis=1)
+    q = q_fn(obs, cands)
+    q = jnp.minimum(q[0], q[1])
+    k = jnp.argmax(q, axis=1)
+    best = jnp.take_along_axis(cands, k[:, None, None], axis=1)[:, 0]
+    return best, jnp.max(q, axis=1), q[:, 0]
+
+
 def make_act(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = None) -> Callable:
     """The acting function of the actor that `cfg` describes.
 
@@ -233,6 +272,31 @@ def make_act(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = None) 
         return jnp.clip(a + eps, -1.0, 1.0)
 
     return act
+
+
+def make_explore(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = None) -> Callable:
+    """Training's acting: `explore(ts, obs, rng) -> f32[B, A]`.
+
+    With `cfg.candidates` 0, `make_act`'s action with `expl_noise` on every component (the
+    paper). Otherwise the best-scored (`best_candidate`, the online critics' running averages)
+    of the actor's action and `cfg.candidates` uniform random ones, plus the same noise, clipped
+    to [-1, 1]. Pure; call it inside a jitted function.
+    """
+    act = make_act(cfg, action_dim, axis_name)
+    if cfg.candidates == 0:
+        return lambda ts, obs, rng: act(ts.actor_params, obs, rng, cfg.expl_noise, noise_a3=True)
+    actor, critic = make_networks(cfg, action_dim, axis_name)
+
+    def explore(ts: TrainState, obs, rng):
+        a = actor.apply({"params": ts.actor_params}, obs)
+        cv = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
+        q_fn = lambda o, c: critic.apply(cv, o, c, train=False)  # noqa: E731
+        k = jax.random.fold_in(rng, 1)
+        best, _, _ = best_candidate(obs, a[:, None], k, cfg.candidates, q_fn, axis_name=axis_name)
+        eps = cfg.expl_noise * _noise(jax.random.normal, rng, best.shape, axis_name)
+        return jnp.clip(best + eps, -1.0, 1.0)
+
+    return explore
 
 
 def _polyak(target, online, tau):
@@ -309,7 +373,21 @@ def make_update(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = Non
             def actor_loss(ap):
                 a = actor.apply({"params": ap}, batch.obs)
                 cv = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
-                return -jnp.mean(critic.apply(cv, batch.obs, a, train=False)[0])
+                loss = -jnp.mean(critic.apply(cv, batch.obs, a, train=False)[0])
+                if cfg.candidates > 0:
+                    # Gradient ascent on Q1 finds only the nearest peak: also pull the actor
+                    # toward a better-scored action found by sampling (the replay's own action
+                    # among them), where there is one.
+                    fixed = jnp.stack([jax.lax.stop_gradient(a), batch.action], axis=1)
+                    q_fn = lambda o, c: critic.apply(cv, o, c, train=False)  # noqa: E731
+                    k = jax.random.fold_in(k_noise, 1)
+                    best, q_best, q_pi = best_candidate(
+                        batch.obs, fixed, k, cfg.candidates, q_fn, axis_name=axis_name
+                    )
+                    target = jax.lax.stop_gradient(jnp.clip(best, -PULL_CLIP, PULL_CLIP))
+                    pull = jnp.where(q_best > q_pi, jnp.sum((a - target) ** 2, axis=-1), 0.0)
+                    loss = loss + cfg.candidate_pull * jnp.mean(pull)
+                return loss
 
             aloss, ga = jax.value_and_grad(actor_loss)(ts.actor_params)
             aloss, ga = mean(aloss), mean(ga)
@@ -364,7 +442,8 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
       train_interval: `train_interval(carry) -> (carry, metrics)`, jitted (with `donate`, the
         input carry's buffers are donated: do not reuse it). Runs `cfg.steps_per_interval`
         decisions of every world. Each decision: actions uniform in [-1, 1] while fewer than
-        `warmup_pushes` pushes are stored, else `act` with `expl_noise` on all components;
+        `warmup_pushes` pushes are stored, else `make_explore`'s action (the actor's, or with
+        `cfg.candidates` the critic's pick among it and random ones, `expl_noise` added);
         env.step; insert of the rows with `info["is_push"]`; then up to
         `updates_per_decision(cfg)` gradient updates, each run (lax.cond) while the update
         credit (`updates_per_step` per stored push, accrued once the buffer holds
@@ -421,7 +500,7 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
                 raise ValueError(
                     f"make_train: {name} {getattr(cfg, name)} does not divide by {k} devices"
                 )
-    act = make_act(cfg, action_dim, axis)
+    explore = make_explore(cfg, action_dim, axis)
     update = make_update(cfg, action_dim, axis)
     k_max = updates_per_decision(cfg)
     if cfg.buffer_size < n_env:
@@ -461,7 +540,7 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
         ts, env_state, buf = carry.train_state, carry.env_state, carry.buffer
         rng, k_act, k_rand = jax.random.split(ts.rng, 3)
         obs = env_state.obs
-        a_pol = act(ts.actor_params, obs, k_act, cfg.expl_noise, noise_a3=True)
+        a_pol = explore(ts, obs, k_act)
         a_rand = _noise(jax.random.uniform, k_rand, a_pol.shape, axis, minval=-1.0, maxval=1.0)
         warm = ts.pushes < cfg.warmup_pushes
         action = jnp.where(warm, a_rand, a_pol)

@@ -47,6 +47,9 @@ class ContextBandit(Env):
         self.channels = channels
         self.step_traces = 0
 
+    def reward(self, action: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray:
+        return reward(action, context)
+
     def _fresh(self, rng: jax.Array):
         rng, k_c, k_o = jax.random.split(rng, 3)
         c = jax.random.bernoulli(k_c).astype(jnp.int32)
@@ -69,7 +72,7 @@ class ContextBandit(Env):
         was_done = state.done
         rng, c_new, obs_new = self._fresh(state.info["rng"])
         c = state.info["context"]
-        r = jnp.where(was_done, 0.0, reward(action, c)).astype(jnp.float32)
+        r = jnp.where(was_done, 0.0, self.reward(action, c)).astype(jnp.float32)
         push = ~was_done
         info = {
             "rng": rng,
@@ -92,3 +95,28 @@ class ContextBandit(Env):
     @property
     def backend(self) -> str:
         return "probe"
+
+
+BROAD = (-0.5, -0.5)
+NARROW = (0.6, 0.6)
+NARROW_RADIUS = 0.25
+
+
+def two_peak_reward(action: jnp.ndarray) -> jnp.ndarray:
+    """f32[..., 4] -> f32[...]: the larger of a broad hill of height 0.5 at (a1, a2) = BROAD and
+    a narrow cone of height 1 and radius NARROW_RADIUS at NARROW (about 5% of uniform random
+    actions land on it); a3 and a4 do not matter."""
+    xy = action[..., :2]
+    broad = 0.5 - 0.25 * jnp.sum((xy - jnp.asarray(BROAD)) ** 2, axis=-1)
+    d2 = jnp.sum((xy - jnp.asarray(NARROW)) ** 2, axis=-1)
+    return jnp.maximum(broad, 1.0 - d2 / NARROW_RADIUS**2)
+
+
+class TwoPeakBandit(ContextBandit):
+    """ContextBandit's episodes and images with `two_peak_reward`, the same in both contexts:
+    the true Q is the reward, its maximum 1 anywhere in a3, a4 at (a1, a2) = NARROW. A policy
+    that climbs the critic's gradient from the middle of the action square meets the broad
+    hill's slope (0.5 at its top) first."""
+
+    def reward(self, action: jnp.ndarray, context: jnp.ndarray) -> jnp.ndarray:
+        return two_peak_reward(action)

@@ -8,6 +8,7 @@ an update at 84x84 costs about 9x more. Every other test uses 84x84.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 
@@ -421,3 +422,85 @@ def test_checkpoint_missing_and_corrupt(tmp_path):
                 fh.write("{not json")
     with pytest.raises(ValueError, match="corrupt"):
         checkpoint.restore_policy(str(wd), 2)
+
+
+# --------------------------------------------------------------------------- candidates
+
+
+def test_critic_scores_candidates_in_one_pass():
+    cfg = TD3Config(**SMALL)
+    _, critic = networks.make_networks(cfg)
+    obs = _obs(jax.random.PRNGKey(0), 3, 1)
+    cands = jax.random.uniform(jax.random.PRNGKey(1), (3, 5, 4), minval=-1, maxval=1)
+    v = critic.init(jax.random.PRNGKey(2), obs, cands[:, 0])
+    q = critic.apply(v, obs, cands)
+    assert q.shape == (2, 3, 5)
+    for k in range(5):  # the same Q as one action per observation
+        np.testing.assert_allclose(q[:, :, k], critic.apply(v, obs, cands[:, k]), atol=1e-5)
+
+
+def test_best_candidate_by_hand():
+    t = np.array([0.3, -0.6, 0.5, 0.1], np.float32)
+
+    def q_fn(o, a):  # Q1 = -|a - t|^2, Q2 = Q1 - 0.2 a0: the min decides
+        q1 = -jnp.sum((a - t) ** 2, axis=-1)
+        return jnp.stack([q1, q1 - 0.2 * a[..., 0]])
+
+    fixed = jnp.asarray([[[0.0, 0.0, 0.0, 0.0], [0.3, -0.6, 0.5, 0.1]], [[0.9] * 4, [-0.9] * 4]])
+    rng = jax.random.PRNGKey(7)
+    best, q_best, q_first = td3.best_candidate(jnp.zeros((2, 1)), fixed, rng, 6, q_fn)
+    rand = np.asarray(jax.random.uniform(rng, (2, 6, 4), jnp.float32, -1.0, 1.0))
+    cands = np.concatenate([np.asarray(fixed), rand], axis=1)
+    q1 = -np.sum((cands - t) ** 2, -1)
+    score = np.minimum(q1, q1 - 0.2 * cands[..., 0])
+    k = score.argmax(1)
+    np.testing.assert_allclose(best, cands[np.arange(2), k], atol=1e-6)
+    np.testing.assert_allclose(q_best, score.max(1), atol=1e-5)
+    np.testing.assert_allclose(q_first, score[:, 0], atol=1e-5)
+    assert k[0] == 1  # world 0's second fixed action is t itself, the maximum of Q1 and Q2
+    # Equal scores: the first fixed action (the actor's) is kept.
+    flat = lambda o, a: jnp.zeros((2, *a.shape[:-1]))  # noqa: E731
+    kept, _, _ = td3.best_candidate(jnp.zeros((2, 1)), fixed, rng, 6, flat)
+    np.testing.assert_array_equal(kept, fixed[:, 0])
+
+
+@pytest.fixture(scope="module")
+def candidate_run():
+    """The learning probe trained with critic-scored candidates and Fourier action features."""
+    cfg = dataclasses.replace(PROBE_CFG, candidates=16, action_octaves=2)
+    env = pe.ContextBandit(side=PROBE_SIDE)
+    init, train_interval = td3.make_train(VmapWrapper(env, batch_size=cfg.num_envs), cfg)
+    carry = init(jax.random.PRNGKey(0))
+    for _ in range(PROBE_INTERVALS):
+        carry, m = train_interval(carry)
+    return cfg, env, carry, jax.device_get(m)
+
+
+def test_candidates_probe_learns_optimum(candidate_run):
+    cfg, env, carry, last = candidate_run
+    assert env.step_traces == 1
+    ts = carry.train_state
+    actor, critic = networks.make_networks(cfg)
+    ctx = jnp.array([0, 1] * 4)
+    obs = jax.vmap(lambda k, c: pe.probe_obs(k, c, PROBE_SIDE))(
+        jax.random.split(jax.random.PRNGKey(123), 8), ctx
+    )
+    pi = actor.apply({"params": ts.actor_params}, obs)
+    r_pi = pe.reward(pi, ctx)
+    cv = {"params": ts.target_critic_params, "batch_stats": ts.target_critic_batch_stats}
+    a_star = jnp.asarray(pe.A_STAR)[ctx]
+    q_err = float(jnp.abs(critic.apply(cv, obs, a_star) - 1.0).max())
+    print(
+        f"\ncandidates probe: r(pi) min {float(r_pi.min()):.3f}, |Q(a*) - 1| {q_err:.3f}, "
+        f"last push reward {float(last['push_reward_mean']):.3f}"
+    )
+    assert float(r_pi.min()) > 0.95
+    assert q_err < 0.1
+    # Exploration picks by the critic: the noisy pushes earn about what the greedy actor does.
+    assert float(last["push_reward_mean"]) > 0.85
+    # The critic-scored action of `make_explore` without noise scores at least the actor's.
+    explore = td3.make_explore(dataclasses.replace(cfg, expl_noise=0.0))
+    a = explore(ts, obs, jax.random.PRNGKey(5))
+    online = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
+    q = lambda x: jnp.min(critic.apply(online, obs, x), axis=0)  # noqa: E731
+    assert bool(jnp.all(q(a) >= q(pi) - 1e-5))
