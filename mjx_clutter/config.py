@@ -347,9 +347,10 @@ class TD3Config:
     actor's update also pulls it toward its minibatch rows' best-scored candidate where that
     scores above the actor's action (weight `candidate_pull`). 0: the paper's TD3, the actor's
     action alone. The actor alone acts in evaluation either way."""
-    candidate_pull: float = 1.0
+    candidate_pull: float = 10.0
     """Weight of the actor's squared-distance pull toward the best-scored candidate (action
-    units; against -Q1), used when `candidates` > 0."""
+    units; against -Q1), used when `candidates` > 0. At 1 the two pulls balanced between the
+    peaks of the two-peak probe (tests/probe_envs.py); at 10 the actor reached the higher one."""
 
     def __post_init__(self) -> None:
         _require(self.num_envs >= 1, "num_envs", "must be >= 1")
