@@ -464,43 +464,40 @@ def test_best_candidate_by_hand():
     np.testing.assert_array_equal(kept, fixed[:, 0])
 
 
+CANDIDATE_INTERVALS = 40
+
+
 @pytest.fixture(scope="module")
 def candidate_run():
-    """The learning probe trained with critic-scored candidates and Fourier action features."""
-    cfg = dataclasses.replace(PROBE_CFG, candidates=16, action_octaves=2)
-    env = pe.ContextBandit(side=PROBE_SIDE)
+    """The probe's loop on the two-peak bandit, with critic-scored candidates and Fourier action
+    features: the actor has to leave the broad hill's slope for the narrow cone."""
+    cfg = dataclasses.replace(PROBE_CFG, candidates=64, action_octaves=4)
+    env = pe.TwoPeakBandit(side=PROBE_SIDE)
     init, train_interval = td3.make_train(VmapWrapper(env, batch_size=cfg.num_envs), cfg)
     carry = init(jax.random.PRNGKey(0))
-    for _ in range(PROBE_INTERVALS):
-        carry, m = train_interval(carry)
-    return cfg, env, carry, jax.device_get(m)
+    for _ in range(CANDIDATE_INTERVALS):
+        carry, _ = train_interval(carry)
+    return cfg, env, carry
 
 
-def test_candidates_probe_learns_optimum(candidate_run):
-    cfg, env, carry, last = candidate_run
+def test_candidates_find_the_narrow_peak(candidate_run):
+    # Without candidates and features (the paper's TD3) the same loop ended on the broad hill
+    # (reward 0.5) in both seeds tried; so did candidates with a pull of weight 1 (between them).
+    cfg, env, carry = candidate_run
     assert env.step_traces == 1
     ts = carry.train_state
     actor, critic = networks.make_networks(cfg)
-    ctx = jnp.array([0, 1] * 4)
     obs = jax.vmap(lambda k, c: pe.probe_obs(k, c, PROBE_SIDE))(
-        jax.random.split(jax.random.PRNGKey(123), 8), ctx
+        jax.random.split(jax.random.PRNGKey(123), 8), jnp.array([0, 1] * 4)
     )
     pi = actor.apply({"params": ts.actor_params}, obs)
-    r_pi = pe.reward(pi, ctx)
-    cv = {"params": ts.target_critic_params, "batch_stats": ts.target_critic_batch_stats}
-    a_star = jnp.asarray(pe.A_STAR)[ctx]
-    q_err = float(jnp.abs(critic.apply(cv, obs, a_star) - 1.0).max())
-    print(
-        f"\ncandidates probe: r(pi) min {float(r_pi.min()):.3f}, |Q(a*) - 1| {q_err:.3f}, "
-        f"last push reward {float(last['push_reward_mean']):.3f}"
-    )
-    assert float(r_pi.min()) > 0.95
-    assert q_err < 0.1
-    # Exploration picks by the critic: the noisy pushes earn about what the greedy actor does.
-    assert float(last["push_reward_mean"]) > 0.85
-    # The critic-scored action of `make_explore` without noise scores at least the actor's.
+    assert float(pe.two_peak_reward(pi).min()) > 0.9
+    online = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
+    peak = jnp.tile(jnp.asarray([*pe.NARROW, 0.0, 0.0]), (8, 1))
+    q_peak = critic.apply(online, obs, peak)
+    assert float(jnp.abs(q_peak - 1.0).max()) < 0.2  # the critic has the cone's height
+    # `make_explore` without noise: the critic-scored action scores at least the actor's.
     explore = td3.make_explore(dataclasses.replace(cfg, expl_noise=0.0))
     a = explore(ts, obs, jax.random.PRNGKey(5))
-    online = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
     q = lambda x: jnp.min(critic.apply(online, obs, x), axis=0)  # noqa: E731
     assert bool(jnp.all(q(a) >= q(pi) - 1e-5))
