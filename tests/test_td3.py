@@ -490,14 +490,19 @@ def test_candidates_find_the_narrow_peak(candidate_run):
     obs = jax.vmap(lambda k, c: pe.probe_obs(k, c, PROBE_SIDE))(
         jax.random.split(jax.random.PRNGKey(123), 8), jnp.array([0, 1] * 4)
     )
-    pi = actor.apply({"params": ts.actor_params}, obs)
-    assert float(pe.two_peak_reward(pi).min()) > 0.9
-    online = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
-    peak = jnp.tile(jnp.asarray([*pe.NARROW, 0.0, 0.0]), (8, 1))
-    q_peak = critic.apply(online, obs, peak)
-    assert float(jnp.abs(q_peak - 1.0).max()) < 0.2  # the critic has the cone's height
-    # `make_explore` without noise: the critic-scored action scores at least the actor's.
     explore = td3.make_explore(dataclasses.replace(cfg, expl_noise=0.0))
-    a = explore(ts, obs, jax.random.PRNGKey(5))
-    q = lambda x: jnp.min(critic.apply(online, obs, x), axis=0)  # noqa: E731
-    assert bool(jnp.all(q(a) >= q(pi) - 1e-5))
+    peak = jnp.tile(jnp.asarray([*pe.NARROW, 0.0, 0.0]), (8, 1))
+
+    @jax.jit  # one compile for all the figures (op by op, each op compiles on its own)
+    def figures(ts, obs):
+        pi = actor.apply({"params": ts.actor_params}, obs)
+        online = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
+        q = lambda x: critic.apply(online, obs, x)  # noqa: E731
+        # `make_explore` without noise: the critic-scored action
+        a = explore(ts, obs, jax.random.PRNGKey(5))
+        return pe.two_peak_reward(pi), q(peak), q(a).min(0), q(pi).min(0)
+
+    r_pi, q_peak, q_a, q_pi = figures(ts, obs)
+    assert float(r_pi.min()) > 0.9
+    assert float(jnp.abs(q_peak - 1.0).max()) < 0.2  # the critic has the cone's height
+    assert bool(jnp.all(q_a >= q_pi - 1e-5))  # it scores at least the actor's action
