@@ -484,7 +484,9 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
       `checkpoint.save_carry` / `restore_carry` work on it as on a one-device carry and a
       checkpoint restores under either. What differs from one device: sums and means are
       formed in another order (float rounding, which Adam's normalisation can amplify over
-      many steps), and the networks and `env.step` run on smaller batches. The worlds are the
+      many steps), and the networks and `env.step` run on smaller batches. With `candidates`,
+      every choice among candidates is an argmax: the same choices for the same parameters,
+      but a near-tie can go the other way once rounding has made the parameters differ. The worlds are the
       same only for an env whose per-world floats do not depend on the batch size (the test's
       probe env); XLA rounds MJX physics in a batch of W worlds differently from one of
       k W (about 1e-5 in qpos after one decision, on CPU) and contacts amplify that, so a

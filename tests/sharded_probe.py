@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 import probe_envs as pe  # noqa: E402
 from brax.envs.wrappers.training import VmapWrapper  # noqa: E402
 
-from mjx_clutter import checkpoint, sharding, td3  # noqa: E402
+from mjx_clutter import checkpoint, replay, sharding, td3  # noqa: E402
 from mjx_clutter.config import TD3Config  # noqa: E402
 
 SIDE = 36
@@ -50,7 +50,11 @@ INTERVALS = 3
 CFG = TD3Config(
     num_envs=8, steps_per_interval=4, trunk_channels=(2,), hidden=8, batch_size=8,
     buffer_size=32, warmup_pushes=8, updates_per_step=1.0,
+    candidates=4, action_octaves=2, candidate_pull=0.0,
 )  # fmt: skip
+# Critic-scored acting on (it draws its random actions for the whole batch and keeps its rows);
+# the pull off (`pull_choice_diff` checks its choices apart). The paper's path, candidates 0,
+# is the same code without those parts.
 COUNTS = ("updates", "actor_updates", "pushes", "buffer_size", "total_pushes", "critic_steps")
 COUNTS += ("episodes", "episode/pushes")
 FLOATS = ("critic_loss", "q_mean", "actor_loss", "push_reward_sum", "episode/return")
@@ -111,6 +115,31 @@ def replicated(tree) -> bool:
     return True
 
 
+def pull_choice_diff(mesh, ts, buf) -> float:
+    """Largest difference between the actor pull's candidate choices (`td3.best_candidate` on
+    the trained critic, the replay's rows as the fixed actions) under the mesh and on one
+    device, for the same parameters. The training runs are compared with the pull off: its
+    argmax turns the two runs' rounding-level parameter differences into different targets."""
+    from mjx_clutter.networks import make_networks
+
+    obs = replay.decode_obs(jax.tree.map(lambda x: x[: CFG.num_envs], buf.obs))
+    fixed = jnp.stack([buf.action[: CFG.num_envs], -buf.action[: CFG.num_envs]], axis=1)
+    cv = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
+    obs, fixed, cv = jax.device_get((obs, fixed, cv))  # host copies: either layout takes them
+    key = jax.random.PRNGKey(11)
+
+    def choose(axis):
+        _, critic = make_networks(CFG, 4, axis)
+        q_fn = lambda o, c: critic.apply(cv, o, c, train=False)  # noqa: E731
+        return lambda o, f: td3.best_candidate(o, f, key, 8, q_fn, axis_name=axis)
+
+    one = jax.jit(choose(None))(obs, fixed)
+    ax = mesh.axis_names[0]
+    spec = jax.sharding.PartitionSpec(ax)
+    sharded = jax.jit(sharding.shard_map(choose(ax), mesh, (spec, spec), spec))(obs, fixed)
+    return max(max_diff(a, b) for a, b in zip(one, sharded, strict=True))
+
+
 def training(mesh, workdir: pathlib.Path) -> dict:
     out: dict = {}
     runs, start = {}, None
@@ -168,6 +197,7 @@ def training(mesh, workdir: pathlib.Path) -> dict:
         {s.data.shape[0] for s in ck.env_state.obs.addressable_shards}
     )
     out["buffer_spec"] = str(bk.action.sharding.spec)
+    out["pull_choice_diff"] = pull_choice_diff(mesh, t1, c1.buffer)
 
     # Checkpoint of the sharded carry: restored into a one-device carry (the global arrays
     # gathered) and into a sharded one (laid out again over the devices).

@@ -77,6 +77,8 @@ def test_data_path_is_exact(report):
 
 def test_learning_matches_one_device(report):
     t = report["train"]
+    # The actor pull's candidate choices, same parameters: the same under the mesh.
+    assert t["pull_choice_diff"] < 1e-5
     # Adam's moments after the first interval: the averaged gradients (and their squares).
     for k, m in t["moments"].items():
         assert m["diff"] <= 0.1 * m["scale"], (k, m)
