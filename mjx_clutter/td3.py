@@ -7,6 +7,10 @@ picks the push's side); actor and Polyak target updates (rate `tau`) once every 
 critic updates; Adam. Critics carry BatchNorm (see `networks`): training mode when fitting the
 critics, running averages for targets, the actor loss and acting.
 
+Beyond the paper, off by default: `TD3Config.candidates` (`make_explore`, `best_candidate`:
+critic-scored random actions in training's acting and a pull of the actor toward the best of
+them) and `TD3Config.action_octaves` (Fourier features of the action in the critics).
+
 `make_train(env, cfg)` returns `init(rng) -> Carry` and a jitted `train_interval(carry) ->
 (carry, metrics)` (purejaxrl style): `cfg.steps_per_interval` decisions of all `cfg.num_envs`
 worlds under `lax.scan`, each one act -> env.step -> masked replay insert of the pushes ->
@@ -486,8 +490,8 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
       formed in another order (float rounding, which Adam's normalisation can amplify over
       many steps), and the networks and `env.step` run on smaller batches. With `candidates`,
       every choice among candidates is an argmax: the same choices for the same parameters,
-      but a near-tie can go the other way once rounding has made the parameters differ. The worlds are the
-      same only for an env whose per-world floats do not depend on the batch size (the test's
+      but a near-tie can go the other way once rounding has made the parameters differ. The
+      worlds are the same only for an env whose per-world floats do not depend on the batch size (the test's
       probe env); XLA rounds MJX physics in a batch of W worlds differently from one of
       k W (about 1e-5 in qpos after one decision, on CPU) and contacts amplify that, so a
       clutter run on k devices is a statistically equivalent run, not the same trajectory.
