@@ -491,10 +491,11 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
       many steps), and the networks and `env.step` run on smaller batches. With `candidates`,
       every choice among candidates is an argmax: the same choices for the same parameters,
       but a near-tie can go the other way once rounding has made the parameters differ. The
-      worlds are the same only for an env whose per-world floats do not depend on the batch size (the test's
-      probe env); XLA rounds MJX physics in a batch of W worlds differently from one of
-      k W (about 1e-5 in qpos after one decision, on CPU) and contacts amplify that, so a
-      clutter run on k devices is a statistically equivalent run, not the same trajectory.
+      worlds are the same only for an env whose per-world floats do not depend on the batch
+      size (the test's probe env); XLA rounds MJX physics in a batch of W worlds differently
+      from one of k W (about 1e-5 in qpos after one decision, on CPU) and contacts amplify
+      that, so a clutter run on k devices is a statistically equivalent run, not the same
+      trajectory.
     """
     n_env = cfg.num_envs
     action_dim = int(env.action_size)
