@@ -18,6 +18,9 @@ with what uniform random actions do on the same scenes:
   descent stops on its top and the push skims over it; `pushes_on_objects` in the env).
 - starts on the zone edge: the share with |a1| or |a2| >= `EDGE` (the actor's tanh saturated),
   so the start sits on the push zone's border whatever the blocks.
+- with `--outcomes`, what the pushes do (one decision of physics each): the share that frees a
+  grasp (reward 1), only moves blocks (0.5), or changes nothing. On Test 1, four grasp-freeing
+  pushes are needed within 15 (docs/RESULTS.md), so the first share is the one that matters.
 
 Writes OUT/probe.json (every figure, the checkpoints, the scene counts, the config) and
 OUT/probe.png (each policy's start points and directions over the scenes, beside random's).
@@ -59,6 +62,9 @@ class Args:
     """Seed of the arrangements and of the random actions."""
     out: str = "results/probe"
     """Output directory (probe.json, probe.png)."""
+    outcomes: bool = False
+    """Also run each push (one decision of physics per scene) and report its reward: the share
+    that frees a grasp (1), only moves blocks (0.5) or changes nothing (0)."""
 
 
 def parse(argv=None) -> Args:
@@ -72,6 +78,9 @@ def parse(argv=None) -> Args:
     docs = field_docs(Args)
     p.add_argument("--checkpoint", action="append", required=True, help=docs["checkpoint"])
     for f in dataclasses.fields(Args)[1:]:
+        if f.type == "bool":
+            p.add_argument(f"--{f.name}", action="store_true", help=docs[f.name])
+            continue
         kind = {"int": int, "str": str}[f.type]
         p.add_argument(
             f"--{f.name}",
@@ -120,6 +129,17 @@ def push_geometry(actions: np.ndarray, blocks_xy: list[np.ndarray], cfg) -> dict
     }
 
 
+def outcome_shares(reward: np.ndarray) -> dict:
+    """Shares of push rewards f32[S] (the env's 1 / 0.5 / 0; a push that loses a block earns
+    `lost_push_reward`, 0 by default, and counts as changing nothing useful)."""
+    r = np.asarray(reward, np.float64)
+    return {
+        "frees_a_grasp": float(np.mean(r == 1.0)),
+        "only_moves_blocks": float(np.mean(r == 0.5)),
+        "changes_nothing": float(np.mean((r != 1.0) & (r != 0.5))),
+    }
+
+
 def _spread(start: np.ndarray) -> float:
     """Root of the summed per-axis variances of start points f32[S, 2] (m)."""
     return float(np.sqrt(np.sum(np.var(start, axis=0))))
@@ -127,32 +147,49 @@ def _spread(start: np.ndarray) -> float:
 
 def _scenes(env_cfg, n: int, seed: int):
     """Settled scenes that need a push: (obs f32[S, 84, 84, C], h84 f32[S, 84, 84] (m), blocks
-    centres list of f32[n_s, 2] (m), kind list of str)."""
+    centres list of f32[n_s, 2] (m), kind list of str, push) where `push(actions f32[S, 4])`
+    steps every scene once with its action and returns the rewards f32[S]."""
     import jax
 
     from mjx_clutter import evaluate
     from mjx_clutter.env import ClutterEnv
     from mjx_clutter.primitives import block_positions
 
-    out = []
+    out, batches = [], []
     for kind, frac in (("packs", 1.0), ("drops", 0.0)):
         # A bank of n packs is enough for n scenes (the default bank holds 1024).
         env = ClutterEnv(dataclasses.replace(env_cfg, pack_fraction=frac, pack_bank=n))
         keys = jax.random.split(jax.random.PRNGKey(seed + (0 if frac else 1)), n)
         st = evaluate.init_worlds(env, keys, [None] * n)
-        st = jax.jit(jax.vmap(env.step))(st, np.zeros((n, 4), np.float32))
+        step = jax.jit(jax.vmap(env.step))  # envs of equal config share one compiled step
+        st = step(st, np.zeros((n, 4), np.float32))
         found = np.asarray(st.info["grasp"].found)
         pos = np.asarray(
             jax.vmap(lambda d, lay=env.layout: block_positions(d, lay))(st.pipeline_state)
         )
         active = np.asarray(st.info["active"])
-        for i in np.flatnonzero(~found & active.any(axis=1)):
+        rows = np.flatnonzero(~found & active.any(axis=1))
+        for i in rows:
             out.append((np.asarray(st.obs[i]), np.asarray(st.info["h84"][i]),
                         pos[i, active[i], :2], kind))  # fmt: skip
+        batches.append((step, st, rows))
     if not out:
         return None
     obs, h84, blocks, kinds = zip(*out, strict=True)
-    return np.stack(obs), np.stack(h84), list(blocks), list(kinds)
+
+    def push(actions: np.ndarray) -> np.ndarray:
+        rewards, at = [], 0
+        for step, st, rows in batches:
+            a = np.zeros((n, 4), np.float32)
+            a[rows] = actions[at : at + len(rows)]
+            nxt = step(st, a)
+            if not np.asarray(nxt.info["is_push"])[rows].all():
+                raise RuntimeError("policy_probe: a scene that needed a push did not push")
+            rewards.append(np.asarray(nxt.reward)[rows])
+            at += len(rows)
+        return np.concatenate(rewards)
+
+    return np.stack(obs), np.stack(h84), list(blocks), list(kinds), push
 
 
 def main(argv=None) -> int:
@@ -188,7 +225,7 @@ def main(argv=None) -> int:
     got = _scenes(env_cfg, args.scenes, args.seed)
     if got is None:
         return fail("no scene needed a push: raise --scenes")
-    obs, h84, blocks, kinds = got
+    obs, h84, blocks, kinds, push = got
     kinds = np.asarray(kinds)
     print(f"[{time.perf_counter() - t0:6.1f} s] {len(kinds)} scenes need a push "
           f"({np.sum(kinds == 'packs')} packs, {np.sum(kinds == 'drops')} drops)")  # fmt: skip
@@ -201,6 +238,7 @@ def main(argv=None) -> int:
     for name, a in acts.items():
         g = push_geometry(a, blocks, env_cfg)
         top = np.asarray(on_top(jnp.asarray(a), jnp.asarray(h84)))
+        reward = push(a) if args.outcomes else None
         row = {}
         for kind in ("packs", "drops", "all"):
             m = np.ones(len(kinds), bool) if kind == "all" else kinds == kind
@@ -214,6 +252,8 @@ def main(argv=None) -> int:
                 # tanh saturated: the start sits on the push zone's border whatever the scene.
                 "starts_on_the_zone_edge": float(np.mean(np.any(np.abs(a[m, :2]) >= EDGE, axis=1))),
             }
+            if reward is not None:
+                row[kind].update(outcome_shares(reward[m]))
         row["_geometry"] = g
         results[name] = row
         a_ = row["all"]
@@ -221,6 +261,13 @@ def main(argv=None) -> int:
               f"{a_['nearest_block_cm_median']:.1f} cm, on a block "
               f"{100 * a_['starts_on_a_block']:.0f}%, on the zone edge "
               f"{100 * a_['starts_on_the_zone_edge']:.0f}%")  # fmt: skip
+        if reward is not None:
+            for kind in ("packs", "drops"):
+                if kind in row:
+                    r = row[kind]
+                    print(f"    {kind}: frees a grasp {100 * r['frees_a_grasp']:.0f}%, only "
+                          f"moves blocks {100 * r['only_moves_blocks']:.0f}%, nothing "
+                          f"{100 * r['changes_nothing']:.0f}%")  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     _plot(results, env_cfg, out / "probe.png")
     (out / "probe.json").write_text(

@@ -39,6 +39,13 @@ def test_push_geometry_by_hand(probe):
     assert g["spread"] == pytest.approx(math.hypot(half / 2, half / 4), rel=1e-5)
 
 
+def test_outcome_shares_by_hand(probe):
+    got = probe.outcome_shares(np.array([1.0, 0.5, 0.0, 0.0, 1.0], np.float32))
+    assert got == pytest.approx(
+        {"frees_a_grasp": 0.4, "only_moves_blocks": 0.2, "changes_nothing": 0.4}
+    )
+
+
 @pytest.mark.parametrize(
     "args,why",
     [
