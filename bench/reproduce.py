@@ -17,7 +17,8 @@ Parts (each one compiled program for training, one for evaluation per input type
 Every trained run is then evaluated with the paper's protocol (evaluation noise 0.1, none on
 a3): 50 random-clutter episodes, 20 of Test 1 and 20 of Test 2, all runs of one input type in one
 batch with one compiled step. The training curve's completion is the share of cleared episodes
-among the last --window episodes that ended in training (exploration noise 0.2 included).
+among the last --window episodes that ended in training (exploration noise 0.2 included), of
+random drops only: with --train-pack-fraction the episodes that began with a pack are left out.
 
 Writes OUT/results.json (every number, the configs, the card, wall-clocks), OUT/curves.csv,
 OUT/strip_test1.png, OUT/strip_test2.png, OUT/policy_depth/. `--report DIR...` merges the
@@ -240,7 +241,10 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
         now = time.perf_counter() - T_LAUNCH
         ms = [m] if single else [jax.tree.map(lambda x, r=r: x[r], m) for r in range(n_runs)]
         for r, mr in enumerate(ms):
-            eps, clr = float(mr.get("episodes", 0)), float(mr.get("episode/cleared", 0))
+            # Random drops only: the target is random clutter's, and the episodes that began
+            # with a pack (--train-pack-fraction) are harder.
+            eps = float(mr.get("episodes", 0)) - float(mr.get("episode/packed", 0))
+            clr = float(mr.get("episode/cleared", 0)) - float(mr.get("episode/packed_cleared", 0))
             comp, _ = _running(windows[r], eps, clr, args.window)
             if policy_from[r] is None and int(mr["total_pushes"]) >= td3_cfg.warmup_pushes:
                 policy_from[r] = k

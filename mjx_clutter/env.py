@@ -46,10 +46,15 @@ EPISODE_KEYS = (
     "decisions",
     "invalid_resets",
     "n_blocks",
+    "packed",
+    "packed_cleared",
 )
 """Per-episode metrics, reported in `info["episode"]` on the step an episode ends.
 `pushes_on_objects` counts pushes whose start point lay on an object (the height map above the
-grasp threshold under the fingers): their descent stops on its top, and they may skim over it."""
+grasp threshold under the fingers): their descent stops on its top, and they may skim over it.
+`packed` is 1 for an episode that began with a random pack (`EnvConfig.pack_fraction`) and
+`packed_cleared` 1 for one of those that was cleared, so that sums over episodes give the
+completion of the random drops alone."""
 
 
 class ClutterEnv(Env):
@@ -159,6 +164,10 @@ class ClutterEnv(Env):
         # Arrangement for a reset step; a reset also starts from clean solver state.
         drop_q, drop_active = scene.reset_arrangement(drop_rng, lay, cfg, self._packs)
         fixed = info["fixed_layout"]
+        chose_pack = (
+            (scene.pack_chosen(drop_rng, cfg) & ~fixed) if self._packs is not None else False
+        )
+        packed = jnp.where(needs_reset, chose_pack, info["packed"])
         drop_q = jnp.where(fixed, info["layout_q"], drop_q)
         drop_active = jnp.where(fixed, info["layout_active"], drop_active)
         data = jax.tree.map(
@@ -235,8 +244,9 @@ class ClutterEnv(Env):
                 | (wants_push & info["grasp_only"])
             )
         )
+        cleared = clear & (n_lost == 0) & ~invalid & ~needs_reset
         episode = {
-            "cleared": (clear & (n_lost == 0) & ~invalid & ~needs_reset).astype(jnp.float32),
+            "cleared": cleared.astype(jnp.float32),
             "pushes": pushes,
             "grasp_attempts": attempts,
             "grasp_successes": successes,
@@ -247,6 +257,8 @@ class ClutterEnv(Env):
             "decisions": decisions,
             "invalid_resets": invalid.astype(jnp.int32),
             "n_blocks": n_blocks,
+            "packed": packed,
+            "packed_cleared": packed & cleared,
         }
         episode = {
             k: jnp.where(done, v, 0).astype(
@@ -272,6 +284,7 @@ class ClutterEnv(Env):
             "pushes_on_objects": pushes_on.astype(jnp.int32),
             "total_reward": total_reward,
             "n_blocks": n_blocks.astype(jnp.int32),
+            "packed": jnp.asarray(packed, bool),
             "is_push": do_push,
             "is_grasp": do_grasp,
             "grasp_success": success,
@@ -351,6 +364,7 @@ class ClutterEnv(Env):
             "pushes_on_objects": z,
             "total_reward": jnp.zeros(()),
             "n_blocks": z,
+            "packed": jnp.zeros((), bool),
             "is_push": jnp.zeros((), bool),
             "is_grasp": jnp.zeros((), bool),
             "grasp_success": jnp.zeros((), bool),

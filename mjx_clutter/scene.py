@@ -487,6 +487,11 @@ def pack_bank(lay: Layout, cfg: EnvConfig) -> tuple[np.ndarray, np.ndarray]:
     return q, q[..., 2] < cfg.scene.park_height / 2
 
 
+def pack_chosen(rng: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """bool[]: whether `reset_arrangement(rng, ...)` places a pack (given a bank of packs)."""
+    return jax.random.uniform(jax.random.fold_in(rng, 2)) < cfg.pack_fraction
+
+
 def reset_arrangement(
     rng: jax.Array, lay: Layout, cfg: EnvConfig, packs: tuple | None = None
 ) -> tuple[jax.Array, jax.Array]:
@@ -500,7 +505,7 @@ def reset_arrangement(
     q, active = random_drop(rng, lay, cfg)
     if packs is None:
         return q, active
-    use = jax.random.uniform(jax.random.fold_in(rng, 2)) < cfg.pack_fraction
+    use = pack_chosen(rng, cfg)
     k = jax.random.randint(jax.random.fold_in(rng, 3), (), 0, len(packs[0]))
     q = jnp.where(use, jnp.asarray(packs[0])[k], q)
     return q, jnp.where(use, jnp.asarray(packs[1])[k], active)

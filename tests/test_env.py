@@ -260,3 +260,40 @@ def test_initial_grasp_equals_detect_on_empty_map(sim, detect_and_depth):
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         assert a.dtype == b.dtype and a.shape == b.shape
         np.testing.assert_array_equal(a, b)
+
+
+def test_episodes_that_began_with_a_pack_are_counted():
+    """With pack_fraction 1 every random reset places a pack: its episode reports packed 1 (a
+    grasp-only world on a pack with no grasp ends at once, uncleared: packed_cleared 0); a fixed
+    layout is never counted as a pack."""
+    env = ClutterEnv(EnvConfig(pack_fraction=1.0, pack_bank=4))
+    step = jax.jit(jax.vmap(env.step))
+    keys = jax.random.split(jax.random.PRNGKey(1), 4)
+    fixed = [None, None, None, scene_test1(env)]
+    s = jax.tree.map(
+        lambda *x: jnp.stack(x),
+        *[env.init_state(k, o, True) for k, o in zip(keys, fixed, strict=True)],
+    )
+    a = jnp.zeros((4, 4))
+    s = step(s, a)
+    assert np_(s.info["packed"]).tolist() == [True, True, True, False]
+    ended = np.zeros(4, bool)
+    got = {k: np.zeros(4, int) for k in ("packed", "packed_cleared", "cleared")}
+    for _ in range(6):  # a pack may offer a grasp or two before the first push is wanted
+        s = step(s, a)
+        end = np_(s.info["episode_end"]) & ~ended
+        for k in got:
+            got[k][end] = np_(s.info["episode"][k])[end]
+        ended |= end
+        if ended.all():
+            break
+    assert ended.all()
+    assert got["packed"].tolist() == [1, 1, 1, 0]
+    assert np.array_equal(got["packed_cleared"], got["packed"] * got["cleared"])
+    assert got["cleared"][3] == 0  # Test 1 offers no grasp: grasp-only ends it uncleared
+
+
+def scene_test1(env):
+    from mjx_clutter import scene
+
+    return scene.fixed_arrangement("test1", env.cfg.scene)

@@ -256,5 +256,7 @@ def test_reset_arrangement_mixes_packs_into_drops():
     )
     half_z = np.asarray(lay.block_half)[:, 2]
     assert np.all(np.abs(q[is_pack][..., 2] - (half_z + 1e-4))[active[is_pack]] < 1e-6)
+    chosen = jax.jit(jax.vmap(lambda r: scene.pack_chosen(r, cfg)))(keys)
+    assert np.array_equal(np.asarray(chosen), is_pack)  # what the env counts as a pack episode
     none = scene.reset_arrangement(keys[0], lay, cfg, None)
     assert np.array_equal(np.asarray(none[0]), q0[0])
