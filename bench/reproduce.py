@@ -82,8 +82,8 @@ class Args:
     """Comma-separated input types the input part trains (rgb, rgbd, depth). Without depth,
     Table III's depth row is the gamma part's gamma-0.5 runs."""
     target: float = 0.94
-    """Training completion whose first crossing is timed from launch (running, over episodes
-    begun after the warm-up)."""
+    """Training completion whose first crossing is timed from launch (running, over random-drop
+    episodes begun after the warm-up)."""
     window: int = 200
     """Training episodes in the running completion."""
     updates_per_step: float = 0.5
