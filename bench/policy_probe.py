@@ -255,6 +255,8 @@ def main(argv=None) -> int:
             if reward is not None:
                 row[kind].update(outcome_shares(reward[m]))
         row["_geometry"] = g
+        if reward is not None:
+            row["_reward"] = reward
         results[name] = row
         a_ = row["all"]
         print(f"  {name}: start spread {a_['start_spread_cm']:.1f} cm, nearest block "
@@ -277,7 +279,8 @@ def main(argv=None) -> int:
                 "scenes": {k: int(np.sum(kinds == k)) for k in ("packs", "drops")},
                 "env": dataclasses.asdict(env_cfg),
                 "results": {
-                    n: {k: v for k, v in r.items() if k != "_geometry"} for n, r in results.items()
+                    n: {k: v for k, v in r.items() if not k.startswith("_")}
+                    for n, r in results.items()
                 },
             },
             indent=2,
@@ -307,9 +310,16 @@ def _plot(results: dict, cfg, path: pathlib.Path) -> None:
             plt.Rectangle((-zone, -zone), 2 * zone, 2 * zone, fill=False, ls="--", color="0.6")
         )
         s, t = g["start"], g["theta"]
+        # With --outcomes: green freed a grasp, orange only moved blocks, red changed nothing.
+        rew = r.get("_reward")
+        colors = (
+            ["tab:red"] * len(s)
+            if rew is None
+            else ["tab:green" if x == 1.0 else "tab:orange" if x == 0.5 else "tab:red" for x in rew]
+        )
         ax.quiver(s[:, 0], s[:, 1], np.cos(t), np.sin(t), angles="xy", scale=25, width=0.004,
-                  color="tab:red", alpha=0.6)  # fmt: skip
-        ax.plot(s[:, 0], s[:, 1], "o", ms=3, color="tab:red")
+                  color=colors, alpha=0.6)  # fmt: skip
+        ax.scatter(s[:, 0], s[:, 1], s=9, c=colors)
         ax.set_xlim(-half * 1.05, half * 1.05)
         ax.set_ylim(-half * 1.05, half * 1.05)
         ax.set_aspect("equal")
@@ -320,10 +330,14 @@ def _plot(results: dict, cfg, path: pathlib.Path) -> None:
         ax.set_title(
             f"{label}\nspread {a['start_spread_cm']:.1f} cm, on a block "
             f"{100 * a['starts_on_a_block']:.0f}%, on the edge "
-            f"{100 * a['starts_on_the_zone_edge']:.0f}%",
+            f"{100 * a['starts_on_the_zone_edge']:.0f}%"
+            + (f"\nfrees a grasp {100 * a['frees_a_grasp']:.0f}%" if "frees_a_grasp" in a else ""),
             fontsize=9,
         )
-    fig.suptitle("push start and direction on scenes that need a push (dashed: push zone)")
+    title = "push start and direction on scenes that need a push (dashed: push zone)"
+    if any("_reward" in r for r in results.values()):
+        title += "\ngreen: frees a grasp, orange: only moves blocks, red: nothing"
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
