@@ -162,12 +162,9 @@ class ClutterEnv(Env):
         sched, do_push, do_grasp, wants_push = self.decision_schedule(info, action)
 
         # Arrangement for a reset step; a reset also starts from clean solver state.
-        drop_q, drop_active = scene.reset_arrangement(drop_rng, lay, cfg, self._packs)
+        drop_q, drop_active, drop_pack = scene.reset_arrangement(drop_rng, lay, cfg, self._packs)
         fixed = info["fixed_layout"]
-        chose_pack = (
-            (scene.pack_chosen(drop_rng, cfg) & ~fixed) if self._packs is not None else False
-        )
-        packed = jnp.where(needs_reset, chose_pack, info["packed"])
+        packed = jnp.where(needs_reset, drop_pack & ~fixed, info["packed"])
         drop_q = jnp.where(fixed, info["layout_q"], drop_q)
         drop_active = jnp.where(fixed, info["layout_active"], drop_active)
         data = jax.tree.map(
@@ -284,7 +281,7 @@ class ClutterEnv(Env):
             "pushes_on_objects": pushes_on.astype(jnp.int32),
             "total_reward": total_reward,
             "n_blocks": n_blocks.astype(jnp.int32),
-            "packed": jnp.asarray(packed, bool),
+            "packed": packed,
             "is_push": do_push,
             "is_grasp": do_grasp,
             "grasp_success": success,

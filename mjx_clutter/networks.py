@@ -177,7 +177,5 @@ def make_networks(
     BatchNorm statistics span that mesh axis, see the module docstring)."""
     channels = tuple(cfg.trunk_channels)
     actor = Actor(channels, cfg.hidden, action_dim)
-    critic = TwinCritic(
-        channels, cfg.hidden, cfg.bn_momentum, axis_name, getattr(cfg, "action_octaves", 0)
-    )
+    critic = TwinCritic(channels, cfg.hidden, cfg.bn_momentum, axis_name, cfg.action_octaves)
     return actor, critic

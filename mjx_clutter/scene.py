@@ -487,25 +487,21 @@ def pack_bank(lay: Layout, cfg: EnvConfig) -> tuple[np.ndarray, np.ndarray]:
     return q, q[..., 2] < cfg.scene.park_height / 2
 
 
-def pack_chosen(rng: jax.Array, cfg: EnvConfig) -> jax.Array:
-    """bool[]: whether `reset_arrangement(rng, ...)` places a pack (given a bank of packs)."""
-    return jax.random.uniform(jax.random.fold_in(rng, 2)) < cfg.pack_fraction
-
-
 def reset_arrangement(
     rng: jax.Array, lay: Layout, cfg: EnvConfig, packs: tuple | None = None
-) -> tuple[jax.Array, jax.Array]:
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The arrangement of a random-scenario reset (jittable): `random_drop(rng)`, or with
     probability `cfg.pack_fraction` one of `packs` (q f32[K, n_blocks, 7], active
     bool[K, n_blocks]: `random_packs` through `arrangement_qpos`). The choice and the pack come
     from streams of their own (fold_in 2 and 3), so the drops of a seed stay as they were.
 
-    Returns qpos f32[n_blocks, 7] and active bool[n_blocks], as `random_drop`.
+    Returns qpos f32[n_blocks, 7] and active bool[n_blocks], as `random_drop`, and bool[]:
+    whether it placed a pack.
     """
     q, active = random_drop(rng, lay, cfg)
     if packs is None:
-        return q, active
-    use = pack_chosen(rng, cfg)
+        return q, active, jnp.zeros((), bool)
+    use = jax.random.uniform(jax.random.fold_in(rng, 2)) < cfg.pack_fraction
     k = jax.random.randint(jax.random.fold_in(rng, 3), (), 0, len(packs[0]))
     q = jnp.where(use, jnp.asarray(packs[0])[k], q)
-    return q, jnp.where(use, jnp.asarray(packs[1])[k], active)
+    return q, jnp.where(use, jnp.asarray(packs[1])[k], active), use

@@ -246,7 +246,9 @@ def test_reset_arrangement_mixes_packs_into_drops():
     bank = scene.pack_bank(lay, cfg)
     assert bank[0].shape == (16, lay.n_blocks, 7) and bank[1].sum(1).min() >= 2
     keys = jax.random.split(jax.random.PRNGKey(4), 200)
-    q, active = jax.jit(jax.vmap(lambda r: scene.reset_arrangement(r, lay, cfg, bank)))(keys)
+    q, active, chosen = jax.jit(jax.vmap(lambda r: scene.reset_arrangement(r, lay, cfg, bank)))(
+        keys
+    )
     q0, a0 = jax.jit(jax.vmap(lambda r: scene.random_drop(r, lay, cfg)))(keys)
     q, active, q0, a0 = map(np.asarray, (q, active, q0, a0))
     is_pack = np.array([any(np.array_equal(qi, b) for b in bank[0]) for qi in q])
@@ -256,7 +258,7 @@ def test_reset_arrangement_mixes_packs_into_drops():
     )
     half_z = np.asarray(lay.block_half)[:, 2]
     assert np.all(np.abs(q[is_pack][..., 2] - (half_z + 1e-4))[active[is_pack]] < 1e-6)
-    chosen = jax.jit(jax.vmap(lambda r: scene.pack_chosen(r, cfg)))(keys)
     assert np.array_equal(np.asarray(chosen), is_pack)  # what the env counts as a pack episode
     none = scene.reset_arrangement(keys[0], lay, cfg, None)
     assert np.array_equal(np.asarray(none[0]), q0[0])
+    assert not bool(none[2])
