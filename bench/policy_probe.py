@@ -161,7 +161,7 @@ def _scenes(env_cfg, n: int, seed: int):
         env = ClutterEnv(dataclasses.replace(env_cfg, pack_fraction=frac, pack_bank=n))
         keys = jax.random.split(jax.random.PRNGKey(seed + (0 if frac else 1)), n)
         st = evaluate.init_worlds(env, keys, [None] * n)
-        step = jax.jit(jax.vmap(env.step))  # envs of equal config share one compiled step
+        step = evaluate._step_fn(env)
         st = step(st, np.zeros((n, 4), np.float32))
         found = np.asarray(st.info["grasp"].found)
         pos = np.asarray(
@@ -172,7 +172,8 @@ def _scenes(env_cfg, n: int, seed: int):
         for i in rows:
             out.append((np.asarray(st.obs[i]), np.asarray(st.info["h84"][i]),
                         pos[i, active[i], :2], kind))  # fmt: skip
-        batches.append((step, st, rows))
+        if len(rows):  # a kind with no scene to push is not stepped again
+            batches.append((step, st, rows))
     if not out:
         return None
     obs, h84, blocks, kinds = zip(*out, strict=True)
