@@ -266,14 +266,13 @@ def test_episodes_that_began_with_a_pack_are_counted():
     """With pack_fraction 1 every random reset places a pack: its episode reports packed 1 (a
     grasp-only world on a pack with no grasp ends at once, uncleared: packed_cleared 0); a fixed
     layout is never counted as a pack."""
+    from mjx_clutter import evaluate, scene
+
     env = ClutterEnv(EnvConfig(pack_fraction=1.0, pack_bank=4))
-    step = jax.jit(jax.vmap(env.step))
+    step = evaluate._step_fn(env)
     keys = jax.random.split(jax.random.PRNGKey(1), 4)
-    fixed = [None, None, None, scene_test1(env)]
-    s = jax.tree.map(
-        lambda *x: jnp.stack(x),
-        *[env.init_state(k, o, True) for k, o in zip(keys, fixed, strict=True)],
-    )
+    test1 = scene.fixed_arrangement("test1", env.cfg.scene)
+    s = evaluate.init_worlds(env, keys, [None, None, None, test1], grasp_only=True)
     a = jnp.zeros((4, 4))
     s = step(s, a)
     assert np_(s.info["packed"]).tolist() == [True, True, True, False]
@@ -291,9 +290,3 @@ def test_episodes_that_began_with_a_pack_are_counted():
     assert got["packed"].tolist() == [1, 1, 1, 0]
     assert np.array_equal(got["packed_cleared"], got["packed"] * got["cleared"])
     assert got["cleared"][3] == 0  # Test 1 offers no grasp: grasp-only ends it uncleared
-
-
-def scene_test1(env):
-    from mjx_clutter import scene
-
-    return scene.fixed_arrangement("test1", env.cfg.scene)
