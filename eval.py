@@ -51,6 +51,16 @@ def parse(argv=None) -> argparse.Namespace:
         help="what pushes: the checkpoint's policy (default when "
         "--checkpoint is given), uniform random pushes, or never push",
     )
+    p.add_argument(
+        "--select",
+        type=int,
+        default=0,
+        metavar="N",
+        help="push with the best, by the checkpoint's critics (min(Q1, Q2)), of the actor's "
+        "action and N uniform random ones, then the evaluation noise; needs a checkpoint that "
+        "holds the critics (a training workdir, or a policy saved with them). 0: the actor "
+        "alone, the paper's policy (default 0)",
+    )
     p.add_argument("--episodes", type=int, default=50, help="episodes to evaluate (default 50)")
     g = p.add_mutually_exclusive_group()
     g.add_argument(
@@ -114,6 +124,10 @@ def main(argv=None) -> int:
         return fail("--grasp-trials must be >= 1")
     if args.pictures < 0:
         return fail("--pictures must be >= 0")
+    if args.select < 0:
+        return fail("--select must be >= 0")
+    if args.select and not args.checkpoint:
+        return fail("--select needs --checkpoint DIR")
     policy_name = args.policy or ("checkpoint" if args.checkpoint else None)
     if args.grasp_trials is not None:
         policy_name = "grasp-only"
@@ -141,6 +155,8 @@ def main(argv=None) -> int:
             env_cfg = ckpt.restore_env_config(args.checkpoint)
         except (FileNotFoundError, ValueError, TypeError, KeyError) as e:
             return fail(f"checkpoint {args.checkpoint}: {e}")
+        if args.select and pol.select is None:
+            return fail(f"--select: checkpoint {args.checkpoint} holds no critics")
     objects = None
     scenario = args.scenario
     try:
@@ -181,9 +197,12 @@ def main(argv=None) -> int:
     if grasp_trials is not None:
         episodes = grasp_trials  # at least one attempt per episode, so this bounds them
     num_envs = args.num_envs or (min(episodes, 16) if on_cpu else episodes)
-    policy = (
-        None if policy_name in ("random-push", "grasp-only") else (lambda obs, r: pol.act(obs, r))
-    )
+    if policy_name in ("random-push", "grasp-only"):
+        policy = None
+    elif args.select:
+        policy = lambda obs, r: pol.select(obs, r, args.select)  # noqa: E731
+    else:
+        policy = lambda obs, r: pol.act(obs, r)  # noqa: E731
 
     from tqdm import tqdm
 
@@ -214,6 +233,8 @@ def main(argv=None) -> int:
         "random-push": "random push + rule grasp",
         "grasp-only": "grasp only",
     }[policy_name]
+    if args.select:
+        label = f"TD3 push (critic-scored, {args.select} candidates) + rule grasp"
     where = args.arrangement or args.scenario
     metrics = dict(res.metrics)
     if grasp_trials is not None:
@@ -233,7 +254,12 @@ def main(argv=None) -> int:
             {where: PAPER[where]} if where in PAPER and policy_name == "checkpoint" else None,
         )
     metrics.update(
-        policy=policy_name, scenario=where, seed=args.seed, seconds=res.seconds, rows=res.rows
+        policy=policy_name,
+        select=args.select,
+        scenario=where,
+        seed=args.seed,
+        seconds=res.seconds,
+        rows=res.rows,
     )
     if args.timing:
         metrics["timing"] = evaluate.timing(pol.act if pol else None, env)

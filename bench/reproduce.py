@@ -189,7 +189,8 @@ def log(msg: str) -> None:
 def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, curves):
     """Train R runs (R = len(keys)) in one program for `seconds` of wall-clock after compile.
 
-    Returns (actor params with a leading axis R, per-run summaries, the env).
+    Returns (actor params and critic variables {"params", "batch_stats"}, each with a leading
+    axis R; per-run summaries; the env).
     Appends one curve row per run and interval to `curves`.
     """
     import jax
@@ -289,7 +290,8 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
             break
     train_s = time.perf_counter() - t_train
     ts = carry.train_state
-    actor = ts.actor_params if not single else jax.tree.map(lambda x: x[None], ts.actor_params)
+    nets = (ts.actor_params, {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats})
+    actor, critic = nets if not single else jax.tree.map(lambda x: x[None], nets)
     tot_pushes = np.atleast_1d(np.asarray(ts.pushes))
     tot_upd = np.atleast_1d(np.asarray(ts.critic_steps))
     for r in range(n_runs):
@@ -301,7 +303,7 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
             compile_and_first_interval_s=compile_s,
             pushes_per_s=float(tot_pushes[r]) / (train_s + compile_s),
         )
-    return actor, summary, env
+    return actor, critic, summary, env
 
 
 def _running(window: collections.deque, episodes: float, cleared: float, size: int):
@@ -471,7 +473,7 @@ def main(argv=None) -> int:
             results["skipped"].append(name)
             return
         env_cfg = dataclasses.replace(train_env, input=inp)
-        actor, summ, env = train_runs(
+        actor, critic, summ, env = train_runs(
             name, env_cfg, cfg, keys, gammas, secs, args.pushes, args, curves
         )
         for r, lab in enumerate(labels):
@@ -489,6 +491,9 @@ def main(argv=None) -> int:
                 cfg,
                 obs_shape=env.observation_size,
                 env_cfg=env_cfg,
+                # The critics that scored candidates in training can score them at evaluation
+                # (`Policy.select`); without candidates only the actor is kept.
+                critic_vars=jax.tree.map(lambda x, r=r: x[r], critic) if cfg.candidates else None,
             )
         save()
 

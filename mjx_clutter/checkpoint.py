@@ -9,6 +9,8 @@ Layout of a workdir:
     WORKDIR/<step>/buffer      the replay buffer, only with `save(..., buffer=...)`
     WORKDIR/<step>/actor       the actor's parameters alone, in a policy checkpoint
                                (`save_policy`: what is shipped and evaluated)
+    WORKDIR/<step>/critic      optionally beside it, the twin critics' variables (params and
+                               batch_stats): `Policy.select` scores candidate actions with them
 
 The replay buffer is optional because of its size: `replay.bytes_per_transition` times
 `buffer_size` (2.8 GB for the default 100k depth transitions; tens of GB for a full-card
@@ -21,6 +23,7 @@ saved config and observation shape.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from collections.abc import Callable
@@ -35,7 +38,7 @@ from mjx_clutter import config as config_lib
 from mjx_clutter import replay
 from mjx_clutter.config import TD3Config
 from mjx_clutter.networks import make_networks
-from mjx_clutter.td3 import TrainState, create_train_state, make_act
+from mjx_clutter.td3 import TrainState, a3_mask, best_candidate, create_train_state, make_act
 
 CONFIG_FILE = "config.json"
 ENV_CONFIG_FILE = "env_config.json"
@@ -188,7 +191,13 @@ def restore(
 @dataclass(frozen=True)
 class Policy:
     """A restored actor. `act(obs f32[B, H, W, C], rng, noise_std=cfg.eval_noise) -> f32[B, A]`
-    is jitted, with the evaluation rule (Gaussian noise on every component but a3)."""
+    is jitted, with the evaluation rule (Gaussian noise on every component but a3).
+
+    Where the checkpoint holds the critics (`save_policy(..., critic_vars=...)`), `select(obs,
+    rng, n, noise_std)` is the critic-scored policy: the best by min(Q1, Q2) of the actor's
+    noise-free action and n uniform random ones (`td3.best_candidate`), then the same evaluation
+    noise; otherwise `select` is None.
+    """
 
     params: Any
     act: Callable
@@ -196,6 +205,7 @@ class Policy:
     obs_shape: tuple[int, ...]
     action_dim: int
     step: int
+    select: Callable | None = None
 
 
 def save_policy(
@@ -207,13 +217,18 @@ def save_policy(
     obs_shape: tuple[int, ...],
     action_dim: int = 4,
     env_cfg: Any = None,
+    critic_vars: Any = None,
 ) -> str:
     """Save only the actor's parameters (a policy to ship or evaluate: a few MB, where a full
-    train state with critics, targets and optimiser moments is about 12 times larger).
+    train state with critics, targets and optimiser moments is about 12 times larger), and
+    optionally the online critics' variables ({"params", "batch_stats"}, about twice the
+    actor) for `Policy.select`.
 
     `restore_policy` reads it like any checkpoint; `restore` and `restore_carry` do not.
     """
     items = {"actor": ocp.args.StandardSave(actor_params)}
+    if critic_vars is not None:
+        items["critic"] = ocp.args.StandardSave(critic_vars)
     return _save(workdir, step, items, cfg, env_cfg, obs_shape, action_dim, max_to_keep=1)
 
 
@@ -235,9 +250,13 @@ def export_policy(workdir: str, out: str, step: int | None = None) -> str:
     )
 
 
+def _has_item(workdir: str, step: int, item: str) -> bool:
+    return os.path.isdir(os.path.join(os.path.abspath(workdir), str(step), item))
+
+
 def _actor_params(workdir: str, step: int, meta: dict) -> Any:
     """The actor parameters of `step`, from a policy-only or a full checkpoint."""
-    if os.path.isdir(os.path.join(os.path.abspath(workdir), str(step), "actor")):
+    if _has_item(workdir, step, "actor"):
         cfg, obs_shape = meta["cfg"], meta["obs_shape"]
         actor, _ = make_networks(cfg, meta["action_dim"])
         abstract = _here(
@@ -249,6 +268,30 @@ def _actor_params(workdir: str, step: int, meta: dict) -> Any:
             "actor"
         ]
     return restore(workdir, step)[0].actor_params
+
+
+def _critic_vars(workdir: str, step: int, meta: dict) -> Any:
+    """The online critics' {"params", "batch_stats"} of `step`: from a policy checkpoint that
+    saved them, or a full one; None from a policy checkpoint without them."""
+    if _has_item(workdir, step, "critic"):
+        cfg, obs_shape, a_dim = meta["cfg"], meta["obs_shape"], meta["action_dim"]
+        _, critic = make_networks(cfg, a_dim)
+        abstract = _here(
+            jax.eval_shape(
+                lambda: dict(
+                    critic.init(
+                        jax.random.PRNGKey(0), jnp.zeros((1, *obs_shape)), jnp.zeros((1, a_dim))
+                    )
+                )
+            )
+        )
+        return _restore(workdir, step, {"critic": ocp.args.StandardRestore(abstract)}, "critics")[
+            "critic"
+        ]
+    if _has_item(workdir, step, "actor"):
+        return None
+    ts = restore(workdir, step)[0]
+    return {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
 
 
 def restore_env_config(workdir: str) -> config_lib.EnvConfig:
@@ -263,15 +306,16 @@ def restore_env_config(workdir: str) -> config_lib.EnvConfig:
 
 
 def restore_policy(workdir: str, step: int | None = None) -> Policy:
-    """Rebuild the actor from a checkpoint's config alone and return its params and `act`.
+    """Rebuild the actor (and the critics, where saved) from a checkpoint's config alone and
+    return its params, `act` and `select`.
 
     Works on full training checkpoints and on policy-only ones (`save_policy`).
     Raises FileNotFoundError / ValueError as `restore` does.
     """
     step = _existing_step(workdir, step)
     meta = _read_meta(workdir, step)
-    cfg = meta["cfg"]
-    raw_act = make_act(cfg, meta["action_dim"])
+    cfg, a_dim = meta["cfg"], meta["action_dim"]
+    raw_act = make_act(cfg, a_dim)
     params = _actor_params(workdir, step, meta)
 
     @jax.jit
@@ -282,13 +326,34 @@ def restore_policy(workdir: str, step: int | None = None) -> Policy:
         std = cfg.eval_noise if noise_std is None else noise_std
         return _act(params, obs, rng, jnp.float32(std))
 
+    select = None
+    critic_vars = _critic_vars(workdir, step, meta)
+    if critic_vars is not None:
+        _, critic = make_networks(cfg, a_dim)
+        q_fn = lambda o, c: critic.apply(critic_vars, o, c, train=False)  # noqa: E731
+
+        @functools.partial(jax.jit, static_argnums=3)
+        def _select(params, obs, rng, n, noise_std):
+            k_cand, k_noise = jax.random.split(rng)
+            a = raw_act(params, obs, k_noise, jnp.float32(0.0))
+            best, _, _ = best_candidate(obs, a[:, None], k_cand, n, q_fn)
+            noise = noise_std * jax.random.normal(k_noise, best.shape) * a3_mask(a_dim)
+            return jnp.clip(best + noise, -1.0, 1.0)
+
+        def select(
+            obs: jnp.ndarray, rng: jax.Array, n: int, noise_std: float | None = None
+        ) -> jnp.ndarray:
+            std = cfg.eval_noise if noise_std is None else noise_std
+            return _select(params, obs, rng, int(n), jnp.float32(std))
+
     return Policy(
         params=params,
         act=act,
         cfg=cfg,
         obs_shape=meta["obs_shape"],
-        action_dim=meta["action_dim"],
+        action_dim=a_dim,
         step=step,
+        select=select,
     )
 
 

@@ -3,6 +3,7 @@ shipped policy), and eval.py's handling of bad input. Every episode here runs on
 gives the shipped policy, in 2 worlds: the baselines, eval.py's random-push run and its
 checkpoint run share one compiled step (asserted)."""
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -13,7 +14,7 @@ import pytest
 
 import eval as eval_cli
 from mjx_clutter import checkpoint as ckpt
-from mjx_clutter import evaluate, scene
+from mjx_clutter import evaluate, scene, td3
 from mjx_clutter.config import EnvConfig
 from mjx_clutter.env import EPISODE_KEYS, ClutterEnv
 
@@ -263,3 +264,43 @@ def test_packs_picture(tmp_path):
         assert n - 1 == len(objs)
     bad = tmp_path / "bad.png"
     assert viz.main(["--packs", "-1", "--out", str(bad)]) == 2 and not bad.exists()
+
+
+def test_select_scores_candidates_with_saved_critics(
+    baseline_runs, tmp_path, monkeypatch, layout_file
+):
+    """--select N pushes with the checkpoint's critic-scored choice (`Policy.select`), never
+    the bare actor; a checkpoint without critics, or no checkpoint, exits 2 writing nothing."""
+    out = tmp_path / "none"
+    assert eval_cli.main(["--checkpoint", POLICY, "--select", "4", "--out", str(out)]) == 2
+    assert eval_cli.main(["--policy", "random-push", "--select", "4", "--out", str(out)]) == 2
+    assert not out.exists()
+
+    # The shipped actor with freshly initialised critics beside it.
+    pol = ckpt.restore_policy(POLICY)
+    fresh = td3.create_train_state(pol.cfg, jax.random.PRNGKey(0), pol.obs_shape, pol.action_dim)
+    pc = str(tmp_path / "with_critics")
+    ckpt.save_policy(
+        pc, pol.step, pol.params, pol.cfg, obs_shape=pol.obs_shape, env_cfg=EVAL_CFG,
+        critic_vars={"params": fresh.critic_params, "batch_stats": fresh.critic_batch_stats},
+    )  # fmt: skip
+    real = ckpt.restore_policy
+    calls = []
+
+    def watched(workdir, step=None):
+        p = real(workdir, step)
+
+        def act(*a, **k):
+            raise AssertionError("the bare actor was consulted")
+
+        def select(obs, rng, n, noise_std=None):
+            calls.append(n)
+            return p.select(obs, rng, n, noise_std)
+
+        return dataclasses.replace(p, act=act, select=select)
+
+    monkeypatch.setattr(ckpt, "restore_policy", watched)
+    args = ["--checkpoint", pc, "--select", "4", "--episodes", "2", "--num-envs", "2"]
+    m = _eval([*args, "--arrangement", layout_file, "--out", str(tmp_path / "sel")])
+    assert m["select"] == 4 and calls and set(calls) == {4}
+    assert sum(r["pushes"] for r in m["rows"]) > 0

@@ -355,6 +355,32 @@ def test_checkpoint_round_trip(probe_run, tmp_path):
     with pytest.raises(ValueError, match="cannot restore"):
         checkpoint.restore(pd)  # no train state in a policy checkpoint
 
+    # With the critics saved beside the actor, `select` scores candidates as training does:
+    # noise-free, the best of the actor's action and n random ones by min(Q1, Q2).
+    assert pol2.select is None
+    # Freshly initialised critics, so that random candidates beat the trained actor's action.
+    fresh = td3.create_train_state(PROBE_CFG, jax.random.PRNGKey(3), shape, 4)
+    cv = {"params": fresh.critic_params, "batch_stats": fresh.critic_batch_stats}
+    pc = str(tmp_path / "policy_critic")
+    checkpoint.save_policy(pc, 12, ts.actor_params, PROBE_CFG, obs_shape=shape, critic_vars=cv)
+    pol3 = checkpoint.restore_policy(pc)
+    _, critic = networks.make_networks(PROBE_CFG)
+    q_fn = lambda o, c: critic.apply(cv, o, c, train=False)  # noqa: E731
+    a = td3.make_act(PROBE_CFG)(ts.actor_params, obs, jax.random.PRNGKey(0), 0.0)
+    key = jax.random.PRNGKey(4)
+    best, q_best, q_pi = td3.best_candidate(obs, a[:, None], jax.random.split(key)[0], 8, q_fn)
+    np.testing.assert_allclose(pol3.select(obs, key, 8, 0.0), best, rtol=1e-6, atol=1e-6)
+    assert bool(jnp.all(q_best >= q_pi)) and not np.allclose(best, a)
+    np.testing.assert_array_equal(pol.select(obs, key, 8, 0.0), td3.best_candidate(  # trained
+        obs, a[:, None], jax.random.split(key)[0], 8,
+        lambda o, c: critic.apply(
+            {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}, o, c, train=False
+        ),
+    )[0])  # fmt: skip
+    noisy = pol3.select(obs, key, 8)  # evaluation noise on every component but a3
+    np.testing.assert_array_equal(noisy[:, td3.A3], best[:, td3.A3])
+    assert not np.allclose(noisy, best)
+
 
 def test_vmapped_runs_match_separate_runs():
     """make_train_runs: two runs (own keys, own gammas) in one program give the runs that
