@@ -448,10 +448,9 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
         decisions of every world. Each decision: actions uniform in [-1, 1] while fewer than
         `warmup_pushes` pushes are stored, else `make_explore`'s action (the actor's, or with
         `cfg.candidates` the critic's pick among it and random ones, `expl_noise` added);
-        env.step; insert of the rows with `info["is_push"]`; then up to
-        `updates_per_decision(cfg)` gradient updates, each run (lax.cond) while the update
-        credit (`updates_per_step` per stored push, accrued once the buffer holds
-        `batch_size` rows) is >= 1.
+        env.step; insert of the rows with `info["is_push"]`; then gradient updates in a
+        `lax.while_loop` while the update credit (`updates_per_step` per stored push, accrued
+        once the buffer holds `batch_size` rows) is >= 1, at most `updates_per_decision(cfg)`.
         metrics (dict of f32[]/i32[] arrays): critic_loss, q_mean (means over the interval's
         critic updates), actor_loss (mean over actor updates), updates, actor_updates,
         pushes (stored this interval), push_reward_sum, push_reward_mean, warmup_fraction,
@@ -481,8 +480,8 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
       - noise (exploration, warm-up actions, target smoothing): drawn for the whole batch from
         the one-device key on every device, each keeping its rows;
       - counters (pushes, update credit, decisions) and metrics: sums over devices, so updates
-        happen when and as often as on one device, and every device takes the same branch of
-        every update `lax.cond`.
+        happen when and as often as on one device, and every device makes the same number of
+        trips of the update loop and takes the same branch of every `lax.cond`.
       `init` builds the carry with these shardings (the buffer is allocated block by block,
       never whole on one device); a carry is a plain pytree of global arrays, so
       `checkpoint.save_carry` / `restore_carry` work on it as on a one-device carry and a
@@ -575,25 +574,24 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
         zero = jnp.zeros((), jnp.float32)
         zm = {"critic_loss": zero, "q_mean": zero, "actor_loss": zero, "actor_update": zero}
 
-        def one_update(ts: TrainState, _):
+        # The updates owed, at most k_max: a loop of as many trips as there are updates (a
+        # fixed-length scan would sample a minibatch for every skipped slot too, and most
+        # decisions owe far fewer than k_max updates, as most are grasps).
+        def owed(loop):
+            i, ts, _ = loop
+            return (ts.update_credit >= 1.0) & (i < k_max)
+
+        def one_update(loop):
+            i, ts, msum = loop
             k_s, k_next = jax.random.split(ts.rng)
-            # Sampled outside the cond, so that the (large) buffer is no operand of it.
             batch = replay.sample(buf, k_s, cfg.batch_size, axis_name=axis)
-
-            def do(ts, batch):
-                ts, m = update(ts.replace(rng=k_next), batch)
-                return ts.replace(update_credit=ts.update_credit - 1.0), m, jnp.ones(())
-
-            def skip(ts, batch):
-                return ts, zm, jnp.zeros(())
-
-            ts, m, did = jax.lax.cond(ts.update_credit >= 1.0, do, skip, ts, batch)
-            return ts, (m, did)
+            ts, m = update(ts.replace(rng=k_next), batch)
+            ts = ts.replace(update_credit=ts.update_credit - 1.0)
+            return i + 1, ts, jax.tree.map(jnp.add, msum, m)
 
         if k_max > 0:
-            ts, (um, did) = jax.lax.scan(one_update, ts, None, length=k_max)
-            um = {k: v.sum() for k, v in um.items()}
-            n_upd = did.sum()
+            n_upd, ts, um = jax.lax.while_loop(owed, one_update, (jnp.zeros((), jnp.int32), ts, zm))
+            n_upd = n_upd.astype(jnp.float32)
         else:
             um, n_upd = zm, zero
 
@@ -683,9 +681,10 @@ def make_train_runs(env, cfg: TD3Config, runs: int, *, donate: bool = True):
       init: `init(rngs[R], gammas f32[R] | None = None) -> Carry` with a leading axis R on every
         leaf (gammas default to cfg.gamma for every run).
       train_interval: `train_interval(carry) -> (carry, metrics)`, metrics as `make_train`'s
-        with a leading axis R. Under vmap the update `lax.cond`s become selects: every one of
-        the `updates_per_decision(cfg)` update slots is computed (the credit still decides which
-        count), so the compute per decision is that of the maximum update ratio.
+        with a leading axis R. Under vmap the update loop makes as many trips as the run that
+        owes the most updates (the others' states are held by a select), and the actor's
+        `lax.cond` becomes a select (the actor step is computed for every run at every
+        update; the delay still decides which count).
     """
     if runs < 1:
         raise ValueError(f"make_train_runs: runs must be >= 1, got {runs}")

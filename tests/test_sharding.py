@@ -84,7 +84,9 @@ def test_learning_matches_one_device(report):
         assert m["diff"] <= 0.1 * m["scale"], (k, m)
     for k in ("actor_mu", "actor_nu"):
         assert t["moments"][k]["diff"] <= 0.01 * t["moments"][k]["scale"], k
-    assert t["actor_diff"][0] < 1e-4  # after 16 updates (8 of the actor)
+    # After 16 updates (8 of the actor): Adam's normalised step moves a weight whose gradient is
+    # near zero by up to lr (3e-4) whatever the gradient's rounding, so a few lr apart at most.
+    assert t["actor_diff"][0] < 1e-3
     assert max(t["actor_diff"]) < 2e-3  # after 48
     assert t["target_actor_diff"] < 1e-3
     f = t["floats"]

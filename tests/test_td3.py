@@ -411,7 +411,9 @@ def test_vmapped_runs_match_separate_runs():
         assert int(tsr.critic_steps) == int(ts1.critic_steps)
         for a, b in zip(jax.tree.leaves(tsr.actor_params), jax.tree.leaves(ts1.actor_params),
                         strict=True):  # fmt: skip
-            np.testing.assert_allclose(a, b, rtol=1e-3, atol=2e-4)  # Adam amplifies rounding
+            # Rounding only: Adam's normalised step moves a weight whose gradient is near zero
+            # by up to lr (3e-4) whatever the gradient's rounding, so the runs part by a few lr.
+            np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-3)
     with pytest.raises(ValueError, match="3 keys for 2 runs"):
         init_r(jax.random.split(jax.random.PRNGKey(0), 3))
 
