@@ -205,7 +205,7 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
     n_runs = len(keys)
     single = n_runs == 1
     if single:
-        # One run gets the plain program: its update conds skip what they need not compute.
+        # One run gets the plain program (no vmap: its conds skip what they need not compute).
         init, interval = td3.make_train(benv, td3_cfg)
         carry = init(keys[0])
     else:
