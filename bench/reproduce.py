@@ -320,8 +320,10 @@ def _running(window: collections.deque, episodes: float, cleared: float, size: i
 # Evaluation
 
 
-def evaluate_runs(env, td3_cfg, actor_r, args, record: bool):
-    """The paper's protocol for every run of one input type, in one batch.
+def evaluate_runs(env, td3_cfg, actor_r, args, record: bool, critic_r=None):
+    """The paper's protocol for every run of one input type, in one batch. With `critic_r`
+    (the runs' critics, stacked like `actor_r`), the critic-scored policy (`td3.make_select`
+    over `td3_cfg.candidates` random actions) instead of the actor alone.
 
     Returns (per run: {scenario: metrics}, trajectories of the first run's first Test 1 and
     Test 2 worlds when `record`, seconds).
@@ -340,7 +342,14 @@ def evaluate_runs(env, td3_cfg, actor_r, args, record: bool):
     per_run = [per_run[i] for i in order]
     n_runs = jax_leading(actor_r)
     worlds = per_run * n_runs
-    policy = evaluate.stacked_policy(td3.make_act(td3_cfg), actor_r, td3_cfg.eval_noise)
+    if critic_r is None:
+        policy = evaluate.stacked_policy(td3.make_act(td3_cfg), actor_r, td3_cfg.eval_noise)
+    else:
+        sel, n = td3.make_select(td3_cfg), td3_cfg.candidates
+        policy = evaluate.stacked_policy(
+            lambda p, x, r, std: sel(p[0], p[1], x, r, n, std), (actor_r, critic_r),
+            td3_cfg.eval_noise,
+        )  # fmt: skip
     res = evaluate.run_episodes(
         env,
         policy,
@@ -559,6 +568,17 @@ def evaluate_saved(out: pathlib.Path, results: dict, args: Args) -> None:
             results["runs"][lab]["eval_device"] = jax.devices()[0].device_kind
         results.setdefault("eval_seconds", {})[inp] = secs
         log(f"evaluated {inp} in {secs:.1f} s")
+        if all(p.critic_vars is not None for p in pols):
+            # Runs trained with candidates: also the critic-scored policy, on the same episodes.
+            critic_r = jax.tree.map(lambda *x: jax.numpy.stack(x), *[p.critic_vars for p in pols])
+            per_run, _, secs = evaluate_runs(env, pols[0].cfg, actor_r, args, False, critic_r)
+            for lab, m in zip(labels, per_run, strict=True):
+                results["runs"][lab]["eval_select"] = m
+            results["eval_seconds"][f"{inp}_select"] = secs
+            log(
+                f"evaluated {inp}, critic-scored ({pols[0].cfg.candidates} candidates), "
+                f"in {secs:.1f} s"
+            )
         _save_results(out, results)
         if record and traj is not None:
             for w, name in ((0, "test1"), (1, "test2")):

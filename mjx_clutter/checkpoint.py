@@ -23,7 +23,6 @@ saved config and observation shape.
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 from collections.abc import Callable
@@ -38,7 +37,7 @@ from mjx_clutter import config as config_lib
 from mjx_clutter import replay
 from mjx_clutter.config import TD3Config
 from mjx_clutter.networks import make_networks
-from mjx_clutter.td3 import TrainState, a3_mask, best_candidate, create_train_state, make_act
+from mjx_clutter.td3 import TrainState, create_train_state, make_act, make_select
 
 CONFIG_FILE = "config.json"
 ENV_CONFIG_FILE = "env_config.json"
@@ -206,6 +205,8 @@ class Policy:
     action_dim: int
     step: int
     select: Callable | None = None
+    critic_vars: Any = None
+    """The online critics' {"params", "batch_stats"} where the checkpoint holds them."""
 
 
 def save_policy(
@@ -329,22 +330,13 @@ def restore_policy(workdir: str, step: int | None = None) -> Policy:
     select = None
     critic_vars = _critic_vars(workdir, step, meta)
     if critic_vars is not None:
-        _, critic = make_networks(cfg, a_dim)
-        q_fn = lambda o, c: critic.apply(critic_vars, o, c, train=False)  # noqa: E731
-
-        @functools.partial(jax.jit, static_argnums=3)
-        def _select(params, obs, rng, n, noise_std):
-            k_cand, k_noise = jax.random.split(rng)
-            a = raw_act(params, obs, k_noise, jnp.float32(0.0))
-            best, _, _ = best_candidate(obs, a[:, None], k_cand, n, q_fn)
-            noise = noise_std * jax.random.normal(k_noise, best.shape) * a3_mask(a_dim)
-            return jnp.clip(best + noise, -1.0, 1.0)
+        raw_select = jax.jit(make_select(cfg, a_dim), static_argnums=4)
 
         def select(
             obs: jnp.ndarray, rng: jax.Array, n: int, noise_std: float | None = None
         ) -> jnp.ndarray:
             std = cfg.eval_noise if noise_std is None else noise_std
-            return _select(params, obs, rng, int(n), jnp.float32(std))
+            return raw_select(params, critic_vars, obs, rng, int(n), jnp.float32(std))
 
     return Policy(
         params=params,
@@ -354,6 +346,7 @@ def restore_policy(workdir: str, step: int | None = None) -> Policy:
         action_dim=a_dim,
         step=step,
         select=select,
+        critic_vars=critic_vars,
     )
 
 

@@ -278,6 +278,28 @@ def make_act(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = None) 
     return act
 
 
+def make_select(cfg: TD3Config, action_dim: int = 4) -> Callable:
+    """The critic-scored policy of evaluation (`eval.py --select`).
+
+    Returns `select(actor_params, critic_vars, obs, rng, n, noise_std) -> f32[B, A]`: the best
+    by min(Q1, Q2) (`best_candidate`, critic_vars {"params", "batch_stats"} in inference mode)
+    of the actor's noise-free action and `n` (static) uniform random ones, plus Gaussian noise
+    of std `noise_std` on every component but a3, clipped to [-1, 1]. obs is f32[B, H, W, C].
+    Pure; jit it or call it inside a jitted function.
+    """
+    actor, critic = make_networks(cfg, action_dim)
+
+    def select(actor_params, critic_vars, obs, rng, n: int, noise_std):
+        k_cand, k_noise = jax.random.split(rng)
+        a = actor.apply({"params": actor_params}, obs)
+        q_fn = lambda o, c: critic.apply(critic_vars, o, c, train=False)  # noqa: E731
+        best, _, _ = best_candidate(obs, a[:, None], k_cand, n, q_fn)
+        noise = noise_std * jax.random.normal(k_noise, best.shape) * a3_mask(action_dim)
+        return jnp.clip(best + noise, -1.0, 1.0)
+
+    return select
+
+
 def make_explore(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = None) -> Callable:
     """Training's acting: `explore(ts, obs, rng) -> f32[B, A]`.
 
