@@ -278,24 +278,29 @@ def make_act(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = None) 
     return act
 
 
-def make_select(cfg: TD3Config, action_dim: int = 4) -> Callable:
-    """The critic-scored policy of evaluation (`eval.py --select`).
+def make_select(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = None) -> Callable:
+    """The critic-scored policy: training's acting with `cfg.candidates` (`make_explore`) and
+    evaluation's with `eval.py --select`.
 
-    Returns `select(actor_params, critic_vars, obs, rng, n, noise_std) -> f32[B, A]`: the best
-    by min(Q1, Q2) (`best_candidate`, critic_vars {"params", "batch_stats"} in inference mode)
-    of the actor's noise-free action and `n` (static) uniform random ones, plus Gaussian noise
-    of std `noise_std` on every component but a3, clipped to [-1, 1]. obs is f32[B, H, W, C].
-    Pure; jit it or call it inside a jitted function.
+    Returns `select(actor_params, critic_vars, obs, rng, n, noise_std, noise_a3=False) ->
+    f32[B, A]`: the best by min(Q1, Q2) (`best_candidate` with the key fold_in(rng, 1);
+    critic_vars {"params", "batch_stats"} in inference mode) of the actor's noise-free action
+    and `n` (static) uniform random ones, plus Gaussian noise of std `noise_std` (key rng) on
+    every component, a3 only when `noise_a3`, clipped to [-1, 1]. obs is f32[B, H, W, C]. Pure;
+    jit it or call it inside a jitted function. With `axis_name` (inside `shard_map`), obs is
+    this device's block and the draws its rows of the global draw (see `_noise`).
     """
-    actor, critic = make_networks(cfg, action_dim)
+    actor, critic = make_networks(cfg, action_dim, axis_name)
 
-    def select(actor_params, critic_vars, obs, rng, n: int, noise_std):
-        k_cand, k_noise = jax.random.split(rng)
+    def select(actor_params, critic_vars, obs, rng, n: int, noise_std, noise_a3: bool = False):
         a = actor.apply({"params": actor_params}, obs)
         q_fn = lambda o, c: critic.apply(critic_vars, o, c, train=False)  # noqa: E731
-        best, _, _ = best_candidate(obs, a[:, None], k_cand, n, q_fn)
-        noise = noise_std * jax.random.normal(k_noise, best.shape) * a3_mask(action_dim)
-        return jnp.clip(best + noise, -1.0, 1.0)
+        k = jax.random.fold_in(rng, 1)
+        best, _, _ = best_candidate(obs, a[:, None], k, n, q_fn, axis_name=axis_name)
+        eps = noise_std * _noise(jax.random.normal, rng, best.shape, axis_name)
+        if not noise_a3:
+            eps = eps * a3_mask(action_dim)
+        return jnp.clip(best + eps, -1.0, 1.0)
 
     return select
 
@@ -311,16 +316,11 @@ def make_explore(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = No
     act = make_act(cfg, action_dim, axis_name)
     if cfg.candidates == 0:
         return lambda ts, obs, rng: act(ts.actor_params, obs, rng, cfg.expl_noise, noise_a3=True)
-    actor, critic = make_networks(cfg, action_dim, axis_name)
+    select = make_select(cfg, action_dim, axis_name)
 
     def explore(ts: TrainState, obs, rng):
-        a = actor.apply({"params": ts.actor_params}, obs)
         cv = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
-        q_fn = lambda o, c: critic.apply(cv, o, c, train=False)  # noqa: E731
-        k = jax.random.fold_in(rng, 1)
-        best, _, _ = best_candidate(obs, a[:, None], k, cfg.candidates, q_fn, axis_name=axis_name)
-        eps = cfg.expl_noise * _noise(jax.random.normal, rng, best.shape, axis_name)
-        return jnp.clip(best + eps, -1.0, 1.0)
+        return select(ts.actor_params, cv, obs, rng, cfg.candidates, cfg.expl_noise, noise_a3=True)
 
     return explore
 

@@ -368,11 +368,11 @@ def test_checkpoint_round_trip(probe_run, tmp_path):
     q_fn = lambda o, c: critic.apply(cv, o, c, train=False)  # noqa: E731
     a = td3.make_act(PROBE_CFG)(ts.actor_params, obs, jax.random.PRNGKey(0), 0.0)
     key = jax.random.PRNGKey(4)
-    best, q_best, q_pi = td3.best_candidate(obs, a[:, None], jax.random.split(key)[0], 8, q_fn)
+    best, q_best, q_pi = td3.best_candidate(obs, a[:, None], jax.random.fold_in(key, 1), 8, q_fn)
     np.testing.assert_allclose(pol3.select(obs, key, 8, 0.0), best, rtol=1e-6, atol=1e-6)
     assert bool(jnp.all(q_best >= q_pi)) and not np.allclose(best, a)
     np.testing.assert_array_equal(pol.select(obs, key, 8, 0.0), td3.best_candidate(  # trained
-        obs, a[:, None], jax.random.split(key)[0], 8,
+        obs, a[:, None], jax.random.fold_in(key, 1), 8,
         lambda o, c: critic.apply(
             {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}, o, c, train=False
         ),
