@@ -243,7 +243,7 @@ def export_policy(workdir: str, out: str, step: int | None = None) -> str:
     return save_policy(
         out,
         step,
-        _actor_params(workdir, step, meta),
+        _policy_vars(workdir, step, meta, critics=False)[0],
         meta["cfg"],
         obs_shape=meta["obs_shape"],
         action_dim=meta["action_dim"],
@@ -255,44 +255,24 @@ def _has_item(workdir: str, step: int, item: str) -> bool:
     return os.path.isdir(os.path.join(os.path.abspath(workdir), str(step), item))
 
 
-def _actor_params(workdir: str, step: int, meta: dict) -> Any:
-    """The actor parameters of `step`, from a policy-only or a full checkpoint."""
-    if _has_item(workdir, step, "actor"):
-        cfg, obs_shape = meta["cfg"], meta["obs_shape"]
-        actor, _ = make_networks(cfg, meta["action_dim"])
-        abstract = _here(
-            jax.eval_shape(
-                lambda: actor.init(jax.random.PRNGKey(0), jnp.zeros((1, *obs_shape)))["params"]
-            )
-        )
-        return _restore(workdir, step, {"actor": ocp.args.StandardRestore(abstract)}, "the actor")[
-            "actor"
-        ]
-    return restore(workdir, step)[0].actor_params
+def _policy_vars(workdir: str, step: int, meta: dict, critics: bool = True) -> tuple[Any, Any]:
+    """(actor params, online critics' {"params", "batch_stats"} or None) of `step`.
 
-
-def _critic_vars(workdir: str, step: int, meta: dict) -> Any:
-    """The online critics' {"params", "batch_stats"} of `step`: from a policy checkpoint that
-    saved them, or a full one; None from a policy checkpoint without them."""
-    if _has_item(workdir, step, "critic"):
-        cfg, obs_shape, a_dim = meta["cfg"], meta["obs_shape"], meta["action_dim"]
-        _, critic = make_networks(cfg, a_dim)
-        abstract = _here(
-            jax.eval_shape(
-                lambda: dict(
-                    critic.init(
-                        jax.random.PRNGKey(0), jnp.zeros((1, *obs_shape)), jnp.zeros((1, a_dim))
-                    )
-                )
-            )
-        )
-        return _restore(workdir, step, {"critic": ocp.args.StandardRestore(abstract)}, "critics")[
-            "critic"
-        ]
-    if _has_item(workdir, step, "actor"):
-        return None
-    ts = restore(workdir, step)[0]
-    return {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
+    From a policy checkpoint: its `actor` item, and its `critic` item where it has one (and
+    `critics` asks for it). From a full checkpoint: both from the one train-state restore.
+    """
+    if not _has_item(workdir, step, "actor"):
+        ts = restore(workdir, step)[0]
+        return ts.actor_params, {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
+    cfg, obs_shape, a_dim = meta["cfg"], meta["obs_shape"], meta["action_dim"]
+    actor, critic = make_networks(cfg, a_dim)
+    obs, act = jnp.zeros((1, *obs_shape)), jnp.zeros((1, a_dim))
+    items = {"actor": lambda: actor.init(jax.random.PRNGKey(0), obs)["params"]}
+    if critics and _has_item(workdir, step, "critic"):
+        items["critic"] = lambda: dict(critic.init(jax.random.PRNGKey(0), obs, act))
+    args = {k: ocp.args.StandardRestore(_here(jax.eval_shape(f))) for k, f in items.items()}
+    got = _restore(workdir, step, args, "the policy")
+    return got["actor"], got.get("critic")
 
 
 def restore_env_config(workdir: str) -> config_lib.EnvConfig:
@@ -317,7 +297,7 @@ def restore_policy(workdir: str, step: int | None = None) -> Policy:
     meta = _read_meta(workdir, step)
     cfg, a_dim = meta["cfg"], meta["action_dim"]
     raw_act = make_act(cfg, a_dim)
-    params = _actor_params(workdir, step, meta)
+    params, critic_vars = _policy_vars(workdir, step, meta)
 
     @jax.jit
     def _act(params, obs, rng, noise_std):
@@ -328,7 +308,6 @@ def restore_policy(workdir: str, step: int | None = None) -> Policy:
         return _act(params, obs, rng, jnp.float32(std))
 
     select = None
-    critic_vars = _critic_vars(workdir, step, meta)
     if critic_vars is not None:
         raw_select = jax.jit(make_select(cfg, a_dim), static_argnums=4)
 
