@@ -137,6 +137,8 @@ def main(argv=None) -> int:
         return fail("give --checkpoint DIR or --policy random-push|grasp-only")
     if policy_name == "checkpoint" and not args.checkpoint:
         return fail("--policy checkpoint needs --checkpoint DIR")
+    if args.select and policy_name != "checkpoint":
+        return fail("--select scores the checkpoint's pushes: not with --policy or --grasp-trials")
 
     import jax
 

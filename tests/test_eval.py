@@ -274,6 +274,8 @@ def test_select_scores_candidates_with_saved_critics(
     out = tmp_path / "none"
     assert eval_cli.main(["--checkpoint", POLICY, "--select", "4", "--out", str(out)]) == 2
     assert eval_cli.main(["--policy", "random-push", "--select", "4", "--out", str(out)]) == 2
+    rp = ["--checkpoint", POLICY, "--policy", "random-push", "--select", "4", "--out", str(out)]
+    assert eval_cli.main(rp) == 2  # random pushes have nothing to score
     assert not out.exists()
 
     # The shipped actor with freshly initialised critics beside it.
