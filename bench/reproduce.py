@@ -645,6 +645,17 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dic
     return runs, curves, meta, table1, baselines
 
 
+def _is_variant(name: str) -> bool:
+    """Whether a run's label names its directory: "main (packs)", run of a later directory."""
+    return name.endswith(")") and " (" in name
+
+
+def _group_label(name: str) -> str:
+    """A run's seed group: "depth_seed2 (optA)" -> "depth (optA)", "main" -> "main"."""
+    base, sep, rest = name.partition(" (")
+    return base.split("_seed")[0] + sep + rest
+
+
 def _span(xs: list[int]) -> str:
     """'a-b' of integer counts, one count alone, or '-' for none."""
     if not xs:
@@ -866,42 +877,66 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             ]
             L += [f"![{n}]({n})" for n in strips["main"]] + [""]
 
-    variants = [n for n in runs if n.endswith(")") and " (" in n]
-    if variants:
-        L += ["## More runs (one seed each, each beside the settings it varies)", ""]
+    # Runs named like an earlier directory's ("depth_seed1 (optA)") and runs kept with their
+    # critics: one row per directory's seed group and policy, beside the settings it varies.
+    groups: dict[str, list[str]] = {}
+    for n in runs:
+        if _is_variant(n) or "eval_select" in runs[n]:
+            groups.setdefault(_group_label(n), []).append(n)
+    if groups:
+        L += ["## More runs (each seed group beside the settings it varies)", ""]
         L += [
-            "Runs named like an earlier directory's, reported with that directory's name. "
-            "The command above gives each one's settings; the training arrangements are "
-            "repeated here. Evaluation is the protocol's (the same episodes as every row).",
+            "Runs named like an earlier directory's, reported with that directory's name, and "
+            "runs that kept their critics. The command above gives each one's settings; the "
+            "training arrangements are repeated here. Evaluation is the protocol's (the same "
+            "episodes as every row); a critic-scored row is the same runs' `eval.py --select N` "
+            "policy (the best by min(Q1, Q2) of the actor's action and N uniform random ones).",
             "",
-            "| run | training arrangements | worlds | pushes | random: completion | "
-            "test1: completion / grasp rate | test2: completion / grasp rate | "
-            "reward/step (random / test1 / test2) |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+            "| runs | seeds | training arrangements | worlds | pushes a run | policy | "
+            "random: completion | test1: completion / grasp rate | "
+            "test2: completion / grasp rate | reward/step (random / test1 / test2) |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
-        for n in variants:
-            r, a = runs[n], meta[n]["args"]
+        for label, names in groups.items():
+            r, a = runs[names[0]], meta[names[0]]["args"]
             arr = (
                 f"packs {a.get('train_pack_fraction', 0.0):g}, drop squares from "
                 f"{a.get('train_drop_region_min', 0.24):g} m"
             )
-
-            def f3(x):
-                return "n/a" if x is None or not math.isfinite(x) else f"{x:.3f}"
-
-            L.append(
-                f"| {n} | {arr} | {r['worlds']} | {r['pushes']:,} | "
-                f"{f3(ev(n, 'random', 'completion'))} | "
-                f"{f3(ev(n, 'test1', 'completion'))} / {f3(ev(n, 'test1', 'grasp_rate'))} | "
-                f"{f3(ev(n, 'test2', 'completion'))} / {f3(ev(n, 'test2', 'grasp_rate'))} | "
-                + " / ".join(
-                    f3(ev(n, sc, "reward_per_step")) for sc in ("random", "test1", "test2")
+            if a.get("action_octaves") or a.get("candidates"):
+                arr += (
+                    f", action octaves {a.get('action_octaves', 0)}, "
+                    f"{a.get('candidates', 0)} candidates"
                 )
-                + " |"
+            head = (
+                f"| {label} | {len(names)} | {arr} | {r['worlds']} | "
+                f"{_span([runs[n]['pushes'] for n in names])} | "
             )
+            pols = [("eval", "actor")]
+            if all("eval_select" in runs[n] for n in names):
+                pols.append(
+                    ("eval_select", f"critic-scored, {a.get('candidates', '?')} candidates")
+                )
+            for key, pol in pols:
+
+                def cell(scen, k, key=key, names=names):
+                    return _ms([runs[n].get(key, {}).get(scen, {}).get(k) for n in names])
+
+                L.append(
+                    head
+                    + f"{pol} | {cell('random', 'completion')} | "
+                    + " | ".join(
+                        f"{cell(sc, 'completion')} / {cell(sc, 'grasp_rate')}"
+                        for sc in ("test1", "test2")
+                    )
+                    + " | "
+                    + " / ".join(cell(sc, "reward_per_step") for sc in ("random", "test1", "test2"))
+                    + " |"
+                )
         L.append("")
 
-    gam = {g: [n for n in runs if n.startswith(f"gamma{g}_")] for g in GAMMAS}
+    gam = {g: [n for n in runs if n.startswith(f"gamma{g}_") and not _is_variant(n)]
+           for g in GAMMAS}  # fmt: skip
     short = [
         n for n, run in runs.items()
         if run["pushes"] < run.get("td3", {}).get("warmup_pushes", 0)
@@ -940,10 +975,11 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                 )
         L += ["| 0.5 (paper) | 1 | 0.94 | 0.57 | - | - | - |", ""]
     inp = {
-        "rgb": [n for n in runs if n.startswith("rgb_")],
+        "rgb": [n for n in runs if n.startswith("rgb_") and not _is_variant(n)],
         # Depth trained in the input part (the same seconds as rgb and rgbd) when it was.
-        "depth": [n for n in runs if n.startswith("depth_")] or gam.get(0.5, []),
-        "rgbd": [n for n in runs if n.startswith("rgbd_")],
+        "depth": [n for n in runs if n.startswith("depth_") and not _is_variant(n)]
+        or gam.get(0.5, []),
+        "rgbd": [n for n in runs if n.startswith("rgbd_") and not _is_variant(n)],
     }
     if inp["rgb"] or inp["rgbd"]:
         L += ["## Table III: input type (gamma 0.5, random clutter, 50 episodes a seed)", ""]
@@ -1000,9 +1036,50 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
     if curves:
         _plot_curves(curves, out_md.parent / "learning_curves.png")
         L += ["## Learning curves", "", "![learning curves](learning_curves.png)", ""]
-    out_md.write_text("\n".join(L) + "\n")
+    # Hand-written "###" subsections of the earlier report (analyses, probes) are kept under
+    # their section: regenerating the tables must not erase what was written about them.
+    kept = _kept_subsections(out_md.read_text()) if out_md.exists() else {}
+    out_md.write_text("\n".join(_with_kept(L, kept)) + "\n")
     print(f"wrote {out_md}")
     return 0
+
+
+def _kept_subsections(text: str) -> dict[str, list[str]]:
+    """Each "## " section's "###" subsections (their lines, up to the next "## " heading) of a
+    report, by the section's heading line."""
+    kept: dict[str, list[str]] = {}
+    section, keeping = None, False
+    for ln in text.splitlines():
+        if ln.startswith("## "):
+            section, keeping = ln, False
+        elif ln.startswith("### ") and section is not None:
+            keeping = True
+        if keeping:
+            kept.setdefault(section, []).append(ln)
+    for block in kept.values():  # blank lines between sections are the report's own
+        while block and not block[-1].strip():
+            block.pop()
+    return kept
+
+
+def _with_kept(lines: list[str], kept: dict[str, list[str]]) -> list[str]:
+    """`lines` with each kept subsection at the end of its section; a section no longer
+    generated is added at the end with its heading, so nothing written by hand is lost."""
+    out, section = [], None
+
+    def flush():
+        if section in kept:
+            out.extend([*kept.pop(section), ""])
+
+    for ln in lines:
+        if ln.startswith("## "):
+            flush()
+            section = ln
+        out.append(ln)
+    flush()
+    for heading, block in kept.items():
+        out.extend([heading, "", *block, ""])
+    return out
 
 
 def _plot_curves(curves: list[dict], path: pathlib.Path) -> None:

@@ -189,8 +189,8 @@ def test_report_variants_and_table3(tmp_path, repro):
     # The first directory's main run stays the main run (its 123,456 pushes in Table IV).
     assert row("| test1 | main |")[2] == "123,456"
     v = row("| main (packs) |")
-    assert v[1] == "packs 0.5, drop squares from 0.24 m" and v[3] == "999" and v[4] == "0.500"
-    assert v[7] == "0.250 / 0.700 / 0.650"
+    assert v[1:3] == ["1", "packs 0.5, drop squares from 0.24 m"]
+    assert v[4:7] == ["999", "actor", "0.500"] and v[9] == "0.250 / 0.700 / 0.650"
     # Table III: depth from depth_seed1 (not the gamma-0.5 run's 0.900), pushes and push limits.
     d = row("| depth | 1 |")
     assert d[3] == "0.700" and d[5] == "1,300" and d[6] == "4"
@@ -199,6 +199,68 @@ def test_report_variants_and_table3(tmp_path, repro):
     # The variant's curve is its own part: the learning curves plot reads it apart from main.
     _, curves, *_ = repro._load([str(first), str(second)])
     assert [c["part"] for c in curves] == ["main (packs)"]
+
+
+def test_report_seed_groups_and_critic_scored_rows(tmp_path, repro):
+    """Seed runs kept with their critics and a later directory's seed runs ("depth_seed1
+    (ctlB)", ...) are one group row per policy, mean +- std over the seeds, with a critic-scored
+    row from `eval_select`; a later directory's runs stay out of Table III."""
+    first = _results(tmp_path)
+    data = json.loads((first / "results.json").read_text())
+    base = data["runs"]["main"]
+    opt, ctl = tmp_path / "optA", tmp_path / "ctlB"
+    runs, plain = {}, {}
+    for seed, (c, cs) in enumerate([(0.6, 0.8), (0.8, 1.0)], start=1):
+        ev = {**base["eval"], "random": _metrics(c, 1.0, 0.2, 0.8, 50)}
+        sel = {**base["eval"], "test1": _metrics(cs, 0.9, 0.5, 0.5, 20)}
+        runs[f"depth_seed{seed}"] = {**base, "pushes": 1000 + seed, "eval": ev, "eval_select": sel}
+        plain[f"depth_seed{seed}"] = {**base, "pushes": 900, "eval": base["eval"]}
+    runs["rgb_seed1"] = {**base, "input": "rgb", "eval": base["eval"]}
+    args = {"train_pack_fraction": 0.5, "action_octaves": 4, "candidates": 64}
+    for d, rs, a in ((opt, runs, args), (ctl, plain, {})):
+        d.mkdir()
+        (d / "results.json").write_text(json.dumps({**data, "runs": rs, "args": a}))
+    md = tmp_path / "RESULTS.md"
+    assert repro.write_report([str(first), str(opt), str(ctl)], md) == 0
+    lines = md.read_text().splitlines()
+
+    def rows(prefix):
+        return [_row([ln], prefix) for ln in lines if ln.startswith(prefix)]
+
+    a = rows("| depth | 2 | packs")
+    assert [r[5] for r in a] == ["actor", "critic-scored, 64 candidates"]
+    assert a[0][2] == "packs 0.5, drop squares from 0.24 m, action octaves 4, 64 candidates"
+    assert a[0][4] == "1,001-1,002" and a[0][6] == "0.700 +- 0.141 (n=2)"
+    assert a[1][7] == "0.900 +- 0.141 (n=2) / 0.900 +- 0.000 (n=2)"
+    # The control kept no critics: an actor row alone, its own arrangements.
+    b = rows("| depth (ctlB) |")
+    assert [(r[1], r[2], r[4], r[5]) for r in b] == [
+        ("2", "packs 0, drop squares from 0.24 m", "900", "actor")
+    ]
+    # Table III's depth row is optA's two runs, not the four depth runs of optA and ctlB.
+    assert _row(lines, "| depth | 2 | 0.")[3] == "0.700 +- 0.141 (n=2)"
+
+
+def test_report_keeps_hand_written_subsections(tmp_path, repro):
+    """Regenerating the report keeps each "###" subsection written under a section, once, at
+    that section's end; a subsection whose section is gone comes back with its heading."""
+    res = _results(tmp_path)
+    md = tmp_path / "RESULTS.md"
+    assert repro.write_report([str(res)], md) == 0
+    lines = md.read_text().splitlines()
+    t4 = next(i for i, ln in enumerate(lines) if ln.startswith("## Table IV"))
+    nxt = next((i for i, ln in enumerate(lines) if i > t4 and ln.startswith("## ")), len(lines))
+    note = ["### Why Test 1 is hard", "", "Narrow peaks.", ""]
+    gone = ["## Table V: not generated", "", "### An old probe", "kept", ""]
+    md.write_text("\n".join(lines[:nxt] + note + lines[nxt:] + gone) + "\n")
+    for _ in range(2):  # idempotent
+        assert repro.write_report([str(res)], md) == 0
+        after = md.read_text().splitlines()
+        assert after.count("### Why Test 1 is hard") == 1 and after.count("### An old probe") == 1
+        t4 = next(i for i, ln in enumerate(after) if ln.startswith("## Table IV"))
+        nxt = next(i for i, ln in enumerate(after) if i > t4 and ln.startswith("## "))
+        assert after[nxt - 4 : nxt] == note
+        assert after[-5:] == ["## Table V: not generated", "", "### An old probe", "kept", ""]
 
 
 def test_report_bad_dir(tmp_path, repro, capsys):
