@@ -37,6 +37,8 @@ if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS
     # A jitted vmap of scanned mjx.step was seen to hang on small CPUs with this scheduler.
     os.environ["XLA_FLAGS"] += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
 
+from mjx_clutter.config import EnvConfig  # noqa: E402  (pure Python: jax comes later)
+
 INT_FIELDS = ("interval", "pushes", "decisions")
 CSV_FIELDS = [
     "interval",
@@ -79,6 +81,9 @@ class Args:
     pack_fraction: float = 0.0
     """Fraction of training resets that place random tight packs of touching blocks instead of a
     random drop (the kind of clutter of Test 1 and Test 2); 0 is the paper's protocol."""
+    decision_steps: int = EnvConfig.decision_steps
+    """Physics steps of one decision, a push or a grasp (5 ms each); the primitives keep their
+    waypoints at the same fractions of it."""
     workdir: str = "runs/default"
     """Directory for checkpoints, configs and logs."""
     checkpoint_every: int = 200
@@ -164,6 +169,7 @@ def configs(args: Args, hyper: dict):
         input=args.input,
         drop_region_min=args.drop_region_min,
         pack_fraction=args.pack_fraction,
+        decision_steps=args.decision_steps,
     )
     td3_cfg = TD3Config(
         num_envs=args.num_envs, total_pushes=args.pushes, seed=args.seed, gamma=args.gamma, **hyper

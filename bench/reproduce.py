@@ -50,6 +50,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from eval import PAPER, PAPER_TABLE1  # noqa: E402  (the paper's numbers: one copy, eval.py)
+from mjx_clutter.config import EnvConfig  # noqa: E402  (pure Python: jax comes later)
 
 PAPER_TABLE3 = {"rgb": (0.32, 0.76), "depth": (0.57, 0.94), "rgbd": (0.58, 0.92)}
 """The paper's Table III: (reward per step, completion) per input type."""
@@ -100,6 +101,9 @@ class Args:
     train_pack_fraction: float = 0.0
     """Fraction of training resets that place random tight packs of touching blocks instead of a
     random drop; evaluation never does (the paper's protocol)."""
+    decision_steps: int = EnvConfig.decision_steps
+    """Physics steps of one decision in training and in the runs' evaluation (5 ms each); the
+    baselines and Table I keep EnvConfig's."""
     steps_per_interval: int = 4
     """Decisions of every world per jitted training interval (one host read per interval)."""
     action_octaves: int = 0
@@ -408,7 +412,9 @@ def main(argv=None) -> int:
 
     try:  # the training env's and TD3 settings (each part sets its input), before any write
         train_env = EnvConfig(
-            drop_region_min=args.train_drop_region_min, pack_fraction=args.train_pack_fraction
+            drop_region_min=args.train_drop_region_min,
+            pack_fraction=args.train_pack_fraction,
+            decision_steps=args.decision_steps,
         )
         TD3Config(action_octaves=args.action_octaves, candidates=args.candidates)
     except ValueError as e:
