@@ -49,11 +49,11 @@ VARIANTS = {
     "iterations 6": {"iterations": 6},
     "contacts 48 + pairs 8": {"max_contact_points": 48, "max_geom_pairs": 8},
     "elliptic cone": {"cone": "elliptic"},
-    # The same 0.8 s decision (and 1 s settle) in half the steps.
-    "timestep 10 ms": {"timestep": 0.01, "decision_steps": 80, "settle_steps": 100},
+    # The same 0.8 s decision in half the steps.
+    "timestep 10 ms": {"timestep": 0.01, "decision_steps": 80},
 }
 """Variant name -> config fields that differ from the defaults."""
-ENV_FIELDS = ("decision_steps", "settle_steps")
+ENV_FIELDS = ("decision_steps",)
 """Override fields that are EnvConfig's; every other one is SceneConfig's."""
 
 

@@ -224,7 +224,9 @@ class EnvConfig:
     drop_height: float = 0.03
     """Height (m) of the lowest dropped block's centre; each further block is 0.045 m higher."""
     settle_steps: int = 200
-    """Physics steps that a fresh arrangement settles for before the first image."""
+    """Unused. A fresh arrangement settles for one decision (`decision_steps`, the gripper
+    parked), in `ClutterEnv.reset` and on a reset step alike, so that a world's arrangement k
+    is the same wherever it starts; the field stays so that saved configs load."""
     decision_steps: int = 160
     """Physics steps of one decision (a push or a grasp), the same for both (0.8 s at 5 ms)."""
     push_distance: float = 0.1

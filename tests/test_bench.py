@@ -313,7 +313,7 @@ def test_merge_keeps_batches_a_later_call_did_not_measure():
 def test_levers_variants_and_bad_input(capsys, bench_script):
     """bench/levers.py: every variant is a valid scene/env config differing from the defaults where
     it says (the reference and the noise floor: nowhere) and keeping the decision and settle
-    durations (0.8 s, 1 s); unknown variants exit 2 with one line."""
+    duration (0.8 s); unknown variants exit 2 with one line."""
     from mjx_clutter.config import EnvConfig
 
     lev = bench_script("levers")
@@ -324,7 +324,6 @@ def test_levers_variants_and_bad_input(capsys, bench_script):
         changed |= {k for k in lev.ENV_FIELDS if getattr(env, k) != getattr(base, k)}
         assert changed == set(ov) and ("," not in name), name
         assert env.decision_steps * scene.timestep == pytest.approx(0.8), name
-        assert env.settle_steps * scene.timestep == pytest.approx(1.0), name
     assert lev.VARIANTS["default"] == lev.VARIANTS["noise"] == {}
     args = lev.parse_args(["--variants", "ls_iterations 8"])
     assert args.variant_list == ["default", "ls_iterations 8"]  # the reference always runs
