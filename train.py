@@ -83,7 +83,9 @@ class Args:
     random drop (the kind of clutter of Test 1 and Test 2); 0 is the paper's protocol."""
     decision_steps: int = EnvConfig.decision_steps
     """Physics steps of one decision, a push or a grasp (5 ms each); the primitives keep their
-    waypoints at the same fractions of it."""
+    waypoints at the same fractions of it. Fewer is faster, but a reset step settles its drop
+    for as many steps: at 80, blocks of fresh drops still moved at up to 0.76 m/s at the first
+    image."""
     workdir: str = "runs/default"
     """Directory for checkpoints, configs and logs."""
     checkpoint_every: int = 200

@@ -103,7 +103,9 @@ class Args:
     random drop; evaluation never does (the paper's protocol)."""
     decision_steps: int = EnvConfig.decision_steps
     """Physics steps of one decision in training and in the runs' evaluation (5 ms each); the
-    baselines and Table I keep EnvConfig's."""
+    baselines and Table I keep EnvConfig's. Fewer is faster, but a reset step settles its drop
+    for as many steps: at 80, blocks of fresh drops still moved at up to 0.76 m/s at the first
+    image."""
     steps_per_interval: int = 4
     """Decisions of every world per jitted training interval (one host read per interval)."""
     action_octaves: int = 0
