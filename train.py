@@ -83,9 +83,12 @@ class Args:
     random drop (the kind of clutter of Test 1 and Test 2); 0 is the paper's protocol."""
     decision_steps: int = EnvConfig.decision_steps
     """Physics steps of one decision, a push or a grasp (5 ms each); the primitives keep their
-    waypoints at the same fractions of it. Fewer is faster, but a reset step settles its drop
-    for as many steps: at 80, blocks of fresh drops still moved at up to 0.76 m/s at the first
-    image."""
+    waypoints at the same fractions of it. Fewer is faster; a fresh drop still needs
+    about 160 steps to settle (see --settle-decisions)."""
+    settle_decisions: int = EnvConfig.settle_decisions
+    """Decisions' worth of physics a fresh drop settles for before its first image (the reset
+    step and settle steps after it, no decision of the episode): 2 with --decision-steps 80
+    settles as long as 1 with 160 (blocks end within 6 um of it)."""
     workdir: str = "runs/default"
     """Directory for checkpoints, configs and logs."""
     checkpoint_every: int = 200
@@ -172,6 +175,7 @@ def configs(args: Args, hyper: dict):
         drop_region_min=args.drop_region_min,
         pack_fraction=args.pack_fraction,
         decision_steps=args.decision_steps,
+        settle_decisions=args.settle_decisions,
     )
     td3_cfg = TD3Config(
         num_envs=args.num_envs, total_pushes=args.pushes, seed=args.seed, gamma=args.gamma, **hyper

@@ -103,9 +103,12 @@ class Args:
     random drop; evaluation never does (the paper's protocol)."""
     decision_steps: int = EnvConfig.decision_steps
     """Physics steps of one decision in training and in the runs' evaluation (5 ms each); the
-    baselines and Table I keep EnvConfig's. Fewer is faster, but a reset step settles its drop
-    for as many steps: at 80, blocks of fresh drops still moved at up to 0.76 m/s at the first
-    image."""
+    baselines and Table I keep EnvConfig's. Fewer is faster; a fresh drop still needs
+    about 160 steps to settle (see --settle-decisions)."""
+    settle_decisions: int = EnvConfig.settle_decisions
+    """Decisions' worth of physics a fresh drop settles for before its first image (the reset
+    step and settle steps after it, no decision of the episode): 2 with --decision-steps 80
+    settles as long as 1 with 160 (blocks end within 6 um of it)."""
     steps_per_interval: int = 4
     """Decisions of every world per jitted training interval (one host read per interval)."""
     action_octaves: int = 0
@@ -223,10 +226,11 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
     windows = [collections.deque() for _ in range(n_runs)]
     # The target crossing counts only episodes that began after the policy took over: the first
     # intervals end the short (mostly cleared) episodes of the start first, and warm-up episodes
-    # are random pushes. An episode lasts at most max_decisions + 1 decisions (its reset step).
+    # are random pushes. An episode lasts at most max_decisions + settle_decisions steps (its
+    # reset step and settle steps).
     policy_windows = [collections.deque() for _ in range(n_runs)]
     policy_from = [None] * n_runs  # interval at whose end the warm-up was over
-    ep_len = env.cfg.max_decisions + 1
+    ep_len = env.cfg.max_decisions + env.cfg.settle_decisions
     summary = [
         {"gamma": float(g), "crossed_target_s": None, "target": args.target,
          "target_window": args.window}
@@ -417,6 +421,7 @@ def main(argv=None) -> int:
             drop_region_min=args.train_drop_region_min,
             pack_fraction=args.train_pack_fraction,
             decision_steps=args.decision_steps,
+            settle_decisions=args.settle_decisions,
         )
         TD3Config(action_octaves=args.action_octaves, candidates=args.candidates)
     except ValueError as e:

@@ -229,6 +229,11 @@ class EnvConfig:
     is the same wherever it starts; the field stays so that saved configs load."""
     decision_steps: int = 160
     """Physics steps of one decision (a push or a grasp), the same for both (0.8 s at 5 ms)."""
+    settle_decisions: int = 1
+    """Decisions' worth of physics (`decision_steps` each, the gripper parked) that a fresh
+    arrangement settles for before its first image: the reset step and settle_decisions - 1
+    settle steps after it, none of them a decision of the episode. A drop needs about 0.8 s to
+    come to rest (blocks fall from up to 0.35 m): one 160-step decision, or two of 80."""
     push_distance: float = 0.1
     """Length (m) of the straight push stroke."""
     push_zone: float = 0.6
@@ -271,7 +276,13 @@ class EnvConfig:
             f"need 1 <= min_blocks <= max_blocks <= n_blocks ({self.scene.n_blocks})",
         )
         _require(self.input in ("depth", "rgb", "rgbd"), "input", "must be depth, rgb or rgbd")
-        for name in ("settle_steps", "decision_steps", "max_pushes", "max_decisions"):
+        for name in (
+            "settle_steps",
+            "decision_steps",
+            "settle_decisions",
+            "max_pushes",
+            "max_decisions",
+        ):
             _require(getattr(self, name) >= 1, name, "must be >= 1")
         for name in ("push_distance", "push_zone", "drop_region", "hover_height", "lift_height"):
             _require(getattr(self, name) > 0, name, "must be positive")

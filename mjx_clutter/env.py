@@ -5,8 +5,11 @@ One `step` is one decision. If the detector found a grasp on the current image a
 otherwise it pushes with the action. `info["is_push"]` tells which, so a learner stores only push
 transitions. The step after an episode ends is a reset step: a fresh arrangement is dropped and
 settles for one decision's physics while the gripper is parked (`is_push` False, reward 0); so
-resets cost one rollout like any decision and need no second branch. (brax's AutoResetWrapper
-would replay the episode's first state instead of drawing a new one; it is not needed.)
+resets cost one rollout like any decision and need no second branch. With `settle_decisions` > 1
+the reset step is followed by that many - 1 settle steps of the same kind (the drop goes on
+settling; nothing is dropped again), so short decisions can keep a drop's full settle.
+(brax's AutoResetWrapper would replay the episode's first state instead of drawing a new one; it
+is not needed.)
 
 Push reward (the paper): 1 if a grasp is detected on the image after the push; else 0.5 if more
 than `change_fraction` of the 84x84 pixels changed height by more than `change_threshold` (m);
@@ -144,14 +147,20 @@ class ClutterEnv(Env):
         )
 
     def reset(self, rng: jax.Array) -> State:
-        """A fresh, settled arrangement (one decision of physics) and its first image."""
-        return self.step(self.init_state(rng), jnp.zeros(4))
+        """A fresh, settled arrangement (`settle_decisions` decisions of physics) and its first
+        image."""
+        state = self.step(self.init_state(rng), jnp.zeros(4))
+        for _ in range(self.cfg.settle_decisions - 1):
+            state = self.step(state, jnp.zeros(4))
+        return state
 
     def step(self, state: State, action: jax.Array) -> State:
         """One decision (push, grasp, or the reset step after an episode ended)."""
         cfg, lay = self.cfg, self.layout
         info = state.info
         needs_reset = info["needs_reset"]
+        # A reset step or one of the settle steps after it: the drop settles, nothing is decided.
+        settling = _settling(info)
         # Arrangement k of a world comes from its own key and k alone, so the same seed gives
         # the same arrangements whatever the actions (and policies compare on equal ground).
         # A world's episodes are episode_index, + episode_stride, ...: evaluation numbers the
@@ -220,19 +229,19 @@ class ClutterEnv(Env):
         removed = keep("removed") + jnp.sum(lifted)
         # A block that falls off while a fresh drop settles was never in play: the episode is
         # the blocks left on the table after the settle (n_blocks), and nothing is lost.
-        n_lost = keep("lost") + jnp.where(needs_reset, 0, jnp.sum(lost))
+        n_lost = keep("lost") + jnp.where(settling, 0, jnp.sum(lost))
         total_reward = jnp.where(needs_reset, 0.0, info["total_reward"]) + reward
         failed = jnp.where(
             do_grasp,
             jnp.where(success, 0, info["failed_in_row"] + 1),
             jnp.where(do_push, 0, keep("failed_in_row")),
         )
-        n_blocks = jnp.where(needs_reset, jnp.sum(active), info["n_blocks"])
+        n_blocks = jnp.where(settling, jnp.sum(active), info["n_blocks"])
         clear = ~jnp.any(active)
         # A drop whose every block fell off while settling ends at its reset step, uncleared
         # (the next step draws again), so no decision is taken on an empty table.
-        done = (needs_reset & clear) | (
-            ~needs_reset
+        done = (settling & clear) | (
+            ~settling
             & (
                 clear
                 | (pushes >= cfg.max_pushes)
@@ -241,7 +250,12 @@ class ClutterEnv(Env):
                 | (wants_push & info["grasp_only"])
             )
         )
-        cleared = clear & (n_lost == 0) & ~invalid & ~needs_reset
+        cleared = clear & (n_lost == 0) & ~invalid & ~settling
+        settle_left = jnp.where(
+            done,
+            0,
+            jnp.where(needs_reset, cfg.settle_decisions - 1, info["settle_left"] - settling),
+        )
         episode = {
             "cleared": cleared.astype(jnp.float32),
             "pushes": pushes,
@@ -271,6 +285,7 @@ class ClutterEnv(Env):
             "grasp": new_g,
             "active": active,
             "needs_reset": done,
+            "settle_left": settle_left.astype(jnp.int32),
             "failed_in_row": failed.astype(jnp.int32),
             "pushes": pushes.astype(jnp.int32),
             "decisions": decisions.astype(jnp.int32),
@@ -303,18 +318,18 @@ class ClutterEnv(Env):
 
         A grasp where the current image has one and fewer than `max_failed_grasps` grasps failed
         in a row; else a push with `action` f32[4] (none in grasp-only mode); the gripper parks
-        on a reset step. Chosen per world without a branch.
+        on a reset step and the settle steps after it. Chosen per world without a branch.
 
         Returns:
           (primitives.Schedule, do_push bool[], do_grasp bool[], wants_push bool[]); wants_push
           is a push that grasp-only mode refused.
         """
         cfg = self.cfg
-        needs_reset = info["needs_reset"]
+        settling = _settling(info)
         g = info["grasp"]
         can_grasp = g.found & (info["failed_in_row"] < cfg.max_failed_grasps)
-        do_grasp = ~needs_reset & can_grasp
-        wants_push = ~needs_reset & ~can_grasp
+        do_grasp = ~settling & can_grasp
+        wants_push = ~settling & ~can_grasp
         # A grasp-only policy never pushes: where it would have to, the episode ends uncleared.
         do_push = wants_push & ~info["grasp_only"]
         height = info["height"]
@@ -351,6 +366,7 @@ class ClutterEnv(Env):
             "grasp": g,
             "active": jnp.zeros(self.layout.n_blocks, bool),
             "needs_reset": jnp.ones((), bool),
+            "settle_left": z,
             "failed_in_row": z,
             "pushes": z,
             "decisions": z,
@@ -408,6 +424,11 @@ class ClutterEnv(Env):
         if self.cfg.input == "rgb":
             return rgb84
         return jnp.concatenate([rgb84, h84[..., None]], axis=-1)
+
+
+def _settling(info: dict) -> jax.Array:
+    """bool[]: the next step is a reset step or a settle step after one (no decision)."""
+    return info["needs_reset"] | (info["settle_left"] > 0)
 
 
 class BatchedEnv(Env):

@@ -140,8 +140,8 @@ def run_episodes(
     # compile of the whole step.
     dev = jax.devices()[0]
     state = jax.device_put(state, dev)
-    # Every episode takes at most max_decisions decisions and one reset step.
-    for _ in range(rounds * (env.cfg.max_decisions + 1) + 1):
+    # Every episode takes at most max_decisions decisions, its reset step and settle steps.
+    for _ in range(rounds * (env.cfg.max_decisions + env.cfg.settle_decisions) + 1):
         rng, r = jax.random.split(rng)
         action = random_actions(r) if policy is None else policy(state.obs, r)
         prev = state

@@ -161,6 +161,36 @@ def test_rules_failures_push_limit_and_invalid_state(sim):
     assert np.isfinite(np_(s.pipeline_state.qvel)).all() and np.isfinite(np_(s.obs)).all()
 
 
+def test_settle_steps_take_no_decision(sim):
+    """A settle step (settle_decisions > 1: `settle_left` > 0 after a reset step) parks the
+    gripper whatever the action, counts no decision, and a block that leaves the table during
+    it was never in play (not lost; a table left empty ends the episode uncleared)."""
+    env, step, init = sim
+    s = init([[CUBE(0.05, -0.03)], [CUBE(-0.05, 0.05)], [CUBE(0.0, 0.06)], [CUBE(0.06, 0.0)]])
+    s = step(s, jnp.zeros((N, 4)))  # reset step (settle_decisions 1: no settle step follows)
+    assert np_(s.info["settle_left"]).tolist() == [0] * N
+    assert np_(s.info["grasp"].found).all()
+    # Worlds 0 and 1 settle once more; world 0's cube is sent sliding off the table meanwhile.
+    vadr = int(env.layout.block_vadr[0])
+    ps = s.pipeline_state
+    s = s.replace(
+        pipeline_state=ps.replace(qvel=ps.qvel.at[0, vadr].set(4.0)),
+        info={**s.info, "settle_left": jnp.array([1, 1, 0, 0], jnp.int32)},
+    )
+    s = step(s, jnp.zeros((N, 4)))
+    i = s.info
+    assert np_(i["is_grasp"]).tolist() == [False, False, True, True]
+    assert not np_(i["is_push"]).any() and np_(i["decisions"]).tolist() == [0, 0, 1, 1]
+    assert np_(i["settle_left"]).tolist() == [0] * N
+    assert np_(s.done).tolist() == [1, 0, 1, 1]  # 0: its table emptied while settling
+    ep = {k: np_(v) for k, v in i["episode"].items()}
+    assert ep["cleared"].tolist() == [0, 0, 1, 1] and ep["lost"][0] == 0
+    assert np_(i["lost"])[0] == 0 and np_(i["n_blocks"])[:2].tolist() == [0, 1]
+    s = step(s, jnp.zeros((N, 4)))  # world 1's first decision: its grasp
+    assert np_(s.info["is_grasp"])[1] and np_(s.info["grasp_success"])[1]
+    assert np_(s.done)[1] == 1 and np_(s.info["episode"]["decisions"])[1] == 1
+
+
 def test_fixed_layouts_need_pushes(sim):
     env, step, init = sim
     from mjx_clutter import scene

@@ -78,6 +78,7 @@ def rows(workdir):
         (["--drop-region-min", "0.3"], "drop_region_min"),
         (["--pack-fraction", "-0.1"], "pack_fraction"),
         (["--decision-steps", "0"], "decision_steps"),
+        (["--settle-decisions", "0"], "settle_decisions"),
         (["--resume"], "no checkpoint"),
     ],
 )
