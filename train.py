@@ -37,7 +37,8 @@ if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS
     # A jitted vmap of scanned mjx.step was seen to hang on small CPUs with this scheduler.
     os.environ["XLA_FLAGS"] += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
 
-from mjx_clutter.config import EnvConfig  # noqa: E402  (pure Python: jax comes later)
+# Pure Python (no jax yet), so imported here.
+from mjx_clutter.config import EnvConfig, TD3Config, dumps, field_docs, from_dict  # noqa: E402
 
 INT_FIELDS = ("interval", "pushes", "decisions")
 CSV_FIELDS = [
@@ -124,7 +125,6 @@ CPU_DEFAULTS = {"buffer_size": 20_000}  # 20k depth transitions: about 0.56 GB
 
 def parse(argv=None) -> tuple[Args, dict]:
     """(run arguments, TD3 hyperparameters given as flags) from the command line."""
-    from mjx_clutter.config import TD3Config, field_docs
 
     p = argparse.ArgumentParser(
         description=__doc__.split("\n")[0],
@@ -167,7 +167,6 @@ def fail(msg: str) -> int:
 
 def configs(args: Args, hyper: dict):
     """EnvConfig and TD3Config for fresh arguments (ValueError on bad values)."""
-    from mjx_clutter.config import EnvConfig, TD3Config
 
     env_cfg = EnvConfig(
         scenario=args.scenario,
@@ -203,7 +202,6 @@ def main(argv=None) -> int:
     sharding.maybe_initialize_distributed()
 
     from mjx_clutter import checkpoint as ckpt
-    from mjx_clutter.config import EnvConfig, TD3Config, dumps, from_dict
 
     # Configs: fresh from flags, or the run's own when resuming. Nothing is written until every
     # check has passed.

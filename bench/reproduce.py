@@ -50,7 +50,9 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from eval import PAPER, PAPER_TABLE1  # noqa: E402  (the paper's numbers: one copy, eval.py)
-from mjx_clutter.config import EnvConfig  # noqa: E402  (pure Python: jax comes later)
+
+# Pure Python (no jax yet), so imported here.
+from mjx_clutter.config import EnvConfig, TD3Config, field_docs, from_dict, to_dict  # noqa: E402
 
 PAPER_TABLE3 = {"rgb": (0.32, 0.76), "depth": (0.57, 0.94), "rgbd": (0.58, 0.92)}
 """The paper's Table III: (reward per step, completion) per input type."""
@@ -151,8 +153,6 @@ def parse(argv=None) -> tuple[Args, tuple[list[str] | None, pathlib.Path]]:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=__doc__.split("\n", 2)[2],
     )
-    from mjx_clutter.config import field_docs
-
     docs = field_docs(Args)
     for f in dataclasses.fields(Args):
         flag = "--" + f.name.replace("_", "-")
@@ -414,7 +414,6 @@ def main(argv=None) -> int:
         return fail("--worlds, --sweep-worlds, --seeds and --window must be >= 1")
     if args.seconds <= 0 or args.sweep_seconds <= 0 or args.deadline <= 0:
         return fail("--seconds, --sweep-seconds and --deadline must be > 0")
-    from mjx_clutter.config import EnvConfig, TD3Config
 
     try:  # the training env's and TD3 settings (each part sets its input), before any write
         train_env = EnvConfig(
@@ -442,7 +441,6 @@ def main(argv=None) -> int:
         return 0
 
     from mjx_clutter import checkpoint as ckpt
-    from mjx_clutter.config import TD3Config, to_dict
 
     small = dict(trunk_channels=(8, 16), hidden=32, batch_size=16) if args.quick else {}
 
@@ -603,7 +601,6 @@ def evaluate_saved(out: pathlib.Path, results: dict, args: Args) -> None:
 
 def _env_cfg_of(policy_dir: pathlib.Path):
     from mjx_clutter import checkpoint as ckpt
-    from mjx_clutter.config import EnvConfig, from_dict
 
     return from_dict(EnvConfig, json.loads((policy_dir / ckpt.ENV_CONFIG_FILE).read_text()))
 
