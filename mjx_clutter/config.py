@@ -181,6 +181,12 @@ class GraspConfig:
     max_hull_vertices: int = 64
     """Static cap on convex-hull vertices (count) per region; block scenes have at most about 25.
     A region with more is never a grasp candidate (its hull_ok is False)."""
+    max_hull_candidates: int = 96
+    """Static cap on the rows (count) per hull chain that pass the hull's local pre-filter (the
+    vertices of the chain cut into 16-row blocks; at least 2 a block, 36 for a region 288 rows
+    tall). Block scenes need at most about 60 (600 random scenes, 1-8 blocks, blobs). A region
+    with more is never a grasp candidate (its hull_ok is False), like one over
+    max_hull_vertices."""
 
     def __post_init__(self) -> None:
         _require(self.height_threshold > 0, "height_threshold", "must be positive")
@@ -192,6 +198,7 @@ class GraspConfig:
         _require(self.square_tol_px >= 0, "square_tol_px", "must be >= 0")
         _require(self.label_iters >= 1, "label_iters", "must be >= 1")
         _require(self.max_hull_vertices >= 3, "max_hull_vertices", "must be >= 3")
+        _require(self.max_hull_candidates >= 3, "max_hull_candidates", "must be >= 3")
 
 
 @dataclass(frozen=True)

@@ -252,31 +252,70 @@ def label_components(
 # Convex hull and minimum-area rectangle of each region.
 
 
-def _chain_vertices(x: jnp.ndarray, ok: jnp.ndarray, inv: jnp.ndarray) -> jnp.ndarray:
-    """Strict vertices of the convex minorant of points (x_r, r) over rows r where ok.
+# Rows per block of the hull's local pre-filter (16 was fastest of 8, 16, 32 on a CPU).
+HULL_BLOCK_ROWS = 16
 
-    Row r is a vertex iff max_{a<r} s(a, r) < min_{b>r} s(r, b), s(a, b) = (x_b - x_a) / (b - a)
-    the slope dx/dy (a supporting line through it exists and it is not inside a straight run).
-    Slopes of small integers in float32 are safe to compare: distinct ones differ by at least
-    1 / 287^2 relative, far above rounding; equal ones (collinear points) may come out unequal
-    and keep a harmless extra vertex.
+
+def _strict_vertices(x: jnp.ndarray, y: jnp.ndarray, ok: jnp.ndarray) -> jnp.ndarray:
+    """Strict vertices of the convex minorant of the points (x_i, y_i) where ok (last axis).
+
+    Point r is a vertex iff max_{a<r} s(a, r) < min_{b>r} s(r, b), s(a, b) = (x_b - x_a) /
+    (y_b - y_a) the slope dx/dy (a supporting line through it exists and it is not inside a
+    straight run); a < b are positions along the axis, where y must increase. Slopes of small
+    integers are compared after one correctly rounded division each, so collinear points give
+    equal slopes and are not vertices; distinct slopes differ by at least 1 / 287^2 relative.
 
     Args:
-      x: f32[K, H] chain abscissae; ok: bool[K, H]; inv: f32[H, H], 1 / (b - a) for a < b else 0.
+      x, y: f32[..., N] abscissae (pixels) and rows (pixels); ok: bool[..., N].
     Returns:
-      bool[K, H].
+      bool[..., N].
     """
-    hh = x.shape[-1]
-    r = jnp.arange(hh)
-    # Both reductions run along the last axis over their own (never materialised) pair terms:
-    # one shared [K, H, H] product reduced along two axes would be written to memory.
-    before = (r[None, :] < r[:, None])[None] & ok[:, None, :]  # [k, r, a]: a < r
-    t_in = (x[:, :, None] - x[:, None, :]) * inv.T[None]  # [k, r, a] = s(a, r)
-    incoming = jnp.max(jnp.where(before, t_in, -jnp.inf), axis=2)
-    after = (r[None, :] > r[:, None])[None] & ok[:, None, :]  # [k, r, b]: b > r
-    t_out = (x[:, None, :] - x[:, :, None]) * inv[None]  # [k, r, b] = s(r, b)
-    outgoing = jnp.min(jnp.where(after, t_out, jnp.inf), axis=2)
+    n = x.shape[-1]
+    i = jnp.arange(n)
+    # Both reductions run along the last axis over their own (never materialised) pair terms.
+    before = (i[None, :] < i[:, None]) & ok[..., None, :]  # [..., r, a]: a < r
+    dy_in = jnp.where(before, y[..., :, None] - y[..., None, :], 1.0)
+    incoming = jnp.max(jnp.where(before, (x[..., :, None] - x[..., None, :]) / dy_in, -jnp.inf), -1)
+    after = (i[None, :] > i[:, None]) & ok[..., None, :]  # [..., r, b]: b > r
+    dy_out = jnp.where(after, y[..., None, :] - y[..., :, None], 1.0)
+    outgoing = jnp.min(jnp.where(after, (x[..., None, :] - x[..., :, None]) / dy_out, jnp.inf), -1)
     return ok & (incoming < outgoing)
+
+
+def _chain_vertices(x: jnp.ndarray, ok: jnp.ndarray, cap: int):
+    """Strict vertices of the convex minorant of points (x_r, r) over rows r where ok.
+
+    Testing every row against every other costs H^2 pair terms a region. A vertex of the whole
+    chain is a vertex of the chain cut to its block of HULL_BLOCK_ROWS rows (fewer partners can
+    only loosen the test), and the rows that are not lie on or above their block's minorant,
+    so the chain's minorant is that of the block vertices alone: those (a few a block for block
+    tops) are compacted to `cap` slots in row order and tested against each other.
+
+    Args:
+      x: f32[K, H] chain abscissae (pixels); ok: bool[K, H]; cap: static slot count.
+    Returns:
+      x f32[K, cap], rows f32[K, cap] (compacted block vertices, in row order), vertex
+      bool[K, cap], n_cand i32[K] (block vertices found; more than cap loses some, so the caller
+      must not trust the chain).
+    """
+    kk, hh = x.shape
+    s = HULL_BLOCK_ROWS
+    nb = -(-hh // s)
+    pad = nb * s - hh
+    rows = jnp.arange(nb * s, dtype=jnp.float32)
+    xb = jnp.pad(x, ((0, 0), (0, pad))).reshape(kk, nb, s)
+    okb = jnp.pad(ok, ((0, 0), (0, pad))).reshape(kk, nb, s)
+    cand = _strict_vertices(xb, rows.reshape(nb, s), okb).reshape(kk, nb * s)[:, :hh]
+    n_cand = jnp.sum(cand, axis=1).astype(jnp.int32)
+    pos = jnp.where(cand, jnp.cumsum(cand, axis=1) - 1, cap)
+
+    def compact(p, v, fill):
+        return jnp.full(cap, fill, v.dtype).at[p].set(v, mode="drop")
+
+    xc = jax.vmap(compact, (0, 0, None))(pos, x, 0.0)
+    rc = jax.vmap(compact, (0, None, None))(pos, rows[:hh], 0.0)
+    okc = jnp.arange(cap)[None, :] < n_cand[:, None]
+    return xc, rc, _strict_vertices(xc, rc, okc), n_cand
 
 
 def _min_area_rect(verts: jnp.ndarray, nv: jnp.ndarray):
@@ -468,7 +507,7 @@ def _row_extremes(slot, start, end, k):
     return xmin.reshape(k, hh), xmax.reshape(k, hh)
 
 
-def _hull(xmin, xmax, vmax):
+def _hull(xmin, xmax, vmax, cap):
     """Convex hull of the row extremes of each region, compacted to vmax vertices.
 
     The hull's left boundary is the convex minorant of the left ends, its right boundary the
@@ -477,23 +516,18 @@ def _hull(xmin, xmax, vmax):
     Returns:
       verts f32[K, vmax, 2] (x, y) in cyclic order (left chain top to bottom, then right chain
       bottom to top), n_hull i32[K] (vertices found, may exceed vmax: then only the first vmax
-      are kept).
+      are kept; at least vmax + 1 where a chain had more than `cap` block vertices).
     """
-    hh = xmin.shape[1]
-    rows = jnp.arange(hh, dtype=jnp.int32)
     row_ok = xmin <= xmax
-    d = rows[None, :] - rows[:, None]
-    inv = jnp.where(d > 0, 1.0 / jnp.maximum(d, 1).astype(jnp.float32), 0.0)
-    xl = xmin.astype(jnp.float32)
-    xr = xmax.astype(jnp.float32)
-    vl = _chain_vertices(xl, row_ok, inv)
-    vr = _chain_vertices(-xr, row_ok, inv)
-    rf = rows.astype(jnp.float32)
-    px = jnp.concatenate([xl, xr[:, ::-1]], axis=1)  # [K, 2H]
-    py = jnp.broadcast_to(jnp.concatenate([rf, rf[::-1]])[None, :], px.shape)
+    xl, yl, vl, nl = _chain_vertices(xmin.astype(jnp.float32), row_ok, cap)
+    xr, yr, vr, nr = _chain_vertices(-xmax.astype(jnp.float32), row_ok, cap)
+    px = jnp.concatenate([xl, -xr[:, ::-1]], axis=1)  # [K, 2 cap]
+    py = jnp.concatenate([yl, yr[:, ::-1]], axis=1)
     flag = jnp.concatenate([vl, vr[:, ::-1]], axis=1)
     pos = jnp.cumsum(flag, axis=1) - 1
     n_hull = jnp.sum(flag, axis=1).astype(jnp.int32)
+    # A chain with more block vertices than slots lost some: its hull is not to be trusted.
+    n_hull = jnp.where((nl > cap) | (nr > cap), jnp.maximum(n_hull, vmax + 1), n_hull)
     tgt = jnp.where(flag & (pos < vmax), pos, vmax)
     pts = jnp.stack([px, py], axis=-1)
     verts = jax.vmap(lambda t, p: jnp.zeros((vmax, 2), jnp.float32).at[t].set(p, mode="drop"))(
@@ -526,7 +560,7 @@ def find_regions(height: jnp.ndarray, cfg: GraspConfig) -> tuple[Regions, jnp.nd
     top = jnp.argmax(row_ok, axis=1)
     root = jnp.where(present, top * ww + jnp.take_along_axis(xmin, top[:, None], 1)[:, 0], -1)
 
-    verts, n_hull = _hull(xmin, xmax, vmax)
+    verts, n_hull = _hull(xmin, xmax, vmax, cfg.max_hull_candidates)
     hull_ok = present & (n_hull <= vmax)
     cen, u, su, sn = _min_area_rect(verts, jnp.minimum(n_hull, vmax))
 

@@ -382,6 +382,15 @@ def disc(radius):
     return np.where((xx - 143.5) ** 2 + (yy - 143.5) ** 2 <= radius**2, TOP, 0.0)
 
 
+def scalloped():
+    """One region 288 rows tall whose left edge is a parabola in every 16-row block: each row is
+    a vertex of its block's chain (288 block vertices), the hull itself has 10."""
+    r = np.arange(RES)
+    left = np.rint(10 + ((r % 16) - 7.5) ** 2 / 4).astype(int)
+    cols = np.arange(RES)[None, :]
+    return np.where((cols >= left[:, None]) & (cols <= 150), TOP, 0.0)
+
+
 def hard_shapes():
     """Worst cases for label propagation: long 1-px paths, spirals, percolation noise."""
     rng = np.random.default_rng(7)
@@ -415,6 +424,7 @@ def small_set(run):
         "hemmed_equal": hemmed(LONG, TOP),
         "overflow": overflow_squares()[0],
         "disc": disc(140.0),
+        "scalloped": scalloped(),
         "small_cube_corner": one_block(CUBE, 0.2, 30.0, 30.0),
         "hemmed_wide": hemmed((50.0, 45.0), 2 * TOP),  # a 45 px-wide stack beside the low block
         "cube_hemmed": cube_hemmed(),
@@ -500,6 +510,25 @@ def test_hull_overflow_is_not_a_candidate(small_set, cfg):
     assert not g.regions.candidate[0] and not g.found
     g = small_set["small_cube_corner"][0]
     assert g.regions.hull_ok[0] and g.found
+
+
+def test_hull_candidate_overflow(small_set, cfg):
+    """A chain with more block vertices than max_hull_candidates is not trusted; with room for
+    them all the same region's rectangle is OpenCV's."""
+    g = small_set["scalloped"][0]
+    assert not g.regions.hull_ok[0] and g.regions.n_hull[0] > cfg.max_hull_vertices
+    assert not g.found
+    wide = dataclasses.replace(cfg, max_hull_candidates=RES)
+    h = scalloped().astype(np.float32)
+    g = jax.tree.map(np.asarray, jax.jit(lambda m: detect(m, wide))(jnp.asarray(h)))
+    mask = h > cfg.height_threshold
+    ys, xs = np.nonzero(mask)
+    n_cv = len(cv2.convexHull(np.stack([xs, ys], 1).astype(np.int32)))
+    assert g.regions.hull_ok[0] and g.regions.n_hull[0] == n_cv
+    cen, short, long_, _ = cv_rect(mask)
+    assert np.linalg.norm(cen - g.regions.center[0]) <= 1.0
+    assert abs(short - (g.regions.width[0] - 1.0)) <= 1.0
+    assert abs(long_ - (g.regions.length[0] - 1.0)) <= 1.0
 
 
 # --------------------------------------------------------------------------------------------
