@@ -7,7 +7,8 @@ Pipeline on one height map (metres above the table), all shapes fixed, no host c
    `lax.while_loop` with a static round cap (`label_components`);
 3. keep at most `max_regions` regions, the largest by pixel count;
 4. per region, the leftmost and rightmost pixel of every row (they contain every hull vertex), the
-   convex hull of those points by an exact slope test, and the minimum-area rectangle of the hull
+   convex hull of those points by an exact slope test (within 16-row blocks first, then among the
+   blocks' vertices: `_chain_vertices`), and the minimum-area rectangle of the hull
    by rotating calipers over the hull edges (equivalent to
    `cv2.minAreaRect(cv2.convexHull(points))`, points the (column, row) of the region's pixels);
 5. the grasp line crosses the rectangle's short side through its centre; validity of the fingertip
