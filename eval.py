@@ -16,14 +16,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import pathlib
 import sys
 
-os.environ.setdefault("XLA_FLAGS", "")
-if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS"]:
-    # A jitted vmap of scanned mjx.step was seen to hang on small CPUs with this scheduler.
-    os.environ["XLA_FLAGS"] += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
+import mjx_clutter  # noqa: F401  (before jax starts: sets XLA's CPU scheduler flag)
 
 PAPER = {
     "random": {"completion": 0.94, "reward_per_step": 0.57, "episodes": 50},

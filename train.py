@@ -26,16 +26,10 @@ import argparse
 import csv
 import dataclasses
 import json
-import os
 import pathlib
 import sys
 import time
 from collections import deque
-
-os.environ.setdefault("XLA_FLAGS", "")
-if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS"]:
-    # A jitted vmap of scanned mjx.step was seen to hang on small CPUs with this scheduler.
-    os.environ["XLA_FLAGS"] += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
 
 # Pure Python (no jax yet), so imported here.
 from mjx_clutter.config import EnvConfig, TD3Config, dumps, field_docs, from_dict  # noqa: E402

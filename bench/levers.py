@@ -23,14 +23,8 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
 import pathlib
 import sys
-
-os.environ.setdefault("XLA_FLAGS", "")
-if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS"]:
-    # A jitted vmap of lax.scan(mjx.step) was seen to hang on small CPUs without this.
-    os.environ["XLA_FLAGS"] += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -40,6 +34,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import run as bench_run  # noqa: E402  (bench/run.py: the settled scenes and the physics call)
+
+import mjx_clutter  # noqa: E402, F401  (before jax starts: sets XLA's CPU scheduler flag)
 
 VARIANTS = {
     "default": {},

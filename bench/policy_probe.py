@@ -32,22 +32,17 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import pathlib
 import sys
 import time
 
 import numpy as np
 
-# Before jax is imported: on small CPUs the concurrency-optimised scheduler was seen to hang a
-# jitted vmap of the physics scan (as in train.py and eval.py).
-os.environ.setdefault("XLA_FLAGS", "")
-if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS"]:
-    os.environ["XLA_FLAGS"] += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
-
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+import mjx_clutter  # noqa: E402, F401  (before jax starts: sets XLA's CPU scheduler flag)
 
 
 @dataclasses.dataclass

@@ -34,17 +34,12 @@ import dataclasses
 import datetime
 import json
 import math
-import os
 import pathlib
 import shutil
 import sys
 import time
 
 T_LAUNCH = time.perf_counter()  # "from launch": jax is imported later, inside main
-
-os.environ.setdefault("XLA_FLAGS", "")
-if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS"]:
-    os.environ["XLA_FLAGS"] += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))

@@ -44,11 +44,6 @@ import sys
 import time
 import traceback
 
-os.environ.setdefault("XLA_FLAGS", "")
-if "xla_cpu_enable_concurrency_optimized_scheduler" not in os.environ["XLA_FLAGS"]:
-    # A jitted vmap of lax.scan(mjx.step) was seen to hang on small CPUs without this.
-    os.environ["XLA_FLAGS"] += " --xla_cpu_enable_concurrency_optimized_scheduler=false"
-
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
@@ -58,6 +53,8 @@ import bench_report  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+
+import mjx_clutter  # noqa: E402, F401  (before jax starts: sets XLA's CPU scheduler flag)
 
 STAGES = ("physics", "env", "detect", "policy", "depth", "cleanrl", "train")
 """All stages, in the order they run: the env stage right after physics so that the process's
