@@ -78,6 +78,21 @@ def parse(argv=None) -> argparse.Namespace:
         "the evaluation protocol, whatever the checkpoint was trained on)",
     )
     p.add_argument(
+        "--decision-steps",
+        type=int,
+        default=None,
+        help="physics steps of one decision (5 ms each; default: the checkpoint's, else "
+        "EnvConfig's 160)",
+    )
+    p.add_argument(
+        "--settle-decisions",
+        type=int,
+        default=None,
+        help="decisions' worth of physics a fresh drop settles for before its first image "
+        "(default: the checkpoint's, else EnvConfig's 1; 2 with --decision-steps 80 settles as "
+        "long as 1 with 160)",
+    )
+    p.add_argument(
         "--num-envs",
         type=int,
         default=None,
@@ -176,8 +191,16 @@ def main(argv=None) -> int:
             env_cfg = dataclasses.replace(
                 env_cfg, grasp=dataclasses.replace(env_cfg.grasp, mode=args.grasp_mode)
             )
+        timing = {
+            k: v
+            for k, v in (
+                ("decision_steps", args.decision_steps),
+                ("settle_decisions", args.settle_decisions),
+            )
+            if v is not None
+        }
         env_cfg = evaluate.protocol_config(
-            dataclasses.replace(env_cfg, scenario=scenario), args.drop_region_min
+            dataclasses.replace(env_cfg, scenario=scenario, **timing), args.drop_region_min
         )
         env = ClutterEnv(env_cfg)
     except ValueError as e:

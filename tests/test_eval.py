@@ -95,11 +95,19 @@ def test_bad_arrangement_exits_2_and_writes_nothing(tmp_path, capsys, content, w
     assert rc == 2 and len(err) == 1 and why in err[0] and not out.exists()
 
 
-def test_bad_drop_region_exits_2_and_writes_nothing(tmp_path, capsys):
+@pytest.mark.parametrize(
+    "flag, value, why",
+    [
+        ("--drop-region-min", "0.3", "drop_region_min"),
+        ("--decision-steps", "0", "decision_steps"),
+        ("--settle-decisions", "0", "settle_decisions"),
+    ],
+)
+def test_bad_env_flag_exits_2_and_writes_nothing(tmp_path, capsys, flag, value, why):
     out = tmp_path / "out"
-    rc = eval_cli.main(["--policy", "grasp-only", "--drop-region-min", "0.3", "--out", str(out)])
+    rc = eval_cli.main(["--policy", "grasp-only", flag, value, "--out", str(out)])
     err = capsys.readouterr().err.strip().splitlines()
-    assert rc == 2 and len(err) == 1 and "drop_region_min" in err[0] and not out.exists()
+    assert rc == 2 and len(err) == 1 and why in err[0] and not out.exists()
 
 
 def test_protocol_config_restores_the_papers_drops():
