@@ -644,10 +644,18 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dic
             cfg = json.loads((d / "config.json").read_text())
             # eval.py writes Table I grasp trials and episode runs (baseline policies) alike.
             dest = table1 if cfg["args"].get("grasp_trials") else baselines
-            dest.append({"metrics": m, "args": cfg["args"]})
+            dest.append({"metrics": m, "args": cfg["args"], "env": cfg.get("env", {})})
         else:
             raise FileNotFoundError(f"{d}: neither results.json nor metrics.json")
     return runs, curves, meta, table1, baselines
+
+
+def _eval_flags(args: dict) -> str:
+    """The eval.py flags of a saved run that change its episodes beyond the table's columns
+    (" --select 64 --decision-steps 80", say; "" for none)."""
+    flags = (("select", "--select"), ("decision_steps", "--decision-steps"))
+    flags += (("settle_decisions", "--settle-decisions"),)
+    return "".join(f" {f} {args[k]}" for k, f in flags if args.get(k))
 
 
 def _is_variant(name: str) -> bool:
@@ -802,6 +810,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                 f"--scenario {a['scenario']} --episodes {a['episodes']} --seed {a['seed']}"
                 # The worlds' keys come from the seed split over the worlds: part of the recipe.
                 + ("" if a.get("num_envs") is None else f" --num-envs {a['num_envs']}")
+                + _eval_flags(a)
                 + "` |"
             )
         L.append("")
@@ -813,17 +822,26 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             "same arrangements as the baseline rows of that seed (episode e is drawn from the seed",
             "and e alone).",
             "",
-            "| checkpoint | scenario | episodes | completion | grasp rate | reward/step |"
-            " action efficiency | command |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+            "| checkpoint | scenario | steps a decision (settle decisions) | episodes |"
+            " completion | grasp rate | reward/step | action efficiency | command |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
-        for b in sorted(learned, key=lambda b: (b["args"]["checkpoint"], b["args"]["scenario"])):
+
+        def steps(b):
+            e = b.get("env", {})
+            return e.get("decision_steps", 160), e.get("settle_decisions") or 1
+
+        for b in sorted(
+            learned, key=lambda b: (b["args"]["checkpoint"], b["args"]["scenario"], -steps(b)[0])
+        ):
             a, m = b["args"], b["metrics"]
             vals = _cells(m)
+            n, k = steps(b)
             L.append(
-                f"| `{a['checkpoint']}` | {a['scenario']} | {m['episodes']} | {vals} | "
+                f"| `{a['checkpoint']}` | {a['scenario']} | {n} ({k}) | "
+                f"{m['episodes']} | {vals} | "
                 f"`python eval.py --checkpoint {a['checkpoint']} --scenario {a['scenario']} "
-                f"--episodes {a['episodes']} --seed {a['seed']}` |"
+                f"--episodes {a['episodes']} --seed {a['seed']}{_eval_flags(a)}` |"
             )
         L.append("")
 

@@ -82,11 +82,12 @@ def _row(lines: list[str], prefix: str) -> list[str]:
     return [c.strip() for c in hits[0].strip("|").split("|")]
 
 
-def _eval_dir(tmp_path, name, args, metrics):
+def _eval_dir(tmp_path, name, args, metrics, env=None):
     d = tmp_path / name
     d.mkdir()
     (d / "metrics.json").write_text(json.dumps(metrics))
-    (d / "config.json").write_text(json.dumps({"args": args}))
+    cfg = {"args": args} if env is None else {"args": args, "env": env}
+    (d / "config.json").write_text(json.dumps(cfg))
     return d
 
 
@@ -112,8 +113,18 @@ def test_report_tables(tmp_path, repro):
          "scenario": "random", "episodes": 50, "seed": 1000},
         {**_metrics(0.9, 1.0, 0.4, 0.8, 50), "policy": "checkpoint"},
     )  # fmt: skip
+    shipped80 = _eval_dir(
+        tmp_path,
+        "shipped80",
+        {"grasp_trials": None, "policy": None, "checkpoint": "mjx_clutter/policies/depth",
+         "scenario": "random", "episodes": 50, "seed": 1000, "decision_steps": 80,
+         "settle_decisions": 2},
+        {**_metrics(0.98, 1.0, 0.6, 0.9, 50), "policy": "checkpoint"},
+        env={"decision_steps": 80, "settle_decisions": 2},
+    )  # fmt: skip
     md = tmp_path / "RESULTS.md"
-    assert repro.write_report([str(res), str(t1), str(base), str(shipped)], md) == 0
+    dirs = [str(res), str(t1), str(base), str(shipped80), str(shipped)]
+    assert repro.write_report(dirs, md) == 0
     text = md.read_text()
     lines = text.splitlines()
 
@@ -127,9 +138,18 @@ def test_report_tables(tmp_path, repro):
     assert b[2:7] == ["20", "0.000", "0.963", "0.088", "0.098"]
     assert "--policy random-push --scenario test1 --episodes 20 --seed 1000" in b[7]
     # A trained checkpoint's eval.py run has its own table, not the baselines'.
-    c = row("| `mjx_clutter/policies/depth` | random |")
-    assert c[2:4] == ["50", "0.900"]
-    assert "--checkpoint mjx_clutter/policies/depth --scenario random --episodes 50" in c[7]
+    # Its decision length is a column (a config without one: EnvConfig's former 160 steps) and
+    # part of the command; the longer decisions come first.
+    c = row("| `mjx_clutter/policies/depth` | random | 160 (1) |")
+    assert c[3:5] == ["50", "0.900"]
+    assert "--checkpoint mjx_clutter/policies/depth --scenario random --episodes 50" in c[8]
+    assert "--decision-steps" not in c[8]
+    c80 = row("| `mjx_clutter/policies/depth` | random | 80 (2) |")
+    assert c80[3:5] == ["50", "0.980"]
+    assert c80[8].endswith("--seed 1000 --decision-steps 80 --settle-decisions 2`")
+    assert lines.index(next(x for x in lines if "| 160 (1) |" in x)) < lines.index(
+        next(x for x in lines if "| 80 (2) |" in x)
+    )
     # The main run: the crossing time from launch and its evaluation beside the paper's.
     assert "first reached 0.94 96 s after launch, compile included, at 40,960 pushes" in text
     m = row("| test1 | 20 |")
