@@ -331,3 +331,15 @@ def test_levers_variants_and_bad_input(capsys, bench_script):
         lev.parse_args(["--variants", "warp"])
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and len(err) == 1 and "warp" in err[0]
+
+
+@pytest.mark.parametrize("flag", ["--runs", "--worlds", "--reps"])
+def test_runs_update_bad_input_exits_2(capsys, bench_script, tmp_path, flag):
+    """bench/runs_update.py: a count below 1 exits 2 with one line, before anything is built."""
+    ru = bench_script("runs_update")
+    assert ru.parse_args(["--runs", "3"]).runs == 3
+    with pytest.raises(SystemExit) as e:
+        ru.main([flag, "0", "--json", str(tmp_path / "r.json")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and flag in err[0]
+    assert not (tmp_path / "r.json").exists()
