@@ -119,7 +119,6 @@ CPU_DEFAULTS = {"buffer_size": 20_000}  # 20k depth transitions: about 0.56 GB
 
 def parse(argv=None) -> tuple[Args, dict]:
     """(run arguments, TD3 hyperparameters given as flags) from the command line."""
-
     p = argparse.ArgumentParser(
         description=__doc__.split("\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -161,7 +160,6 @@ def fail(msg: str) -> int:
 
 def configs(args: Args, hyper: dict):
     """EnvConfig and TD3Config for fresh arguments (ValueError on bad values)."""
-
     env_cfg = EnvConfig(
         scenario=args.scenario,
         input=args.input,

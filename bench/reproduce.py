@@ -653,8 +653,11 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dic
 def _eval_flags(args: dict) -> str:
     """The eval.py flags of a saved run that change its episodes beyond the table's columns
     (" --select 64 --decision-steps 80", say; "" for none)."""
-    flags = (("select", "--select"), ("decision_steps", "--decision-steps"))
-    flags += (("settle_decisions", "--settle-decisions"),)
+    flags = (
+        ("select", "--select"),
+        ("decision_steps", "--decision-steps"),
+        ("settle_decisions", "--settle-decisions"),
+    )
     return "".join(f" {f} {args[k]}" for k, f in flags if args.get(k))
 
 

@@ -50,16 +50,13 @@ def timed(f, *args, reps: int) -> tuple:
     import jax
     import numpy as np
 
+    from mjx_clutter.evaluate import call_seconds
+
     t = time.perf_counter()
     c = jax.jit(f).lower(*args).compile()
     compile_s = time.perf_counter() - t
-    out = jax.block_until_ready(c(*args))
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        jax.block_until_ready(c(*args))
-        ts.append(time.perf_counter() - t)
-    return out, float(np.median(ts)), compile_s
+    out = jax.block_until_ready(c(*args))  # also the warm-up call
+    return out, float(np.median(call_seconds(c, *args, repeats=reps, warm=0))), compile_s
 
 
 def main(argv=None) -> int:
