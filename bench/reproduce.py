@@ -98,6 +98,9 @@ class Args:
     train_pack_fraction: float = 0.0
     """Fraction of training resets that place random tight packs of touching blocks instead of a
     random drop; evaluation never does (the paper's protocol)."""
+    train_lost_push_reward: float = EnvConfig.lost_push_reward
+    """Training reward of a push that knocks a block off the table (below 0: worse than a push
+    that moves nothing); evaluation's reward per step always uses EnvConfig's."""
     decision_steps: int = EnvConfig.decision_steps
     """Physics steps of one decision in training and in the runs' evaluation (5 ms each); the
     baselines and Table I keep EnvConfig's. Fewer is faster; a fresh drop still needs
@@ -414,6 +417,7 @@ def main(argv=None) -> int:
         train_env = EnvConfig(
             drop_region_min=args.train_drop_region_min,
             pack_fraction=args.train_pack_fraction,
+            lost_push_reward=args.train_lost_push_reward,
             decision_steps=args.decision_steps,
             settle_decisions=args.settle_decisions,
         )
@@ -929,6 +933,13 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                 f"packs {a.get('train_pack_fraction', 0.0):g}, drop squares from "
                 f"{a.get('train_drop_region_min', 0.24):g} m"
             )
+            if a.get("train_lost_push_reward"):
+                arr += f", lost-block push reward {a['train_lost_push_reward']:g}"
+            if a.get("decision_steps", 160) != 160:
+                arr += (
+                    f", {a['decision_steps']}-step decisions "
+                    f"(settle {a.get('settle_decisions', 1)})"
+                )
             if a.get("action_octaves") or a.get("candidates"):
                 arr += (
                     f", action octaves {a.get('action_octaves', 0)}, "

@@ -299,6 +299,7 @@ class EnvConfig:
             "must be in (0, drop_region]",
         )
         _require(0 <= self.pack_fraction <= 1, "pack_fraction", "must be in [0, 1]")
+        _require(-1 <= self.lost_push_reward <= 1, "lost_push_reward", "must be in [-1, 1]")
         _require(self.pack_bank >= 1, "pack_bank", "must be >= 1")
         _require(
             abs(self.render.table_size - self.scene.table_size) < 1e-9,

@@ -111,8 +111,11 @@ def test_bad_env_flag_exits_2_and_writes_nothing(tmp_path, capsys, flag, value, 
 
 
 def test_protocol_config_restores_the_papers_drops():
-    """A policy trained on tight drops and random packs is evaluated on the protocol's drops."""
-    trained = EnvConfig(drop_region_min=0.06, pack_fraction=0.5, scenario="test1")
+    """A policy trained on tight drops, random packs and a lost-block penalty is evaluated on
+    the protocol's drops and rewards."""
+    trained = EnvConfig(
+        drop_region_min=0.06, pack_fraction=0.5, lost_push_reward=-1.0, scenario="test1"
+    )
     assert evaluate.protocol_config(trained) == EnvConfig(scenario="test1")
     assert evaluate.protocol_config(trained, 0.1) == EnvConfig(
         scenario="test1", drop_region_min=0.1

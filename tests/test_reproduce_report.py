@@ -318,6 +318,7 @@ def test_report_says_when_the_crossing_was_not_measured(tmp_path, repro):
         (["--parts", "main,tables"], "--parts"),
         (["--seconds", "0"], "--seconds"),
         (["--train-pack-fraction", "2"], "pack_fraction"),
+        (["--train-lost-push-reward", "1.5"], "lost_push_reward"),
         (["--train-drop-region-min", "0.5"], "drop_region_min"),
         (["--decision-steps", "0"], "decision_steps"),
         (["--settle-decisions", "0"], "settle_decisions"),

@@ -77,6 +77,7 @@ def rows(workdir):
         (["--input", "lidar"], "--input"),
         (["--drop-region-min", "0.3"], "drop_region_min"),
         (["--pack-fraction", "-0.1"], "pack_fraction"),
+        (["--lost-push-reward", "-2"], "lost_push_reward"),
         (["--decision-steps", "0"], "decision_steps"),
         (["--settle-decisions", "0"], "settle_decisions"),
         (["--resume"], "no checkpoint"),
