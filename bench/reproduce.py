@@ -654,6 +654,18 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dic
     return runs, curves, meta, table1, baselines
 
 
+def _test1_failures(evals: list[dict]) -> str:
+    """Test 1's blocks lost and pushes started on a block, summed over runs' evaluations
+    ("lost / on of pushes"; "-" for a count that an evaluation lacks)."""
+    t1 = [e.get("test1", {}) for e in evals]
+    lost = sum(t.get("lost", 0) for t in t1) if all("lost" in t for t in t1) else "-"
+    if all("pushes_on_objects" in t and "pushes" in t for t in t1):
+        on = f"{sum(t['pushes_on_objects'] for t in t1):,} of {sum(t['pushes'] for t in t1):,}"
+    else:
+        on = "-"
+    return f"{lost} / {on}"
+
+
 def _eval_flags(args: dict) -> str:
     """The eval.py flags of a saved run that change its episodes beyond the table's columns
     (" --select 64 --decision-steps 80", say; "" for none)."""
@@ -924,8 +936,9 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             "",
             "| runs | seeds | training arrangements | worlds | pushes a run | policy | "
             "random: completion | test1: completion / grasp rate | "
-            "test2: completion / grasp rate | reward/step (random / test1 / test2) |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+            "test2: completion / grasp rate | reward/step (random / test1 / test2) | "
+            "test1: blocks lost / pushes started on a block (all seeds) |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
         for label, names in groups.items():
             r, a = runs[names[0]], meta[names[0]]["args"]
@@ -968,7 +981,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                     )
                     + " | "
                     + " / ".join(cell(sc, "reward_per_step") for sc in ("random", "test1", "test2"))
-                    + " |"
+                    + f" | {_test1_failures([runs[n].get(key, {}) for n in names])} |"
                 )
         L.append("")
 

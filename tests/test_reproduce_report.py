@@ -236,7 +236,14 @@ def test_report_seed_groups_and_critic_scored_rows(tmp_path, repro):
         runs[f"depth_seed{seed}"] = {**base, "pushes": 1000 + seed, "eval": ev, "eval_select": sel}
         plain[f"depth_seed{seed}"] = {**base, "pushes": 900, "eval": base["eval"]}
     runs["rgb_seed1"] = {**base, "input": "rgb", "eval": base["eval"]}
-    args = {"train_pack_fraction": 0.5, "action_octaves": 4, "candidates": 64}
+    args = {
+        "train_pack_fraction": 0.5,
+        "train_lost_push_reward": -1.0,
+        "decision_steps": 80,
+        "settle_decisions": 2,
+        "action_octaves": 4,
+        "candidates": 64,
+    }
     for d, rs, a in ((opt, runs, args), (ctl, plain, {})):
         d.mkdir()
         (d / "results.json").write_text(json.dumps({**data, "runs": rs, "args": a}))
@@ -249,7 +256,12 @@ def test_report_seed_groups_and_critic_scored_rows(tmp_path, repro):
 
     a = rows("| depth | 2 | packs")
     assert [r[5] for r in a] == ["actor", "critic-scored, 64 candidates"]
-    assert a[0][2] == "packs 0.5, drop squares from 0.24 m, action octaves 4, 64 candidates"
+    assert a[0][2] == (
+        "packs 0.5, drop squares from 0.24 m, lost-block push reward -1, 80-step decisions "
+        "(settle 2), action octaves 4, 64 candidates"
+    )
+    # Test 1's failure counts, summed over the seeds (12 of 30 pushes on a block each).
+    assert a[0][10] == "0 / 24 of 60"
     assert a[0][4] == "1,001-1,002" and a[0][6] == "0.700 +- 0.141 (n=2)"
     assert a[1][7] == "0.900 +- 0.141 (n=2) / 0.900 +- 0.000 (n=2)"
     # The control kept no critics: an actor row alone, its own arrangements.
