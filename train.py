@@ -77,8 +77,8 @@ class Args:
     """Fraction of training resets that place random tight packs of touching blocks instead of a
     random drop (the kind of clutter of Test 1 and Test 2); 0 is the paper's protocol."""
     lost_push_reward: float = EnvConfig.lost_push_reward
-    """Reward of a push that knocks a block off the table (0 changes nothing useful; below 0 it
-    is worse than a push that moves nothing, as a lost block fails the episode)."""
+    """Reward of a push that knocks a block off the table: 0 by default, the reward of a push
+    that moves nothing; below 0 it is worse, as a lost block fails the episode."""
     decision_steps: int = EnvConfig.decision_steps
     """Physics steps of one decision, a push or a grasp (5 ms each); the primitives keep their
     waypoints at the same fractions of it. Fewer is faster; a fresh drop still needs
