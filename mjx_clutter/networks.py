@@ -37,6 +37,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 HEIGHT_SCALE = 10.0
@@ -80,6 +81,42 @@ def fourier_features(action: jnp.ndarray, octaves: int) -> jnp.ndarray:
     return jnp.concatenate([action, jnp.sin(x), jnp.cos(x)], axis=-1)
 
 
+class PatchConv(nn.Module):
+    """A VALID, square, strided convolution as one matrix product over image patches, with
+    `nn.Conv`'s parameters ("kernel" f32[k, k, C, features], "bias" f32[features]), so either
+    module reads the other's checkpoints: f32[..., H, W, C] -> f32[..., Ho, Wo, features].
+
+    Why: XLA's CPU backend runs a convolution (and its gradients) inside a `lax.while_loop` or
+    `lax.scan` body far slower than the same convolution alone (jax-ml/jax#12868; one TD3 update
+    of 128 images: 0.22 s alone, about 6 s inside the training loop's update loop, 2-core CPU).
+    Patches are strided slices and their gradients pads, which loops do not slow down."""
+
+    features: int
+    kernel: int
+    stride: int
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        k, s, c = self.kernel, self.stride, x.shape[-1]
+        w = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features))
+        b = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        ho, wo = (x.shape[-3] - k) // s + 1, (x.shape[-2] - k) // s + 1
+        # Patch channels in (row, column, channel) order, the kernel's own flattening order.
+        cols = [
+            x[..., i : i + s * (ho - 1) + 1 : s, j : j + s * (wo - 1) + 1 : s, :]
+            for i in range(k)
+            for j in range(k)
+        ]
+        return jnp.concatenate(cols, axis=-1) @ w.reshape(k * k * c, self.features) + b
+
+
+def use_patch_conv() -> bool:
+    """Whether `Trunk` convolves by `PatchConv` (on the CPU backend) or by `nn.Conv` (XLA's
+    convolution: cuDNN on a GPU). Read at trace time; both give the same function up to float
+    rounding and share parameters."""
+    return jax.default_backend() == "cpu"
+
+
 class Trunk(nn.Module):
     """Convolutional trunk + Dense(hidden) + SeLU: f32[B, H, W, C] -> f32[B, hidden]."""
 
@@ -89,9 +126,15 @@ class Trunk(nn.Module):
     @nn.compact
     def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
         x = preprocess(obs)
+        patches = use_patch_conv()
         for i, ch in enumerate(self.channels):
             k, s = _KERNELS[min(i, len(_KERNELS) - 1)]
-            x = nn.relu(nn.Conv(ch, (k, k), strides=(s, s), padding="VALID")(x))
+            # Named as nn.Conv names itself, so both read the same parameters.
+            if patches:
+                conv = PatchConv(ch, k, s, name=f"Conv_{i}")
+            else:
+                conv = nn.Conv(ch, (k, k), strides=(s, s), padding="VALID", name=f"Conv_{i}")
+            x = nn.relu(conv(x))
         x = x.reshape(x.shape[:-3] + (-1,))
         return nn.selu(nn.Dense(self.hidden)(x))
 

@@ -50,6 +50,39 @@ def test_network_shapes(channels):
     assert not np.allclose(q[0], q[1])
 
 
+@pytest.mark.parametrize("k,s,c", [(8, 4, 4), (4, 2, 32), (3, 1, 64)])
+def test_patch_conv_matches_xla_convolution(k, s, c):
+    """`PatchConv` is `nn.Conv` (XLA's convolution, VALID, strided) on the same parameters, for
+    the trunk's three kernels, values and input gradients; the parameter trees are the same."""
+    import flax.linen as nn
+
+    side = {8: 84, 4: 20, 3: 9}[k]  # the trunk's input side at that layer
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, side, side, c))
+    ref = nn.Conv(16, (k, k), strides=(s, s), padding="VALID")
+    ours = networks.PatchConv(16, k, s)
+    params = ref.init(jax.random.PRNGKey(1), x)
+    assert jax.tree.map(jnp.shape, ours.init(jax.random.PRNGKey(1), x)) == jax.tree.map(
+        jnp.shape, params
+    )
+    with jax.default_matmul_precision("highest"):
+        want, got = ref.apply(params, x), ours.apply(params, x)
+        gw = jax.grad(lambda v: jnp.sum(jnp.sin(ref.apply(params, v))))(x)
+        gg = jax.grad(lambda v: jnp.sum(jnp.sin(ours.apply(params, v))))(x)
+    assert got.shape == want.shape == (2, (side - k) // s + 1, (side - k) // s + 1, 16)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(gg, gw, rtol=1e-5, atol=1e-5)
+
+
+def test_trunk_parameters_do_not_depend_on_the_convolution():
+    """The trunk names its layers as `nn.Conv` does, so a checkpoint written on a GPU (XLA
+    convolutions) loads on a CPU (patch convolutions) and back."""
+    assert networks.use_patch_conv() == (jax.default_backend() == "cpu")
+    trunk = networks.Trunk(channels=(8, 8, 8), hidden=16)
+    params = trunk.init(jax.random.PRNGKey(0), jnp.zeros((1, 84, 84, 1)))["params"]
+    assert sorted(params) == ["Conv_0", "Conv_1", "Conv_2", "Dense_0"]
+    assert params["Conv_0"]["kernel"].shape == (8, 8, 1, 8)
+
+
 def test_preprocess_scales_heights_and_centres_rgb():
     h = jnp.full((1, 2, 2, 1), 0.05)
     np.testing.assert_allclose(networks.preprocess(h), 0.5, rtol=1e-6)
