@@ -111,26 +111,28 @@ class PatchConv(nn.Module):
 
 
 def use_patch_conv() -> bool:
-    """Whether `Trunk` convolves by `PatchConv` (on the CPU backend) or by `nn.Conv` (XLA's
-    convolution: cuDNN on a GPU). Read at trace time; both give the same function up to float
-    rounding and share parameters."""
+    """Whether the TD3 update's networks should convolve by `PatchConv`: on the CPU backend.
+    Acting and evaluation keep `nn.Conv` (XLA's convolution; cuDNN on a GPU) everywhere, so a
+    policy's evaluation does not change; both give the same function up to float rounding and
+    share parameters."""
     return jax.default_backend() == "cpu"
 
 
 class Trunk(nn.Module):
-    """Convolutional trunk + Dense(hidden) + SeLU: f32[B, H, W, C] -> f32[B, hidden]."""
+    """Convolutional trunk + Dense(hidden) + SeLU: f32[B, H, W, C] -> f32[B, hidden].
+    `patch_conv`: convolve by `PatchConv` instead of `nn.Conv` (the same parameters)."""
 
     channels: Sequence[int] = (32, 64, 64)
     hidden: int = 256
+    patch_conv: bool = False
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
         x = preprocess(obs)
-        patches = use_patch_conv()
         for i, ch in enumerate(self.channels):
             k, s = _KERNELS[min(i, len(_KERNELS) - 1)]
             # Named as nn.Conv names itself, so both read the same parameters.
-            if patches:
+            if self.patch_conv:
                 conv = PatchConv(ch, k, s, name=f"Conv_{i}")
             else:
                 conv = nn.Conv(ch, (k, k), strides=(s, s), padding="VALID", name=f"Conv_{i}")
@@ -145,10 +147,11 @@ class Actor(nn.Module):
     channels: Sequence[int] = (32, 64, 64)
     hidden: int = 256
     action_dim: int = 4
+    patch_conv: bool = False
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
-        x = Trunk(self.channels, self.hidden)(obs)
+        x = Trunk(self.channels, self.hidden, self.patch_conv)(obs)
         return jnp.tanh(nn.Dense(self.action_dim)(x))
 
 
@@ -168,11 +171,12 @@ class Critic(nn.Module):
     head_layers: int = 2
     axis_name: str | None = None
     octaves: int = 0
+    patch_conv: bool = False
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
         train = self.train
-        s = Trunk(self.channels, self.hidden)(obs)
+        s = Trunk(self.channels, self.hidden, self.patch_conv)(obs)
         bn = dict(
             use_running_average=not train, momentum=self.bn_momentum, axis_name=self.axis_name
         )
@@ -200,13 +204,15 @@ class TwinCritic(nn.Module):
     bn_momentum: float = 0.99
     axis_name: str | None = None
     octaves: int = 0
+    patch_conv: bool = False
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray, train: bool = False) -> jnp.ndarray:
         qs = [
             Critic(
                 self.channels, self.hidden, self.bn_momentum, train,
-                axis_name=self.axis_name, octaves=self.octaves, name=f"q{i + 1}",
+                axis_name=self.axis_name, octaves=self.octaves, patch_conv=self.patch_conv,
+                name=f"q{i + 1}",
             )(obs, action)
             for i in range(2)
         ]  # fmt: skip
@@ -214,11 +220,14 @@ class TwinCritic(nn.Module):
 
 
 def make_networks(
-    cfg, action_dim: int = 4, axis_name: str | None = None
+    cfg, action_dim: int = 4, axis_name: str | None = None, patch_conv: bool = False
 ) -> tuple[Actor, TwinCritic]:
     """The actor and twin critic that a `TD3Config` describes (`axis_name`: the critics'
-    BatchNorm statistics span that mesh axis, see the module docstring)."""
+    BatchNorm statistics span that mesh axis, see the module docstring; `patch_conv`: their
+    trunks convolve by `PatchConv`, the same parameters)."""
     channels = tuple(cfg.trunk_channels)
-    actor = Actor(channels, cfg.hidden, action_dim)
-    critic = TwinCritic(channels, cfg.hidden, cfg.bn_momentum, axis_name, cfg.action_octaves)
+    actor = Actor(channels, cfg.hidden, action_dim, patch_conv)
+    critic = TwinCritic(
+        channels, cfg.hidden, cfg.bn_momentum, axis_name, cfg.action_octaves, patch_conv
+    )
     return actor, critic

@@ -49,7 +49,7 @@ from jax.sharding import PartitionSpec as P
 
 from mjx_clutter import replay, sharding
 from mjx_clutter.config import TD3Config
-from mjx_clutter.networks import make_networks
+from mjx_clutter.networks import make_networks, use_patch_conv
 
 EPISODE_DONE_KEYS = ("episode_done", "episode_end")
 """info keys (first found) flagging worlds whose episode ended on this step."""
@@ -346,7 +346,9 @@ def make_update(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = Non
     same averaged gradient, so parameters stay replicated, and equal the one-device ones up to
     float rounding (sums in another order). Metrics are global means.
     """
-    actor, critic = make_networks(cfg, action_dim, axis_name)
+    # On a CPU, XLA's convolution gradients inside the training loop's update loop run far
+    # slower than alone (networks.PatchConv); the update convolves by patches there.
+    actor, critic = make_networks(cfg, action_dim, axis_name, patch_conv=use_patch_conv())
     actor_opt, critic_opt = _optimizers(cfg)
 
     def mean(x):  # over all devices' rows (equal row counts: the mean of the per-device means)

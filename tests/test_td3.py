@@ -74,13 +74,19 @@ def test_patch_conv_matches_xla_convolution(k, s, c):
 
 
 def test_trunk_parameters_do_not_depend_on_the_convolution():
-    """The trunk names its layers as `nn.Conv` does, so a checkpoint written on a GPU (XLA
-    convolutions) loads on a CPU (patch convolutions) and back."""
+    """The trunk names its layers as `nn.Conv` does, so the update's networks (patch
+    convolutions on a CPU) and the acting ones (XLA's) share parameters and give the same
+    features."""
     assert networks.use_patch_conv() == (jax.default_backend() == "cpu")
-    trunk = networks.Trunk(channels=(8, 8, 8), hidden=16)
-    params = trunk.init(jax.random.PRNGKey(0), jnp.zeros((1, 84, 84, 1)))["params"]
-    assert sorted(params) == ["Conv_0", "Conv_1", "Conv_2", "Dense_0"]
-    assert params["Conv_0"]["kernel"].shape == (8, 8, 1, 8)
+    obs = jax.random.uniform(jax.random.PRNGKey(1), (2, 84, 84, 1)) * 0.08
+    trunks = [networks.Trunk((8, 8, 8), 16, patch_conv=p) for p in (False, True)]
+    params = trunks[0].init(jax.random.PRNGKey(0), obs)
+    other = trunks[1].init(jax.random.PRNGKey(0), obs)
+    assert jax.tree.map(jnp.shape, other) == jax.tree.map(jnp.shape, params)
+    assert sorted(params["params"]) == ["Conv_0", "Conv_1", "Conv_2", "Dense_0"]
+    with jax.default_matmul_precision("highest"):
+        a, b = (t.apply(params, obs) for t in trunks)
+    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
 
 
 def test_preprocess_scales_heights_and_centres_rgb():
