@@ -654,6 +654,19 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dic
     return runs, curves, meta, table1, baselines
 
 
+FORMER_DECISION = (160, 1)
+"""(steps a decision, settle decisions) of configs saved before either field existed."""
+
+
+def _decision_length(d: dict) -> tuple[int, int]:
+    """(decision_steps, settle_decisions) of a saved env config or reproduce.py arguments (the
+    same keys), `FORMER_DECISION` where they are missing."""
+    return (
+        d.get("decision_steps") or FORMER_DECISION[0],
+        d.get("settle_decisions") or FORMER_DECISION[1],
+    )
+
+
 def _test1_failures(evals: list[dict]) -> str:
     """Test 1's blocks lost and pushes started on a block, summed over runs' evaluations
     ("lost / on of pushes"; "-" for a count that an evaluation lacks)."""
@@ -847,8 +860,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
         ]
 
         def steps(b):
-            e = b.get("env", {})
-            return e.get("decision_steps", 160), e.get("settle_decisions") or 1
+            return _decision_length(b.get("env", {}))
 
         for b in sorted(
             learned, key=lambda b: (b["args"]["checkpoint"], b["args"]["scenario"], -steps(b)[0])
@@ -948,11 +960,9 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             )
             if a.get("train_lost_push_reward"):
                 arr += f", lost-block push reward {a['train_lost_push_reward']:g}"
-            if a.get("decision_steps", 160) != 160:
-                arr += (
-                    f", {a['decision_steps']}-step decisions "
-                    f"(settle {a.get('settle_decisions', 1)})"
-                )
+            n_steps, n_settle = _decision_length(a)
+            if n_steps != FORMER_DECISION[0]:
+                arr += f", {n_steps}-step decisions (settle {n_settle})"
             if a.get("action_octaves") or a.get("candidates"):
                 arr += (
                     f", action octaves {a.get('action_octaves', 0)}, "
