@@ -45,6 +45,7 @@ VARIANTS = {
     "iterations 6": {"iterations": 6},
     "contacts 48 + pairs 8": {"max_contact_points": 48, "max_geom_pairs": 8},
     "elliptic cone": {"cone": "elliptic"},
+    "CG solver": {"solver": "CG"},
     # The same 0.8 s decision in half the steps.
     "timestep 10 ms": {"timestep": 0.01, "decision_steps": 80},
 }

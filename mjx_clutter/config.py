@@ -77,6 +77,9 @@ class SceneConfig:
     ls_iterations: int = 4
     """Solver line-search iterations: 4 runs a push decision 1.16x faster than 8 at 4096 worlds and
     leaves the blocks where 8 does, to within float32 noise (docs/PERFORMANCE.md, "levers")."""
+    solver: str = "Newton"
+    """Constraint solver, "Newton" or "CG" (MJX's two; CG skips Newton's factorisation of the
+    constraint Hessian each iteration and may need more iterations to converge)."""
     cone: str = "pyramidal"
     """Friction cone, "pyramidal" or "elliptic" (elliptic keeps slanted pushes on their line, at
     about 22% more physics cost)."""
@@ -115,6 +118,7 @@ class SceneConfig:
         _require(self.iterations >= 1, "iterations", "must be >= 1")
         _require(self.ls_iterations >= 1, "ls_iterations", "must be >= 1")
         _require(self.cone in ("pyramidal", "elliptic"), "cone", "must be pyramidal or elliptic")
+        _require(self.solver in ("Newton", "CG"), "solver", "must be Newton or CG")
         _require(self.max_contact_points >= 1, "max_contact_points", "must be >= 1")
         _require(self.max_geom_pairs >= 1, "max_geom_pairs", "must be >= 1")
 

@@ -73,7 +73,8 @@ def build_xml(cfg: SceneConfig) -> str:
     return f"""<mujoco model="mjx_clutter">
   <compiler autolimits="true"/>
   <option timestep="{cfg.timestep}" iterations="{cfg.iterations}"
-          ls_iterations="{cfg.ls_iterations}" cone="{cfg.cone}"/>
+          ls_iterations="{cfg.ls_iterations}" cone="{cfg.cone}"
+          solver="{cfg.solver}"/>
   <custom>
     <numeric name="max_contact_points" data="{cfg.max_contact_points}"/>
     <numeric name="max_geom_pairs" data="{cfg.max_geom_pairs}"/>

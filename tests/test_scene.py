@@ -32,6 +32,12 @@ def test_names_materials_and_caps(model):
         for k in range(model.nnumeric)
     }
     assert caps == {"max_contact_points": 64, "max_geom_pairs": 12}
+    assert model.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON
+
+
+def test_solver_reaches_the_model():
+    m = scene.build_model(SceneConfig(solver="CG"))
+    assert m.opt.solver == mujoco.mjtSolver.mjSOL_CG
 
 
 def _can_collide(m, a, b):
@@ -63,6 +69,7 @@ def test_block_mix(model):
     [
         (SceneConfig, {"n_blocks": 9}, "n_blocks"),
         (SceneConfig, {"table_size": 0.0}, "table_size"),
+        (SceneConfig, {"solver": "PGS"}, "solver"),
         (SceneConfig, {"cube_size": (0.04, -0.04, 0.04)}, "cube_size"),
         (RenderConfig, {"grasp_res": 0}, "grasp_res"),
         (RenderConfig, {"policy_res": -84}, "policy_res"),
