@@ -6,7 +6,8 @@
     python eval.py --grasp-trials 50 --scenario clutter --grasp-mode optimized --out results/t1
 
 Writes OUT/metrics.json (completion, grasp_rate, reward_per_step, action_efficiency, episodes,
-per-episode rows), OUT/report.md, OUT/config.json, and with --pictures K, K episode strips.
+cleared_without_push: the grasp-only completion of the same episodes, per-episode rows),
+OUT/report.md, OUT/config.json, and with --pictures K, K episode strips.
 Bad input (missing or corrupt checkpoint, a malformed arrangement) prints one line on stderr and
 exits with code 2, writing nothing.
 """

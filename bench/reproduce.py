@@ -724,6 +724,12 @@ def _cells(m: dict, blank: str = "-") -> str:
     return " | ".join(_ms([m[k]]) if m[k] == m[k] else blank for k in keys)
 
 
+def _floor(names: list[str], ev) -> str:
+    """The runs' random-clutter episodes cleared without a push (the grasp-only completion of
+    the same episodes on the evaluating device), 'mean +- std (n)'."""
+    return _ms([ev(n, "random", "cleared_without_push") for n in names])
+
+
 def _ms(values: list[float]) -> str:
     """'mean +- std (n)' of finite values."""
     import numpy as np
@@ -902,8 +908,8 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             "",
             "| scenario | episodes | completion | grasp rate | reward/step | action efficiency |"
             " paper (completion / grasp rate / reward) | uncleared: push limit / lost block |"
-            " pushes started on a block / pushes |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+            " pushes started on a block / pushes | cleared without a push |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
         paper = {
             k: f"{v['completion']} / {v.get('grasp_rate', '-')} / {v['reward_per_step']}"
@@ -921,7 +927,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             )
             L.append(
                 f"| {scen} | {e['episodes']} | {vals} | {paper[scen]} | "
-                f"{e['push_limit']} / {e['lost']} | {on} |"
+                f"{e['push_limit']} / {e['lost']} | {on} | {_ms([e.get('cleared_without_push')])} |"
             )
         L.append("")
         if strips.get("main"):
@@ -1012,9 +1018,9 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             ]
         L += [
             "| gamma | seeds | completion | reward/step | grasp rate | action efficiency |"
-            " pushes a run (warm-up) |"
+            " pushes a run (warm-up) | cleared without a push (grasp-only, same device) |"
         ]
-        L += ["| --- | --- | --- | --- | --- | --- | --- |"]
+        L += ["| --- | --- | --- | --- | --- | --- | --- | --- |"]
         for g, names in gam.items():
             if names:
                 warm = runs[names[0]].get("td3", {}).get("warmup_pushes", "?")
@@ -1031,9 +1037,9 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                             "action_efficiency",
                         )
                     )  # fmt: skip
-                    + f" | {pushes} |"
+                    + f" | {pushes} | {_floor(names, ev)} |"
                 )
-        L += ["| 0.5 (paper) | 1 | 0.94 | 0.57 | - | - | - |", ""]
+        L += ["| 0.5 (paper) | 1 | 0.94 | 0.57 | - | - | - | - |", ""]
     inp = {
         "rgb": [n for n in runs if n.startswith("rgb_") and not _is_variant(n)],
         # Depth trained in the input part (the same seconds as rgb and rgbd) when it was.
@@ -1045,9 +1051,10 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
         L += ["## Table III: input type (gamma 0.5, random clutter, 50 episodes a seed)", ""]
         L += [
             "| input | seeds | reward/step | completion | paper (reward / completion) "
-            "| pushes a run | uncleared at the push limit (all seeds) |"
+            "| pushes a run | uncleared at the push limit (all seeds) "
+            "| cleared without a push (grasp-only, same device) |"
         ]
-        L += ["| --- | --- | --- | --- | --- | --- | --- |"]
+        L += ["| --- | --- | --- | --- | --- | --- | --- | --- |"]
         for k, names in inp.items():
             pr = PAPER_TABLE3[k]
             ps = [runs[n]["pushes"] for n in names]
@@ -1056,7 +1063,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                 f"| {k} | {len(names)} | {_ms([ev(n, 'random', 'reward_per_step') for n in names])}"
                 f" | {_ms([ev(n, 'random', 'completion') for n in names])} | {pr[0]} / {pr[1]} | "
                 + _span(ps)
-                + f" | {stuck} |"
+                + f" | {stuck} | {_floor(names, ev)} |"
             )
         # What nothing learned clears on the same arrangements: the bar a trained row must pass.
         go = [
@@ -1065,7 +1072,16 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             if b["args"].get("policy") == "grasp-only" and b["args"].get("scenario") == "random"
         ]
         if go:
-            L += ["", f"The grasp-only baseline clears {go[0]:.3f} of the same 50 arrangements."]
+            L += [
+                "",
+                f"The grasp-only baseline clears {go[0]:.3f} of the same 50 drops on a CPU. "
+                "Until its first push an episode goes as it does under grasp-only, so a policy "
+                "evaluated on the same device can only clear more; a GPU-evaluated completion "
+                "under that figure means the GPU settled or grasped the same drops differently "
+                "(a drop of up to 8 blocks is chaotic in float32). The last column is the "
+                "grasp-only completion of the row's own episodes (episodes cleared before any "
+                "push; 'n/a' where the evaluation predates the count).",
+            ]
         L.append("")
     # Runs that never left the warm-up are not trained policies: Table IV leaves them out.
     depth_names = [n for n in (["main"] if "main" in runs else []) + gam.get(0.5, [])

@@ -38,7 +38,12 @@ def metrics_from_episodes(rows: list[dict]) -> dict:
     """The paper's metrics from per-episode rows (each with the keys of env.EPISODE_KEYS).
 
     Returns a dict with completion, grasp_rate, reward_per_step, action_efficiency (floats;
-    NaN where the denominator is 0) and episodes (int).
+    NaN where the denominator is 0), episodes (int) and cleared_without_push: the share of
+    episodes cleared by grasps alone. Until its first push an episode goes as it would under
+    the grasp-only baseline (grasps are the detector's and noise only touches pushes), so this
+    is the grasp-only completion of the same episodes on the same device: the floor a push
+    policy is measured against, free of the CPU / GPU physics differences that settle the same
+    drop differently.
     """
     n = len(rows)
     tot = {k: float(sum(r[k] for r in rows)) for k in EPISODE_KEYS}
@@ -49,6 +54,7 @@ def metrics_from_episodes(rows: list[dict]) -> dict:
         "reward_per_step": div(tot["total_reward"], tot["pushes"]),
         "action_efficiency": div(tot["removed"], tot["decisions"]),
         "episodes": n,
+        "cleared_without_push": div(sum(1 for r in rows if r["cleared"] and not r["pushes"]), n),
     }
 
 

@@ -56,6 +56,7 @@ def test_metrics_by_hand():
     assert m["grasp_rate"] == pytest.approx(5 / 8)
     assert m["reward_per_step"] == pytest.approx(3.0 / 16)
     assert m["action_efficiency"] == pytest.approx(5 / 24)
+    assert m["cleared_without_push"] == 0.0  # the cleared episode pushed once
     empty = evaluate.metrics_from_episodes([_row(cleared=0, decisions=0)])
     assert math.isnan(empty["grasp_rate"]) and math.isnan(empty["reward_per_step"])
 
@@ -160,17 +161,18 @@ def baseline_runs():
     kw = dict(episodes=2, num_envs=2, seed=5, record=1, objects=OBJECTS)
     rand = evaluate.run_episodes(env, None, **kw)
     only = evaluate.run_episodes(env, None, grasp_only=True, **kw)
-    # Random clutter, two rounds of the two worlds (grasp-only; seed 48 drops 1, 3, 4 and 1
-    # blocks: short episodes).
-    drops = evaluate.run_episodes(env, None, episodes=4, num_envs=2, seed=48, grasp_only=True)
-    return rand, only, drops
+    # Random clutter, two rounds of the two worlds (seed 41 drops 1, 5, 3 and 3 blocks: short
+    # episodes, of which grasps alone clear all but the third), grasp-only and random pushes.
+    drops = evaluate.run_episodes(env, None, episodes=4, num_envs=2, seed=41, grasp_only=True)
+    pushed = evaluate.run_episodes(env, None, episodes=4, num_envs=2, seed=41)
+    return rand, only, drops, pushed
 
 
 def test_episode_arrangements_follow_the_seed_alone(baseline_runs):
     """Episode e of a run with seed s is the random drop of fold_in(split(PRNGKey(s))[0], e),
     whatever the world count: its block count matches that drop's."""
     env = ClutterEnv(EVAL_CFG)
-    world_rng = jax.random.split(jax.random.PRNGKey(48))[0]
+    world_rng = jax.random.split(jax.random.PRNGKey(41))[0]
     rows = baseline_runs[2].rows
     assert [r["episode"] for r in rows] == [0, 1, 2, 3]
     want = [
@@ -181,8 +183,25 @@ def test_episode_arrangements_follow_the_seed_alone(baseline_runs):
     assert len(set(want)) > 1  # the seed draws different arrangements
 
 
+def test_cleared_without_push_is_the_grasp_only_completion(baseline_runs):
+    """On the same episodes, random pushes and no pushes go alike until the first push: an
+    episode is cleared by grasp-only exactly when the pushing run cleared it without a push."""
+    _, _, only, pushed = baseline_runs
+    assert [r["episode"] for r in pushed.rows] == [r["episode"] for r in only.rows]
+    for a, b in zip(only.rows, pushed.rows, strict=True):
+        assert a["cleared"] == (b["cleared"] and b["pushes"] == 0), (a, b)
+    assert [r["cleared"] for r in only.rows] == [1, 1, 0, 1]  # one episode needs a push
+    assert pushed.rows[2]["pushes"] > 0
+    m = pushed.metrics
+    assert (
+        m["cleared_without_push"]
+        == only.metrics["completion"]
+        == only.metrics["cleared_without_push"]
+    )
+
+
 def test_baselines_rows_add_up_and_repeat(baseline_runs):
-    rand, only, _ = baseline_runs
+    rand, only, _, _ = baseline_runs
     assert [r["episode"] for r in rand.rows] == [0, 1]
     for res in (rand, only):
         m = res.metrics

@@ -172,7 +172,8 @@ def test_report_tables(tmp_path, repro):
 def test_report_variants_and_table3(tmp_path, repro):
     """A second directory's "main" run is reported as a variant (its own row, its own curve
     part) and does not replace the first; Table III takes depth from the input part's depth
-    runs when there are any, with pushes, push-limit counts and the grasp-only bar."""
+    runs when there are any, with pushes, push-limit counts, the grasp-only bar and the same
+    device's count of episodes cleared without a push."""
     first = _results(tmp_path)
     data = json.loads((first / "results.json").read_text())
     ev = data["runs"]["main"]["eval"]
@@ -183,7 +184,8 @@ def test_report_variants_and_table3(tmp_path, repro):
                  "eval": {**ev, "random": _metrics(0.5, 1.0, 0.25, 0.9, 50)}},
         "depth_seed1": {**data["runs"]["main"], "pushes": 1300,
                         "eval": {**ev, "random": {**_metrics(0.7, 1.0, 0.2, 0.8, 50),
-                                                  "push_limit": 4}}},
+                                                  "push_limit": 4,
+                                                  "cleared_without_push": 0.66}}},
         "rgb_seed1": {**data["runs"]["main"], "input": "rgb", "pushes": 1100,
                       "eval": {**ev, "random": {**_metrics(0.6, 1.0, 0.1, 0.8, 50),
                                                 "push_limit": 7}}},
@@ -214,8 +216,10 @@ def test_report_variants_and_table3(tmp_path, repro):
     # Table III: depth from depth_seed1 (not the gamma-0.5 run's 0.900), pushes and push limits.
     d = row("| depth | 1 |")
     assert d[3] == "0.700" and d[5] == "1,300" and d[6] == "4"
-    assert row("| rgb | 1 |")[3] == "0.600" and row("| rgb | 1 |")[6] == "7"
-    assert "The grasp-only baseline clears 0.880 of the same 50 arrangements." in lines
+    assert d[7] == "0.660"  # the same device's grasp-only floor, where it was counted
+    assert row("| rgb | 1 |")[3] == "0.600" and row("| rgb | 1 |")[6:8] == ["7", "n/a"]
+    assert any(x.startswith("The grasp-only baseline clears 0.880 of the same 50 drops on a CPU.")
+               for x in lines)  # fmt: skip
     # The variant's curve is its own part: the learning curves plot reads it apart from main.
     _, curves, *_ = repro._load([str(first), str(second)])
     assert [c["part"] for c in curves] == ["main (packs)"]
