@@ -222,13 +222,10 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
     log(f"{name}: {n_runs} run(s) x {td3_cfg.num_envs} worlds initialised")
 
     windows = [collections.deque() for _ in range(n_runs)]
-    # The target crossing counts only episodes that began after the policy took over: the first
-    # intervals end the short (mostly cleared) episodes of the start first, and warm-up episodes
-    # are random pushes. An episode lasts at most max_decisions + settle_decisions steps (its
-    # reset step and settle steps).
+    # The target crossing counts only episodes that began once the warm-up was over (the
+    # `policy_episodes` metrics, counted per world in the loop): warm-up episodes are random
+    # pushes, and the first intervals end the short (mostly cleared) episodes of the start.
     policy_windows = [collections.deque() for _ in range(n_runs)]
-    policy_from = [None] * n_runs  # interval at whose end the warm-up was over
-    ep_len = env.cfg.max_decisions + env.cfg.settle_decisions
     summary = [
         {"gamma": float(g), "crossed_target_s": None, "target": args.target,
          "target_window": args.window}
@@ -237,7 +234,6 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
     t_train = None
     compile_s = 0.0
     k = 0
-    spi = td3_cfg.steps_per_interval
     while True:
         t0 = time.perf_counter()
         carry, m = interval(carry)
@@ -255,11 +251,11 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
             eps = float(mr.get("episodes", 0)) - float(mr.get("episode/packed", 0))
             clr = float(mr.get("episode/cleared", 0)) - float(mr.get("episode/packed_cleared", 0))
             comp, _ = _running(windows[r], eps, clr, args.window)
-            if policy_from[r] is None and int(mr["total_pushes"]) >= td3_cfg.warmup_pushes:
-                policy_from[r] = k
-            comp_pol, e_w = float("nan"), 0.0
-            if policy_from[r] is not None and (k - 1 - policy_from[r]) * spi >= ep_len:
-                comp_pol, e_w = _running(policy_windows[r], eps, clr, args.window)
+            eps_p = float(mr["policy_episodes"]) - float(mr.get("policy_episode/packed", 0))
+            clr_p = float(mr.get("policy_episode/cleared", 0)) - float(
+                mr.get("policy_episode/packed_cleared", 0)
+            )
+            comp_pol, e_w = _running(policy_windows[r], eps_p, clr_p, args.window)
             row = {
                 "part": name,
                 "run": r,

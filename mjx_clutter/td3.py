@@ -97,6 +97,11 @@ class Carry:
     train_state: TrainState
     env_state: Any
     buffer: replay.ReplayBuffer
+    policy_episode: jax.Array | None = None
+    """bool[num_envs]: the world's episode began once the warm-up was over, so the policy chose
+    every push of it (the `policy_episodes` metrics). Not checkpointed: a restored carry starts
+    with init's (False while warm-up pushes are owed), which only leaves its running episodes
+    out of those metrics."""
 
 
 def _optimizers(cfg: TD3Config):
@@ -480,7 +485,8 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
         pushes (stored this interval), push_reward_sum, push_reward_mean, warmup_fraction,
         buffer_size, total_pushes, critic_steps; with `info["episode_done"]` (or
         `"episode_end"`): episodes and `episode/<key>`, sums over finished episodes of
-        `info["episode"][key]`.
+        `info["episode"][key]`, and policy_episodes and `policy_episode/<key>`, the same over
+        the finished episodes that began once the warm-up was over (`Carry.policy_episode`).
 
     Several devices (`mesh` of k devices along one axis): the same loop, under `shard_map`, is
     the one-device run split over devices, so the same config and seed give the same run up
@@ -564,7 +570,9 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
                 )
         ts = create_train_state(cfg, k_ts, tuple(obs_shape[1:]), action_dim)
         buf = replay.init(cfg.buffer_size, tuple(obs_shape[1:]), action_dim)
-        return _strong(Carry(train_state=ts, env_state=env_state, buffer=buf))
+        policy_ep = jnp.full((n_env,), cfg.warmup_pushes <= 0)
+        return _strong(Carry(train_state=ts, env_state=env_state, buffer=buf,
+                             policy_episode=policy_ep))  # fmt: skip
 
     def decision(carry: Carry, _):
         ts, env_state, buf = carry.train_state, carry.env_state, carry.buffer
@@ -631,12 +639,20 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
         }
         info = nstate.info
         done_key = next((k for k in EPISODE_DONE_KEYS if k in info), None)
+        policy_ep = carry.policy_episode
         if done_key is not None:
-            ep_done = info[done_key].astype(jnp.float32)
+            ended = info[done_key].astype(bool)
+            ep_done = ended.astype(jnp.float32)
+            by_policy = ep_done * policy_ep
             m["episodes"] = total(ep_done.sum())
+            m["policy_episodes"] = total(by_policy.sum())
             for k, v in info.get("episode", {}).items():
                 m[f"episode/{k}"] = total(jnp.sum(v.astype(jnp.float32) * ep_done))
-        return Carry(train_state=ts, env_state=nstate, buffer=buf), m
+                m[f"policy_episode/{k}"] = total(jnp.sum(v.astype(jnp.float32) * by_policy))
+            # The next episode's decisions come after this one's pushes: the policy's for good
+            # once the warm-up is over (pushes only grow).
+            policy_ep = jnp.where(ended, ts.pushes >= cfg.warmup_pushes, policy_ep)
+        return Carry(train_state=ts, env_state=nstate, buffer=buf, policy_episode=policy_ep), m
 
     def train_interval(carry: Carry):
         carry, ms = jax.lax.scan(decision, carry, None, length=cfg.steps_per_interval)
@@ -691,7 +707,7 @@ def carry_specs(axis: str) -> Carry:
     buf = replay.ReplayBuffer(
         obs=rows, next_obs=rows, action=rows, reward=rows, done=rows, pos=rep, size=rep
     )
-    return Carry(train_state=rep, env_state=rows, buffer=buf)
+    return Carry(train_state=rep, env_state=rows, buffer=buf, policy_episode=rows)
 
 
 def make_train_runs(env, cfg: TD3Config, runs: int, *, donate: bool = True):

@@ -292,6 +292,15 @@ def test_probe_loop_bookkeeping(probe_run):
         assert int(m["episodes"]) == n // 2  # one-push episodes
         np.testing.assert_allclose(m["episode/return"], m["push_reward_sum"], rtol=1e-5)
         assert float(m["episode/pushes"]) == n // 2
+    # Episodes that began once the warm-up was over: 16 worlds push together every other
+    # decision (8 push steps an interval), so the 512 warm-up pushes end at push step 32, the
+    # end of interval 4; an episode ending at push step j began after push step j - 1, and
+    # counts when 16 (j - 1) >= 512: none in intervals 1-4, all 128 from interval 5.
+    assert [int(m["policy_episodes"]) for m in h] == [0] * 4 + [n // 2] * (len(h) - 4)
+    # (interval 4's last decision, a reset step, already comes after the 512th push)
+    assert [float(m["warmup_fraction"]) for m in h[3:5]] == [15 / 16, 0.0]
+    for m in h[4:]:
+        assert float(m["policy_episode/return"]) == float(m["episode/return"])
     assert float(h[0]["warmup_fraction"]) == 1.0 and float(h[-1]["warmup_fraction"]) == 0.0
     # Update-to-data ratio 1: one update per stored push once the buffer holds a batch.
     for m in h[1:]:
