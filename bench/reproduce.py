@@ -346,6 +346,15 @@ def evaluate_runs(env, td3_cfg, actor_r, args, record: bool, critic_r=None):
     per_run = [per_run[i] for i in order]
     n_runs = jax_leading(actor_r)
     worlds = per_run * n_runs
+    # Each run's worlds of a scenario run that scenario's episodes 0, 1, ...: the episodes
+    # eval.py runs (and the baselines ran) with the same seed, the same for every run. Until
+    # 2026-12-17 a world ran the episode of its index in the whole batch, so random clutter
+    # was episodes 40-89 for the first run, 130-179 for the second, and so on.
+    seen: dict[str, int] = {}
+    episode_of = []
+    for scen, _ in per_run:
+        episode_of.append(seen.get(scen, 0))
+        seen[scen] = episode_of[-1] + 1
     if critic_r is None:
         policy = evaluate.stacked_policy(td3.make_act(td3_cfg), actor_r, td3_cfg.eval_noise)
     else:
@@ -361,6 +370,7 @@ def evaluate_runs(env, td3_cfg, actor_r, args, record: bool, critic_r=None):
         num_envs=len(worlds),
         seed=args.eval_seed,
         world_objects=[o for _, o in worlds],
+        world_episodes=episode_of * n_runs,
         record=2 if record else 0,
     )
     out = []
@@ -1070,13 +1080,14 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
         if go:
             L += [
                 "",
-                f"The grasp-only baseline clears {go[0]:.3f} of the same 50 drops on a CPU. "
-                "Until its first push an episode goes as it does under grasp-only, so a policy "
-                "evaluated on the same device can only clear more; a GPU-evaluated completion "
-                "under that figure means the GPU settled or grasped the same drops differently "
-                "(a drop of up to 8 blocks is chaotic in float32). The last column is the "
-                "grasp-only completion of the row's own episodes (episodes cleared before any "
-                "push; 'n/a' where the evaluation predates the count).",
+                f"The grasp-only baseline clears {go[0]:.3f} of the 50 drops that eval.py runs "
+                "with this seed (episodes 0-49, on a CPU); evaluations by bench/reproduce.py "
+                "since 2026-12-17 run the same ones. Earlier ones ran other drops of the seed "
+                "(episodes 40-89 for a program's first run, 130-179 for its second, and so on), "
+                "so that figure is not their bar. The last column is the bar of a row's own "
+                "episodes: those cleared before any push, which grasp-only clears too (an "
+                "episode goes as under grasp-only until its first push); 'n/a' where the "
+                "evaluation predates the count.",
             ]
         L.append("")
     # Runs that never left the warm-up are not trained policies: Table IV leaves them out.

@@ -85,6 +85,7 @@ def run_episodes(
     grasp_only: bool = False,
     objects: list[dict] | None = None,
     world_objects: list[list[dict] | None] | None = None,
+    world_episodes: list[int] | None = None,
     record: int = 0,
     grasp_attempts: int | None = None,
     progress: Callable[[int, int], None] | None = None,
@@ -104,6 +105,9 @@ def run_episodes(
       world_objects: instead, one arrangement (or None: the env's scenario) per world, so that
         several scenarios run in one batch with one compiled step; needs num_envs == episodes
         (each world runs one episode).
+      world_episodes: with `world_objects`, the episode index of each world (default: the
+        world's index), so that the worlds of one scenario in a mixed batch run its episodes
+        0, 1, ... as a run of that scenario alone does.
       record: record the decisions of the first `record` worlds for pictures.
       grasp_attempts: stop instead once this many grasps were attempted (Table I); `episodes`
         is then only an upper bound on the episodes.
@@ -127,8 +131,12 @@ def run_episodes(
                 f"({len(world_objects)} for {episodes} episodes in {num_envs} worlds)"
             )
         state = init_worlds(env, keys, world_objects, grasp_only)
+    if world_episodes is None:
+        world_episodes = list(range(num_envs))
+    elif world_objects is None or len(world_episodes) != num_envs:
+        raise ValueError("run_episodes: world_episodes needs world_objects, one index a world")
     info = dict(state.info)
-    info["episode_index"] = jnp.arange(num_envs, dtype=jnp.int32)
+    info["episode_index"] = jnp.asarray(world_episodes, dtype=jnp.int32)
     info["episode_stride"] = jnp.full(num_envs, num_envs, jnp.int32)
     state = state.replace(info=info)
     k_rec = min(record, num_envs)
@@ -157,7 +165,8 @@ def run_episodes(
         for w in np.nonzero(end)[0]:
             if ep_done[w] < rounds:
                 row = {k: episode[k][w].item() for k in EPISODE_KEYS}
-                row.update(episode=int(ep_done[w] * num_envs + w), world=int(w))
+                row.update(episode=int(ep_done[w] * num_envs + world_episodes[w]), world=int(w))
+                row["_slot"] = int(ep_done[w] * num_envs + w)  # < episodes: one that counts
                 rows.append(row)
                 attempts += row["grasp_attempts"]
             ep_done[w] += 1
@@ -186,12 +195,15 @@ def run_episodes(
             for k, v in jax.device_get({k: v[:k_rec] for k, v in rec.items()}).items():
                 traj.setdefault(k, []).append(v[None])
         if progress is not None:
-            progress(sum(1 for r in rows if r["episode"] < episodes), episodes)
+            progress(sum(1 for r in rows if r["_slot"] < episodes), episodes)
         if grasp_attempts is not None and attempts >= grasp_attempts:
             break
         if np.all(ep_done >= rounds):
             break
-    rows = sorted((r for r in rows if r["episode"] < episodes), key=lambda r: r["episode"])
+    rows = sorted(
+        ({k: v for k, v in r.items() if k != "_slot"} for r in rows if r["_slot"] < episodes),
+        key=lambda r: (r["episode"], r["world"]),
+    )
     trajectories = {k: np.concatenate(v) for k, v in traj.items()} if k_rec else None
     return Result(rows, metrics_from_episodes(rows), trajectories, time.perf_counter() - t0)
 

@@ -165,7 +165,13 @@ def baseline_runs():
     # episodes, of which grasps alone clear all but the third), grasp-only and random pushes.
     drops = evaluate.run_episodes(env, None, episodes=4, num_envs=2, seed=41, grasp_only=True)
     pushed = evaluate.run_episodes(env, None, episodes=4, num_envs=2, seed=41)
-    return rand, only, drops, pushed
+    # A mixed batch (bench/reproduce.py's): a fixed layout beside a random world that runs
+    # episode 2 of the seed.
+    mixed = evaluate.run_episodes(
+        env, None, episodes=2, num_envs=2, seed=41, grasp_only=True,
+        world_objects=[OBJECTS, None], world_episodes=[0, 2],
+    )  # fmt: skip
+    return rand, only, drops, pushed, mixed
 
 
 def test_episode_arrangements_follow_the_seed_alone(baseline_runs):
@@ -186,7 +192,7 @@ def test_episode_arrangements_follow_the_seed_alone(baseline_runs):
 def test_cleared_without_push_is_the_grasp_only_completion(baseline_runs):
     """On the same episodes, random pushes and no pushes go alike until the first push: an
     episode is cleared by grasp-only exactly when the pushing run cleared it without a push."""
-    _, _, only, pushed = baseline_runs
+    _, _, only, pushed, _ = baseline_runs
     assert [r["episode"] for r in pushed.rows] == [r["episode"] for r in only.rows]
     for a, b in zip(only.rows, pushed.rows, strict=True):
         assert a["cleared"] == (b["cleared"] and b["pushes"] == 0), (a, b)
@@ -200,8 +206,20 @@ def test_cleared_without_push_is_the_grasp_only_completion(baseline_runs):
     )
 
 
+def test_mixed_batch_runs_the_episodes_it_is_given(baseline_runs):
+    """With world_objects, world_episodes picks each world's episode: the random world given
+    episode 2 plays it as the run of random drops alone did (same blocks, same outcome)."""
+    _, _, drops, _, mixed = baseline_runs
+    row = next(r for r in mixed.rows if r["world"] == 1)
+    want = drops.rows[2]
+    assert row["episode"] == 2 and want["episode"] == 2
+    for k in ("n_blocks", "cleared", "decisions", "removed", "grasp_attempts"):
+        assert row[k] == want[k], k
+    assert next(r for r in mixed.rows if r["world"] == 0)["n_blocks"] == len(OBJECTS)
+
+
 def test_baselines_rows_add_up_and_repeat(baseline_runs):
-    rand, only, _, _ = baseline_runs
+    rand, only, *_ = baseline_runs
     assert [r["episode"] for r in rand.rows] == [0, 1]
     for res in (rand, only):
         m = res.metrics

@@ -218,7 +218,7 @@ def test_report_variants_and_table3(tmp_path, repro):
     assert d[3] == "0.700" and d[5] == "1,300" and d[6] == "4"
     assert d[7] == "0.660"  # the same device's grasp-only floor, where it was counted
     assert row("| rgb | 1 |")[3] == "0.600" and row("| rgb | 1 |")[6:8] == ["7", "n/a"]
-    assert any(x.startswith("The grasp-only baseline clears 0.880 of the same 50 drops on a CPU.")
+    assert any(x.startswith("The grasp-only baseline clears 0.880 of the 50 drops that eval.py")
                for x in lines)  # fmt: skip
     # The variant's curve is its own part: the learning curves plot reads it apart from main.
     _, curves, *_ = repro._load([str(first), str(second)])
