@@ -343,3 +343,17 @@ def test_runs_update_bad_input_exits_2(capsys, bench_script, tmp_path, flag):
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and len(err) == 1 and flag in err[0]
     assert not (tmp_path / "r.json").exists()
+
+
+def test_grasp_only_floor_episodes_and_bad_input(capsys, bench_script, tmp_path):
+    """bench/grasp_only_floor.py: run r of an old evaluation batch (90 worlds a run, random
+    clutter from its 41st world) ran random episodes 40 + 90 r onwards; bad counts exit 2 with
+    one line, writing nothing."""
+    fl = bench_script("grasp_only_floor")
+    assert fl.old_episodes(0, 50) == list(range(40, 90))
+    assert fl.old_episodes(2, 3) == [220, 221, 222]
+    with pytest.raises(SystemExit) as e:
+        fl.main(["--runs", "0", "--out", str(tmp_path / "f")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "--runs" in err[0]
+    assert not (tmp_path / "f").exists()
