@@ -954,12 +954,15 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
         L += [
             "Runs named like an earlier directory's, reported with that directory's name, and "
             "runs that kept their critics. The command above gives each one's settings; the "
-            "training arrangements are repeated here. Evaluation is the protocol's (the same "
-            "episodes as every row); a critic-scored row is the same runs' `eval.py --select N` "
+            "training arrangements are repeated here. Evaluation is the protocol's: random clutter "
+            "on episodes 0-49 of the seed for evaluations since 2026-12-17 and on other episodes "
+            "before (see the grasp-only bars under Table III); in brackets the share cleared "
+            "without a push, the grasp-only bar of the row's own episodes. A critic-scored row "
+            "is the same runs' `eval.py --select N` "
             "policy (the best by min(Q1, Q2) of the actor's action and N uniform random ones).",
             "",
             "| runs | seeds | training arrangements | worlds | pushes a run | policy | "
-            "random: completion | test1: completion / grasp rate | "
+            "random: completion (without a push) | test1: completion / grasp rate | "
             "test2: completion / grasp rate | reward/step (random / test1 / test2) | "
             "test1: blocks lost / pushes started on a block (all seeds) |",
             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -996,7 +999,8 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
 
                 L.append(
                     head
-                    + f"{pol} | {cell('random', 'completion')} | "
+                    + f"{pol} | {cell('random', 'completion')} "
+                    + f"({cell('random', 'cleared_without_push')}) | "
                     + " | ".join(
                         f"{cell(sc, 'completion')} / {cell(sc, 'grasp_rate')}"
                         for sc in ("test1", "test2")

@@ -41,9 +41,9 @@ def metrics_from_episodes(rows: list[dict]) -> dict:
     NaN where the denominator is 0), episodes (int) and cleared_without_push: the share of
     episodes cleared by grasps alone. Until its first push an episode goes as it would under
     the grasp-only baseline (grasps are the detector's and noise only touches pushes), so this
-    is the grasp-only completion of the same episodes on the same device: the floor a push
-    policy is measured against, free of the CPU / GPU physics differences that settle the same
-    drop differently.
+    is the grasp-only completion of the same episodes in the same batch on the same device:
+    the bar a push policy is measured against. (Another batch shape or device rounds the
+    physics otherwise, and a drop of 8 blocks can turn on that.)
     """
     n = len(rows)
     tot = {k: float(sum(r[k] for r in rows)) for k in EPISODE_KEYS}

@@ -212,7 +212,7 @@ def test_report_variants_and_table3(tmp_path, repro):
     assert row("| test1 | main |")[2] == "123,456"
     v = row("| main (packs) |")
     assert v[1:3] == ["1", "packs 0.5, drop squares from 0.24 m"]
-    assert v[4:7] == ["999", "actor", "0.500"] and v[9] == "0.250 / 0.700 / 0.650"
+    assert v[4:7] == ["999", "actor", "0.500 (n/a)"] and v[9] == "0.250 / 0.700 / 0.650"
     # Table III: depth from depth_seed1 (not the gamma-0.5 run's 0.900), pushes and push limits.
     d = row("| depth | 1 |")
     assert d[3] == "0.700" and d[5] == "1,300" and d[6] == "4"
@@ -266,7 +266,7 @@ def test_report_seed_groups_and_critic_scored_rows(tmp_path, repro):
     )
     # Test 1's failure counts, summed over the seeds (12 of 30 pushes on a block each).
     assert a[0][10] == "0 / 24 of 60"
-    assert a[0][4] == "1,001-1,002" and a[0][6] == "0.700 +- 0.141 (n=2)"
+    assert a[0][4] == "1,001-1,002" and a[0][6] == "0.700 +- 0.141 (n=2) (n/a)"
     assert a[1][7] == "0.900 +- 0.141 (n=2) / 0.900 +- 0.000 (n=2)"
     # The control kept no critics: an actor row alone, its own arrangements.
     b = rows("| depth (ctlB) |")
