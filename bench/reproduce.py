@@ -732,7 +732,7 @@ def _cells(m: dict, blank: str = "-") -> str:
 
 def _floor(names: list[str], ev) -> str:
     """The runs' random-clutter episodes cleared without a push (the grasp-only completion of
-    the same episodes on the evaluating device), 'mean +- std (n)'."""
+    the same episodes in the evaluating batch), "mean +- std (n)".."""
     return _ms([ev(n, "random", "cleared_without_push") for n in names])
 
 
@@ -1028,7 +1028,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             ]
         L += [
             "| gamma | seeds | completion | reward/step | grasp rate | action efficiency |"
-            " pushes a run (warm-up) | cleared without a push (grasp-only, same device) |"
+            " pushes a run (warm-up) | cleared without a push (the grasp-only bar) |"
         ]
         L += ["| --- | --- | --- | --- | --- | --- | --- | --- |"]
         for g, names in gam.items():
@@ -1062,7 +1062,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
         L += [
             "| input | seeds | reward/step | completion | paper (reward / completion) "
             "| pushes a run | uncleared at the push limit (all seeds) "
-            "| cleared without a push (grasp-only, same device) |"
+            "| cleared without a push (the grasp-only bar) |"
         ]
         L += ["| --- | --- | --- | --- | --- | --- | --- | --- |"]
         for k, names in inp.items():
