@@ -732,7 +732,7 @@ def _cells(m: dict, blank: str = "-") -> str:
 
 def _floor(names: list[str], ev) -> str:
     """The runs' random-clutter episodes cleared without a push (the grasp-only completion of
-    the same episodes in the evaluating batch), "mean +- std (n)".."""
+    the same episodes in the evaluating batch), "mean +- std (n)"."""
     return _ms([ev(n, "random", "cleared_without_push") for n in names])
 
 
