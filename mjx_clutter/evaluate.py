@@ -166,8 +166,10 @@ def run_episodes(
             if ep_done[w] < rounds:
                 row = {k: episode[k][w].item() for k in EPISODE_KEYS}
                 row.update(episode=int(ep_done[w] * num_envs + world_episodes[w]), world=int(w))
-                row["_slot"] = int(ep_done[w] * num_envs + w)  # < episodes: one that counts
-                rows.append(row)
+                # The last round's worlds past `episodes` run on but do not count (their
+                # grasp attempts still do, for `grasp_attempts`).
+                if ep_done[w] * num_envs + w < episodes:
+                    rows.append(row)
                 attempts += row["grasp_attempts"]
             ep_done[w] += 1
         if k_rec:
@@ -195,15 +197,12 @@ def run_episodes(
             for k, v in jax.device_get({k: v[:k_rec] for k, v in rec.items()}).items():
                 traj.setdefault(k, []).append(v[None])
         if progress is not None:
-            progress(sum(1 for r in rows if r["_slot"] < episodes), episodes)
+            progress(len(rows), episodes)
         if grasp_attempts is not None and attempts >= grasp_attempts:
             break
         if np.all(ep_done >= rounds):
             break
-    rows = sorted(
-        ({k: v for k, v in r.items() if k != "_slot"} for r in rows if r["_slot"] < episodes),
-        key=lambda r: (r["episode"], r["world"]),
-    )
+    rows = sorted(rows, key=lambda r: (r["episode"], r["world"]))
     trajectories = {k: np.concatenate(v) for k, v in traj.items()} if k_rec else None
     return Result(rows, metrics_from_episodes(rows), trajectories, time.perf_counter() - t0)
 
