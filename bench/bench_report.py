@@ -225,6 +225,12 @@ def rows(res: dict) -> list[dict]:
         b, s1 = _med(d["batch_t"]), _med(d["single_t"])
         add("policy inference", n, f"{_t(b)} a batch", f"one image: {_t(s1)} a call",
             s1 * n / b, "<= 1 ms a batch", b <= 1e-3, d["run"])  # fmt: skip
+        # Levers on the same call's parameters and images, against the default above.
+        for name, v in d.get("variants", {}).items():
+            t = _med(v)
+            add(f"policy inference [{name}]", n,
+                f"{_t(t)} a batch (max action diff {v['max_abs_action_diff']:.0e})",
+                f"default: {_t(b)}", b / t, "<= 1 ms a batch", t <= 1e-3, d["run"])  # fmt: skip
 
     def rows_env():
         e = S["env"]

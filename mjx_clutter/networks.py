@@ -110,6 +110,39 @@ class PatchConv(nn.Module):
         return jnp.concatenate(cols, axis=-1) @ w.reshape(k * k * c, self.features) + b
 
 
+class SpaceToDepthConv(nn.Module):
+    """A VALID convolution whose stride divides its kernel, run as a stride-1 convolution of
+    (kernel / stride)^2 taps on the input regrouped into stride x stride blocks of pixels
+    (space to depth), with `nn.Conv`'s parameters ("kernel" f32[k, k, C, features], "bias"
+    f32[features]): f32[..., H, W, C] -> f32[..., Ho, Wo, features], the same function.
+
+    Why: the first layer (8x8 stride 4 on one height channel) gives cuDNN one input channel,
+    its least efficient case; regrouped it convolves 16 channels by 2x2 taps. Requires H and W
+    to be multiples of the stride (84 = 4 x 21)."""
+
+    features: int
+    kernel: int
+    stride: int
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        k, s, c = self.kernel, self.stride, x.shape[-1]
+        w = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features))
+        b = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        *lead, h, wd, _ = x.shape
+        t = k // s
+        # x[.., s i + p, s j + q, c] -> [.., i, j, (p, q, c)]; W[s a + p, s b + q, c] likewise.
+        xs = x.reshape(*lead, h // s, s, wd // s, s, c)
+        xs = jnp.moveaxis(xs, -4, -3).reshape(*lead, h // s, wd // s, s * s * c)
+        ws = w.reshape(t, s, t, s, c, self.features).transpose(0, 2, 1, 3, 4, 5)
+        ws = ws.reshape(t, t, s * s * c, self.features)
+        flat = xs.reshape((-1,) + xs.shape[-3:])
+        y = jax.lax.conv_general_dilated(
+            flat, ws, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
+        )
+        return y.reshape(*lead, *y.shape[-3:]) + b
+
+
 def use_patch_conv() -> bool:
     """Whether the TD3 update's networks should convolve by `PatchConv`: on the CPU backend.
     Acting and evaluation keep `nn.Conv` (XLA's convolution; cuDNN on a GPU) everywhere, so a
@@ -120,11 +153,14 @@ def use_patch_conv() -> bool:
 
 class Trunk(nn.Module):
     """Convolutional trunk + Dense(hidden) + SeLU: f32[B, H, W, C] -> f32[B, hidden].
-    `patch_conv`: convolve by `PatchConv` instead of `nn.Conv` (the same parameters)."""
+    `patch_conv`: convolve by `PatchConv` instead of `nn.Conv` (the same parameters);
+    `space_to_depth`: the first layer by `SpaceToDepthConv` where the image divides by its
+    stride (the same parameters and function)."""
 
     channels: Sequence[int] = (32, 64, 64)
     hidden: int = 256
     patch_conv: bool = False
+    space_to_depth: bool = False
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
@@ -132,8 +168,11 @@ class Trunk(nn.Module):
         for i, ch in enumerate(self.channels):
             k, s = _KERNELS[min(i, len(_KERNELS) - 1)]
             # Named as nn.Conv names itself, so both read the same parameters.
+            regroup = i == 0 and k % s == 0 and x.shape[-3] % s == 0 and x.shape[-2] % s == 0
             if self.patch_conv:
                 conv = PatchConv(ch, k, s, name=f"Conv_{i}")
+            elif self.space_to_depth and regroup:
+                conv = SpaceToDepthConv(ch, k, s, name=f"Conv_{i}")
             else:
                 conv = nn.Conv(ch, (k, k), strides=(s, s), padding="VALID", name=f"Conv_{i}")
             x = nn.relu(conv(x))
@@ -142,16 +181,18 @@ class Trunk(nn.Module):
 
 
 class Actor(nn.Module):
-    """Deterministic policy: f32[B, H, W, C] -> f32[B, action_dim] in (-1, 1)."""
+    """Deterministic policy: f32[B, H, W, C] -> f32[B, action_dim] in (-1, 1)
+    (`patch_conv`, `space_to_depth`: as `Trunk`'s; the same parameters)."""
 
     channels: Sequence[int] = (32, 64, 64)
     hidden: int = 256
     action_dim: int = 4
     patch_conv: bool = False
+    space_to_depth: bool = False
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
-        x = Trunk(self.channels, self.hidden, self.patch_conv)(obs)
+        x = Trunk(self.channels, self.hidden, self.patch_conv, self.space_to_depth)(obs)
         return jnp.tanh(nn.Dense(self.action_dim)(x))
 
 

@@ -50,16 +50,26 @@ def test_network_shapes(channels):
     assert not np.allclose(q[0], q[1])
 
 
-@pytest.mark.parametrize("k,s,c", [(8, 4, 4), (4, 2, 32), (3, 1, 64)])
-def test_patch_conv_matches_xla_convolution(k, s, c):
-    """`PatchConv` is `nn.Conv` (XLA's convolution, VALID, strided) on the same parameters, for
-    the trunk's three kernels, values and input gradients; the parameter trees are the same."""
+@pytest.mark.parametrize(
+    "module,k,s,c",
+    [
+        ("PatchConv", 8, 4, 4),
+        ("PatchConv", 4, 2, 32),
+        ("PatchConv", 3, 1, 64),
+        ("SpaceToDepthConv", 8, 4, 1),
+        ("SpaceToDepthConv", 4, 2, 3),
+    ],
+)
+def test_patch_conv_matches_xla_convolution(module, k, s, c):
+    """`PatchConv` and `SpaceToDepthConv` are `nn.Conv` (XLA's convolution, VALID, strided) on
+    the same parameters, for the trunk's kernels, values and input gradients; the parameter
+    trees are the same."""
     import flax.linen as nn
 
     side = {8: 84, 4: 20, 3: 9}[k]  # the trunk's input side at that layer
     x = jax.random.normal(jax.random.PRNGKey(0), (2, side, side, c))
     ref = nn.Conv(16, (k, k), strides=(s, s), padding="VALID")
-    ours = networks.PatchConv(16, k, s)
+    ours = getattr(networks, module)(16, k, s)
     params = ref.init(jax.random.PRNGKey(1), x)
     assert jax.tree.map(jnp.shape, ours.init(jax.random.PRNGKey(1), x)) == jax.tree.map(
         jnp.shape, params
@@ -79,14 +89,20 @@ def test_trunk_parameters_do_not_depend_on_the_convolution():
     features."""
     assert networks.use_patch_conv() == (jax.default_backend() == "cpu")
     obs = jax.random.uniform(jax.random.PRNGKey(1), (2, 84, 84, 1)) * 0.08
-    trunks = [networks.Trunk((8, 8, 8), 16, patch_conv=p) for p in (False, True)]
+    trunks = [
+        networks.Trunk((8, 8, 8), 16),
+        networks.Trunk((8, 8, 8), 16, patch_conv=True),
+        networks.Trunk((8, 8, 8), 16, space_to_depth=True),
+    ]
     params = trunks[0].init(jax.random.PRNGKey(0), obs)
-    other = trunks[1].init(jax.random.PRNGKey(0), obs)
-    assert jax.tree.map(jnp.shape, other) == jax.tree.map(jnp.shape, params)
+    for other in trunks[1:]:
+        got = other.init(jax.random.PRNGKey(0), obs)
+        assert jax.tree.map(jnp.shape, got) == jax.tree.map(jnp.shape, params)
     assert sorted(params["params"]) == ["Conv_0", "Conv_1", "Conv_2", "Dense_0"]
     with jax.default_matmul_precision("highest"):
-        a, b = (t.apply(params, obs) for t in trunks)
-    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
+        a, *rest = (t.apply(params, obs) for t in trunks)
+    for b in rest:
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
 
 
 def test_preprocess_scales_heights_and_centres_rgb():
