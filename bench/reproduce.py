@@ -1207,13 +1207,17 @@ def _plot_curves(curves: list[dict], path: pathlib.Path) -> None:
     ):
         ax[j, 0].set_ylabel(key)
         ax[j, 0].set_xlabel("stored pushes (per run)")
-        ax[j, 1].set_xlabel("seconds from launch (compile included)")
+        ax[j, 1].set_xlabel("seconds from launch (compile included, log scale)")
+        # Log seconds: GPU runs of minutes and CPU runs of an hour on one axis.
+        ax[j, 1].set_xscale("log")
+        ax[j, 1].axvline(180, color="k", lw=0.6, ls="--")
         for a in ax[j]:
             a.grid(alpha=0.3)
             a.set_ylim(0, 1.02)
     ax[0, 0].legend(loc="lower right", fontsize=8)
     fig.suptitle(
-        "completion: solid over episodes begun after the warm-up, dotted over every episode",
+        "completion: solid over episodes begun after the warm-up, dotted over every episode; "
+        "dashed: the 3 minutes of the time-to-target",
         fontsize=9,
     )
     path.parent.mkdir(parents=True, exist_ok=True)
