@@ -185,7 +185,13 @@ def _fake_results() -> dict:
                 "mjx_ray_84": {"worlds": 4096, **t(1.1e-2)},
                 "mjx_ray_288": {"worlds": 1024, **t(2.9e-2)},
             },
-            "policy": {"run": "r1", "batch": 4096, "batch_t": t(8e-4), "single_t": t(2e-4)},
+            "policy": {
+                "run": "r1",
+                "batch": 4096,
+                "batch_t": t(8e-4),
+                "single_t": t(2e-4),
+                "variants": {"space_to_depth": {**t(1.6e-3), "max_abs_action_diff": 1e-7}},
+            },
             "train": {
                 "run": "r0",
                 "steps_per_interval": 4,
@@ -226,6 +232,8 @@ def test_report_rows_targets_and_markers(tmp_path):
     assert rows[("grasp detect 288x288", "4096")]["met"]  # 273k maps/s; 102k at 1024
     assert not rows[("grasp detect 288x288", "1024")]["met"]
     assert rows[("policy inference", "4096")]["met"]
+    s2d = rows[("policy inference [space_to_depth]", "4096")]
+    assert not s2d["met"] and s2d["ratio"] == pytest.approx(0.5)  # twice the default's time
     assert rows[("env decision (physics + render + detect)", "4096")]["ratio"] == pytest.approx(
         4096 / 0.5 / 640
     )
