@@ -630,7 +630,7 @@ def stage_policy(b: Bench) -> None:
     # Levers on the same parameters and images: the first layer regrouped (space to depth, the
     # same function) and one-pass bf16 products; each with its largest action difference.
     ref = np.asarray(big(params, obs))
-    s2d = networks.Actor(actor.channels, actor.hidden, actor.action_dim, space_to_depth=True)
+    s2d = actor.clone(space_to_depth=True)
     variants = {}
     for name, net, prec in (
         ("space_to_depth", s2d, None),
@@ -638,7 +638,7 @@ def stage_policy(b: Bench) -> None:
         ("space_to_depth+bf16", s2d, "bfloat16"),
     ):
         with jax.default_matmul_precision(prec):
-            f = b.compile(f"actor[{name}]", n, jax.jit(net.apply), params, obs)
+            f = b.compile(f"actor[{name}]", n, net.apply, params, obs)
         t = timed(f, params, obs, reps=a.reps)
         t["max_abs_action_diff"] = float(np.max(np.abs(np.asarray(f(params, obs)) - ref)))
         variants[name] = t

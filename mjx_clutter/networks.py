@@ -81,7 +81,22 @@ def fourier_features(action: jnp.ndarray, octaves: int) -> jnp.ndarray:
     return jnp.concatenate([action, jnp.sin(x), jnp.cos(x)], axis=-1)
 
 
-class PatchConv(nn.Module):
+class _SquareConv(nn.Module):
+    """`nn.Conv`'s fields and parameters for a VALID, square, strided convolution, shared by the
+    modules that compute one otherwise, so each reads the others' checkpoints."""
+
+    features: int
+    kernel: int
+    stride: int
+
+    def kernel_and_bias(self, c: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """("kernel" f32[k, k, c, features], "bias" f32[features]), initialised as `nn.Conv`'s."""
+        k = self.kernel
+        w = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features))
+        return w, self.param("bias", nn.initializers.zeros_init(), (self.features,))
+
+
+class PatchConv(_SquareConv):
     """A VALID, square, strided convolution as one matrix product over image patches, with
     `nn.Conv`'s parameters ("kernel" f32[k, k, C, features], "bias" f32[features]), so either
     module reads the other's checkpoints: f32[..., H, W, C] -> f32[..., Ho, Wo, features].
@@ -91,15 +106,10 @@ class PatchConv(nn.Module):
     of 128 images: 0.22 s alone, about 6 s inside the training loop's update loop, 2-core CPU).
     Patches are strided slices and their gradients pads, which loops do not slow down."""
 
-    features: int
-    kernel: int
-    stride: int
-
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
         k, s, c = self.kernel, self.stride, x.shape[-1]
-        w = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features))
-        b = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        w, b = self.kernel_and_bias(c)
         ho, wo = (x.shape[-3] - k) // s + 1, (x.shape[-2] - k) // s + 1
         # Patch channels in (row, column, channel) order, the kernel's own flattening order.
         cols = [
@@ -110,7 +120,7 @@ class PatchConv(nn.Module):
         return jnp.concatenate(cols, axis=-1) @ w.reshape(k * k * c, self.features) + b
 
 
-class SpaceToDepthConv(nn.Module):
+class SpaceToDepthConv(_SquareConv):
     """A VALID convolution whose stride divides its kernel, run as a stride-1 convolution of
     (kernel / stride)^2 taps on the input regrouped into stride x stride blocks of pixels
     (space to depth), with `nn.Conv`'s parameters ("kernel" f32[k, k, C, features], "bias"
@@ -120,15 +130,10 @@ class SpaceToDepthConv(nn.Module):
     its least efficient case; regrouped it convolves 16 channels by 2x2 taps. Requires H and W
     to be multiples of the stride (84 = 4 x 21)."""
 
-    features: int
-    kernel: int
-    stride: int
-
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
         k, s, c = self.kernel, self.stride, x.shape[-1]
-        w = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features))
-        b = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        w, b = self.kernel_and_bias(c)
         *lead, h, wd, _ = x.shape
         t = k // s
         # x[.., s i + p, s j + q, c] -> [.., i, j, (p, q, c)]; W[s a + p, s b + q, c] likewise.
