@@ -14,6 +14,8 @@ moves because a finger collides with it, a lifted block rises because finger fri
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -61,6 +63,21 @@ def action_to_push(action: jax.Array, cfg: EnvConfig) -> tuple[jax.Array, jax.Ar
     start = a[:2] * half
     theta = jnp.where(a[2] < 0, jnp.pi + a[3] * jnp.pi / 2, a[3] * jnp.pi / 2)
     return start, theta
+
+
+def push_to_action(x: float, y: float, theta: float, cfg: EnvConfig) -> list[float]:
+    """The action whose push starts at table point (x, y) (m) along theta (rad): the inverse of
+    `action_to_push` (host-side, for hand-placed pushes). The right side (a3 = 0.5) takes theta
+    in [-90, 90) deg, the left (a3 = -0.5) the rest.
+
+    Returns:
+      [a1, a2, a3, a4], in [-1, 1] where the start lies in the push zone.
+    """
+    half = cfg.push_zone * cfg.scene.table_size / 2
+    th = math.remainder(theta, 2 * math.pi)
+    if -math.pi / 2 <= th < math.pi / 2:
+        return [x / half, y / half, 0.5, th / (math.pi / 2)]
+    return [x / half, y / half, -0.5, (th % (2 * math.pi) - math.pi) / (math.pi / 2)]
 
 
 def _footprint_max(height: jax.Array, xy: jax.Array, radius: float, cfg: EnvConfig) -> jax.Array:

@@ -365,3 +365,18 @@ def test_grasp_only_floor_episodes_and_bad_input(capsys, bench_script, tmp_path)
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and len(err) == 1 and "--runs" in err[0]
     assert not (tmp_path / "f").exists()
+
+
+@pytest.mark.parametrize(
+    "argv, word",
+    [(["--grid", "0"], "--grid"), (["--noisy", "-1"], "--noisy"), (["--layouts", "test3"], "test3")],
+)
+def test_push_window_bad_input_exits_2(capsys, bench_script, tmp_path, argv, word):
+    """bench/push_window.py: a bad count or an unknown layout exits 2 with one line, writing
+    nothing."""
+    pw = bench_script("push_window")
+    with pytest.raises(SystemExit) as e:
+        pw.main([*argv, "--out", str(tmp_path / "w")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and word in err[0]
+    assert not (tmp_path / "w").exists()

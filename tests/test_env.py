@@ -13,6 +13,7 @@ import pytest
 from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 
 from mjx_clutter import grasp as grasp_lib
+from mjx_clutter import primitives as prim
 from mjx_clutter.config import EnvConfig
 from mjx_clutter.env import ClutterEnv
 
@@ -215,16 +216,6 @@ def test_fixed_layouts_need_pushes(sim):
     assert removed[0::2].sum() > 0 and removed[1::2].sum() > 0
 
 
-def _push_action(x: float, y: float, theta: float, cfg) -> list[float]:
-    """The action whose push starts at table point (x, y) (m) along theta (rad): the inverse of
-    `primitives.action_to_push` (right side a3 >= 0, theta in [-90, 90) deg; left otherwise)."""
-    half = cfg.push_zone * cfg.scene.table_size / 2
-    th = math.remainder(theta, 2 * math.pi)
-    if -math.pi / 2 <= th < math.pi / 2:
-        return [x / half, y / half, 0.5, th / (math.pi / 2)]
-    return [x / half, y / half, -0.5, (th % (2 * math.pi) - math.pi) / (math.pi / 2)]
-
-
 def test_scripted_pushes_clear_test1(sim):
     """Test 1 can be cleared with the paper's push: four pushes placed by hand (each long block of
     the slab slid out along its length in turn, then one column of the cube square), with the
@@ -236,7 +227,9 @@ def test_scripted_pushes_clear_test1(sim):
     # The slab's long blocks end at x = -3 cm; a start 1.6 cm past it clears the fingers'
     # footprint (1.4 cm), so the descent reaches the table. The cubes' square starts at y = 1 cm.
     pushes = [(-0.014, y, math.pi) for y in (0.0605, 0.020, -0.020)] + [(0.06, -0.007, math.pi / 2)]
-    acts = np.array([_push_action(*p, cfg) for p in pushes] + [[0.0, 0.0, 0.5, 0.0]], np.float32)
+    acts = np.array(
+        [prim.push_to_action(*p, cfg) for p in pushes] + [[0.0, 0.0, 0.5, 0.0]], np.float32
+    )
     s = init([scene.fixed_arrangement("test1", cfg.scene)] * N)
     k = np.zeros(N, int)  # pushes made so far, per world: a grasp decision ignores its action
     ended = {}  # world -> its episode's (cleared, pushes, lost) at its first end

@@ -39,6 +39,22 @@ def test_action_mapping_angles():
     np.testing.assert_allclose(gaps, 360.0 / 4002, rtol=1e-3)
 
 
+def test_push_to_action_by_hand_and_inverse():
+    """push_to_action: hand-computed actions (zone half-side 0.12 m), and action_to_push undoes
+    it for starts and directions all round."""
+    assert prim.push_to_action(-0.014, 0.0605, np.pi, CFG) == pytest.approx(
+        [-0.014 / 0.12, 0.0605 / 0.12, -0.5, 0.0]
+    )
+    assert prim.push_to_action(0.06, -0.03, np.pi / 4, CFG) == pytest.approx([0.5, -0.25, 0.5, 0.5])
+    assert prim.push_to_action(0.0, 0.0, -np.pi / 2, CFG) == pytest.approx([0, 0, 0.5, -1.0])
+    f = jax.jit(jax.vmap(lambda a: prim.action_to_push(a, CFG)))
+    pts = [(0.1, -0.05, th) for th in np.linspace(-np.pi, 3 * np.pi, 17, endpoint=False)]
+    start, theta = f(jnp.asarray([prim.push_to_action(*p, CFG) for p in pts], jnp.float32))
+    np.testing.assert_allclose(start, [p[:2] for p in pts], atol=1e-6)
+    d = np.angle(np.exp(1j * (np.asarray(theta) - [p[2] for p in pts])))
+    np.testing.assert_allclose(d, 0.0, atol=1e-5)
+
+
 @pytest.fixture(scope="module")
 def sim(rollout4):
     lay = rollout4["layout"]

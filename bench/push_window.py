@@ -1,0 +1,237 @@
+"""Which first pushes free a grasp on the hand-placed layouts: a map of the push zone.
+
+    python bench/push_window.py --out docs/results/push_window_2026-12-17
+
+For each fixed layout (Test 1, Test 2) this runs one push from the settled layout for every
+start point of a grid over the push zone and every one of `--directions` directions, and
+records its reward (1: a grasp is free afterwards, 0.5: the image changed, 0: neither) and the
+blocks it knocked off the table. It also replays hand-placed pushes that free a grasp (the
+ones `tests/test_env.py` clears Test 1 with) under the evaluation protocol's action noise, to
+show how often the best known push still works when the noise moves it.
+
+What it answers: how large is the part of the action space that a policy must hit on its first
+push, and is it wider than the evaluation noise. Nothing is learned here; it runs on a CPU
+(about 20 minutes on 2 cores at the defaults).
+
+Writes OUT/window.json (every push and the summary), OUT/window_<layout>.png (the layout with
+each grid start coloured by the best reward over the directions, and a second panel for the
+most useful direction) and OUT/config.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import pathlib
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import mjx_clutter  # noqa: E402, F401  (before jax starts: sets XLA's CPU scheduler flag)
+
+HAND_PUSHES = {
+    "test1": [(-0.014, 0.0605, math.pi), (-0.014, 0.020, math.pi), (-0.014, -0.020, math.pi)],
+}
+"""Pushes (x m, y m, direction rad) that free a grasp from the settled layout, from
+`test_scripted_pushes_clear_test1`: a long block of the slab slid out along its length."""
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
+    p.add_argument("--layouts", default="test1,test2", help="fixed layouts, comma-separated")
+    p.add_argument("--grid", type=int, default=16, help="start points per side of the zone")
+    p.add_argument("--directions", type=int, default=8, help="push directions, evenly spaced")
+    p.add_argument("--noisy", type=int, default=64, help="noisy replays of each hand-made push")
+    p.add_argument("--noise", type=float, default=None, help="action noise std (default: eval's)")
+    p.add_argument("--batch", type=int, default=64, help="worlds stepped at once")
+    p.add_argument("--seed", type=int, default=0, help="seed of the noise draws")
+    p.add_argument("--out", default="results/push_window", help="output directory")
+    args = p.parse_args(argv)
+    if min(args.grid, args.directions, args.batch) < 1 or args.noisy < 0:
+        p.exit(2, "error: --grid, --directions and --batch must be >= 1, --noisy >= 0\n")
+    if (pathlib.Path(args.out) / "window.json").exists():
+        p.exit(2, f"error: {args.out} already holds window.json: choose another --out\n")
+    return args
+
+
+def first_pushes(env, layout: list[dict], actions, batch: int, progress=None):
+    """Reward and blocks lost of one push per action (f32[N, 4]) from the settled `layout`:
+    (reward f32[N], lost i32[N], is_push bool[N]). One compiled step serves every call."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from mjx_clutter import evaluate
+
+    step = evaluate._step_fn(env)
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    s0 = jax.vmap(lambda k: env.init_state(k, layout))(keys)
+    for _ in range(env.cfg.settle_decisions):
+        s0 = step(s0, jnp.zeros((batch, 4)))  # the reset and its settle decisions
+    out = {"reward": [], "lost": [], "is_push": []}
+    n = len(actions)
+    for i in range(0, n, batch):
+        a = np.zeros((batch, 4), np.float32)
+        chunk = np.asarray(actions[i : i + batch], np.float32)
+        a[: len(chunk)] = chunk
+        s = step(s0, jnp.asarray(a))
+        for key, v in (
+            ("reward", s.reward),
+            ("lost", s.info["lost"]),
+            ("is_push", s.info["is_push"]),
+        ):
+            out[key].append(np.asarray(v)[: len(chunk)])
+        if progress:
+            progress(min(i + batch, n), n)
+    return tuple(np.concatenate(out[k]) for k in ("reward", "lost", "is_push"))
+
+
+def window_picture(layout, grid_xy, best, per_dir, thetas, cfg):
+    """Two panels (BGR uint8): each grid start coloured by its best reward over the directions
+    (red 0, orange 0.5, green 1, black ring: some direction lost a block), and the same for the
+    direction with most reward-1 starts, with an arrow showing it."""
+    import cv2
+    import numpy as np
+
+    from mjx_clutter import viz
+
+    px = 360
+    size = cfg.scene.table_size
+    to_px = lambda x, y: (int(round((x / size + 0.5) * px)), int(round((0.5 - y / size) * px)))  # noqa: E731
+    colours = {0.0: (60, 60, 220), 0.5: (40, 160, 240), 1.0: (80, 200, 80)}
+    d = int(np.argmax((per_dir["reward"] == 1.0).sum(0)))
+    panels = []
+    for title, rew, lost in (
+        ("best of all directions", best["reward"], best["lost"]),
+        (
+            f"direction {math.degrees(thetas[d]):.0f} deg",
+            per_dir["reward"][:, d],
+            per_dir["lost"][:, d],
+        ),
+    ):
+        img = viz.arrangement_picture(layout, cfg, px)
+        for (x, y), r, lo in zip(grid_xy, rew, lost, strict=True):
+            c = to_px(x, y)
+            key = min(colours, key=lambda k: abs(k - r))
+            cv2.circle(img, c, 4, colours[key], -1, cv2.LINE_AA)
+            if lo > 0:
+                cv2.circle(img, c, 5, (0, 0, 0), 1, cv2.LINE_AA)
+        if title.startswith("direction"):
+            a, b = to_px(0, 0), to_px(0.05 * math.cos(thetas[d]), 0.05 * math.sin(thetas[d]))
+            cv2.arrowedLine(img, a, b, (255, 255, 255), 2, cv2.LINE_AA, tipLength=0.3)
+        panels.append(viz._caption(img, title))
+    return np.concatenate(panels, 1)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    import numpy as np
+
+    from mjx_clutter import evaluate, scene, viz
+    from mjx_clutter import primitives as prim
+    from mjx_clutter.config import EnvConfig
+    from mjx_clutter.env import ClutterEnv
+
+    layouts = [s for s in args.layouts.split(",") if s]
+    env_cfg = evaluate.protocol_config(EnvConfig())
+    for name in layouts:
+        try:
+            scene.fixed_arrangement(name, env_cfg.scene)
+        except ValueError as e:
+            print(f"error: {e}", file=sys.stderr)
+            raise SystemExit(2) from None
+    env = ClutterEnv(env_cfg)
+    cfg = env.cfg
+    noise = cfg_noise = args.noise
+    if noise is None:
+        from mjx_clutter.config import TD3Config
+
+        noise = cfg_noise = TD3Config().eval_noise
+    half = cfg.push_zone * cfg.scene.table_size / 2
+    ticks = (np.arange(args.grid) + 0.5) / args.grid * 2 * half - half
+    grid_xy = [(float(x), float(y)) for y in ticks[::-1] for x in ticks]
+    thetas = [2 * math.pi * k / args.directions for k in range(args.directions)]
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary, t0 = {}, time.perf_counter()
+
+    def bar(name):
+        def progress(done, total):
+            rate = done / max(time.perf_counter() - t1, 1e-9)
+            eta = (total - done) / max(rate, 1e-9)
+            print(
+                f"\r{name}: {done}/{total} pushes, {rate:.1f}/s, ETA {eta:.0f} s",
+                end="",
+                flush=True,
+            )
+            if done == total:
+                print()
+
+        return progress
+
+    rng = np.random.default_rng(args.seed)
+    for name in layouts:
+        layout = scene.fixed_arrangement(name, cfg.scene)
+        acts = [prim.push_to_action(x, y, th, cfg) for x, y in grid_xy for th in thetas]
+        t1 = time.perf_counter()
+        r, lost, is_push = first_pushes(env, layout, acts, args.batch, bar(f"{name} grid"))
+        if not is_push.all():
+            raise RuntimeError(f"{name}: a first decision was not a push (a grasp was free)")
+        shape = (len(grid_xy), len(thetas))
+        per_dir = {"reward": r.reshape(shape), "lost": lost.reshape(shape)}
+        best = {"reward": per_dir["reward"].max(1), "lost": per_dir["lost"].max(1)}
+        s = {
+            "grid_pushes": int(r.size),
+            "fraction_reward_1": float((r == 1.0).mean()),
+            "fraction_reward_half": float((r == 0.5).mean()),
+            "fraction_lost": float((lost > 0).mean()),
+            "starts_with_a_reward_1_direction": float((best["reward"] == 1.0).mean()),
+            "reward_1_starts_per_direction": {
+                f"{math.degrees(th):.0f}": int((per_dir["reward"][:, k] == 1.0).sum())
+                for k, th in enumerate(thetas)
+            },
+        }
+        pushes = [
+            {"x": x, "y": y, "theta_deg": round(math.degrees(th), 3), "reward": float(rr),
+             "lost": int(lo)}
+            for (x, y, th), rr, lo in zip(
+                [(x, y, th) for x, y in grid_xy for th in thetas], r, lost, strict=True)
+        ]  # fmt: skip
+        s["grid"] = pushes
+        viz.save_png(
+            window_picture(layout, grid_xy, best, per_dir, thetas, cfg), out / f"window_{name}.png"
+        )
+        hand = HAND_PUSHES.get(name, [])
+        if hand and args.noisy:
+            clean = np.array([prim.push_to_action(*p, cfg) for p in hand], np.float32)
+            eps = rng.normal(0.0, noise, (len(hand), args.noisy, 4)).astype(np.float32)
+            eps[..., 2] = 0.0  # no evaluation noise on a3, the protocol's
+            noisy = np.clip(clean[:, None] + eps, -1.0, 1.0).reshape(-1, 4)
+            t1 = time.perf_counter()
+            rc, lc, _ = first_pushes(env, layout, np.concatenate([clean, noisy]), args.batch,
+                                     bar(f"{name} hand pushes"))  # fmt: skip
+            rn, ln = rc[len(hand) :].reshape(len(hand), -1), lc[len(hand) :].reshape(len(hand), -1)
+            s["hand_pushes"] = [
+                {"x": p[0], "y": p[1], "theta_deg": round(math.degrees(p[2]), 3),
+                 "reward_without_noise": float(rc[k]), "noisy_draws": args.noisy,
+                 "noisy_fraction_reward_1": float((rn[k] == 1.0).mean()),
+                 "noisy_fraction_lost": float((ln[k] > 0).mean())}
+                for k, p in enumerate(hand)
+            ]  # fmt: skip
+        summary[name] = s
+        brief = {k: v for k, v in s.items() if k != "grid"}
+        print(name, json.dumps(brief))
+    (out / "window.json").write_text(json.dumps(summary, indent=1) + "\n")
+    config = {"args": vars(args), "noise_std": cfg_noise, "env": dataclasses.asdict(cfg),
+              "seconds": round(time.perf_counter() - t0, 1)}  # fmt: skip
+    (out / "config.json").write_text(json.dumps(config, indent=1, default=str) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
