@@ -9,13 +9,14 @@ blocks it knocked off the table. It also replays hand-placed pushes that free a 
 ones `tests/test_env.py` clears Test 1 with) under the evaluation protocol's action noise, to
 show how often the best known push still works when the noise moves it.
 
-What it answers: how large is the part of the action space that a policy must hit on its first
-push, and is it wider than the evaluation noise. Nothing is learned here; it runs on a CPU
-(about 20 minutes on 2 cores at the defaults).
+What it answers: how large is the part of the action space that frees a grasp on the first
+push, and whether the hand-made push still does under the evaluation noise. Nothing is learned
+here; it runs on a CPU (about 35 minutes on 2 cores at the defaults, 9,216 grid pushes).
 
-Writes OUT/window.json (every push and the summary), OUT/window_<layout>.png (the layout with
-each grid start coloured by the best reward over the directions, and a second panel for the
-most useful direction) and OUT/config.json.
+Writes OUT/window.json (the summary, and every grid push's reward and blocks lost),
+OUT/window_<layout>.png (the layout with each grid start coloured by the best reward over the
+directions, and a second panel for the direction with most reward-1 starts) and
+OUT/config.json.
 """
 
 from __future__ import annotations
@@ -43,13 +44,29 @@ HAND_PUSHES = {
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
-    p.add_argument("--layouts", default="test1,test2", help="fixed layouts, comma-separated")
-    p.add_argument("--grid", type=int, default=16, help="start points per side of the zone")
-    p.add_argument("--directions", type=int, default=8, help="push directions, evenly spaced")
-    p.add_argument("--noisy", type=int, default=64, help="noisy replays of each hand-made push")
+    p.add_argument(
+        "--layouts",
+        default="test1,test2",
+        help="fixed layouts, comma-separated (default test1,test2)",
+    )
+    p.add_argument(
+        "--grid",
+        type=int,
+        default=24,
+        help="start points per side of the zone (default 24: 1 cm apart)",
+    )
+    p.add_argument(
+        "--directions",
+        type=int,
+        default=8,
+        help="push directions, evenly spaced from +x (default 8)",
+    )
+    p.add_argument(
+        "--noisy", type=int, default=128, help="noisy replays of each hand-made push (default 128)"
+    )
     p.add_argument("--noise", type=float, default=None, help="action noise std (default: eval's)")
-    p.add_argument("--batch", type=int, default=64, help="worlds stepped at once")
-    p.add_argument("--seed", type=int, default=0, help="seed of the noise draws")
+    p.add_argument("--batch", type=int, default=64, help="worlds stepped at once (default 64)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the noise draws (default 0)")
     p.add_argument("--out", default="results/push_window", help="output directory")
     args = p.parse_args(argv)
     if min(args.grid, args.directions, args.batch) < 1 or args.noisy < 0:
@@ -196,13 +213,15 @@ def main(argv=None) -> int:
                 for k, th in enumerate(thetas)
             },
         }
-        pushes = [
-            {"x": x, "y": y, "theta_deg": round(math.degrees(th), 3), "reward": float(rr),
-             "lost": int(lo)}
-            for (x, y, th), rr, lo in zip(
-                [(x, y, th) for x, y in grid_xy for th in thetas], r, lost, strict=True)
-        ]  # fmt: skip
-        s["grid"] = pushes
+        # Start k of the grid is (x[k], y[k]); reward[k][d] and lost[k][d] are its push along
+        # direction d (theta_deg[d]).
+        s["grid"] = {
+            "x": [round(x, 6) for x, _ in grid_xy],
+            "y": [round(y, 6) for _, y in grid_xy],
+            "theta_deg": [round(math.degrees(th), 3) for th in thetas],
+            "reward": per_dir["reward"].tolist(),
+            "lost": per_dir["lost"].astype(int).tolist(),
+        }
         viz.save_png(
             window_picture(layout, grid_xy, best, per_dir, thetas, cfg), out / f"window_{name}.png"
         )
@@ -226,7 +245,7 @@ def main(argv=None) -> int:
         summary[name] = s
         brief = {k: v for k, v in s.items() if k != "grid"}
         print(name, json.dumps(brief))
-    (out / "window.json").write_text(json.dumps(summary, indent=1) + "\n")
+    (out / "window.json").write_text(json.dumps(summary, separators=(",", ":")) + "\n")
     config = {"args": vars(args), "noise_std": cfg_noise, "env": dataclasses.asdict(cfg),
               "seconds": round(time.perf_counter() - t0, 1)}  # fmt: skip
     (out / "config.json").write_text(json.dumps(config, indent=1, default=str) + "\n")
