@@ -516,9 +516,9 @@ def main(argv=None) -> int:
                 cfg,
                 obs_shape=env.observation_size,
                 env_cfg=env_cfg,
-                # The critics that scored candidates in training can score them at evaluation
-                # (`Policy.select`); without candidates only the actor is kept.
-                critic_vars=jax.tree.map(lambda x, r=r: x[r], critic) if cfg.candidates else None,
+                # The critics too (about twice the actor's size), so that any run's policy can
+                # be evaluated critic-scored (`eval.py --select N`, `Policy.select`).
+                critic_vars=jax.tree.map(lambda x, r=r: x[r], critic),
             )
         save()
 
@@ -584,8 +584,9 @@ def evaluate_saved(out: pathlib.Path, results: dict, args: Args) -> None:
             results["runs"][lab]["eval_device"] = jax.devices()[0].device_kind
         results.setdefault("eval_seconds", {})[inp] = secs
         log(f"evaluated {inp} in {secs:.1f} s")
-        if all(p.critic_vars is not None for p in pols):
-            # Runs trained with candidates: also the critic-scored policy, on the same episodes.
+        if pols[0].cfg.candidates and all(p.critic_vars is not None for p in pols):
+            # Runs trained with candidates: also the critic-scored policy over as many, on the
+            # same episodes (other runs: `eval.py --select N`).
             critic_r = jax.tree.map(lambda *x: jax.numpy.stack(x), *[p.critic_vars for p in pols])
             per_run, _, secs = evaluate_runs(env, pols[0].cfg, actor_r, args, False, critic_r)
             for lab, m in zip(labels, per_run, strict=True):

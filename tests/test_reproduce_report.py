@@ -268,7 +268,7 @@ def test_report_seed_groups_and_critic_scored_rows(tmp_path, repro):
     assert a[0][10] == "0 / 24 of 60"
     assert a[0][4] == "1,001-1,002" and a[0][6] == "0.700 +- 0.141 (n=2) (n/a)"
     assert a[1][7] == "0.900 +- 0.141 (n=2) / 0.900 +- 0.000 (n=2)"
-    # The control kept no critics: an actor row alone, its own arrangements.
+    # The control trained without candidates (no eval_select): an actor row alone.
     b = rows("| depth (ctlB) |")
     assert [(r[1], r[2], r[4], r[5]) for r in b] == [
         ("2", "packs 0, drop squares from 0.24 m", "900", "actor")
