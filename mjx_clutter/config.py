@@ -192,8 +192,18 @@ class GraspConfig:
     with more is never a grasp candidate (its hull_ok is False), like one over
     max_hull_vertices."""
 
+    hull: str = "auto"
+    """Convex-hull method: "blocks" (each row tested within its 16-row block first, then the
+    blocks' vertices against each other: 3.2x faster detection on a CPU), "pairwise" (every
+    row against every other), or "auto": "blocks" on the CPU backend, "pairwise" elsewhere
+    (XLA's GPU compiler did not finish compiling "blocks" in 140 s at 1024 maps). Both find
+    the same grasps (tests)."""
+
     def __post_init__(self) -> None:
         _require(self.height_threshold > 0, "height_threshold", "must be positive")
+        _require(
+            self.hull in ("auto", "blocks", "pairwise"), "hull", "must be auto, blocks or pairwise"
+        )
         _require(self.tau >= 0, "tau", "must be >= 0")
         _require(self.delta_px > 0, "delta_px", "must be positive")
         _require(self.max_regions >= 1, "max_regions", "must be >= 1")

@@ -7,8 +7,9 @@ Pipeline on one height map (metres above the table), all shapes fixed, no host c
    `lax.while_loop` with a static round cap (`label_components`);
 3. keep at most `max_regions` regions, the largest by pixel count;
 4. per region, the leftmost and rightmost pixel of every row (they contain every hull vertex), the
-   convex hull of those points by an exact slope test (within 16-row blocks first, then among the
-   blocks' vertices: `_chain_vertices`), and the minimum-area rectangle of the hull
+   convex hull of those points by an exact slope test (on a CPU within 16-row blocks first, then
+   among the blocks' vertices, `_chain_vertices`; elsewhere every row against every other,
+   `_chain_vertices_pairwise`: `GraspConfig.hull`), and the minimum-area rectangle of the hull
    by rotating calipers over the hull edges (equivalent to
    `cv2.minAreaRect(cv2.convexHull(points))`, points the (column, row) of the region's pixels);
 5. the grasp line crosses the rectangle's short side through its centre; validity of the fingertip
@@ -283,8 +284,38 @@ def _strict_vertices(x: jnp.ndarray, y: jnp.ndarray, ok: jnp.ndarray) -> jnp.nda
     return ok & (incoming < outgoing)
 
 
+def _chain_vertices_pairwise(x: jnp.ndarray, ok: jnp.ndarray):
+    """Strict vertices of the convex minorant of points (x_r, r) over rows r where ok, every row
+    tested against every other (H^2 pair terms a region; `GraspConfig.hull` "pairwise").
+
+    The test of `_strict_vertices` with the slopes as products by 1 / (b - a): equal slopes
+    (collinear points) may come out unequal and keep a harmless extra vertex.
+
+    Args:
+      x: f32[K, H] chain abscissae (pixels); ok: bool[K, H].
+    Returns:
+      `_chain_vertices`' tuple over all H rows: x, rows f32[K, H], vertex bool[K, H], and
+      n_cand i32[K] zero (nothing is dropped).
+    """
+    kk, hh = x.shape
+    r = jnp.arange(hh)
+    d = r[None, :] - r[:, None]
+    inv = jnp.where(d > 0, 1.0 / jnp.maximum(d, 1).astype(jnp.float32), 0.0)
+    # Both reductions run along the last axis over their own (never materialised) pair terms:
+    # one shared [K, H, H] product reduced along two axes would be written to memory.
+    before = (r[None, :] < r[:, None])[None] & ok[:, None, :]  # [k, r, a]: a < r
+    t_in = (x[:, :, None] - x[:, None, :]) * inv.T[None]  # [k, r, a] = s(a, r)
+    incoming = jnp.max(jnp.where(before, t_in, -jnp.inf), axis=2)
+    after = (r[None, :] > r[:, None])[None] & ok[:, None, :]  # [k, r, b]: b > r
+    t_out = (x[:, None, :] - x[:, :, None]) * inv[None]  # [k, r, b] = s(r, b)
+    outgoing = jnp.min(jnp.where(after, t_out, jnp.inf), axis=2)
+    rows = jnp.broadcast_to(r.astype(jnp.float32)[None], (kk, hh))
+    return x, rows, ok & (incoming < outgoing), jnp.zeros(kk, jnp.int32)
+
+
 def _chain_vertices(x: jnp.ndarray, ok: jnp.ndarray, cap: int):
-    """Strict vertices of the convex minorant of points (x_r, r) over rows r where ok.
+    """Strict vertices of the convex minorant of points (x_r, r) over rows r where ok, in two
+    stages (`GraspConfig.hull` "blocks").
 
     Testing every row against every other costs H^2 pair terms a region. A vertex of the whole
     chain is a vertex of the chain cut to its block of HULL_BLOCK_ROWS rows (fewer partners can
@@ -508,11 +539,27 @@ def _row_extremes(slot, start, end, k):
     return xmin.reshape(k, hh), xmax.reshape(k, hh)
 
 
-def _hull(xmin, xmax, vmax, cap):
+def hull_method(cfg: GraspConfig) -> str:
+    """The convex-hull method `detect` uses: `cfg.hull`, or for "auto" the one for the backend
+    that traces it ("blocks" on the CPU, "pairwise" elsewhere).
+
+    Why: the two-stage "blocks" test is 3.2x faster on a CPU, but XLA's GPU compiler did not
+    finish compiling it within 140 s for a batch of 1024 maps (H200, 2026-12-17: a "very slow
+    compile" of one reduce fusion), where the pairwise test compiles within the 90 s the
+    training runs allow.
+    """
+    if cfg.hull != "auto":
+        return cfg.hull
+    return "blocks" if jax.default_backend() == "cpu" else "pairwise"
+
+
+def _hull(xmin, xmax, vmax, cap, method="blocks"):
     """Convex hull of the row extremes of each region, compacted to vmax vertices.
 
     The hull's left boundary is the convex minorant of the left ends, its right boundary the
-    concave majorant of the right ends (the minorant of -x).
+    concave majorant of the right ends (the minorant of -x). `method` "blocks" runs
+    `_chain_vertices` (block vertices compacted to `cap` slots), "pairwise"
+    `_chain_vertices_pairwise` (every row, `cap` unused).
 
     Returns:
       verts f32[K, vmax, 2] (x, y) in cyclic order (left chain top to bottom, then right chain
@@ -520,9 +567,13 @@ def _hull(xmin, xmax, vmax, cap):
       are kept; at least vmax + 1 where a chain had more than `cap` block vertices).
     """
     row_ok = xmin <= xmax
-    xl, yl, vl, nl = _chain_vertices(xmin.astype(jnp.float32), row_ok, cap)
-    xr, yr, vr, nr = _chain_vertices(-xmax.astype(jnp.float32), row_ok, cap)
-    px = jnp.concatenate([xl, -xr[:, ::-1]], axis=1)  # [K, 2 cap]
+    if method == "pairwise":
+        chain = _chain_vertices_pairwise
+    else:
+        chain = lambda x, ok: _chain_vertices(x, ok, cap)  # noqa: E731
+    xl, yl, vl, nl = chain(xmin.astype(jnp.float32), row_ok)
+    xr, yr, vr, nr = chain(-xmax.astype(jnp.float32), row_ok)
+    px = jnp.concatenate([xl, -xr[:, ::-1]], axis=1)  # [K, 2 cap] (blocks) or [K, 2 H]
     py = jnp.concatenate([yl, yr[:, ::-1]], axis=1)
     flag = jnp.concatenate([vl, vr[:, ::-1]], axis=1)
     pos = jnp.cumsum(flag, axis=1) - 1
@@ -561,7 +612,7 @@ def find_regions(height: jnp.ndarray, cfg: GraspConfig) -> tuple[Regions, jnp.nd
     top = jnp.argmax(row_ok, axis=1)
     root = jnp.where(present, top * ww + jnp.take_along_axis(xmin, top[:, None], 1)[:, 0], -1)
 
-    verts, n_hull = _hull(xmin, xmax, vmax, cfg.max_hull_candidates)
+    verts, n_hull = _hull(xmin, xmax, vmax, cfg.max_hull_candidates, hull_method(cfg))
     hull_ok = present & (n_hull <= vmax)
     cen, u, su, sn = _min_area_rect(verts, jnp.minimum(n_hull, vmax))
 

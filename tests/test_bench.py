@@ -369,7 +369,11 @@ def test_grasp_only_floor_episodes_and_bad_input(capsys, bench_script, tmp_path)
 
 @pytest.mark.parametrize(
     "argv, word",
-    [(["--grid", "0"], "--grid"), (["--noisy", "-1"], "--noisy"), (["--layouts", "test3"], "test3")],
+    [
+        (["--grid", "0"], "--grid"),
+        (["--noisy", "-1"], "--noisy"),
+        (["--layouts", "test3"], "test3"),
+    ],
 )
 def test_push_window_bad_input_exits_2(capsys, bench_script, tmp_path, argv, word):
     """bench/push_window.py: a bad count or an unknown layout exits 2 with one line, writing

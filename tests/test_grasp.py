@@ -604,6 +604,34 @@ def test_grasp_to_table_and_corners(small_set, cfg):
     np.testing.assert_allclose(side, cfg.finger_width_px, atol=1e-4)
 
 
+def test_pairwise_hull_finds_the_same_grasps(parity_set, cfg):
+    """GraspConfig.hull: "auto" is "blocks" on the CPU, and "pairwise" (the GPU's; every row
+    against every other) finds the same regions, rectangles and grasps on the 200 random
+    scenes. Its hull may keep an extra collinear vertex, so vertex counts are not compared."""
+    from mjx_clutter.grasp import hull_method
+
+    assert hull_method(cfg) == "blocks" and cfg.hull == "auto"
+    assert hull_method(dataclasses.replace(cfg, hull="pairwise")) == "pairwise"
+    with pytest.raises(ValueError, match="hull"):
+        GraspConfig(hull="convex")
+    pw = jax.jit(jax.vmap(lambda h: detect(h, dataclasses.replace(cfg, hull="pairwise"))))
+    maps, (want, *_) = parity_set
+    stack = np.stack(maps, 0).astype(np.float32)
+    got = [jax.tree.map(np.asarray, pw(jnp.asarray(stack[i : i + BATCH])))
+           for i in range(0, len(maps), BATCH)]  # fmt: skip
+    got = jax.tree.map(lambda *a: np.concatenate(a), *got)
+    np.testing.assert_array_equal(got.found, want.found)
+    for name in ("hull_ok", "valid", "candidate"):
+        np.testing.assert_array_equal(getattr(got.regions, name), getattr(want.regions, name))
+    for name in ("center", "width", "length"):
+        np.testing.assert_allclose(
+            getattr(got.regions, name), getattr(want.regions, name), atol=1e-3
+        )
+    f = want.found
+    for name in ("center", "angle", "width"):
+        np.testing.assert_allclose(getattr(got, name)[f], getattr(want, name)[f], atol=1e-3)
+
+
 def test_one_trace_for_any_content(parity_set, small_set):
     """Every batch above (random scenes, empty, mazes, ...) went through one trace."""
     assert TRACES["n"] == 1
