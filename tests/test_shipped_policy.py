@@ -1,6 +1,8 @@
-"""The trained depth policy shipped in the package: it loads from its directory alone, is small,
-and acts on a rendered image on the CPU (docs/RESULTS.md says how it was trained and how well it
-clears tables; eval.py reads it through the same checkpoint.restore_policy)."""
+"""The trained depth policies shipped in the package (`depth`, trained on random drops at
+160-step decisions; `depth_packs80`, on half random packs at 80-step decisions): each loads from
+its directory alone, is small, and acts on a rendered image on the CPU (docs/RESULTS.md says how
+each was trained and how well it clears tables; eval.py reads them through the same
+checkpoint.restore_policy)."""
 
 import json
 import os
@@ -10,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+import pytest
 from mujoco import mjx
 
 from mjx_clutter import checkpoint as ckpt
@@ -17,7 +20,7 @@ from mjx_clutter import scene
 from mjx_clutter.config import EnvConfig, TD3Config, from_dict
 from mjx_clutter.env import ClutterEnv
 
-POLICY = Path(__file__).resolve().parent.parent / "mjx_clutter" / "policies" / "depth"
+POLICIES = Path(__file__).resolve().parent.parent / "mjx_clutter" / "policies"
 
 
 def _image(env: ClutterEnv, layout: str, render) -> jnp.ndarray:
@@ -33,15 +36,17 @@ def _image(env: ClutterEnv, layout: str, render) -> jnp.ndarray:
     return render(mjx.put_data(m, d), env.cfg.render.policy_res)[..., None]
 
 
-def test_shipped_policy_loads_and_acts():
-    size = sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(POLICY) for f in fs)
+@pytest.mark.parametrize("name", ["depth", "depth_packs80"])
+def test_shipped_policy_loads_and_acts(name):
+    policy = POLICIES / name
+    size = sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(policy) for f in fs)
     assert size < 5e6, f"shipped policy is {size / 1e6:.1f} MB"
-    pol = ckpt.restore_policy(str(POLICY))
+    pol = ckpt.restore_policy(str(policy))
     # The paper's network and input: depth 84x84, trunk (32, 64, 64), 256 hidden units.
     assert pol.obs_shape == (84, 84, 1) and pol.action_dim == 4
     assert pol.cfg.trunk_channels == TD3Config().trunk_channels
     assert pol.cfg.hidden == TD3Config().hidden
-    env_cfg = from_dict(EnvConfig, json.loads((POLICY / ckpt.ENV_CONFIG_FILE).read_text()))
+    env_cfg = from_dict(EnvConfig, json.loads((policy / ckpt.ENV_CONFIG_FILE).read_text()))
     assert env_cfg.input == "depth"
     env = ClutterEnv(env_cfg)
     # Jitted, as the env renders: op by op, the renderer's many small ops each compile (seconds).
