@@ -34,12 +34,11 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import mjx_clutter  # noqa: E402, F401  (before jax starts: sets XLA's CPU scheduler flag)
+from mjx_clutter import scene  # noqa: E402
 
-HAND_PUSHES = {
-    "test1": [(-0.014, 0.0605, math.pi), (-0.014, 0.020, math.pi), (-0.014, -0.020, math.pi)],
-}
-"""Pushes (x m, y m, direction rad) that free a grasp from the settled layout, from
-`test_scripted_pushes_clear_test1`: a long block of the slab slid out along its length."""
+HAND_PUSHES = {"test1": scene.TEST1_HAND_PUSHES[:3]}
+"""Hand-placed pushes replayed under noise, per layout: for Test 1 the three slab pushes of
+`scene.TEST1_HAND_PUSHES`, each of which frees a grasp from the settled layout."""
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -123,12 +122,13 @@ def window_picture(layout, grid_xy, best, per_dir, thetas, cfg):
     colours = {0.0: (60, 60, 220), 0.5: (40, 160, 240), 1.0: (80, 200, 80)}
     d = int(np.argmax((per_dir["reward"] == 1.0).sum(0)))
     panels = []
-    for title, rew, lost in (
-        ("best of all directions", best["reward"], best["lost"]),
+    for title, rew, lost, arrow in (
+        ("best of all directions", best["reward"], best["lost"], None),
         (
             f"direction {math.degrees(thetas[d]):.0f} deg",
             per_dir["reward"][:, d],
             per_dir["lost"][:, d],
+            thetas[d],
         ),
     ):
         img = viz.arrangement_picture(layout, cfg, px)
@@ -138,8 +138,8 @@ def window_picture(layout, grid_xy, best, per_dir, thetas, cfg):
             cv2.circle(img, c, 4, colours[key], -1, cv2.LINE_AA)
             if lo > 0:
                 cv2.circle(img, c, 5, (0, 0, 0), 1, cv2.LINE_AA)
-        if title.startswith("direction"):
-            a, b = to_px(0, 0), to_px(0.05 * math.cos(thetas[d]), 0.05 * math.sin(thetas[d]))
+        if arrow is not None:
+            a, b = to_px(0, 0), to_px(0.05 * math.cos(arrow), 0.05 * math.sin(arrow))
             cv2.arrowedLine(img, a, b, (255, 255, 255), 2, cv2.LINE_AA, tipLength=0.3)
         panels.append(viz._caption(img, title))
     return np.concatenate(panels, 1)
@@ -148,27 +148,24 @@ def window_picture(layout, grid_xy, best, per_dir, thetas, cfg):
 def main(argv=None) -> int:
     args = parse_args(argv)
     import numpy as np
+    from tqdm import tqdm
 
-    from mjx_clutter import evaluate, scene, viz
+    from mjx_clutter import evaluate, viz
     from mjx_clutter import primitives as prim
-    from mjx_clutter.config import EnvConfig
+    from mjx_clutter.config import EnvConfig, TD3Config
     from mjx_clutter.env import ClutterEnv
 
-    layouts = [s for s in args.layouts.split(",") if s]
     env_cfg = evaluate.protocol_config(EnvConfig())
-    for name in layouts:
+    layouts = {}
+    for name in (s for s in args.layouts.split(",") if s):
         try:
-            scene.fixed_arrangement(name, env_cfg.scene)
+            layouts[name] = scene.fixed_arrangement(name, env_cfg.scene)
         except ValueError as e:
             print(f"error: {e}", file=sys.stderr)
             raise SystemExit(2) from None
     env = ClutterEnv(env_cfg)
     cfg = env.cfg
-    noise = cfg_noise = args.noise
-    if noise is None:
-        from mjx_clutter.config import TD3Config
-
-        noise = cfg_noise = TD3Config().eval_noise
+    noise = TD3Config().eval_noise if args.noise is None else args.noise
     half = cfg.push_zone * cfg.scene.table_size / 2
     ticks = (np.arange(args.grid) + 0.5) / args.grid * 2 * half - half
     grid_xy = [(float(x), float(y)) for y in ticks[::-1] for x in ticks]
@@ -177,25 +174,20 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     summary, t0 = {}, time.perf_counter()
 
-    def bar(name):
+    def bar(desc):
+        b = tqdm(total=1, desc=desc, unit="push", dynamic_ncols=True)
+
         def progress(done, total):
-            rate = done / max(time.perf_counter() - t1, 1e-9)
-            eta = (total - done) / max(rate, 1e-9)
-            print(
-                f"\r{name}: {done}/{total} pushes, {rate:.1f}/s, ETA {eta:.0f} s",
-                end="",
-                flush=True,
-            )
+            b.total, b.n = total, done
+            b.refresh()
             if done == total:
-                print()
+                b.close()
 
         return progress
 
     rng = np.random.default_rng(args.seed)
-    for name in layouts:
-        layout = scene.fixed_arrangement(name, cfg.scene)
+    for name, layout in layouts.items():
         acts = [prim.push_to_action(x, y, th, cfg) for x, y in grid_xy for th in thetas]
-        t1 = time.perf_counter()
         r, lost, is_push = first_pushes(env, layout, acts, args.batch, bar(f"{name} grid"))
         if not is_push.all():
             raise RuntimeError(f"{name}: a first decision was not a push (a grasp was free)")
@@ -225,13 +217,12 @@ def main(argv=None) -> int:
         viz.save_png(
             window_picture(layout, grid_xy, best, per_dir, thetas, cfg), out / f"window_{name}.png"
         )
-        hand = HAND_PUSHES.get(name, [])
+        hand = HAND_PUSHES.get(name, ())
         if hand and args.noisy:
             clean = np.array([prim.push_to_action(*p, cfg) for p in hand], np.float32)
             eps = rng.normal(0.0, noise, (len(hand), args.noisy, 4)).astype(np.float32)
             eps[..., 2] = 0.0  # no evaluation noise on a3, the protocol's
             noisy = np.clip(clean[:, None] + eps, -1.0, 1.0).reshape(-1, 4)
-            t1 = time.perf_counter()
             rc, lc, _ = first_pushes(env, layout, np.concatenate([clean, noisy]), args.batch,
                                      bar(f"{name} hand pushes"))  # fmt: skip
             rn, ln = rc[len(hand) :].reshape(len(hand), -1), lc[len(hand) :].reshape(len(hand), -1)
@@ -246,7 +237,7 @@ def main(argv=None) -> int:
         brief = {k: v for k, v in s.items() if k != "grid"}
         print(name, json.dumps(brief))
     (out / "window.json").write_text(json.dumps(summary, separators=(",", ":")) + "\n")
-    config = {"args": vars(args), "noise_std": cfg_noise, "env": dataclasses.asdict(cfg),
+    config = {"args": vars(args), "noise_std": noise, "env": dataclasses.asdict(cfg),
               "seconds": round(time.perf_counter() - t0, 1)}  # fmt: skip
     (out / "config.json").write_text(json.dumps(config, indent=1, default=str) + "\n")
     return 0

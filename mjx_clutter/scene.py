@@ -289,6 +289,20 @@ def _row(kind: str, n: int, x0: float, y: float, yaw: float, cfg: SceneConfig) -
     return [{"size": kind, "x": x0 + k * step, "y": y, "yaw": yaw} for k in range(n)]
 
 
+# The slab's long blocks end at x = -3 cm; a start 1.6 cm past it clears the fingers' footprint
+# (1.4 cm), so the descent reaches the table. The cubes' square starts at y = 1 cm.
+TEST1_HAND_PUSHES = (
+    (-0.014, 0.0605, math.pi),
+    (-0.014, 0.020, math.pi),
+    (-0.014, -0.020, math.pi),
+    (0.06, -0.007, math.pi / 2),
+)
+"""Four pushes (start x m, y m, direction rad) placed by hand that clear Test 1 with the
+detector's grasps between them (`tests/test_env.py`): three long blocks of the slab slid out
+along their length from its free end, then one column of the cube square pushed away. Each
+frees a grasp from the layout the ones before it leave."""
+
+
 def fixed_arrangement(name: str, cfg: SceneConfig) -> list[dict]:
     """The hand-placed layouts of tightly touching blocks.
 

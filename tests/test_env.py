@@ -4,8 +4,6 @@ Every test drives the same jitted, batched step (4 worlds, through brax's VmapWr
 EpisodeWrapper, unmodified); arrangements and counters are state, so nothing recompiles.
 """
 
-import math
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -224,9 +222,7 @@ def test_scripted_pushes_clear_test1(sim):
     from mjx_clutter import scene
 
     cfg = env.cfg
-    # The slab's long blocks end at x = -3 cm; a start 1.6 cm past it clears the fingers'
-    # footprint (1.4 cm), so the descent reaches the table. The cubes' square starts at y = 1 cm.
-    pushes = [(-0.014, y, math.pi) for y in (0.0605, 0.020, -0.020)] + [(0.06, -0.007, math.pi / 2)]
+    pushes = scene.TEST1_HAND_PUSHES
     acts = np.array(
         [prim.push_to_action(*p, cfg) for p in pushes] + [[0.0, 0.0, 0.5, 0.0]], np.float32
     )
