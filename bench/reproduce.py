@@ -6,9 +6,9 @@
     python bench/reproduce.py --report results/a results/b         # tables + plots from runs
 
 Parts (each one compiled program for training, one for evaluation per input type):
-  main   depth input, gamma 0.5, seed 0 on --worlds worlds for --seconds: the learning curve,
-         the time from launch to --target completion (compile included) and the policy that is
-         shipped (OUT/policy_depth, a policy-only checkpoint).
+  main   depth input, gamma 0.5, seed --main-seed on --worlds worlds for --seconds: the learning
+         curve, the time from launch to --target completion (compile included) and the policy
+         that is shipped (OUT/policy_depth, a policy-only checkpoint).
   gamma  gamma 0.5, 0.9, 0.99 x --seeds seeds, vmapped into one program of --sweep-worlds
          worlds per run (Table II).
   input  each of --inputs (rgb, rgbd by default) x --seeds seeds, one vmapped program each
@@ -70,6 +70,8 @@ class Args:
     """Training wall-clock of the main run (s, compile excluded; stops earlier at --pushes)."""
     pushes: int = 10_000_000
     """Most stored pushes of the main run."""
+    main_seed: int = 0
+    """Seed of the main run (network initialisation, exploration, training drops)."""
     sweep_worlds: int = 256
     """Worlds per run in the gamma and input sweeps."""
     sweep_seconds: float = 120.0
@@ -524,8 +526,9 @@ def main(argv=None) -> int:
 
     key = jax.random.PRNGKey
     if "main" in parts:
-        cfg = td3_cfg(args.worlds, args.buffer_size, seed=0, gamma=0.5)
-        train_part("main", "depth", cfg, ["main"], [key(0)], [0.5], args.seconds, [0])
+        s = args.main_seed
+        cfg = td3_cfg(args.worlds, args.buffer_size, seed=s, gamma=0.5)
+        train_part("main", "depth", cfg, ["main"], [key(s)], [0.5], args.seconds, [s])
     if "gamma" in parts:
         cfg = td3_cfg(args.sweep_worlds, args.buffer_size // 4, seed=1)
         pairs = [(g, s) for g in GAMMAS for s in range(1, args.seeds + 1)]
@@ -894,7 +897,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
 
     if "main" in runs:
         r = runs["main"]
-        L += ["## The main run: depth, gamma 0.5, seed 0", ""]
+        L += [f"## The main run: depth, gamma 0.5, seed {r.get('seed', 0)}", ""]
         cross = r.get("crossed_target_s")
         L += [
             f"{r['worlds']} worlds, {r['pushes']:,} pushes and {r['updates']:,} gradient updates "
