@@ -6,8 +6,11 @@
     python eval.py --grasp-trials 50 --scenario clutter --grasp-mode optimized --out results/t1
 
 Writes OUT/metrics.json (completion, grasp_rate, reward_per_step, action_efficiency, episodes,
-cleared_without_push: the grasp-only completion of the same episodes, per-episode rows),
-OUT/report.md, OUT/config.json, and with --pictures K, K episode strips.
+cleared_without_push: the grasp-only completion of the same episodes, per-episode rows, failure
+counts), OUT/report.md (with a "Failure modes" table: why each uncleared episode failed, see
+mjx_clutter/failures.py), OUT/failures.json (each episode's outcome, lost blocks and the pushes
+that lost them, blocks left), OUT/failures.png (those on a top view), OUT/config.json, and with
+--pictures K, K episode strips.
 Bad input (missing or corrupt checkpoint, a malformed arrangement) prints one line on stderr and
 exits with code 2, writing nothing.
 """
@@ -245,6 +248,7 @@ def main(argv=None) -> int:
         record=args.pictures,
         grasp_attempts=grasp_trials,
         progress=progress,
+        track=grasp_trials is None,
     )
     bar.close()
 
@@ -275,6 +279,15 @@ def main(argv=None) -> int:
             [(label, metrics)],
             {where: PAPER[where]} if where in PAPER and policy_name == "checkpoint" else None,
         )
+    fails = None
+    if grasp_trials is None:
+        from mjx_clutter import failures
+
+        fails = failures.episode_failures(
+            res.rows, res.tracks, num_envs, None, env_cfg, env.layout.block_half
+        )
+        metrics["failures"] = failures.summary(fails)
+        report += "\n" + failures.report(fails)
     metrics.update(
         policy=policy_name,
         select=args.select,
@@ -287,6 +300,9 @@ def main(argv=None) -> int:
         metrics["timing"] = evaluate.timing(pol.act if pol else None, env)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     (out / "report.md").write_text(report)
+    if fails is not None:
+        (out / "failures.json").write_text(json.dumps(fails, indent=1))
+        viz.save_png(failures.picture(fails, env_cfg, env.layout.block_half), out / "failures.png")
     (out / "config.json").write_text(
         json.dumps({"args": vars(args), "env": dataclasses.asdict(env_cfg)}, indent=2, default=str)
     )

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_clutter import scene
 from mjx_clutter.config import EnvConfig
 from mjx_clutter.env import EPISODE_KEYS, ClutterEnv
 
@@ -67,12 +68,18 @@ class Result:
       metrics: `metrics_from_episodes(rows)`.
       trajectories: recorded decisions of the first worlds (see viz.frames_from_trajectory).
       seconds: wall-clock of the run (s), compile included.
+      tracks: with `run_episodes(track=True)`, every world's blocks at every step (see
+        `failures.episode_failures`): qpos_before / qpos_after f32[T, B, n_blocks, 7] (m,
+        quaternion), active_before / active_after bool[T, B, n_blocks], lost_after int[T, B]
+        (the episode's lost-block counter), is_push, is_grasp, episode_end bool[T, B],
+        push_start f32[T, B, 2] (m), push_theta f32[T, B] (rad); else None.
     """
 
     rows: list[dict]
     metrics: dict
     trajectories: dict | None
     seconds: float
+    tracks: dict | None = None
 
 
 def run_episodes(
@@ -89,6 +96,7 @@ def run_episodes(
     record: int = 0,
     grasp_attempts: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    track: bool = False,
 ) -> Result:
     """Run `episodes` episodes in `num_envs` parallel worlds.
 
@@ -112,6 +120,8 @@ def run_episodes(
       grasp_attempts: stop instead once this many grasps were attempted (Table I); `episodes`
         is then only an upper bound on the episodes.
       progress: called as progress(done, total) between chunks.
+      track: also keep every world's block poses before and after every step
+        (`Result.tracks`, for `failures.episode_failures`): one small host read a step.
     """
     t0 = time.perf_counter()
     num_envs = max(1, min(num_envs, episodes))
@@ -147,6 +157,8 @@ def run_episodes(
     ep_done = np.zeros(num_envs, int)
     rows: list[dict] = []
     traj: dict[str, list] = {}
+    tracks: dict[str, list] = {}
+    qadr = jnp.asarray(env.layout.block_qadr)[:, None] + jnp.arange(scene.BLOCK_NQ)
     attempts = 0
     rng = policy_rng
     # The step's inputs committed to one device: a fresh state and an action from another jitted
@@ -196,6 +208,20 @@ def run_episodes(
             )
             for k, v in jax.device_get({k: v[:k_rec] for k, v in rec.items()}).items():
                 traj.setdefault(k, []).append(v[None])
+        if track:
+            rec = {
+                "qpos_before": prev.pipeline_state.qpos[:, qadr],
+                "qpos_after": state.pipeline_state.qpos[:, qadr],
+                "active_before": prev.info["active"],
+                "active_after": info["active"],
+                "lost_after": info["lost"],
+                **{
+                    k: info[k]
+                    for k in ("is_push", "is_grasp", "episode_end", "push_start", "push_theta")
+                },
+            }
+            for k, v in jax.device_get(rec).items():
+                tracks.setdefault(k, []).append(v)
         if progress is not None:
             progress(len(rows), episodes)
         if grasp_attempts is not None and attempts >= grasp_attempts:
@@ -204,7 +230,10 @@ def run_episodes(
             break
     rows = sorted(rows, key=lambda r: (r["episode"], r["world"]))
     trajectories = {k: np.concatenate(v) for k, v in traj.items()} if k_rec else None
-    return Result(rows, metrics_from_episodes(rows), trajectories, time.perf_counter() - t0)
+    stacked = {k: np.stack(v) for k, v in tracks.items()} if track else None
+    return Result(
+        rows, metrics_from_episodes(rows), trajectories, time.perf_counter() - t0, stacked
+    )
 
 
 def init_worlds(env: ClutterEnv, keys: jax.Array, world_objects: list, grasp_only: bool = False):

@@ -9,6 +9,7 @@ import math
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -269,6 +270,14 @@ def test_eval_on_a_trained_checkpoint(baseline_runs, tmp_path, layout_file):
     assert json.dumps(outs[0]["rows"]) == json.dumps(outs[1]["rows"])  # same seed, same numbers
     assert (tmp_path / "eval0" / "report.md").read_text().startswith("# ")
     assert json.loads((tmp_path / "eval0" / "config.json").read_text())["args"]["seed"] == 1
+    # Every episode's outcome, counted in the report and drawn.
+    fails = json.loads((tmp_path / "eval0" / "failures.json").read_text())
+    assert [f["episode"] for f in fails] == [r["episode"] for r in m["rows"]]
+    for f, r in zip(fails, m["rows"], strict=True):
+        assert (f["outcome"] == "cleared") == bool(r["cleared"])
+    assert sum(m["failures"]["outcomes"].values()) == 2
+    assert "## Failure modes" in (tmp_path / "eval0" / "report.md").read_text()
+    assert (tmp_path / "eval0" / "failures.png").stat().st_size > 0
     # Random actions (the baselines) and the actor's run one compiled step: a step returns a
     # state with its input's avals, and every input is committed to the device.
     assert evaluate._step_fn(ClutterEnv(EVAL_CFG))._cache_size() == 1
@@ -354,3 +363,77 @@ def test_select_scores_candidates_with_saved_critics(
     m = _eval([*args, "--arrangement", layout_file, "--out", str(tmp_path / "sel")])
     assert m["select"] == 4 and calls and set(calls) == {4}
     assert sum(r["pushes"] for r in m["rows"]) > 0
+
+
+def test_footprint_gap_matches_opencv():
+    """failures.gap against OpenCV: 0 where cv2.rotatedRectangleIntersection finds an
+    overlap, else the largest (negated) cv2.pointPolygonTest distance of a vertex of one
+    footprint to the other, over 300 random pairs of a long block and a cube."""
+    import cv2
+
+    from mjx_clutter import failures
+
+    rng = np.random.default_rng(0)
+    long_half, cube_half = np.array([0.04, 0.02, 0.02]), np.array([0.02, 0.02, 0.02])
+    apart = 0
+    for _ in range(300):
+        a = failures.footprint({"x": 0.0, "y": 0.0, "yaw": rng.uniform(0, np.pi)}, long_half)
+        pose = {"x": rng.uniform(-0.1, 0.1), "y": rng.uniform(-0.1, 0.1), "yaw": rng.uniform(0, 3)}
+        b = failures.footprint(pose, cube_half)
+        ca, cb = (p.astype(np.float32).reshape(-1, 1, 2) for p in (a, b))
+        hit, _ = cv2.rotatedRectangleIntersection(cv2.minAreaRect(ca), cv2.minAreaRect(cb))
+        d = [cv2.pointPolygonTest(cb, tuple(map(float, p)), True) for p in a]
+        d += [cv2.pointPolygonTest(ca, tuple(map(float, p)), True) for p in b]
+        want = 0.0 if hit != cv2.INTERSECT_NONE else -max(d)
+        apart += want > 0
+        assert failures.gap(a, b) == pytest.approx(want, abs=1e-6)
+    assert 100 < apart < 300  # both cases occur
+
+
+# Two long blocks side by side at the east edge (no grasp: the pair is 8 cm across) and a push
+# from 6 cm west of them heading east for the full stroke, which ends 2 cm from the edge with
+# the blocks ahead of the fingers: at least one goes over.
+EDGE_PAIR = [
+    {"size": "long", "x": 0.14, "y": -0.02025, "yaw": 0.0},
+    {"size": "long", "x": 0.14, "y": 0.02025, "yaw": 0.0},
+]
+
+
+@pytest.fixture(scope="module")
+def edge_run():
+    from mjx_clutter import primitives as prim
+
+    env = ClutterEnv(EVAL_CFG)
+    act = jnp.asarray(prim.push_to_action(0.08, 0.0, 0.0, env.cfg), jnp.float32)
+    policy = jax.jit(lambda obs, r: jnp.broadcast_to(act, (obs.shape[0], 4)))
+    res = evaluate.run_episodes(
+        env, policy, episodes=2, num_envs=2, seed=3, objects=EDGE_PAIR, track=True
+    )
+    return env, res
+
+
+def test_failures_name_the_lost_blocks_and_the_push(edge_run):
+    """The east push knocks the edge pair over: failures.episode_failures calls each episode
+    lost and names as many blocks as the env's own lost counter, each with its position before
+    the push (one of the pair's), the push and the side it headed for."""
+    from mjx_clutter import failures
+
+    env, res = edge_run
+    fails = failures.episode_failures(res.rows, res.tracks, 2, None, env.cfg, env.layout.block_half)
+    assert all(r["lost"] >= 1 and r["pushes"] >= 1 for r in res.rows)
+    lost = 0
+    for f, r in zip(fails, res.rows, strict=True):
+        assert f["outcome"] == "lost" and f["push_sides"] == {"east (+x)": r["pushes"]}
+        assert sorted(round(b["y"], 2) for b in f["start"]) == [-0.02, 0.02]
+        assert len(f["lost"]) == r["lost"] and {b["by"] for b in f["lost"]} == {"push"}
+        for b in f["lost"]:
+            assert b["x"] == pytest.approx(0.14, abs=0.005) and b["side"] == "east (+x)"
+            assert abs(b["y"]) == pytest.approx(0.02025, abs=0.005)
+            assert b["push_start"] == pytest.approx([0.08, 0.0], abs=1e-6)
+        lost += r["lost"]
+    s = failures.summary(fails)
+    assert s["outcomes"] == {"lost": 2} and s["lost_by_side"] == {"east (+x)": lost}
+    assert "| lost | 2 of 2 |" in failures.report(fails)
+    img = failures.picture(fails, env.cfg, env.layout.block_half)
+    assert img.ndim == 3 and img.shape[1] == 360
+    assert np.any(np.all(img == (60, 60, 230), -1))  # the lost blocks' crosses and arrows drawn

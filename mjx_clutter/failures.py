@@ -1,0 +1,276 @@
+"""Why episodes fail: each uncleared episode's cause, read from the block poses of every step.
+
+An evaluated episode that does not clear the table ends for one of these reasons (the first that
+applies):
+
+  lost            a block left the table top (pushed or knocked off); the episode can no longer
+                  be cleared, although it runs on until its push limit or an empty table
+  invalid         the world's state became invalid (non-finite, exploding)
+  push limit      `max_pushes` pushes and blocks are left
+  decision limit  `max_decisions` decisions and blocks are left
+  grasp-only      a push was needed and the policy never pushes (the grasp-only baseline)
+
+For a lost block the step that lost it gives its position before that step, the push (start and
+direction) and the table side it left by. For the blocks left at a push or decision limit, the
+count beyond the push zone (where no push start reaches behind them: the paper's "double objects
+stay in a corner") and the count that touch another block (footprints closer than `TOUCH`, with
+yaw) are given.
+
+    python eval.py --checkpoint mjx_clutter/policies/depth_packs80 --scenario test2 --out DIR
+writes DIR/failures.png and a "Failure modes" table in DIR/report.md from these.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+
+import numpy as np
+
+from mjx_clutter.config import EnvConfig
+
+TOUCH = 0.005
+"""Two blocks touch when their footprints are closer than this (m): the grasp detector sees
+them as one region (its height-map pixels are 1.4 mm)."""
+
+OUTCOMES = ("cleared", "lost", "invalid", "push limit", "decision limit", "grasp-only")
+
+
+def _yaw(quat: np.ndarray) -> float:
+    """Yaw (rad) of a MuJoCo quaternion (w, x, y, z)."""
+    w, x, y, z = (float(v) for v in quat)
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _pose(slot: int, qpos: np.ndarray) -> dict:
+    """A block slot's footprint pose from its free-joint qpos f32[7]: slot, x, y (m), yaw (rad)."""
+    return {"slot": int(slot), "x": float(qpos[0]), "y": float(qpos[1]), "yaw": _yaw(qpos[3:7])}
+
+
+def footprint(pose: dict, half: np.ndarray) -> np.ndarray:
+    """Corners f64[4, 2] (m) of a block's footprint from its pose (x, y m, yaw rad) and half
+    extents f32[3] (m); the block is taken upright (yaw alone)."""
+    c, s = math.cos(pose["yaw"]), math.sin(pose["yaw"])
+    local = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * np.asarray(half[:2], np.float64)
+    return np.array([pose["x"], pose["y"]]) + local @ np.array([[c, s], [-s, c]])
+
+
+def gap(a: np.ndarray, b: np.ndarray) -> float:
+    """Distance (m) between two convex polygons f[k, 2] (0 when they overlap or touch).
+
+    They overlap when no edge normal of either separates them (the separating axis theorem);
+    else the distance is the shortest from a vertex of one to an edge of the other."""
+    for poly in (a, b):
+        for i in range(len(poly)):
+            e = poly[(i + 1) % len(poly)] - poly[i]
+            n = np.array([e[1], -e[0]])
+            pa, pb = a @ n, b @ n
+            if pb.min() > pa.max() or pa.min() > pb.max():
+                break
+        else:
+            continue
+        break
+    else:
+        return 0.0
+
+    def to_edges(p, poly):
+        q, r = poly, np.roll(poly, -1, axis=0)
+        d = r - q
+        t = np.clip(np.einsum("kj,kj->k", p - q, d) / np.einsum("kj,kj->k", d, d), 0, 1)
+        return float(np.min(np.hypot(*(q + t[:, None] * d - p).T)))
+
+    return min(min(to_edges(p, b) for p in a), min(to_edges(p, a) for p in b))
+
+
+def _side(theta: float) -> str:
+    """The table side (+x east, +y north) a push in direction `theta` (rad) heads for."""
+    c, s = math.cos(theta), math.sin(theta)
+    if abs(c) >= abs(s):
+        return "east (+x)" if c > 0 else "west (-x)"
+    return "north (+y)" if s > 0 else "south (-y)"
+
+
+def episode_failures(
+    rows: list[dict], tracks: dict, num_envs: int, world_episodes, env_cfg, block_half: np.ndarray
+) -> list[dict]:
+    """Each counted episode's outcome, from `evaluate.run_episodes(track=True)`.
+
+    Args:
+      rows: the Result's rows (with "episode" and "world").
+      tracks: the Result's tracks (arrays [T, B, ...], see `evaluate.Result`).
+      num_envs: the run's world count B (a world's k-th episode is k * B + its first).
+      world_episodes: the episode index of each world's first episode (default range(B)).
+      env_cfg: the evaluated EnvConfig (max_pushes, max_decisions, push zone, table).
+      block_half: f32[n_blocks, 3] half extents of the block slots (m), `env.layout.block_half`.
+
+    Returns:
+      One dict per row, in the rows' order: episode, outcome (one of OUTCOMES), start (the
+      blocks in play at the first decision: slot, x, y in m, yaw in rad), lost (that pose
+      before the step that lost it, by "push" or "grasp", the push's start (m) and theta
+      (rad), side), left (the poses of the blocks on the table at the end), left_beyond_zone
+      and left_touching (counts), push_sides (pushes per side they head for).
+    """
+    world_episodes = list(range(num_envs)) if world_episodes is None else list(world_episodes)
+    zone = env_cfg.push_zone * env_cfg.scene.table_size / 2
+    spans: dict[tuple[int, int], tuple[int, int]] = {}
+    T = tracks["episode_end"].shape[0]
+    for w in range(num_envs):
+        begin, k = 0, 0
+        for t in range(T):
+            if tracks["episode_end"][t, w]:
+                spans[(k * num_envs + world_episodes[w], w)] = (begin, t)
+                begin, k = t + 1, k + 1
+    out = []
+    for row in rows:
+        t0, t1 = spans[(row["episode"], row["world"])]
+        w = row["world"]
+        get = lambda k, t, w=w: tracks[k][t, w]  # noqa: E731
+        decided = [t for t in range(t0, t1 + 1) if get("is_push", t) or get("is_grasp", t)]
+        first = decided[0] if decided else t1
+        start = [
+            _pose(i, q)
+            for i, q in enumerate(get("qpos_before", first))
+            if get("active_before", first)[i]
+        ]
+        lost, prev_lost = [], 0
+        for t in decided:
+            n = int(get("lost_after", t)) - prev_lost
+            prev_lost = int(get("lost_after", t))
+            if n <= 0:
+                continue
+            gone = np.nonzero(get("active_before", t) & ~get("active_after", t))[0]
+            push = bool(get("is_push", t))
+            th = float(get("push_theta", t))
+            # On a push every block that leaves play is lost; on a grasp the lifted ones leave
+            # too, so only the count is known.
+            for i in gone if push else gone[:0]:
+                lost.append(
+                    {
+                        **_pose(i, get("qpos_before", t)[i]),
+                        "by": "push",
+                        "push_start": [float(v) for v in get("push_start", t)],
+                        "push_theta": th,
+                        "side": _side(th),
+                    }
+                )
+            if not push:
+                lost += [{"slot": -1, "by": "grasp"}] * n
+        qa, act = get("qpos_after", t1), get("active_after", t1)
+        left = [_pose(i, qa[i]) for i in np.nonzero(act)[0]]
+        feet = {d["slot"]: footprint(d, block_half[d["slot"]]) for d in left}
+        touching = sum(any(gap(feet[a], feet[b]) < TOUCH for b in feet if b != a) for a in feet)
+        beyond = sum(max(abs(d["x"]), abs(d["y"])) > zone for d in left)
+        if row["cleared"]:
+            outcome = "cleared"
+        elif row["lost"] > 0:
+            outcome = "lost"
+        elif row["invalid_resets"]:
+            outcome = "invalid"
+        elif row["pushes"] >= env_cfg.max_pushes:
+            outcome = "push limit"
+        elif row["decisions"] >= env_cfg.max_decisions:
+            outcome = "decision limit"
+        else:
+            outcome = "grasp-only"
+        out.append(
+            {
+                "episode": row["episode"],
+                "outcome": outcome,
+                "start": start,
+                "lost": lost,
+                "left": left,
+                "left_beyond_zone": int(beyond),
+                "left_touching": int(touching),
+                "push_sides": dict(
+                    collections.Counter(
+                        _side(float(get("push_theta", t))) for t in decided if get("is_push", t)
+                    )
+                ),
+            }
+        )
+    return out
+
+
+def summary(fails: list[dict]) -> dict:
+    """Counts over episodes: outcomes, pushes and lost blocks by the side they head for, and for
+    episodes stopped at a limit the ones with a block beyond the push zone and the ones with
+    touching blocks left."""
+    limit = [f for f in fails if f["outcome"] in ("push limit", "decision limit")]
+    lost = [b for f in fails for b in f["lost"]]
+    sides = collections.Counter()
+    for f in fails:
+        sides.update(f["push_sides"])
+    return {
+        "pushes_by_side": dict(sides),
+        "outcomes": dict(collections.Counter(f["outcome"] for f in fails)),
+        "lost_blocks": len(lost),
+        "lost_by_side": dict(collections.Counter(b.get("side", "by a grasp") for b in lost)),
+        "limit_with_block_beyond_zone": sum(f["left_beyond_zone"] > 0 for f in limit),
+        "limit_with_touching_blocks": sum(f["left_touching"] > 0 for f in limit),
+        "limit_blocks_left": sum(len(f["left"]) for f in limit),
+    }
+
+
+def report(fails: list[dict]) -> str:
+    """A markdown section: the outcome counts and the causes they break down into."""
+    s = summary(fails)
+    n = len(fails)
+    L = ["## Failure modes", "", "| outcome | episodes |", "| --- | --- |"]
+    L += [f"| {o} | {s['outcomes'][o]} of {n} |" for o in OUTCOMES if o in s["outcomes"]]
+    L.append("")
+    if s["pushes_by_side"]:
+        sides = ", ".join(f"{k} {v}" for k, v in sorted(s["pushes_by_side"].items()))
+        L.append(f"Pushes by the side they head for: {sides}.")
+    if s["lost_blocks"]:
+        sides = ", ".join(f"{k} {v}" for k, v in sorted(s["lost_by_side"].items()))
+        L.append(f"Blocks lost: {s['lost_blocks']} (the side each was pushed towards: {sides}).")
+    lim = s["outcomes"].get("push limit", 0) + s["outcomes"].get("decision limit", 0)
+    if lim:
+        L.append(
+            f"Episodes stopped at a limit: {lim}, with {s['limit_blocks_left']} blocks left; "
+            f"{s['limit_with_block_beyond_zone']} of them with a block beyond the push zone, "
+            f"{s['limit_with_touching_blocks']} with blocks that touch (closer than "
+            f"{TOUCH * 1000:.0f} mm)."
+        )
+    return "\n".join(L) + "\n"
+
+
+def picture(fails: list[dict], env_cfg: EnvConfig, block_half: np.ndarray, px: int = 360):
+    """Top view (BGR uint8 [px, px, 3]) over all episodes: the first episode's starting blocks
+    (outlined), each lost block's
+    position before the push that lost it (red cross) with that push (red arrow, start and
+    push distance), and the blocks left at a limit (orange dots). The push zone is outlined."""
+    import cv2
+
+    from mjx_clutter import viz
+
+    size = env_cfg.scene.table_size
+    to_px = lambda x, y: (int(round((x / size + 0.5) * px)), int(round((0.5 - y / size) * px)))  # noqa: E731
+    img = viz.arrangement_picture([], env_cfg, px)
+    if fails:
+        for b in fails[0]["start"]:
+            poly = np.array([to_px(*c) for c in footprint(b, block_half[b["slot"]])], np.int32)
+            cv2.polylines(img, [poly], True, (200, 200, 200), 1, cv2.LINE_AA)
+    for f in fails:
+        for b in f["left"] if f["outcome"] in ("push limit", "decision limit") else []:
+            cv2.circle(img, to_px(b["x"], b["y"]), 4, (40, 160, 240), -1, cv2.LINE_AA)
+        for b in f["lost"]:
+            if b["by"] != "push":
+                continue
+            x0, y0 = b["push_start"]
+            th = b["push_theta"]
+            d = env_cfg.push_distance
+            cv2.arrowedLine(
+                img,
+                to_px(x0, y0),
+                to_px(x0 + d * math.cos(th), y0 + d * math.sin(th)),
+                (60, 60, 230),
+                1,
+                cv2.LINE_AA,
+                tipLength=0.15,
+            )
+            c = to_px(b["x"], b["y"])
+            cv2.drawMarker(img, c, (60, 60, 230), cv2.MARKER_TILTED_CROSS, 9, 2, cv2.LINE_AA)
+    s = summary(fails)
+    caption = ", ".join(f"{k} {v}" for k, v in s["outcomes"].items())
+    return viz._caption(img, caption)
