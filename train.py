@@ -116,6 +116,7 @@ TD3_FLAGS = (
     "action_octaves",
     "candidates",
     "candidate_pull",
+    "augment",
 )
 CPU_DEFAULTS = {"buffer_size": 20_000}  # 20k depth transitions: about 0.56 GB
 

@@ -118,6 +118,9 @@ class Args:
     candidates: int = 0
     """Random actions the critics score beside the actor's in training (all runs; 0: the
     paper's TD3)."""
+    augment: str = "none"
+    """Replay minibatches turned by the table's symmetries (all runs): none (the paper's),
+    mirror or d4 (TD3Config.augment)."""
     eval_seed: int = 1000
     """Seed of the evaluation episodes (arrangements and noise)."""
     deadline: float = 1e9
@@ -429,7 +432,9 @@ def main(argv=None) -> int:
             decision_steps=args.decision_steps,
             settle_decisions=args.settle_decisions,
         )
-        TD3Config(action_octaves=args.action_octaves, candidates=args.candidates)
+        TD3Config(
+            action_octaves=args.action_octaves, candidates=args.candidates, augment=args.augment
+        )
     except ValueError as e:
         return fail(str(e))
     out = pathlib.Path(args.out)
@@ -460,6 +465,7 @@ def main(argv=None) -> int:
             steps_per_interval=args.steps_per_interval,
             action_octaves=args.action_octaves,
             candidates=args.candidates,
+            augment=args.augment,
             **small,
             **kw,
         )

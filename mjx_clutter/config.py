@@ -382,6 +382,10 @@ class TD3Config:
     actor's update also pulls it toward its minibatch rows' best-scored candidate where that
     scores above the actor's action (weight `candidate_pull`). 0: the paper's TD3, the actor's
     action alone. The actor alone acts in evaluation either way."""
+    augment: str = "none"
+    """Replay augmentation by the table's symmetries (`symmetry`): "none" (the paper's), "mirror"
+    (each minibatch row mirrored x -> -x or not, at random) or "d4" (each row turned by one of
+    the square's 8 symmetries). Needs image observations and the 4-number push action."""
     candidate_pull: float = 10.0
     """Weight of the actor's squared-distance pull toward the best-scored candidate (action
     units; against -Q1), used when `candidates` > 0. At 1 the two pulls balanced between the
@@ -403,6 +407,7 @@ class TD3Config:
         _require(self.candidates >= 0, "candidates", "must be >= 0")
         _require(self.action_octaves >= 0, "action_octaves", "must be >= 0")
         _require(self.candidate_pull >= 0, "candidate_pull", "must be >= 0")
+        _require(self.augment in ("none", "mirror", "d4"), "augment", "must be none, mirror or d4")
 
 
 def field_docs(cls: type) -> dict[str, str]:

@@ -47,7 +47,7 @@ from flax import struct
 from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
-from mjx_clutter import replay, sharding
+from mjx_clutter import replay, sharding, symmetry
 from mjx_clutter.config import TD3Config
 from mjx_clutter.networks import make_networks, use_patch_conv
 
@@ -617,6 +617,7 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
             i, ts, msum = loop
             k_s, k_next = jax.random.split(ts.rng)
             batch = replay.sample(buf, k_s, cfg.batch_size, axis_name=axis)
+            batch = symmetry.augment(batch, jax.random.fold_in(k_s, 1), cfg.augment)
             ts, m = update(ts.replace(rng=k_next), batch)
             ts = ts.replace(update_credit=ts.update_credit - 1.0)
             return i + 1, ts, jax.tree.map(jnp.add, msum, m)

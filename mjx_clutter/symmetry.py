@@ -1,0 +1,103 @@
+"""The table's symmetries, for replay augmentation: rotate or mirror a push and its images together.
+
+The square table, its centred push zone, the top-down orthographic camera and the blocks are
+unchanged by the 8 symmetries of a square (4 quarter turns about the table's centre, each with or
+without the mirror x -> -x). A push, turned by one of them, is another push on the turned
+clutter with the same outcome: the same reward (a grasp found, the pixels changed) and the same
+episode end. So each replayed transition can be trained on in any of the 8 orientations. A
+policy whose pushes all went to one side (the paper's a3 picks the side) then still has critics
+that have seen every side.
+
+Element g = (k, m) of the group: first the mirror (x, y) -> (-x, y) when m, then k quarter turns
+counter-clockwise (x, y) -> (-y, x). On an action (a1, a2, a3, a4) (`primitives.action_to_push`):
+(a1, a2) is the start in push-zone units (the zone is a centred square, so it turns as table
+points do), the direction theta turns to pi - theta (mirror) and + k pi / 2, and is encoded back
+into a side (the sign of a3, |a3| kept) and a4. On an image f32[H, W, C] with rows along -y and
+columns along +x (`render`): the same map of pixel centres.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+GROUPS = {"none": 1, "mirror": 2, "d4": 8}
+"""Augmentation choices (`TD3Config.augment`) and their group sizes: none; the mirror x -> -x
+alone (which swaps the two sides of a3); all 8 symmetries of the square."""
+
+
+def _elements(group: str) -> list[tuple[int, bool]]:
+    """The group's elements as (quarter turns, mirror)."""
+    if group not in GROUPS:
+        raise ValueError(f"augment: must be one of {sorted(GROUPS)}, got {group!r}")
+    if group == "none":
+        return [(0, False)]
+    if group == "mirror":
+        return [(0, False), (0, True)]
+    return [(k, m) for m in (False, True) for k in range(4)]
+
+
+def pixel_permutation(h: int, w: int, k: int, mirror: bool) -> np.ndarray:
+    """int[h * w]: for each pixel of the transformed image, the flat index of its source pixel
+    (for square images when k is odd). Rows run along -y, columns along +x."""
+    if k % 2 and h != w:
+        raise ValueError("pixel_permutation: quarter turns need a square image")
+    idx = np.arange(h * w).reshape(h, w)
+    if mirror:
+        idx = idx[:, ::-1]  # x -> -x flips the columns
+    # np.rot90 turns the array counter-clockwise as drawn (row 0 on top, +y up): a CCW turn of
+    # the table.
+    return np.rot90(idx, k).reshape(-1).copy()
+
+
+def transform_action(action: jax.Array, k: jax.Array, mirror: jax.Array) -> jax.Array:
+    """One action f32[4] in [-1, 1] under element (k quarter turns, mirror) of the group.
+
+    Returns f32[4]: the start (a1, a2) turned as a table point, the direction theta mirrored
+    (pi - theta) then turned by k pi / 2, and re-encoded: a3 keeps its magnitude and takes the
+    new side's sign, a4 the angle within that side.
+    """
+    a = jnp.clip(action, -1.0, 1.0)
+    x, y = jnp.where(mirror, -a[0], a[0]), a[1]
+    theta = jnp.where(a[2] < 0, jnp.pi + a[3] * jnp.pi / 2, a[3] * jnp.pi / 2)
+    theta = jnp.where(mirror, jnp.pi - theta, theta) + k * jnp.pi / 2
+    for j in range(1, 4):  # (x, y) -> (-y, x), k times
+        turn = k >= j
+        x, y = jnp.where(turn, -y, x), jnp.where(turn, x, y)
+    th = jnp.remainder(theta + jnp.pi, 2 * jnp.pi) - jnp.pi  # [-pi, pi)
+    right = (th >= -jnp.pi / 2) & (th < jnp.pi / 2)
+    a4 = jnp.where(right, th, jnp.remainder(th, 2 * jnp.pi) - jnp.pi) / (jnp.pi / 2)
+    mag = jnp.abs(a[2])
+    a3 = jnp.where(right, mag, -jnp.maximum(mag, 1e-6))  # a left push keeps a3 < 0
+    return jnp.stack([x, y, a3, jnp.clip(a4, -1.0, 1.0)]).astype(action.dtype)
+
+
+def augment(batch, rng: jax.Array, group: str):
+    """A replay minibatch with each row turned by its own random element of `group`.
+
+    Args:
+      batch: `replay.Transition` with obs / next_obs f32[B, H, W, C] and action f32[B, 4].
+      rng: key of the draw.
+      group: "none" (batch returned as is), "mirror" or "d4" (`GROUPS`).
+    Returns:
+      The Transition, obs, next_obs and action transformed alike; reward and done as they were.
+    """
+    els = _elements(group)
+    if len(els) == 1:
+        return batch
+    b, h, w, c = batch.obs.shape
+    perms = jnp.asarray(np.stack([pixel_permutation(h, w, k, m) for k, m in els]))
+    ks = jnp.asarray([k for k, _ in els], jnp.int32)
+    ms = jnp.asarray([m for _, m in els])
+    g = jax.random.randint(rng, (b,), 0, len(els))
+
+    def image(o, p):
+        return o.reshape(h * w, c)[p].reshape(h, w, c)
+
+    p = perms[g]
+    return batch.replace(
+        obs=jax.vmap(image)(batch.obs, p),
+        next_obs=jax.vmap(image)(batch.next_obs, p),
+        action=jax.vmap(transform_action)(batch.action, ks[g], ms[g]),
+    )
