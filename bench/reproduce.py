@@ -337,7 +337,7 @@ def evaluate_runs(env, td3_cfg, actor_r, args, record: bool, critic_r=None):
     Returns (per run: {scenario: metrics}, trajectories of the first run's first Test 1 and
     Test 2 worlds when `record`, seconds).
     """
-    from mjx_clutter import evaluate, scene, td3
+    from mjx_clutter import evaluate, failures, scene, td3
 
     per_run = []
     layout = (("test1", 1), ("test2", 1), ("random", 2)) if args.quick else EVAL_LAYOUT
@@ -377,18 +377,24 @@ def evaluate_runs(env, td3_cfg, actor_r, args, record: bool, critic_r=None):
         world_objects=[o for _, o in worlds],
         world_episodes=episode_of * n_runs,
         record=2 if record else 0,
+        track=True,
+    )
+    fails = failures.episode_failures(
+        res.rows, res.tracks, len(worlds), episode_of * n_runs, env.cfg, env.layout.block_half
     )
     out = []
     w_per = len(per_run)
     for r in range(n_runs):
         m = {}
         for scen, _ in layout:
-            rows = [
-                row
-                for row in res.rows
+            keep = [
+                i
+                for i, row in enumerate(res.rows)
                 if row["world"] // w_per == r and per_run[row["world"] % w_per][0] == scen
             ]
+            rows = [res.rows[i] for i in keep]
             m[scen] = evaluate.metrics_from_episodes(rows)
+            m[scen]["failures"] = failures.summary([fails[i] for i in keep])
             for key in ("lost", "pushes", "pushes_on_objects", "invalid_resets"):
                 m[scen][key] = sum(row[key] for row in rows)
             m[scen]["push_limit"] = sum(
