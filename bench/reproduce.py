@@ -999,6 +999,8 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                     f", action octaves {a.get('action_octaves', 0)}, "
                     f"{a.get('candidates', 0)} candidates"
                 )
+            if a.get("augment", "none") != "none":
+                arr += f", replay turned by symmetries ({a['augment']})"
             head = (
                 f"| {label} | {len(names)} | {arr} | {r['worlds']} | "
                 f"{_span([runs[n]['pushes'] for n in names])} | "
