@@ -283,9 +283,7 @@ def main(argv=None) -> int:
     if grasp_trials is None:
         from mjx_clutter import failures
 
-        fails = failures.episode_failures(
-            res.rows, res.tracks, num_envs, None, env_cfg, env.layout.block_half
-        )
+        fails = failures.episode_failures(res.rows, res.tracks, num_envs, None, env_cfg, env.layout)
         metrics["failures"] = failures.summary(fails)
         report += "\n" + failures.report(fails)
     metrics.update(
@@ -302,7 +300,7 @@ def main(argv=None) -> int:
     (out / "report.md").write_text(report)
     if fails is not None:
         (out / "failures.json").write_text(json.dumps(fails, indent=1))
-        viz.save_png(failures.picture(fails, env_cfg, env.layout.block_half), out / "failures.png")
+        viz.save_png(failures.picture(fails, env_cfg), out / "failures.png")
     (out / "config.json").write_text(
         json.dumps({"args": vars(args), "env": dataclasses.asdict(env_cfg)}, indent=2, default=str)
     )

@@ -380,7 +380,7 @@ def evaluate_runs(env, td3_cfg, actor_r, args, record: bool, critic_r=None):
         track=True,
     )
     fails = failures.episode_failures(
-        res.rows, res.tracks, len(worlds), episode_of * n_runs, env.cfg, env.layout.block_half
+        res.rows, res.tracks, len(worlds), episode_of * n_runs, env.cfg, env.layout
     )
     out = []
     w_per = len(per_run)

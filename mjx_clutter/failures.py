@@ -27,6 +27,7 @@ import math
 
 import numpy as np
 
+from mjx_clutter import scene
 from mjx_clutter.config import EnvConfig
 
 TOUCH = 0.005
@@ -42,35 +43,18 @@ def _yaw(quat: np.ndarray) -> float:
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
-def _pose(slot: int, qpos: np.ndarray) -> dict:
-    """A block slot's footprint pose from its free-joint qpos f32[7]: slot, x, y (m), yaw (rad)."""
-    return {"slot": int(slot), "x": float(qpos[0]), "y": float(qpos[1]), "yaw": _yaw(qpos[3:7])}
-
-
-def footprint(pose: dict, half: np.ndarray) -> np.ndarray:
-    """Corners f64[4, 2] (m) of a block's footprint from its pose (x, y m, yaw rad) and half
-    extents f32[3] (m); the block is taken upright (yaw alone)."""
-    c, s = math.cos(pose["yaw"]), math.sin(pose["yaw"])
-    local = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * np.asarray(half[:2], np.float64)
-    return np.array([pose["x"], pose["y"]]) + local @ np.array([[c, s], [-s, c]])
+def _pose(slot: int, qpos: np.ndarray, kind: str) -> dict:
+    """A block slot's footprint as an arrangement object (`scene`): slot, size (its kind), x, y
+    (m) and yaw (rad) from its free-joint qpos f32[7]."""
+    x, y = float(qpos[0]), float(qpos[1])
+    return {"slot": int(slot), "size": kind, "x": x, "y": y, "yaw": _yaw(qpos[3:7])}
 
 
 def gap(a: np.ndarray, b: np.ndarray) -> float:
-    """Distance (m) between two convex polygons f[k, 2] (0 when they overlap or touch).
-
-    They overlap when no edge normal of either separates them (the separating axis theorem);
-    else the distance is the shortest from a vertex of one to an edge of the other."""
-    for poly in (a, b):
-        for i in range(len(poly)):
-            e = poly[(i + 1) % len(poly)] - poly[i]
-            n = np.array([e[1], -e[0]])
-            pa, pb = a @ n, b @ n
-            if pb.min() > pa.max() or pa.min() > pb.max():
-                break
-        else:
-            continue
-        break
-    else:
+    """Distance (m) between two convex quadrilaterals f[4, 2] (0 when they overlap or touch):
+    `scene._overlap`'s separating-axis test, else the shortest distance from a vertex of one
+    to an edge of the other."""
+    if scene._overlap(a, b, tol=0.0):
         return 0.0
 
     def to_edges(p, poly):
@@ -91,7 +75,7 @@ def _side(theta: float) -> str:
 
 
 def episode_failures(
-    rows: list[dict], tracks: dict, num_envs: int, world_episodes, env_cfg, block_half: np.ndarray
+    rows: list[dict], tracks: dict, num_envs: int, world_episodes, env_cfg, layout: scene.Layout
 ) -> list[dict]:
     """Each counted episode's outcome, from `evaluate.run_episodes(track=True)`.
 
@@ -101,16 +85,17 @@ def episode_failures(
       num_envs: the run's world count B (a world's k-th episode is k * B + its first).
       world_episodes: the episode index of each world's first episode (default range(B)).
       env_cfg: the evaluated EnvConfig (max_pushes, max_decisions, push zone, table).
-      block_half: f32[n_blocks, 3] half extents of the block slots (m), `env.layout.block_half`.
+      layout: the env's `scene.Layout` (each block slot's kind).
 
     Returns:
       One dict per row, in the rows' order: episode, outcome (one of OUTCOMES), start (the
-      blocks in play at the first decision: slot, x, y in m, yaw in rad), lost (that pose
+      blocks in play at the first decision: slot and an arrangement object), lost (that pose
       before the step that lost it, by "push" or "grasp", the push's start (m) and theta
       (rad), side), left (the poses of the blocks on the table at the end), left_beyond_zone
       and left_touching (counts), push_sides (pushes per side they head for).
     """
     world_episodes = list(range(num_envs)) if world_episodes is None else list(world_episodes)
+    kinds = layout.block_kind
     zone = env_cfg.push_zone * env_cfg.scene.table_size / 2
     spans: dict[tuple[int, int], tuple[int, int]] = {}
     T = tracks["episode_end"].shape[0]
@@ -128,7 +113,7 @@ def episode_failures(
         decided = [t for t in range(t0, t1 + 1) if get("is_push", t) or get("is_grasp", t)]
         first = decided[0] if decided else t1
         start = [
-            _pose(i, q)
+            _pose(i, q, kinds[i])
             for i, q in enumerate(get("qpos_before", first))
             if get("active_before", first)[i]
         ]
@@ -138,26 +123,25 @@ def episode_failures(
             prev_lost = int(get("lost_after", t))
             if n <= 0:
                 continue
-            gone = np.nonzero(get("active_before", t) & ~get("active_after", t))[0]
-            push = bool(get("is_push", t))
+            if not get("is_push", t):
+                # The lifted blocks leave play in a grasp too: only the count is known.
+                lost += [{"slot": -1, "by": "grasp"}] * n
+                continue
+            # On a push every block that leaves play is lost.
             th = float(get("push_theta", t))
-            # On a push every block that leaves play is lost; on a grasp the lifted ones leave
-            # too, so only the count is known.
-            for i in gone if push else gone[:0]:
+            for i in np.nonzero(get("active_before", t) & ~get("active_after", t))[0]:
                 lost.append(
                     {
-                        **_pose(i, get("qpos_before", t)[i]),
+                        **_pose(i, get("qpos_before", t)[i], kinds[i]),
                         "by": "push",
                         "push_start": [float(v) for v in get("push_start", t)],
                         "push_theta": th,
                         "side": _side(th),
                     }
                 )
-            if not push:
-                lost += [{"slot": -1, "by": "grasp"}] * n
         qa, act = get("qpos_after", t1), get("active_after", t1)
-        left = [_pose(i, qa[i]) for i in np.nonzero(act)[0]]
-        feet = {d["slot"]: footprint(d, block_half[d["slot"]]) for d in left}
+        left = [_pose(i, qa[i], kinds[i]) for i in np.nonzero(act)[0]]
+        feet = {d["slot"]: scene._corners(d, env_cfg.scene) for d in left}
         touching = sum(any(gap(feet[a], feet[b]) < TOUCH for b in feet if b != a) for a in feet)
         beyond = sum(max(abs(d["x"]), abs(d["y"])) > zone for d in left)
         if row["cleared"]:
@@ -235,7 +219,7 @@ def report(fails: list[dict]) -> str:
     return "\n".join(L) + "\n"
 
 
-def picture(fails: list[dict], env_cfg: EnvConfig, block_half: np.ndarray, px: int = 360):
+def picture(fails: list[dict], env_cfg: EnvConfig, px: int = 360):
     """Top view (BGR uint8 [px, px, 3]) over all episodes: the first episode's starting blocks
     (outlined), each lost block's
     position before the push that lost it (red cross) with that push (red arrow, start and
@@ -249,7 +233,7 @@ def picture(fails: list[dict], env_cfg: EnvConfig, block_half: np.ndarray, px: i
     img = viz.arrangement_picture([], env_cfg, px)
     if fails:
         for b in fails[0]["start"]:
-            poly = np.array([to_px(*c) for c in footprint(b, block_half[b["slot"]])], np.int32)
+            poly = np.array([to_px(*c) for c in scene._corners(b, env_cfg.scene)], np.int32)
             cv2.polylines(img, [poly], True, (200, 200, 200), 1, cv2.LINE_AA)
     for f in fails:
         for b in f["left"] if f["outcome"] in ("push limit", "decision limit") else []:

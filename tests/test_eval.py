@@ -368,18 +368,19 @@ def test_select_scores_candidates_with_saved_critics(
 def test_footprint_gap_matches_opencv():
     """failures.gap against OpenCV: 0 where cv2.rotatedRectangleIntersection finds an
     overlap, else the largest (negated) cv2.pointPolygonTest distance of a vertex of one
-    footprint to the other, over 300 random pairs of a long block and a cube."""
+    footprint (scene's block corners) to the other, over 300 random pairs of a long block and a
+    cube."""
     import cv2
 
     from mjx_clutter import failures
 
     rng = np.random.default_rng(0)
-    long_half, cube_half = np.array([0.04, 0.02, 0.02]), np.array([0.02, 0.02, 0.02])
+    sc = EnvConfig().scene
     apart = 0
     for _ in range(300):
-        a = failures.footprint({"x": 0.0, "y": 0.0, "yaw": rng.uniform(0, np.pi)}, long_half)
+        a = scene._corners({"size": "long", "x": 0.0, "y": 0.0, "yaw": rng.uniform(0, np.pi)}, sc)
         pose = {"x": rng.uniform(-0.1, 0.1), "y": rng.uniform(-0.1, 0.1), "yaw": rng.uniform(0, 3)}
-        b = failures.footprint(pose, cube_half)
+        b = scene._corners({"size": "cube", **pose}, sc)
         ca, cb = (p.astype(np.float32).reshape(-1, 1, 2) for p in (a, b))
         hit, _ = cv2.rotatedRectangleIntersection(cv2.minAreaRect(ca), cv2.minAreaRect(cb))
         d = [cv2.pointPolygonTest(cb, tuple(map(float, p)), True) for p in a]
@@ -419,7 +420,7 @@ def test_failures_name_the_lost_blocks_and_the_push(edge_run):
     from mjx_clutter import failures
 
     env, res = edge_run
-    fails = failures.episode_failures(res.rows, res.tracks, 2, None, env.cfg, env.layout.block_half)
+    fails = failures.episode_failures(res.rows, res.tracks, 2, None, env.cfg, env.layout)
     assert all(r["lost"] >= 1 and r["pushes"] >= 1 for r in res.rows)
     lost = 0
     for f, r in zip(fails, res.rows, strict=True):
@@ -434,6 +435,6 @@ def test_failures_name_the_lost_blocks_and_the_push(edge_run):
     s = failures.summary(fails)
     assert s["outcomes"] == {"lost": 2} and s["lost_by_side"] == {"east (+x)": lost}
     assert "| lost | 2 of 2 |" in failures.report(fails)
-    img = failures.picture(fails, env.cfg, env.layout.block_half)
+    img = failures.picture(fails, env.cfg)
     assert img.ndim == 3 and img.shape[1] == 360
     assert np.any(np.all(img == (60, 60, 230), -1))  # the lost blocks' crosses and arrows drawn
