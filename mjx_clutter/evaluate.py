@@ -69,10 +69,11 @@ class Result:
       trajectories: recorded decisions of the first worlds (see viz.frames_from_trajectory).
       seconds: wall-clock of the run (s), compile included.
       tracks: with `run_episodes(track=True)`, every world's blocks at every step (see
-        `failures.episode_failures`): qpos_before / qpos_after f32[T, B, n_blocks, 7] (m,
-        quaternion), active_before / active_after bool[T, B, n_blocks], lost_after int[T, B]
-        (the episode's lost-block counter), is_push, is_grasp, episode_end bool[T, B],
-        push_start f32[T, B, 2] (m), push_theta f32[T, B] (rad); else None.
+        `failures.episode_failures`): qpos f32[T + 1, B, n_blocks, 7] (m, quaternion) and
+        active bool[T + 1, B, n_blocks], index t the state before step t (t + 1 after it);
+        per step t: lost_after int[T, B] (the episode's lost-block counter after it), is_push,
+        is_grasp, episode_end bool[T, B], push_start f32[T, B, 2] (m), push_theta f32[T, B]
+        (rad); else None.
     """
 
     rows: list[dict]
@@ -120,7 +121,7 @@ def run_episodes(
       grasp_attempts: stop instead once this many grasps were attempted (Table I); `episodes`
         is then only an upper bound on the episodes.
       progress: called as progress(done, total) between chunks.
-      track: also keep every world's block poses before and after every step
+      track: also keep every world's block poses before the first step and after every step
         (`Result.tracks`, for `failures.episode_failures`): one small host read a step.
     """
     t0 = time.perf_counter()
@@ -166,6 +167,16 @@ def run_episodes(
     # compile of the whole step.
     dev = jax.devices()[0]
     state = jax.device_put(state, dev)
+
+    def keep(rec):  # host copies of a step's tracked arrays
+        for k, v in jax.device_get(rec).items():
+            tracks.setdefault(k, []).append(v)
+
+    def poses(st):  # the poses before a step are those after the step before it
+        return {"qpos": st.pipeline_state.qpos[:, qadr], "active": st.info["active"]}
+
+    if track:
+        keep(poses(state))
     # Every episode takes at most max_decisions decisions, its reset step and settle steps.
     for _ in range(rounds * (env.cfg.max_decisions + env.cfg.settle_decisions) + 1):
         rng, r = jax.random.split(rng)
@@ -209,19 +220,8 @@ def run_episodes(
             for k, v in jax.device_get({k: v[:k_rec] for k, v in rec.items()}).items():
                 traj.setdefault(k, []).append(v[None])
         if track:
-            rec = {
-                "qpos_before": prev.pipeline_state.qpos[:, qadr],
-                "qpos_after": state.pipeline_state.qpos[:, qadr],
-                "active_before": prev.info["active"],
-                "active_after": info["active"],
-                "lost_after": info["lost"],
-                **{
-                    k: info[k]
-                    for k in ("is_push", "is_grasp", "episode_end", "push_start", "push_theta")
-                },
-            }
-            for k, v in jax.device_get(rec).items():
-                tracks.setdefault(k, []).append(v)
+            tracked = ("is_push", "is_grasp", "episode_end", "push_start", "push_theta")
+            keep({**poses(state), "lost_after": info["lost"], **{k: info[k] for k in tracked}})
         if progress is not None:
             progress(len(rows), episodes)
         if grasp_attempts is not None and attempts >= grasp_attempts:

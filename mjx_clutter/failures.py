@@ -110,12 +110,13 @@ def episode_failures(
         t0, t1 = spans[(row["episode"], row["world"])]
         w = row["world"]
         get = lambda k, t, w=w: tracks[k][t, w]  # noqa: E731
+        # qpos and active at t: before step t; at t + 1: after it.
         decided = [t for t in range(t0, t1 + 1) if get("is_push", t) or get("is_grasp", t)]
         first = decided[0] if decided else t1
         start = [
             _pose(i, q, kinds[i])
-            for i, q in enumerate(get("qpos_before", first))
-            if get("active_before", first)[i]
+            for i, q in enumerate(get("qpos", first))
+            if get("active", first)[i]
         ]
         lost, prev_lost = [], 0
         for t in decided:
@@ -129,17 +130,17 @@ def episode_failures(
                 continue
             # On a push every block that leaves play is lost.
             th = float(get("push_theta", t))
-            for i in np.nonzero(get("active_before", t) & ~get("active_after", t))[0]:
+            for i in np.nonzero(get("active", t) & ~get("active", t + 1))[0]:
                 lost.append(
                     {
-                        **_pose(i, get("qpos_before", t)[i], kinds[i]),
+                        **_pose(i, get("qpos", t)[i], kinds[i]),
                         "by": "push",
                         "push_start": [float(v) for v in get("push_start", t)],
                         "push_theta": th,
                         "side": _side(th),
                     }
                 )
-        qa, act = get("qpos_after", t1), get("active_after", t1)
+        qa, act = get("qpos", t1 + 1), get("active", t1 + 1)
         left = [_pose(i, qa[i], kinds[i]) for i in np.nonzero(act)[0]]
         feet = {d["slot"]: scene._corners(d, env_cfg.scene) for d in left}
         touching = sum(any(gap(feet[a], feet[b]) < TOUCH for b in feet if b != a) for a in feet)
