@@ -22,20 +22,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-GROUPS = {"none": 1, "mirror": 2, "d4": 8}
-"""Augmentation choices (`TD3Config.augment`) and their group sizes: none; the mirror x -> -x
-alone (which swaps the two sides of a3); all 8 symmetries of the square."""
-
-
-def _elements(group: str) -> list[tuple[int, bool]]:
-    """The group's elements as (quarter turns, mirror)."""
-    if group not in GROUPS:
-        raise ValueError(f"augment: must be one of {sorted(GROUPS)}, got {group!r}")
-    if group == "none":
-        return [(0, False)]
-    if group == "mirror":
-        return [(0, False), (0, True)]
-    return [(k, m) for m in (False, True) for k in range(4)]
+GROUPS = {
+    "none": ((0, False),),
+    "mirror": ((0, False), (0, True)),
+    "d4": tuple((k, m) for m in (False, True) for k in range(4)),
+}
+"""Augmentation choices (`TD3Config.augment`) and their elements as (quarter turns, mirror):
+none; the mirror x -> -x alone (which swaps the two sides of a3); all 8 symmetries of the
+square."""
 
 
 def pixel_permutation(h: int, w: int, k: int, mirror: bool) -> np.ndarray:
@@ -83,7 +77,9 @@ def augment(batch, rng: jax.Array, group: str):
     Returns:
       The Transition, obs, next_obs and action transformed alike; reward and done as they were.
     """
-    els = _elements(group)
+    if group not in GROUPS:
+        raise ValueError(f"augment: must be one of {sorted(GROUPS)}, got {group!r}")
+    els = GROUPS[group]
     if len(els) == 1:
         return batch
     b, h, w, c = batch.obs.shape
