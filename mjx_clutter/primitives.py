@@ -60,9 +60,13 @@ def action_to_push(action: jax.Array, cfg: EnvConfig) -> tuple[jax.Array, jax.Ar
     """
     half = cfg.push_zone * cfg.scene.table_size / 2
     a = jnp.clip(action, -1.0, 1.0)
-    start = a[:2] * half
-    theta = jnp.where(a[2] < 0, jnp.pi + a[3] * jnp.pi / 2, a[3] * jnp.pi / 2)
-    return start, theta
+    return a[:2] * half, action_direction(a)
+
+
+def action_direction(a: jax.Array) -> jax.Array:
+    """The push direction f32[] (rad, from +x, CCW) of an action f32[4] already in [-1, 1]:
+    a3 picks the side, a4 the angle within it (`action_to_push`)."""
+    return jnp.where(a[2] < 0, jnp.pi + a[3] * jnp.pi / 2, a[3] * jnp.pi / 2)
 
 
 def push_to_action(x: float, y: float, theta: float, cfg: EnvConfig) -> list[float]:

@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_clutter import primitives as prim
+
 GROUPS = {
     "none": ((0, False),),
     "mirror": ((0, False), (0, True)),
@@ -54,7 +56,7 @@ def transform_action(action: jax.Array, k: jax.Array, mirror: jax.Array) -> jax.
     """
     a = jnp.clip(action, -1.0, 1.0)
     x, y = jnp.where(mirror, -a[0], a[0]), a[1]
-    theta = jnp.where(a[2] < 0, jnp.pi + a[3] * jnp.pi / 2, a[3] * jnp.pi / 2)
+    theta = prim.action_direction(a)
     theta = jnp.where(mirror, jnp.pi - theta, theta) + k * jnp.pi / 2
     for j in range(1, 4):  # (x, y) -> (-y, x), k times
         turn = k >= j
