@@ -61,6 +61,14 @@ def parse(argv=None) -> argparse.Namespace:
         "holds the critics (a training workdir, or a policy saved with them). 0: the actor "
         "alone, the paper's policy (default 0)",
     )
+    p.add_argument(
+        "--symmetries",
+        choices=["mirror", "d4"],
+        default=None,
+        help="push with the best, by the checkpoint's critics, of the actor's pushes on the "
+        "image turned by each of the table's symmetries (mirror: x -> -x; d4: the 8 of a "
+        "square), each turned back; needs critics as --select does (default: the actor alone)",
+    )
     p.add_argument("--episodes", type=int, default=50, help="episodes to evaluate (default 50)")
     g = p.add_mutually_exclusive_group()
     g.add_argument(
@@ -143,6 +151,10 @@ def main(argv=None) -> int:
         return fail("--select must be >= 0")
     if args.select and not args.checkpoint:
         return fail("--select needs --checkpoint DIR")
+    if args.symmetries and not args.checkpoint:
+        return fail("--symmetries needs --checkpoint DIR")
+    if args.symmetries and args.select:
+        return fail("--symmetries and --select are two ways to choose a push: give one")
     policy_name = args.policy or ("checkpoint" if args.checkpoint else None)
     if args.grasp_trials is not None:
         policy_name = "grasp-only"
@@ -152,8 +164,11 @@ def main(argv=None) -> int:
         return fail("give --checkpoint DIR or --policy random-push|grasp-only")
     if policy_name == "checkpoint" and not args.checkpoint:
         return fail("--policy checkpoint needs --checkpoint DIR")
-    if args.select and policy_name != "checkpoint":
-        return fail("--select scores the checkpoint's pushes: not with --policy or --grasp-trials")
+    if (args.select or args.symmetries) and policy_name != "checkpoint":
+        return fail(
+            "--select / --symmetries score the checkpoint's pushes: not with --policy or "
+            "--grasp-trials"
+        )
 
     import jax
 
@@ -172,8 +187,9 @@ def main(argv=None) -> int:
             env_cfg = ckpt.restore_env_config(args.checkpoint)
         except (FileNotFoundError, ValueError, TypeError, KeyError) as e:
             return fail(f"checkpoint {args.checkpoint}: {e}")
-        if args.select and pol.select is None:
-            return fail(f"--select: checkpoint {args.checkpoint} holds no critics")
+        if (args.select or args.symmetries) and pol.select is None:
+            flag = "--select" if args.select else "--symmetries"
+            return fail(f"{flag}: checkpoint {args.checkpoint} holds no critics")
     objects = None
     scenario = args.scenario
     try:
@@ -226,6 +242,8 @@ def main(argv=None) -> int:
         policy = None
     elif args.select:
         policy = lambda obs, r: pol.select(obs, r, args.select)  # noqa: E731
+    elif args.symmetries:
+        policy = lambda obs, r: pol.turned(obs, r, args.symmetries)  # noqa: E731
     else:
         policy = lambda obs, r: pol.act(obs, r)  # noqa: E731
 
@@ -261,6 +279,8 @@ def main(argv=None) -> int:
     }[policy_name]
     if args.select:
         label = f"TD3 push (critic-scored, {args.select} candidates) + rule grasp"
+    if args.symmetries:
+        label = f"TD3 push (critic-picked orientation, {args.symmetries}) + rule grasp"
     where = args.arrangement or args.scenario
     metrics = dict(res.metrics)
     if grasp_trials is not None:
@@ -289,6 +309,7 @@ def main(argv=None) -> int:
     metrics.update(
         policy=policy_name,
         select=args.select,
+        symmetries=args.symmetries,
         scenario=where,
         seed=args.seed,
         seconds=res.seconds,

@@ -37,7 +37,13 @@ from mjx_clutter import config as config_lib
 from mjx_clutter import replay
 from mjx_clutter.config import TD3Config
 from mjx_clutter.networks import make_networks
-from mjx_clutter.td3 import TrainState, create_train_state, make_act, make_select
+from mjx_clutter.td3 import (
+    TrainState,
+    create_train_state,
+    make_act,
+    make_select,
+    make_turned_select,
+)
 
 CONFIG_FILE = "config.json"
 ENV_CONFIG_FILE = "env_config.json"
@@ -195,7 +201,9 @@ class Policy:
     Where the checkpoint holds the critics (`save_policy(..., critic_vars=...)`), `select(obs,
     rng, n, noise_std)` is the critic-scored policy: the best by min(Q1, Q2) of the actor's
     noise-free action and n uniform random ones (`td3.best_candidate`), then the same evaluation
-    noise; otherwise `select` is None.
+    noise; and `turned(obs, rng, group, noise_std)` the policy that picks the orientation: the
+    actor's push on the image turned by each symmetry of `group`, the best by the critics
+    (`td3.make_turned_select`). Otherwise both are None.
     """
 
     params: Any
@@ -206,6 +214,7 @@ class Policy:
     step: int
     select: Callable | None = None
     critic_vars: Any = None
+    turned: Callable | None = None
     """The online critics' {"params", "batch_stats"} where the checkpoint holds them."""
 
 
@@ -307,7 +316,7 @@ def restore_policy(workdir: str, step: int | None = None) -> Policy:
         std = cfg.eval_noise if noise_std is None else noise_std
         return _act(params, obs, rng, jnp.float32(std))
 
-    select = None
+    select = turned = None
     if critic_vars is not None:
         raw_select = jax.jit(make_select(cfg, a_dim), static_argnums=4)
 
@@ -316,6 +325,16 @@ def restore_policy(workdir: str, step: int | None = None) -> Policy:
         ) -> jnp.ndarray:
             std = cfg.eval_noise if noise_std is None else noise_std
             return raw_select(params, critic_vars, obs, rng, int(n), jnp.float32(std))
+
+        turned_fns = {}
+
+        def turned(
+            obs: jnp.ndarray, rng: jax.Array, group: str, noise_std: float | None = None
+        ) -> jnp.ndarray:
+            if group not in turned_fns:
+                turned_fns[group] = jax.jit(make_turned_select(cfg, group, a_dim))
+            std = cfg.eval_noise if noise_std is None else noise_std
+            return turned_fns[group](params, critic_vars, obs, rng, jnp.float32(std))
 
     return Policy(
         params=params,
@@ -326,6 +345,7 @@ def restore_policy(workdir: str, step: int | None = None) -> Policy:
         step=step,
         select=select,
         critic_vars=critic_vars,
+        turned=turned,
     )
 
 

@@ -69,6 +69,31 @@ def transform_action(action: jax.Array, k: jax.Array, mirror: jax.Array) -> jax.
     return jnp.stack([x, y, a3, jnp.clip(a4, -1.0, 1.0)]).astype(action.dtype)
 
 
+def inverse(k: int, mirror: bool) -> tuple[int, bool]:
+    """The element undoing (k quarter turns, mirror): a mirror-then-turn is its own inverse
+    (R^k M R^k M = 1, as M R M = R^-1); a turn alone is undone by 4 - k turns."""
+    return (k, True) if mirror else ((4 - k) % 4, False)
+
+
+def turned_images(obs: jax.Array, group: str) -> jax.Array:
+    """f32[G, B, H, W, C]: the images obs f32[B, H, W, C] turned by each element of `group`
+    (`GROUPS`, in its order; the first is the identity)."""
+    b, h, w, c = obs.shape
+    perms = np.stack([pixel_permutation(h, w, k, m) for k, m in GROUPS[group]])
+    flat = obs.reshape(b, h * w, c)
+    return jnp.stack([flat[:, p].reshape(b, h, w, c) for p in perms])
+
+
+def untransform_actions(actions: jax.Array, group: str) -> jax.Array:
+    """Actions f32[G, B, 4], row g chosen on images turned by element g of `group`
+    (`turned_images`), turned back into the table's own frame: f32[G, B, 4]."""
+    inv = [inverse(k, m) for k, m in GROUPS[group]]
+    ks = jnp.asarray([k for k, _ in inv], jnp.int32)
+    ms = jnp.asarray([m for _, m in inv])
+    per_row = jax.vmap(transform_action, in_axes=(0, None, None))
+    return jax.vmap(per_row)(actions, ks, ms)
+
+
 def augment(batch, rng: jax.Array, group: str):
     """A replay minibatch with each row turned by its own random element of `group`.
 

@@ -310,6 +310,38 @@ def make_select(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = Non
     return select
 
 
+def make_turned_select(cfg: TD3Config, group: str, action_dim: int = 4) -> Callable:
+    """The policy that picks the orientation: the actor's push on the image turned by each
+    element g of `group` (`symmetry.GROUPS`), scored by min(Q1, Q2) in that turned frame, the
+    best turned back into the table's frame (`eval.py --symmetries`).
+
+    The table is unchanged by these symmetries, so each g gives the actor's own proposal for
+    the same clutter and the critics' value of it, both on inputs like those they trained on.
+    An actor whose pushes all go to one side (its a3 never crosses 0) then pushes to any side.
+
+    Returns `select(actor_params, critic_vars, obs, rng, noise_std) -> f32[B, A]`: that action
+    plus Gaussian noise of std `noise_std` on every component but a3, clipped to [-1, 1]; obs is
+    f32[B, H, W, C], critic_vars {"params", "batch_stats"} (inference mode). Pure; jit it.
+    """
+    if group not in symmetry.GROUPS:
+        raise ValueError(f"make_turned_select: group must be one of {sorted(symmetry.GROUPS)}")
+    actor, critic = make_networks(cfg, action_dim)
+
+    def select(actor_params, critic_vars, obs, rng, noise_std):
+        turned = symmetry.turned_images(obs, group)  # [G, B, H, W, C]
+        g, b = turned.shape[:2]
+        flat = turned.reshape(g * b, *turned.shape[2:])
+        a = actor.apply({"params": actor_params}, flat)
+        q1, q2 = critic.apply(critic_vars, flat, a, train=False)
+        q = jnp.minimum(q1, q2).reshape(g, b)
+        back = symmetry.untransform_actions(a.reshape(g, b, action_dim), group)
+        best = jnp.take_along_axis(back, jnp.argmax(q, axis=0)[None, :, None], axis=0)[0]
+        eps = noise_std * jax.random.normal(rng, best.shape) * a3_mask(action_dim)
+        return jnp.clip(best + eps, -1.0, 1.0)
+
+    return select
+
+
 def make_explore(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = None) -> Callable:
     """Training's acting: `explore(ts, obs, rng) -> f32[B, A]`.
 

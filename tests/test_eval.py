@@ -327,12 +327,19 @@ def test_select_scores_candidates_with_saved_critics(
     baseline_runs, tmp_path, monkeypatch, layout_file
 ):
     """--select N pushes with the checkpoint's critic-scored choice (`Policy.select`), never
-    the bare actor; a checkpoint without critics, or no checkpoint, exits 2 writing nothing."""
+    the bare actor; a checkpoint without critics, or no checkpoint, exits 2 writing nothing,
+    for --select and --symmetries alike."""
     out = tmp_path / "none"
     assert eval_cli.main(["--checkpoint", POLICY, "--select", "4", "--out", str(out)]) == 2
     assert eval_cli.main(["--policy", "random-push", "--select", "4", "--out", str(out)]) == 2
     rp = ["--checkpoint", POLICY, "--policy", "random-push", "--select", "4", "--out", str(out)]
     assert eval_cli.main(rp) == 2  # random pushes have nothing to score
+    for bad in (  # --symmetries needs critics too, and is not given beside --select
+        ["--checkpoint", POLICY, "--symmetries", "d4"],
+        ["--policy", "grasp-only", "--symmetries", "mirror"],
+        ["--checkpoint", POLICY, "--symmetries", "d4", "--select", "4"],
+    ):
+        assert eval_cli.main([*bad, "--out", str(out)]) == 2
     assert not out.exists()
 
     # The shipped actor with freshly initialised critics beside it.

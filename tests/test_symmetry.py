@@ -126,3 +126,52 @@ def test_augment_turns_rows_alike_and_keeps_rewards():
     assert len(seen) == 8
     with pytest.raises(ValueError, match="augment"):
         symmetry.augment(batch, jax.random.PRNGKey(0), "rot45")
+
+
+def test_inverse_undoes_each_element():
+    """transform_action by an element, then by `inverse` of it, gives the action back (a3 by
+    its sign and magnitude), for random actions of both sides and all 8 elements."""
+    rng = np.random.default_rng(1)
+    a = rng.uniform(-0.95, 0.95, (64, 4)).astype(np.float32)
+    a[:, 2] = np.where(np.abs(a[:, 2]) < 0.05, 0.5, a[:, 2])  # a3 clear of the side boundary
+    a = jnp.asarray(a)
+    for k, m in ELEMENTS:
+        ik, im = symmetry.inverse(k, m)
+        there = jax.vmap(symmetry.transform_action, (0, None, None))(a, k, m)
+        back = jax.vmap(symmetry.transform_action, (0, None, None))(there, ik, im)
+        np.testing.assert_allclose(back, a, atol=2e-6, err_msg=f"element {(k, m)}")
+
+
+@pytest.fixture(scope="module")
+def small_policy():
+    from mjx_clutter import td3
+    from mjx_clutter.config import TD3Config
+
+    cfg = TD3Config(trunk_channels=(2,), hidden=8, batch_size=4, buffer_size=8)
+    ts = td3.create_train_state(cfg, jax.random.PRNGKey(3), (36, 36, 1))
+    cv = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
+    return cfg, ts.actor_params, cv
+
+
+def test_turned_select_is_equivariant(small_policy):
+    """The orientation-picking policy (`td3.make_turned_select`, d4) on an image turned by h
+    pushes as on the image itself, turned by h: the 8 proposals and their scores are the same
+    set, reordered. Catches a wrong inverse or an image and action turned apart. With the
+    identity group alone it is the actor."""
+    from mjx_clutter import td3
+
+    cfg, actor_params, cv = small_policy
+    obs = jax.random.uniform(jax.random.PRNGKey(4), (5, 36, 36, 1))
+    sel = jax.jit(td3.make_turned_select(cfg, "d4"))
+    key = jax.random.PRNGKey(0)
+    base = sel(actor_params, cv, obs, key, 0.0)
+    turned = symmetry.turned_images(obs, "d4")
+    for g, (k, m) in enumerate(ELEMENTS):
+        got = sel(actor_params, cv, turned[g], key, 0.0)
+        want = jax.vmap(symmetry.transform_action, (0, None, None))(base, k, m)
+        np.testing.assert_allclose(got, want, atol=1e-5, err_msg=f"element {(k, m)}")
+    actor, _ = td3.make_networks(cfg, 4)
+    ident = td3.make_turned_select(cfg, "none")(actor_params, cv, obs, key, 0.0)
+    np.testing.assert_allclose(ident, actor.apply({"params": actor_params}, obs), atol=1e-6)
+    with pytest.raises(ValueError, match="group"):
+        td3.make_turned_select(cfg, "rot45")

@@ -444,6 +444,10 @@ def test_checkpoint_round_trip(probe_run, tmp_path):
     noisy = pol3.select(obs, key, 8)  # evaluation noise on every component but a3
     np.testing.assert_array_equal(noisy[:, td3.A3], best[:, td3.A3])
     assert not np.allclose(noisy, best)
+    # `turned` is the orientation-picking policy on the saved critics; none without them.
+    assert pol2.turned is None
+    want = td3.make_turned_select(PROBE_CFG, "mirror")(ts.actor_params, cv, obs, key, 0.0)
+    np.testing.assert_allclose(pol3.turned(obs, key, "mirror", 0.0), want, atol=1e-6)
 
 
 def test_vmapped_runs_match_separate_runs():
