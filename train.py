@@ -117,6 +117,7 @@ TD3_FLAGS = (
     "candidates",
     "candidate_pull",
     "augment",
+    "direction_head",
 )
 CPU_DEFAULTS = {"buffer_size": 20_000}  # 20k depth transitions: about 0.56 GB
 

@@ -121,6 +121,9 @@ class Args:
     augment: str = "none"
     """Replay minibatches turned by the table's symmetries (all runs): none (the paper's),
     mirror or d4 (TD3Config.augment)."""
+    direction_head: bool = False
+    """The actor gives the push direction as an angle and the critics read its cosine and sine
+    (all runs; TD3Config.direction_head; off: the paper's tanh of four numbers)."""
     eval_seed: int = 1000
     """Seed of the evaluation episodes (arrangements and noise)."""
     deadline: float = 1e9
@@ -439,8 +442,9 @@ def main(argv=None) -> int:
             settle_decisions=args.settle_decisions,
         )
         TD3Config(
-            action_octaves=args.action_octaves, candidates=args.candidates, augment=args.augment
-        )
+            action_octaves=args.action_octaves, candidates=args.candidates, augment=args.augment,
+            direction_head=args.direction_head,
+        )  # fmt: skip
     except ValueError as e:
         return fail(str(e))
     out = pathlib.Path(args.out)
@@ -472,6 +476,7 @@ def main(argv=None) -> int:
             action_octaves=args.action_octaves,
             candidates=args.candidates,
             augment=args.augment,
+            direction_head=args.direction_head,
             **small,
             **kw,
         )
@@ -1001,6 +1006,8 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                 )
             if a.get("augment", "none") != "none":
                 arr += f", replay turned by symmetries ({a['augment']})"
+            if a.get("direction_head"):
+                arr += ", push direction as an angle"
             head = (
                 f"| {label} | {len(names)} | {arr} | {r['worlds']} | "
                 f"{_span([runs[n]['pushes'] for n in names])} | "

@@ -386,6 +386,12 @@ class TD3Config:
     """Replay augmentation by the table's symmetries (`symmetry`): "none" (the paper's), "mirror"
     (each minibatch row mirrored x -> -x or not, at random) or "d4" (each row turned by one of
     the square's 8 symmetries). Needs image observations and the 4-number push action."""
+    direction_head: bool = False
+    """The push direction as an angle: the actor's last two outputs are a vector whose angle is
+    the direction, encoded into (a3, a4) with |a3| = 1, and the critics read (a1, a2, cos, sin)
+    of the direction (`networks.Actor`, `primitives.direction_features`). False: the paper's
+    tanh of four numbers, whose side (a3's sign) the policy gradient cannot move across 0.
+    Needs the 4-number push action."""
     candidate_pull: float = 10.0
     """Weight of the actor's squared-distance pull toward the best-scored candidate (action
     units; against -Q1), used when `candidates` > 0. At 1 the two pulls balanced between the

@@ -40,6 +40,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from mjx_clutter import primitives as prim
+
 HEIGHT_SCALE = 10.0
 """Heights (m) are multiplied by this before the first convolution (1 unit = 10 cm)."""
 
@@ -187,18 +189,32 @@ class Trunk(nn.Module):
 
 class Actor(nn.Module):
     """Deterministic policy: f32[B, H, W, C] -> f32[B, action_dim] in (-1, 1)
-    (`patch_conv`, `space_to_depth`: as `Trunk`'s; the same parameters)."""
+    (`patch_conv`, `space_to_depth`: as `Trunk`'s; the same parameters).
+
+    `direction_head` (4-number pushes only): the last layer's (a1, a2) pass tanh as the paper's
+    do, and its other two numbers are a vector whose angle is the push direction, encoded into
+    the paper's (a3, a4) with |a3| = 1 (`primitives.direction_to_action`). The paper's tanh
+    head picks the side by a3's sign, which the policy gradient cannot move across 0; the angle
+    turns through all 360 degrees. The same parameters either way.
+    """
 
     channels: Sequence[int] = (32, 64, 64)
     hidden: int = 256
     action_dim: int = 4
     patch_conv: bool = False
     space_to_depth: bool = False
+    direction_head: bool = False
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
         x = Trunk(self.channels, self.hidden, self.patch_conv, self.space_to_depth)(obs)
-        return jnp.tanh(nn.Dense(self.action_dim)(x))
+        out = nn.Dense(self.action_dim)(x)
+        if not self.direction_head:
+            return jnp.tanh(out)
+        theta = jnp.arctan2(out[..., 3], out[..., 2])
+        return jnp.concatenate(
+            [jnp.tanh(out[..., :2]), prim.direction_to_action(theta, 1.0)], axis=-1
+        )
 
 
 class Critic(nn.Module):
@@ -208,6 +224,8 @@ class Critic(nn.Module):
     State features (trunk output) and action features (Dense(hidden) of the action) each pass
     BatchNorm before concatenation; `train` (static) selects batch statistics (True) or running
     averages (False); `axis_name` takes the batch statistics over that mesh axis too.
+    `direction_features`: the action enters as (a1, a2, cos theta, sin theta) of its push
+    direction (`primitives.direction_features`), so that Q is smooth across a3's side boundary.
     """
 
     channels: Sequence[int] = (32, 64, 64)
@@ -218,16 +236,20 @@ class Critic(nn.Module):
     axis_name: str | None = None
     octaves: int = 0
     patch_conv: bool = False
+    direction_features: bool = False
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
         train = self.train
+        action = action.astype(jnp.float32)
+        if self.direction_features:
+            action = prim.direction_features(action)
         s = Trunk(self.channels, self.hidden, self.patch_conv)(obs)
         bn = dict(
             use_running_average=not train, momentum=self.bn_momentum, axis_name=self.axis_name
         )
         s = nn.BatchNorm(**bn)(s)
-        a = nn.Dense(self.hidden)(fourier_features(action.astype(jnp.float32), self.octaves))
+        a = nn.Dense(self.hidden)(fourier_features(action, self.octaves))
         a = nn.BatchNorm(**bn)(a)
         if a.ndim > s.ndim:  # N candidate actions per observation: one trunk pass for all N
             s = jnp.broadcast_to(s[:, None, :], a.shape[:-1] + s.shape[-1:])
@@ -251,6 +273,7 @@ class TwinCritic(nn.Module):
     axis_name: str | None = None
     octaves: int = 0
     patch_conv: bool = False
+    direction_features: bool = False
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray, train: bool = False) -> jnp.ndarray:
@@ -258,7 +281,7 @@ class TwinCritic(nn.Module):
             Critic(
                 self.channels, self.hidden, self.bn_momentum, train,
                 axis_name=self.axis_name, octaves=self.octaves, patch_conv=self.patch_conv,
-                name=f"q{i + 1}",
+                direction_features=self.direction_features, name=f"q{i + 1}",
             )(obs, action)
             for i in range(2)
         ]  # fmt: skip
@@ -272,8 +295,12 @@ def make_networks(
     BatchNorm statistics span that mesh axis, see the module docstring; `patch_conv`: their
     trunks convolve by `PatchConv`, the same parameters)."""
     channels = tuple(cfg.trunk_channels)
-    actor = Actor(channels, cfg.hidden, action_dim, patch_conv)
+    head = cfg.direction_head
+    if head and action_dim != 4:
+        raise ValueError(f"direction_head needs the 4-number push action, not {action_dim}")
+    actor = Actor(channels, cfg.hidden, action_dim, patch_conv, direction_head=head)
     critic = TwinCritic(
-        channels, cfg.hidden, cfg.bn_momentum, axis_name, cfg.action_octaves, patch_conv
-    )
+        channels, cfg.hidden, cfg.bn_momentum, axis_name, cfg.action_octaves, patch_conv,
+        direction_features=head,
+    )  # fmt: skip
     return actor, critic

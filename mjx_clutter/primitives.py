@@ -64,9 +64,30 @@ def action_to_push(action: jax.Array, cfg: EnvConfig) -> tuple[jax.Array, jax.Ar
 
 
 def action_direction(a: jax.Array) -> jax.Array:
-    """The push direction f32[] (rad, from +x, CCW) of an action f32[4] already in [-1, 1]:
+    """The push direction f32[...] (rad, from +x, CCW) of actions f32[..., 4] in [-1, 1]:
     a3 picks the side, a4 the angle within it (`action_to_push`)."""
-    return jnp.where(a[2] < 0, jnp.pi + a[3] * jnp.pi / 2, a[3] * jnp.pi / 2)
+    return jnp.where(a[..., 2] < 0, jnp.pi + a[..., 3] * jnp.pi / 2, a[..., 3] * jnp.pi / 2)
+
+
+def direction_to_action(theta: jax.Array, a3_mag: jax.Array | float = 1.0) -> jax.Array:
+    """(a3, a4) f32[..., 2] of push directions theta f32[...] (rad, from +x, CCW): the
+    inverse of `action_direction`. The right side (a3 = a3_mag) takes theta in [-90, 90) deg,
+    the left (a3 = -a3_mag, at least 1e-6 in size so that it stays < 0) the rest."""
+    th = jnp.remainder(theta + jnp.pi, 2 * jnp.pi) - jnp.pi  # [-pi, pi)
+    right = (th >= -jnp.pi / 2) & (th < jnp.pi / 2)
+    a4 = jnp.where(right, th, jnp.remainder(th, 2 * jnp.pi) - jnp.pi) / (jnp.pi / 2)
+    a3 = jnp.where(right, a3_mag, -jnp.maximum(a3_mag, 1e-6))
+    return jnp.stack([a3, jnp.clip(a4, -1.0, 1.0)], axis=-1)
+
+
+def direction_features(action: jax.Array) -> jax.Array:
+    """f32[..., 4] of actions f32[..., 4] in [-1, 1]: (a1, a2, cos theta, sin theta) of the push
+    direction theta (`action_direction`). Smooth across a3's side boundary, where the two
+    encodings (a3 > 0, a4 = 1) and (a3 < 0, a4 = -1) are the same push."""
+    theta = action_direction(action)
+    return jnp.concatenate(
+        [action[..., :2], jnp.cos(theta)[..., None], jnp.sin(theta)[..., None]], axis=-1
+    )
 
 
 def push_to_action(x: float, y: float, theta: float, cfg: EnvConfig) -> list[float]:

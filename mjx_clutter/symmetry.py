@@ -61,12 +61,8 @@ def transform_action(action: jax.Array, k: jax.Array, mirror: jax.Array) -> jax.
     for j in range(1, 4):  # (x, y) -> (-y, x), k times
         turn = k >= j
         x, y = jnp.where(turn, -y, x), jnp.where(turn, x, y)
-    th = jnp.remainder(theta + jnp.pi, 2 * jnp.pi) - jnp.pi  # [-pi, pi)
-    right = (th >= -jnp.pi / 2) & (th < jnp.pi / 2)
-    a4 = jnp.where(right, th, jnp.remainder(th, 2 * jnp.pi) - jnp.pi) / (jnp.pi / 2)
-    mag = jnp.abs(a[2])
-    a3 = jnp.where(right, mag, -jnp.maximum(mag, 1e-6))  # a left push keeps a3 < 0
-    return jnp.stack([x, y, a3, jnp.clip(a4, -1.0, 1.0)]).astype(action.dtype)
+    a34 = prim.direction_to_action(theta, jnp.abs(a[2]))
+    return jnp.stack([x, y, a34[0], a34[1]]).astype(action.dtype)
 
 
 def inverse(k: int, mirror: bool) -> tuple[int, bool]:

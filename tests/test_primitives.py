@@ -1,5 +1,7 @@
 """Push and grasp primitives: the action mapping by hand, and their physics in MJX."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -128,3 +130,35 @@ def test_push_and_grasp_in_one_rollout(sim):
     assert p[2][2] > CFG.lift_success_height and p[3][2] > CFG.lift_success_height
     np.testing.assert_allclose(p[2][:2], [0.05, -0.05], atol=0.01)
     np.testing.assert_allclose(p[3][:2], [-0.05, 0.06], atol=0.01)
+
+
+@pytest.mark.parametrize(
+    "theta_deg,want",
+    [
+        (0.0, (1.0, 0.0)),  # east: the right side, a4 0
+        (45.0, (1.0, 0.5)),
+        (-90.0, (1.0, -1.0)),  # [-90, 90) is the right side
+        (100.0, (-1.0, -8.0 / 9.0)),  # the left side starts at 90: pi + (-80 / 90) pi / 2
+        (180.0, (-1.0, 0.0)),
+        (-135.0, (-1.0, 0.5)),  # 225 deg = pi + 0.5 pi / 2
+    ],
+)
+def test_direction_to_action_by_hand(theta_deg, want):
+    """direction_to_action against hand-worked (a3, a4), and action_direction undoes it."""
+    th = math.radians(theta_deg)
+    got = np.asarray(prim.direction_to_action(jnp.float32(th)))
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    back = float(prim.action_direction(jnp.asarray([0.0, 0.0, *got], jnp.float32)))
+    assert math.remainder(back - th, 2 * math.pi) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_direction_features_join_the_two_sides():
+    """(a3 > 0, a4 = 1) and (a3 < 0, a4 = -1) are the same push (90 deg): the same features;
+    a west push is (cos, sin) = (-1, 0); (a1, a2) pass through."""
+    a = jnp.asarray(
+        [[0.2, -0.3, 0.7, 1.0], [0.2, -0.3, -0.1, -1.0], [0.5, 0.5, -1.0, 0.0]], jnp.float32
+    )
+    f = np.asarray(prim.direction_features(a))
+    np.testing.assert_allclose(f[0], [0.2, -0.3, 0.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(f[1], f[0], atol=1e-6)
+    np.testing.assert_allclose(f[2], [0.5, 0.5, -1.0, 0.0], atol=1e-6)

@@ -50,6 +50,66 @@ def test_network_shapes(channels):
     assert not np.allclose(q[0], q[1])
 
 
+def _ascend_direction(head: bool, steps: int = 150) -> np.ndarray:
+    """Gradient ascent of the actor's push direction on a smooth score that is best for east
+    pushes, cos(theta), from an actor whose push heads west; returns its final action."""
+    import optax
+
+    from mjx_clutter import primitives as prim
+
+    cfg = TD3Config(trunk_channels=(2,), hidden=4, direction_head=head)
+    actor, _ = networks.make_networks(cfg)
+    obs = _obs(jax.random.PRNGKey(0), 1, 1, side=36)
+    params = actor.init(jax.random.PRNGKey(1), obs)["params"]
+    last = params["Dense_0"]
+    # Start west: the tanh head's a3 = -0.76, a4 = 0; the angle head's vector (-1, 0).
+    bias = jnp.asarray([0.0, 0.0, -1.0, 0.0]) if not head else jnp.asarray([0.0, 0.0, -1.0, 0.1])
+    params = {**params, "Dense_0": {"kernel": last["kernel"] * 0.0, "bias": bias}}
+
+    def score(p):  # what a critic that read the direction's cosine and sine could say
+        return prim.direction_features(actor.apply({"params": p}, obs))[0, 2]
+
+    opt = optax.adam(0.05)
+    state = opt.init(params)
+    for _ in range(steps):
+        g = jax.grad(lambda p: -score(p))(params)
+        upd, state = opt.update(g, state)
+        params = optax.apply_updates(params, upd)
+    return np.asarray(actor.apply({"params": params}, obs)[0])
+
+
+def test_direction_head_turns_the_push_across_the_side():
+    """The angle head (TD3Config.direction_head) follows the gradient from west round to east
+    (a3 turns positive); the paper's tanh head, from the same start, keeps a3 < 0, as its
+    gradient in a3 is 0 (the score depends on a3's sign alone): it only reaches a side's end."""
+    a = _ascend_direction(head=True)
+    assert a[2] == pytest.approx(1.0) and abs(a[3]) < 0.1  # east: right side, a4 near 0
+    b = _ascend_direction(head=False)
+    assert b[2] < 0 and abs(b[3]) > 0.9  # still the left side, turned to 90 or 270 deg
+
+
+def test_direction_features_give_one_q_to_both_encodings():
+    """With direction_head the critics read the push direction's cosine and sine: the two
+    encodings of a 90-degree push, (a3 > 0, a4 = 1) and (a3 < 0, a4 = -1), get the same Q;
+    the paper's critics tell them apart. The actor's pushes keep |a3| = 1, (a1, a2) in (-1, 1)."""
+    obs = _obs(jax.random.PRNGKey(0), 2, 1, side=36)
+    a = jnp.asarray([[0.1, 0.2, 0.6, 1.0], [0.1, 0.2, -0.3, -1.0]])
+    for head in (True, False):
+        cfg = TD3Config(trunk_channels=(2,), hidden=4, direction_head=head)
+        actor, critic = networks.make_networks(cfg)
+        cv = critic.init(jax.random.PRNGKey(2), obs, a)
+        q = np.asarray(critic.apply(cv, obs[:1].repeat(2, 0), a))
+        assert np.allclose(q[:, 0], q[:, 1], atol=1e-6) == head
+    pi = np.asarray(actor.apply(actor.init(jax.random.PRNGKey(3), obs), obs))
+    cfg = TD3Config(trunk_channels=(2,), hidden=4, direction_head=True)
+    actor, _ = networks.make_networks(cfg)
+    pi = np.asarray(actor.apply(actor.init(jax.random.PRNGKey(3), obs), obs))
+    np.testing.assert_allclose(np.abs(pi[:, 2]), 1.0)
+    assert np.all(np.abs(pi[:, :2]) < 1) and np.all(np.abs(pi[:, 3]) <= 1)
+    with pytest.raises(ValueError, match="direction_head"):
+        networks.make_networks(cfg, action_dim=2)
+
+
 @pytest.mark.parametrize(
     "module,k,s,c",
     [
