@@ -70,11 +70,13 @@ def _ascend_direction(head: bool, steps: int = 150) -> np.ndarray:
         return prim.direction_features(actor.apply({"params": p}, obs))[0, 2]
 
     opt = optax.adam(0.05)
-    state = opt.init(params)
-    for _ in range(steps):
-        g = jax.grad(lambda p: -score(p))(params)
-        upd, state = opt.update(g, state)
-        params = optax.apply_updates(params, upd)
+
+    def step(carry, _):
+        p, state = carry
+        upd, state = opt.update(jax.grad(lambda q: -score(q))(p), state)
+        return (optax.apply_updates(p, upd), state), None
+
+    (params, _), _ = jax.lax.scan(step, (params, opt.init(params)), None, length=steps)
     return np.asarray(actor.apply({"params": params}, obs)[0])
 
 
