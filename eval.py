@@ -187,7 +187,7 @@ def main(argv=None) -> int:
             env_cfg = ckpt.restore_env_config(args.checkpoint)
         except (FileNotFoundError, ValueError, TypeError, KeyError) as e:
             return fail(f"checkpoint {args.checkpoint}: {e}")
-        if (args.select or args.symmetries) and pol.select is None:
+        if (args.select or args.symmetries) and pol.critic_vars is None:
             flag = "--select" if args.select else "--symmetries"
             return fail(f"{flag}: checkpoint {args.checkpoint} holds no critics")
     objects = None

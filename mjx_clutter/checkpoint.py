@@ -214,8 +214,8 @@ class Policy:
     step: int
     select: Callable | None = None
     critic_vars: Any = None
-    turned: Callable | None = None
     """The online critics' {"params", "batch_stats"} where the checkpoint holds them."""
+    turned: Callable | None = None
 
 
 def save_policy(

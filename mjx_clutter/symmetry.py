@@ -47,6 +47,11 @@ def pixel_permutation(h: int, w: int, k: int, mirror: bool) -> np.ndarray:
     return np.rot90(idx, k).reshape(-1).copy()
 
 
+def _permutations(h: int, w: int, elements) -> np.ndarray:
+    """int[G, h * w]: `pixel_permutation` of each (k, mirror) element, in order."""
+    return np.stack([pixel_permutation(h, w, k, m) for k, m in elements])
+
+
 def transform_action(action: jax.Array, k: jax.Array, mirror: jax.Array) -> jax.Array:
     """One action f32[4] in [-1, 1] under element (k quarter turns, mirror) of the group.
 
@@ -75,7 +80,7 @@ def turned_images(obs: jax.Array, group: str) -> jax.Array:
     """f32[G, B, H, W, C]: the images obs f32[B, H, W, C] turned by each element of `group`
     (`GROUPS`, in its order; the first is the identity)."""
     b, h, w, c = obs.shape
-    perms = np.stack([pixel_permutation(h, w, k, m) for k, m in GROUPS[group]])
+    perms = _permutations(h, w, GROUPS[group])
     flat = obs.reshape(b, h * w, c)
     return jnp.stack([flat[:, p].reshape(b, h, w, c) for p in perms])
 
@@ -106,7 +111,7 @@ def augment(batch, rng: jax.Array, group: str):
     if len(els) == 1:
         return batch
     b, h, w, c = batch.obs.shape
-    perms = jnp.asarray(np.stack([pixel_permutation(h, w, k, m) for k, m in els]))
+    perms = jnp.asarray(_permutations(h, w, els))
     ks = jnp.asarray([k for k, _ in els], jnp.int32)
     ms = jnp.asarray([m for _, m in els])
     g = jax.random.randint(rng, (b,), 0, len(els))
