@@ -33,7 +33,9 @@ class CountingEnv(ClutterEnv):
 
 @pytest.fixture(scope="module")
 def sim():
-    env = CountingEnv(EnvConfig())
+    # Random resets place packs (pack_fraction 1): every other test fixes its worlds' layouts,
+    # which the packs leave alone, and the pack test then shares this one compiled step.
+    env = CountingEnv(EnvConfig(pack_fraction=1.0, pack_bank=4))
     wrapped = VmapWrapper(EpisodeWrapper(env, episode_length=1000, action_repeat=1))
     jitted = jax.jit(wrapped.step)
     dev = jax.devices()[0]
@@ -281,18 +283,17 @@ def test_initial_grasp_equals_detect_on_empty_map(sim, detect_and_depth):
         np.testing.assert_array_equal(a, b)
 
 
-def test_episodes_that_began_with_a_pack_are_counted():
+def test_episodes_that_began_with_a_pack_are_counted(sim):
     """With pack_fraction 1 every random reset places a pack: its episode reports packed 1 (a
     grasp-only world on a pack with no grasp ends at once, uncleared: packed_cleared 0); a fixed
     layout is never counted as a pack."""
-    from mjx_clutter import evaluate, scene
+    from mjx_clutter import scene
 
-    env = ClutterEnv(EnvConfig(pack_fraction=1.0, pack_bank=4))
-    step = evaluate._step_fn(env)
-    keys = jax.random.split(jax.random.PRNGKey(1), 4)
+    env, step, init = sim
+    assert env.cfg.pack_fraction == 1.0
     test1 = scene.fixed_arrangement("test1", env.cfg.scene)
-    s = evaluate.init_worlds(env, keys, [None, None, None, test1], grasp_only=True)
-    a = jnp.zeros((4, 4))
+    s = init([None, None, None, test1], grasp_only=True)
+    a = jnp.zeros((N, 4))
     s = step(s, a)
     assert np_(s.info["packed"]).tolist() == [True, True, True, False]
     ended = np.zeros(4, bool)

@@ -23,9 +23,8 @@ ROOT = Path(__file__).resolve().parent.parent
 PUSHES = "16"
 # test1 (tight packs) makes most decisions pushes: two intervals of 16 decisions (2 of them
 # reset steps), the first checkpointed (11 pushes here, at least 4 needed), the second ending the
-# run (20). A resumed run compiles its interval anew for each of its first two calls (its carry
-# is committed to the device, first in part, then whole; a fresh run's is not), so the run resumed
-# below takes one interval: one compile instead of two.
+# run (20). train.py commits a fresh carry to the device as a restored one is, so the run resumed
+# below finds the fresh run's compiled interval in the compile cache.
 TINY = [
     "--scenario",
     "test1",
@@ -53,10 +52,11 @@ TINY = [
 TIMING = {"pushes_per_s", "decisions_per_s", "seconds"}
 
 
-def train(*args):
+def train(*args, env=None):
     return subprocess.run(
         [sys.executable, str(ROOT / "train.py"), *args],
         cwd=ROOT,
+        env=env,
         capture_output=True,
         text=True,
         check=True,
@@ -96,13 +96,16 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, why):
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("train")
+    # A compile cache of these runs alone: what they compiled is what it holds.
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(base / "cache")}
     ref = base / "ref"
-    train("--workdir", str(ref), *TINY)
+    train("--workdir", str(ref), *TINY, env=env)
     # The same run, killed with SIGKILL once its first checkpoint exists, then resumed.
     killed = base / "killed"
     p = subprocess.Popen(
         [sys.executable, str(ROOT / "train.py"), "--workdir", str(killed), *TINY],
         cwd=ROOT,
+        env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
     )
@@ -114,8 +117,8 @@ def runs(tmp_path_factory):
         os.kill(p.pid, signal.SIGKILL)
     p.wait()
     first = ckpt.latest_step(str(killed))
-    resumed = train("--workdir", str(killed), "--resume", "--pushes", PUSHES)
-    return ref, killed, was_running, first, resumed
+    resumed = train("--workdir", str(killed), "--resume", "--pushes", PUSHES, env=env)
+    return ref, killed, was_running, first, resumed, base / "cache"
 
 
 def test_checkpoint_holds_config_and_restores(runs):
@@ -134,13 +137,21 @@ def test_checkpoint_holds_config_and_restores(runs):
 
 
 def test_resume_after_kill_matches_uninterrupted(runs):
-    ref, killed, was_running, first, resumed = runs
+    ref, killed, was_running, first, resumed, _ = runs
     assert was_running and first is not None, "the run ended before it could be killed"
     assert first < ckpt.latest_step(str(killed))
     a, _, _, _ = ckpt.restore(str(ref))
     b, _, _, _ = ckpt.restore(str(killed))
     jax.tree.map(np.testing.assert_array_equal, a, b)  # every parameter, bit for bit
     assert rows(ref) == rows(killed)  # same metrics, timing columns aside
+
+
+def test_resumed_run_compiles_no_program_of_its_own(runs):
+    """The fresh, killed and resumed runs all trained with one compiled interval: a restored
+    carry that reached the interval committed otherwise than a fresh one would compile anew
+    (tens of seconds on a CPU, minutes on a GPU) and miss the compile cache."""
+    cache = runs[-1]
+    assert len(list(cache.glob("jit_train_interval-*"))) == 1
 
 
 def test_existing_run_is_not_overwritten(runs, capsys):
