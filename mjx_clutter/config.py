@@ -327,6 +327,11 @@ class EnvConfig:
         return {"depth": 1, "rgb": 3, "rgbd": 4}[self.input]
 
 
+SYMMETRY_GROUPS = ("none", "mirror", "d4")
+"""Names of the table's symmetry groups (`symmetry.GROUPS` holds their elements): replay
+augmentation (`TD3Config.augment`) and `eval.py --symmetries`."""
+
+
 @dataclass(frozen=True)
 class TD3Config:
     """TD3 for pushes and the training loop around it."""
@@ -413,7 +418,7 @@ class TD3Config:
         _require(self.candidates >= 0, "candidates", "must be >= 0")
         _require(self.action_octaves >= 0, "action_octaves", "must be >= 0")
         _require(self.candidate_pull >= 0, "candidate_pull", "must be >= 0")
-        _require(self.augment in ("none", "mirror", "d4"), "augment", "must be none, mirror or d4")
+        _require(self.augment in SYMMETRY_GROUPS, "augment", "must be none, mirror or d4")
 
 
 def field_docs(cls: type) -> dict[str, str]:

@@ -29,9 +29,16 @@ GROUPS = {
     "mirror": ((0, False), (0, True)),
     "d4": tuple((k, m) for m in (False, True) for k in range(4)),
 }
-"""Augmentation choices (`TD3Config.augment`) and their elements as (quarter turns, mirror):
+"""The groups named in `config.SYMMETRY_GROUPS` (replay augmentation, `TD3Config.augment`;
+`eval.py --symmetries`) and their elements as (quarter turns, mirror):
 none; the mirror x -> -x alone (which swaps the two sides of a3); all 8 symmetries of the
 square."""
+
+
+def check_group(group: str, who: str) -> None:
+    """Raise ValueError, naming `who`, unless `group` is one of `GROUPS`."""
+    if group not in GROUPS:
+        raise ValueError(f"{who}: group must be one of {sorted(GROUPS)}, got {group!r}")
 
 
 def pixel_permutation(h: int, w: int, k: int, mirror: bool) -> np.ndarray:
@@ -105,8 +112,7 @@ def augment(batch, rng: jax.Array, group: str):
     Returns:
       The Transition, obs, next_obs and action transformed alike; reward and done as they were.
     """
-    if group not in GROUPS:
-        raise ValueError(f"augment: must be one of {sorted(GROUPS)}, got {group!r}")
+    check_group(group, "augment")
     els = GROUPS[group]
     if len(els) == 1:
         return batch

@@ -323,8 +323,7 @@ def make_turned_select(cfg: TD3Config, group: str, action_dim: int = 4) -> Calla
     plus Gaussian noise of std `noise_std` on every component but a3, clipped to [-1, 1]; obs is
     f32[B, H, W, C], critic_vars {"params", "batch_stats"} (inference mode). Pure; jit it.
     """
-    if group not in symmetry.GROUPS:
-        raise ValueError(f"make_turned_select: group must be one of {sorted(symmetry.GROUPS)}")
+    symmetry.check_group(group, "make_turned_select")
     actor, critic = make_networks(cfg, action_dim)
 
     def select(actor_params, critic_vars, obs, rng, noise_std):

@@ -12,7 +12,7 @@ from test_render import _c_image
 
 from mjx_clutter import primitives as prim
 from mjx_clutter import replay, scene, symmetry
-from mjx_clutter.config import EnvConfig
+from mjx_clutter.config import SYMMETRY_GROUPS, EnvConfig, TD3Config
 
 CFG = EnvConfig()
 RES = 84
@@ -128,6 +128,15 @@ def test_augment_turns_rows_alike_and_keeps_rewards():
         symmetry.augment(batch, jax.random.PRNGKey(0), "rot45")
 
 
+def test_the_configs_name_the_groups_symmetry_holds():
+    """TD3Config checks `augment` against config.SYMMETRY_GROUPS without importing jax; those
+    names are the groups whose elements `symmetry.GROUPS` holds, each led by the identity."""
+    assert tuple(symmetry.GROUPS) == SYMMETRY_GROUPS
+    assert all(els[0] == (0, False) for els in symmetry.GROUPS.values())
+    with pytest.raises(ValueError, match="augment"):
+        TD3Config(augment="rot45")
+
+
 def test_inverse_undoes_each_element():
     """transform_action by an element, then by `inverse` of it, gives the action back (a3 by
     its sign and magnitude), for random actions of both sides and all 8 elements."""
@@ -145,7 +154,6 @@ def test_inverse_undoes_each_element():
 @pytest.fixture(scope="module")
 def small_policy():
     from mjx_clutter import td3
-    from mjx_clutter.config import TD3Config
 
     cfg = TD3Config(trunk_channels=(2,), hidden=8, batch_size=4, buffer_size=8)
     ts = td3.create_train_state(cfg, jax.random.PRNGKey(3), (36, 36, 1))
