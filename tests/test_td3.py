@@ -38,11 +38,15 @@ def test_network_shapes(channels):
     actor, critic = networks.make_networks(cfg)
     obs = _obs(jax.random.PRNGKey(0), 3, channels)
     act = jnp.zeros((3, 4))
-    ap = actor.init(jax.random.PRNGKey(1), obs)
-    cv = critic.init(jax.random.PRNGKey(2), obs, act)
-    a = actor.apply(ap, obs)
+
+    @jax.jit  # one compile (op by op, each op compiles on its own)
+    def build(obs, act):
+        ap = actor.init(jax.random.PRNGKey(1), obs)
+        cv = critic.init(jax.random.PRNGKey(2), obs, act)
+        return cv, actor.apply(ap, obs), critic.apply(cv, obs, act)
+
+    cv, a, q = build(obs, act)
     assert a.shape == (3, 4) and bool(jnp.all(jnp.abs(a) < 1))
-    q = critic.apply(cv, obs, act)
     assert q.shape == (2, 3)
     assert set(cv) == {"params", "batch_stats"}
     assert set(cv["params"]) == {"q1", "q2"}
@@ -132,14 +136,18 @@ def test_patch_conv_matches_xla_convolution(module, k, s, c):
     x = jax.random.normal(jax.random.PRNGKey(0), (2, side, side, c))
     ref = nn.Conv(16, (k, k), strides=(s, s), padding="VALID")
     ours = getattr(networks, module)(16, k, s)
-    params = ref.init(jax.random.PRNGKey(1), x)
-    assert jax.tree.map(jnp.shape, ours.init(jax.random.PRNGKey(1), x)) == jax.tree.map(
-        jnp.shape, params
-    )
+    params = jax.jit(ref.init)(jax.random.PRNGKey(1), x)
+    shapes = lambda t: jax.tree.map(lambda a: a.shape, t)  # noqa: E731
+    assert shapes(jax.eval_shape(ours.init, jax.random.PRNGKey(1), x)) == shapes(params)
+
+    @jax.jit  # one compile (op by op, each op compiles on its own)
+    def values_and_grads(params, x):
+        out = lambda m, v: m.apply(params, v)  # noqa: E731
+        grad = lambda m: jax.grad(lambda v: jnp.sum(jnp.sin(out(m, v))))(x)  # noqa: E731
+        return out(ref, x), out(ours, x), grad(ref), grad(ours)
+
     with jax.default_matmul_precision("highest"):
-        want, got = ref.apply(params, x), ours.apply(params, x)
-        gw = jax.grad(lambda v: jnp.sum(jnp.sin(ref.apply(params, v))))(x)
-        gg = jax.grad(lambda v: jnp.sum(jnp.sin(ours.apply(params, v))))(x)
+        want, got, gw, gg = values_and_grads(params, x)
     assert got.shape == want.shape == (2, (side - k) // s + 1, (side - k) // s + 1, 16)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(gg, gw, rtol=1e-5, atol=1e-5)
@@ -156,13 +164,13 @@ def test_trunk_parameters_do_not_depend_on_the_convolution():
         networks.Trunk((8, 8, 8), 16, patch_conv=True),
         networks.Trunk((8, 8, 8), 16, space_to_depth=True),
     ]
-    params = trunks[0].init(jax.random.PRNGKey(0), obs)
+    params = jax.jit(trunks[0].init)(jax.random.PRNGKey(0), obs)
+    shapes = lambda t: jax.tree.map(lambda a: a.shape, t)  # noqa: E731
     for other in trunks[1:]:
-        got = other.init(jax.random.PRNGKey(0), obs)
-        assert jax.tree.map(jnp.shape, got) == jax.tree.map(jnp.shape, params)
+        assert shapes(jax.eval_shape(other.init, jax.random.PRNGKey(0), obs)) == shapes(params)
     assert sorted(params["params"]) == ["Conv_0", "Conv_1", "Conv_2", "Dense_0"]
-    with jax.default_matmul_precision("highest"):
-        a, *rest = (t.apply(params, obs) for t in trunks)
+    with jax.default_matmul_precision("highest"):  # one compile for the three
+        a, *rest = jax.jit(lambda p, o: [t.apply(p, o) for t in trunks])(params, obs)
     for b in rest:
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
 
