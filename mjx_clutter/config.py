@@ -418,7 +418,7 @@ class TD3Config:
         _require(self.candidates >= 0, "candidates", "must be >= 0")
         _require(self.action_octaves >= 0, "action_octaves", "must be >= 0")
         _require(self.candidate_pull >= 0, "candidate_pull", "must be >= 0")
-        _require(self.augment in SYMMETRY_GROUPS, "augment", "must be none, mirror or d4")
+        _require(self.augment in SYMMETRY_GROUPS, "augment", f"must be one of {SYMMETRY_GROUPS}")
 
 
 def field_docs(cls: type) -> dict[str, str]:
