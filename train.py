@@ -253,11 +253,6 @@ def main(argv=None) -> int:
             carry, interval = ckpt.restore_carry(str(workdir), carry)
         except (FileNotFoundError, ValueError) as e:
             return fail(f"--resume: {e}")
-    if mesh is None:
-        # A restored carry is committed to its device and a fresh one is not, and jit compiles
-        # each kind (and a partly committed one) as a program of its own: committed both ways,
-        # a resumed run compiles once and finds the fresh run's program in the compile cache.
-        carry = jax.device_put(carry, jax.devices()[0])
 
     rows = _csv_rows(workdir / "metrics.csv", interval)
     tb = None

@@ -709,7 +709,14 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
 
     donate_argnums = (0,) if donate else ()
     if mesh is None:
-        return jax.jit(init), jax.jit(train_interval, donate_argnums=donate_argnums)
+        # Init's carry committed to the device, as a restored one is (orbax): jit compiles a
+        # committed, an uncommitted and a partly committed carry as programs of their own, and a
+        # resumed run would compile the interval twice and miss the fresh run's in the cache.
+        one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        return (
+            jax.jit(init, out_shardings=one),
+            jax.jit(train_interval, donate_argnums=donate_argnums),
+        )
     specs = carry_specs(axis)
     interval = sharding.shard_map(train_interval, mesh, in_specs=(specs,), out_specs=(specs, P()))
     shardings = sharding.named(mesh, specs)

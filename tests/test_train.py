@@ -23,8 +23,8 @@ ROOT = Path(__file__).resolve().parent.parent
 PUSHES = "16"
 # test1 (tight packs) makes most decisions pushes: two intervals of 16 decisions (2 of them
 # reset steps), the first checkpointed (11 pushes here, at least 4 needed), the second ending the
-# run (20). train.py commits a fresh carry to the device as a restored one is, so the run resumed
-# below finds the fresh run's compiled interval in the compile cache.
+# run (20). td3.make_train's init commits its carry to the device as a restored one is, so the
+# run resumed below finds the fresh run's compiled interval in the compile cache.
 TINY = [
     "--scenario",
     "test1",
