@@ -23,7 +23,7 @@ import json
 import pathlib
 import sys
 
-import mjx_clutter  # noqa: F401  (before jax starts: sets XLA's CPU scheduler flag)
+import mjx_clutter  # before jax starts: sets XLA's CPU scheduler flag
 
 PAPER = {
     "random": {"completion": 0.94, "reward_per_step": 0.57, "episodes": 50},
@@ -128,6 +128,9 @@ def parse(argv=None) -> argparse.Namespace:
         action="store_true",
         help="also time one push decision and one grasp detection (single, batch)",
     )
+    p.add_argument(
+        "--compile-cache", default="auto", help=f"{mjx_clutter.COMPILE_CACHE_HELP} (default auto)"
+    )
     p.add_argument("--out", required=True, help="output directory")
     return p.parse_args(argv)
 
@@ -172,6 +175,7 @@ def main(argv=None) -> int:
 
     import jax
 
+    mjx_clutter.use_compile_cache(args.compile_cache)
     from mjx_clutter import evaluate, scene, viz
     from mjx_clutter.config import EnvConfig, GraspConfig
     from mjx_clutter.env import ClutterEnv

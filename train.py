@@ -32,6 +32,7 @@ import time
 from collections import deque
 
 # Pure Python (no jax yet), so imported here.
+from mjx_clutter import COMPILE_CACHE_HELP, use_compile_cache  # noqa: E402
 from mjx_clutter.config import EnvConfig, TD3Config, dumps, field_docs, from_dict  # noqa: E402
 
 INT_FIELDS = ("interval", "pushes", "decisions")
@@ -95,6 +96,8 @@ class Args:
     """Continue the run in --workdir from its latest checkpoint (its saved configs are used)."""
     devices: int = 0
     """Devices for data-parallel training; 0 = every visible device, 1 = one device."""
+    compile_cache: str = "auto"
+    """JAX's persistent compilation cache: a directory, 'auto' or 'off' (COMPILE_CACHE_HELP)."""
 
 
 # TD3 hyperparameters come straight from TD3Config (its defaults and field docs), as flags.
@@ -130,7 +133,9 @@ def parse(argv=None) -> tuple[Args, dict]:
         epilog=__doc__.split("\n", 2)[2],
     )
     td3 = TD3Config(**CPU_DEFAULTS)
-    fields = [(f, getattr(Args(), f.name), field_docs(Args)) for f in dataclasses.fields(Args)]
+    # The cache's help is shared with eval.py and bench/reproduce.py.
+    arg_docs = {**field_docs(Args), "compile_cache": COMPILE_CACHE_HELP}
+    fields = [(f, getattr(Args(), f.name), arg_docs) for f in dataclasses.fields(Args)]
     fields += [
         (f, getattr(td3, f.name), field_docs(TD3Config))
         for f in dataclasses.fields(TD3Config)
@@ -222,6 +227,7 @@ def main(argv=None) -> int:
 
     import jax
 
+    use_compile_cache(args.compile_cache)
     n_dev = args.devices or jax.device_count()
     for flag in ("num_envs", "buffer_size", "batch_size"):
         if getattr(td3_cfg, flag) % n_dev:

@@ -47,6 +47,7 @@ sys.path.insert(0, str(ROOT))
 from eval import PAPER, PAPER_TABLE1  # noqa: E402  (the paper's numbers: one copy, eval.py)
 
 # Pure Python (no jax yet), so imported here.
+from mjx_clutter import use_compile_cache  # noqa: E402
 from mjx_clutter.config import EnvConfig, TD3Config, field_docs, from_dict, to_dict  # noqa: E402
 
 PAPER_TABLE3 = {"rgb": (0.32, 0.76), "depth": (0.57, 0.94), "rgbd": (0.58, 0.92)}
@@ -137,6 +138,9 @@ class Args:
     """Evaluate the saved policies of an earlier run in --out and add the metrics."""
     quick: bool = False
     """Tiny sizes and a small network: checks the script end to end on a CPU."""
+    compile_cache: str = "off"
+    """JAX's persistent compilation cache (train.py --help); off by default, so that the time
+    to --target from launch includes every compile."""
 
 
 QUICK = dict(
@@ -457,6 +461,7 @@ def main(argv=None) -> int:
     import jax
     import mujoco
 
+    use_compile_cache(args.compile_cache)
     if args.eval_only:
         results = json.loads((out / "results.json").read_text())
         evaluate_saved(out, results, args)

@@ -11,3 +11,30 @@ __version__ = "0.1.0"
 _FLAG = "xla_cpu_enable_concurrency_optimized_scheduler"
 if _FLAG not in _os.environ.get("XLA_FLAGS", ""):
     _os.environ["XLA_FLAGS"] = f"{_os.environ.get('XLA_FLAGS', '')} --{_FLAG}=false".strip()
+
+COMPILE_CACHE_HELP = (
+    "Directory of JAX's persistent compilation cache: a later run of the same program loads "
+    "what this one compiled instead of compiling it again. 'auto': $JAX_COMPILATION_CACHE_DIR "
+    "if set, else $XDG_CACHE_HOME/mjx_clutter/xla (~/.cache when unset); 'off': no cache."
+)
+
+
+def use_compile_cache(directory: str = "auto") -> str | None:
+    """Turns on JAX's persistent compilation cache in `directory` (see COMPILE_CACHE_HELP).
+
+    Programs that take a second or more to compile (JAX's default threshold) are written there
+    and loaded by later processes that compile the same program on the same backend. Call it
+    before the first jitted computation. Returns the directory used, or None for 'off'.
+    """
+    if directory == "off":
+        return None
+    if directory == "auto":
+        directory = _os.environ.get("JAX_COMPILATION_CACHE_DIR") or _os.path.join(
+            _os.environ.get("XDG_CACHE_HOME") or _os.path.expanduser("~/.cache"),
+            "mjx_clutter",
+            "xla",
+        )
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", directory)
+    return directory

@@ -52,11 +52,10 @@ TINY = [
 TIMING = {"pushes_per_s", "decisions_per_s", "seconds"}
 
 
-def train(*args, env=None):
+def train(*args):
     return subprocess.run(
         [sys.executable, str(ROOT / "train.py"), *args],
         cwd=ROOT,
-        env=env,
         capture_output=True,
         text=True,
         check=True,
@@ -96,16 +95,16 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, why):
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("train")
-    # A compile cache of these runs alone: what they compiled is what it holds.
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(base / "cache")}
+    # A compile cache of these runs alone (through the flag, which overrides the suite's cache
+    # in the environment): what they compiled is what it holds.
+    cache = ("--compile-cache", str(base / "cache"))
     ref = base / "ref"
-    train("--workdir", str(ref), *TINY, env=env)
+    train("--workdir", str(ref), *TINY, *cache)
     # The same run, killed with SIGKILL once its first checkpoint exists, then resumed.
     killed = base / "killed"
     p = subprocess.Popen(
-        [sys.executable, str(ROOT / "train.py"), "--workdir", str(killed), *TINY],
+        [sys.executable, str(ROOT / "train.py"), "--workdir", str(killed), *TINY, *cache],
         cwd=ROOT,
-        env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
     )
@@ -117,7 +116,7 @@ def runs(tmp_path_factory):
         os.kill(p.pid, signal.SIGKILL)
     p.wait()
     first = ckpt.latest_step(str(killed))
-    resumed = train("--workdir", str(killed), "--resume", "--pushes", PUSHES, env=env)
+    resumed = train("--workdir", str(killed), "--resume", "--pushes", PUSHES, *cache)
     return ref, killed, was_running, first, resumed, base / "cache"
 
 
