@@ -120,6 +120,7 @@ TD3_FLAGS = (
     "candidates",
     "candidate_pull",
     "augment",
+    "augment_shift",
     "direction_head",
 )
 CPU_DEFAULTS = {"buffer_size": 20_000}  # 20k depth transitions: about 0.56 GB

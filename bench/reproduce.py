@@ -122,6 +122,9 @@ class Args:
     augment: str = "none"
     """Replay minibatches turned by the table's symmetries (all runs): none (the paper's),
     mirror or d4 (TD3Config.augment)."""
+    augment_shift: int = 0
+    """Replay minibatches moved by up to this many pixels along each axis, push start alike
+    (all runs; TD3Config.augment_shift; 0: the paper's)."""
     direction_head: bool = False
     """The actor gives the push direction as an angle and the critics read its cosine and sine
     (all runs; TD3Config.direction_head; off: the paper's tanh of four numbers)."""
@@ -447,7 +450,7 @@ def main(argv=None) -> int:
         )
         TD3Config(
             action_octaves=args.action_octaves, candidates=args.candidates, augment=args.augment,
-            direction_head=args.direction_head,
+            augment_shift=args.augment_shift, direction_head=args.direction_head,
         )  # fmt: skip
     except ValueError as e:
         return fail(str(e))
@@ -481,6 +484,7 @@ def main(argv=None) -> int:
             action_octaves=args.action_octaves,
             candidates=args.candidates,
             augment=args.augment,
+            augment_shift=args.augment_shift,
             direction_head=args.direction_head,
             **small,
             **kw,
@@ -1011,6 +1015,8 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                 )
             if a.get("augment", "none") != "none":
                 arr += f", replay turned by symmetries ({a['augment']})"
+            if a.get("augment_shift"):
+                arr += f", replay moved by up to {a['augment_shift']} px"
             if a.get("direction_head"):
                 arr += ", push direction as an angle"
             head = (

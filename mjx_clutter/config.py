@@ -391,6 +391,12 @@ class TD3Config:
     """Replay augmentation by the table's symmetries (`symmetry`): "none" (the paper's), "mirror"
     (each minibatch row mirrored x -> -x or not, at random) or "d4" (each row turned by one of
     the square's 8 symmetries). Needs image observations and the 4-number push action."""
+    augment_shift: int = 0
+    """Replay augmentation by translation (`symmetry.shift`): each minibatch row's images and
+    push start move together by a random whole number of pixels, up to this many along each
+    axis (each 84-pixel map's pixel is 4.8 mm); rows whose start would leave the push zone stay.
+    Applied after `augment`. 0: off (the paper's). Needs image observations and the 4-number
+    push action."""
     direction_head: bool = False
     """The push direction as an angle: the actor's last two outputs are a vector whose angle is
     the direction, encoded into (a3, a4) with |a3| = 1, and the critics read (a1, a2, cos, sin)
@@ -419,6 +425,7 @@ class TD3Config:
         _require(self.action_octaves >= 0, "action_octaves", "must be >= 0")
         _require(self.candidate_pull >= 0, "candidate_pull", "must be >= 0")
         _require(self.augment in SYMMETRY_GROUPS, "augment", f"must be one of {SYMMETRY_GROUPS}")
+        _require(0 <= self.augment_shift <= 16, "augment_shift", "must be in [0, 16] pixels")
 
 
 def field_docs(cls: type) -> dict[str, str]:

@@ -448,6 +448,11 @@ class BatchedEnv(Env):
         return jax.vmap(self.env.step)(state, action)
 
     @property
+    def cfg(self) -> EnvConfig:
+        """The worlds' EnvConfig."""
+        return self.env.cfg
+
+    @property
     def observation_size(self):
         return self.env.observation_size
 

@@ -131,3 +131,45 @@ def augment(batch, rng: jax.Array, group: str):
         next_obs=jax.vmap(image)(batch.next_obs, p),
         action=jax.vmap(transform_action)(batch.action, ks[g], ms[g]),
     )
+
+
+def shift(batch, rng: jax.Array, max_px: int, zone_px: float):
+    """A replay minibatch with each row moved across the table by its own whole-pixel shift.
+
+    Moving the clutter by (dx, dy) pixels and the push start with it gives the same push on
+    moved clutter (the table is uniform, the camera orthographic), so the same reward and end,
+    except where the push or a block nears the table's edge, which the image does not show.
+    A row's shift (dx columns along +x, dy rows along -y) is uniform in [-max_px, max_px]
+    each; a row whose moved start would leave the push zone stays where it is. The images'
+    uncovered strips read 0 (the bare table).
+
+    Args:
+      batch: `replay.Transition` with obs / next_obs f32[B, H, W, C] and action f32[B, 4]
+        (`primitives.action_to_push`).
+      rng: key of the draw.
+      max_px: largest shift (pixels) along each axis; 0 returns the batch as is.
+      zone_px: half the push zone's side in image pixels: one pixel moves the start by
+        1 / zone_px in action units (`push_zone * policy_res / 2`, 25.2 by default).
+    Returns:
+      The Transition with obs, next_obs and action moved alike; reward and done as they were.
+    """
+    if max_px == 0:
+        return batch
+    b, h, w, c = batch.obs.shape
+    d = jax.random.randint(rng, (b, 2), -max_px, max_px + 1)
+
+    # Image columns run along +x and rows along -y: dx columns right is +x, dy rows down is -y.
+    def moved_start(d):
+        return batch.action[:, :2] + jnp.stack([d[:, 0], -d[:, 1]], axis=1) / zone_px
+
+    d = jnp.where(jnp.any(jnp.abs(moved_start(d)) > 1.0, axis=1, keepdims=True), 0, d)
+
+    def image(o, dxy):
+        p = jnp.pad(o, ((max_px, max_px), (max_px, max_px), (0, 0)))
+        return jax.lax.dynamic_slice(p, (max_px - dxy[1], max_px - dxy[0], 0), (h, w, c))
+
+    return batch.replace(
+        obs=jax.vmap(image)(batch.obs, d),
+        next_obs=jax.vmap(image)(batch.next_obs, d),
+        action=batch.action.at[:, :2].set(moved_start(d).astype(batch.action.dtype)),
+    )

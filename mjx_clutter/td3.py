@@ -570,6 +570,8 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
     explore = make_explore(cfg, action_dim, axis)
     update = make_update(cfg, action_dim, axis)
     k_max = updates_per_decision(cfg)
+    # Half the push zone's side in policy pixels (`symmetry.shift`): only a clutter env has one.
+    zone_px = env.cfg.push_zone * env.cfg.render.policy_res / 2 if cfg.augment_shift > 0 else 0.0
     if cfg.buffer_size < n_env:
         raise ValueError(f"make_train: buffer_size {cfg.buffer_size} < num_envs {n_env}")
 
@@ -649,6 +651,7 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
             k_s, k_next = jax.random.split(ts.rng)
             batch = replay.sample(buf, k_s, cfg.batch_size, axis_name=axis)
             batch = symmetry.augment(batch, jax.random.fold_in(k_s, 1), cfg.augment)
+            batch = symmetry.shift(batch, jax.random.fold_in(k_s, 2), cfg.augment_shift, zone_px)
             ts, m = update(ts.replace(rng=k_next), batch)
             ts = ts.replace(update_credit=ts.update_credit - 1.0)
             return i + 1, ts, jax.tree.map(jnp.add, msum, m)

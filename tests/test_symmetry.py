@@ -183,3 +183,52 @@ def test_turned_select_is_equivariant(small_policy):
     np.testing.assert_allclose(ident, actor.apply({"params": actor_params}, obs), atol=1e-6)
     with pytest.raises(ValueError, match="group"):
         td3.make_turned_select(cfg, "rot45")
+
+
+def test_shifted_rows_are_the_moved_clutter_and_push(model):
+    """symmetry.shift on an mj_ray image equals the mj_ray image of the clutter moved by hand by
+    its pixel shift (4.76 mm a pixel, up to pixels on a block's edge); the push start moves
+    the same distance (action_to_push), its direction stays; a row whose moved start would
+    leave the push zone stays put; rewards and ends are kept."""
+    pitch = CFG.scene.table_size / RES  # m a pixel
+    zone_px = CFG.push_zone * RES / 2
+    base = jnp.asarray(_mj_ray_heights(model, OBJECTS))[None, :, :, None]
+    n = 64
+    inside = prim.push_to_action(0.02, -0.03, 0.7, CFG)
+    edge = prim.push_to_action(0.119, 0.0, 0.7, CFG)  # 1 mm inside the zone's +x side
+    actions = jnp.asarray([inside] * (n - 1) + [edge], jnp.float32)
+    batch = replay.Transition(
+        obs=jnp.repeat(base, n, axis=0),
+        action=actions,
+        reward=jnp.linspace(0, 1, n),
+        next_obs=jnp.repeat(base, n, axis=0) * 0.5,
+        done=jnp.arange(n) % 2 == 0,
+    )
+    out = jax.jit(lambda bt, r: symmetry.shift(bt, r, 3, zone_px))(batch, jax.random.PRNGKey(0))
+    assert symmetry.shift(batch, jax.random.PRNGKey(0), 0, zone_px) is batch
+    np.testing.assert_array_equal(out.reward, batch.reward)
+    np.testing.assert_array_equal(out.done, batch.done)
+    np.testing.assert_allclose(out.next_obs, out.obs * 0.5, atol=1e-7)
+    s0, th0 = prim.action_to_push(actions[0], CFG)
+    moves = set()
+    for r in range(n - 1):
+        s, th = prim.action_to_push(out.action[r], CFG)
+        dx, dy = np.rint((np.asarray(s) - np.asarray(s0)) / pitch).astype(int)
+        assert np.asarray(s) == pytest.approx(np.asarray(s0) + (dx * pitch, dy * pitch), abs=1e-6)
+        assert float(th) == pytest.approx(float(th0), abs=1e-6)
+        assert max(abs(dx), abs(dy)) <= 3
+        moves.add((dx, dy))
+        if len(moves) <= 4 and (dx, dy) != (0, 0):  # a few rows against mj_ray
+            moved = [{**o, "x": o["x"] + dx * pitch, "y": o["y"] + dy * pitch} for o in OBJECTS]
+            want = _mj_ray_heights(model, moved)
+            off = np.abs(np.asarray(out.obs[r, :, :, 0]) - want) > 1e-3
+            assert off.mean() < 0.01, (dx, dy, off.sum())
+            assert np.mean(np.abs(np.asarray(base[0, :, :, 0]) - want) > 1e-3) > 0.01
+    assert len(moves) > 20  # of the 49 shifts
+    # The edge row: a shift with dx > 0 would take its start out of the zone, so it stayed or
+    # moved by dx <= 0; no start leaves the zone.
+    s, _ = prim.action_to_push(out.action[-1], CFG)
+    assert float(s[0]) <= 0.119 + 1e-6
+    assert float(jnp.abs(out.action[:, :2]).max()) <= 1.0
+    with pytest.raises(ValueError, match="augment_shift"):
+        TD3Config(augment_shift=-1)

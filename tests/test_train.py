@@ -48,6 +48,9 @@ TINY = [
     "8,16",
     "--hidden",
     "32",
+    # Replay moved by up to 2 pixels (symmetry.shift): a resumed run must draw the same shifts.
+    "--augment-shift",
+    "2",
 ]
 TIMING = {"pushes_per_s", "decisions_per_s", "seconds"}
 
@@ -123,7 +126,7 @@ def runs(tmp_path_factory):
 def test_checkpoint_holds_config_and_restores(runs):
     ref = runs[0]
     cfg = json.loads((ref / "config.json").read_text())
-    assert cfg["num_envs"] == 2 and cfg["gamma"] == 0.5
+    assert cfg["num_envs"] == 2 and cfg["gamma"] == 0.5 and cfg["augment_shift"] == 2
     assert json.loads((ref / "env_config.json").read_text())["input"] == "depth"
     pol = ckpt.restore_policy(str(ref))
     obs = np.zeros((3, 84, 84, 1), np.float32)
