@@ -1,4 +1,5 @@
-"""The table's symmetries, for replay augmentation: rotate or mirror a push and its images together.
+"""The table's symmetries, for replay augmentation: rotate, mirror or move a push and its images
+together.
 
 The square table, its centred push zone, the top-down orthographic camera and the blocks are
 unchanged by the 8 symmetries of a square (4 quarter turns about the table's centre, each with or
@@ -14,6 +15,9 @@ counter-clockwise (x, y) -> (-y, x). On an action (a1, a2, a3, a4) (`primitives.
 points do), the direction theta turns to pi - theta (mirror) and + k pi / 2, and is encoded back
 into a side (the sign of a3, |a3| kept) and a4. On an image f32[H, W, C] with rows along -y and
 columns along +x (`render`): the same map of pixel centres.
+
+Moving the clutter across the table (`shift`) is a symmetry up to the table's edge: whole-pixel
+moves of the images, the push start moved alike.
 """
 
 from __future__ import annotations
