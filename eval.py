@@ -24,6 +24,7 @@ import pathlib
 import sys
 
 import mjx_clutter  # before jax starts: sets XLA's CPU scheduler flag
+from mjx_clutter.config import SYMMETRY_GROUPS  # pure Python, no jax
 
 PAPER = {
     "random": {"completion": 0.94, "reward_per_step": 0.57, "episodes": 50},
@@ -63,7 +64,7 @@ def parse(argv=None) -> argparse.Namespace:
     )
     p.add_argument(
         "--symmetries",
-        choices=["mirror", "d4"],
+        choices=[g for g in SYMMETRY_GROUPS if g != "none"],
         default=None,
         help="push with the best, by the checkpoint's critics, of the actor's pushes on the "
         "image turned by each of the table's symmetries (mirror: x -> -x; d4: the 8 of a "
