@@ -8,7 +8,8 @@
 Writes into --workdir: orbax checkpoints (train state, replay buffer and world states, so a
 resumed run continues exactly), config.json and env_config.json beside them, metrics.csv and
 TensorBoard scalars (tb/). Bad input prints one line on stderr, exits with code 2, and
-overwrites nothing.
+overwrites nothing. Compiled programs are kept in JAX's persistent compilation cache
+(--compile-cache), so a resumed or repeated run skips their compile.
 
 Several devices (--devices N, default all visible): the worlds, the replay buffer and every
 minibatch are split over N devices and gradients are averaged over them: the training is that
