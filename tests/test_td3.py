@@ -25,6 +25,11 @@ from mjx_clutter.config import TD3Config
 SMALL = dict(trunk_channels=(4, 8), hidden=16)
 
 
+def _shapes(tree):
+    """The tree with each array (or ShapeDtypeStruct) replaced by its shape."""
+    return jax.tree.map(lambda a: a.shape, tree)
+
+
 def _obs(rng, b, c, side=84):
     return jax.random.uniform(rng, (b, side, side, c), jnp.float32, 0.0, 0.1)
 
@@ -137,8 +142,7 @@ def test_patch_conv_matches_xla_convolution(module, k, s, c):
     ref = nn.Conv(16, (k, k), strides=(s, s), padding="VALID")
     ours = getattr(networks, module)(16, k, s)
     params = jax.jit(ref.init)(jax.random.PRNGKey(1), x)
-    shapes = lambda t: jax.tree.map(lambda a: a.shape, t)  # noqa: E731
-    assert shapes(jax.eval_shape(ours.init, jax.random.PRNGKey(1), x)) == shapes(params)
+    assert _shapes(jax.eval_shape(ours.init, jax.random.PRNGKey(1), x)) == _shapes(params)
 
     @jax.jit  # one compile (op by op, each op compiles on its own)
     def values_and_grads(params, x):
@@ -165,9 +169,8 @@ def test_trunk_parameters_do_not_depend_on_the_convolution():
         networks.Trunk((8, 8, 8), 16, space_to_depth=True),
     ]
     params = jax.jit(trunks[0].init)(jax.random.PRNGKey(0), obs)
-    shapes = lambda t: jax.tree.map(lambda a: a.shape, t)  # noqa: E731
     for other in trunks[1:]:
-        assert shapes(jax.eval_shape(other.init, jax.random.PRNGKey(0), obs)) == shapes(params)
+        assert _shapes(jax.eval_shape(other.init, jax.random.PRNGKey(0), obs)) == _shapes(params)
     assert sorted(params["params"]) == ["Conv_0", "Conv_1", "Conv_2", "Dense_0"]
     with jax.default_matmul_precision("highest"):  # one compile for the three
         a, *rest = jax.jit(lambda p, o: [t.apply(p, o) for t in trunks])(params, obs)
