@@ -298,7 +298,7 @@ def _plot(results: dict, cfg, path: pathlib.Path) -> None:
     n = len(results)
     fig, axes = plt.subplots(1, n, figsize=(4 * n, 4.3), squeeze=False)
     half = cfg.scene.table_size / 2
-    zone = cfg.push_zone * half
+    zone = cfg.push_zone_half
     for ax, (name, r) in zip(axes[0], results.items(), strict=True):
         g = r["_geometry"]
         ax.add_patch(plt.Rectangle((-half, -half), 2 * half, 2 * half, fill=False, color="k"))

@@ -322,6 +322,12 @@ class EnvConfig:
         )
 
     @property
+    def push_zone_half(self) -> float:
+        """Half the side (m) of the push zone: an action's start (a1, a2) in [-1, 1] lies
+        a1 * push_zone_half, a2 * push_zone_half from the table's centre."""
+        return self.push_zone * self.scene.table_size / 2
+
+    @property
     def obs_channels(self) -> int:
         """Channels of the policy observation."""
         return {"depth": 1, "rgb": 3, "rgbd": 4}[self.input]

@@ -96,7 +96,7 @@ def episode_failures(
     """
     world_episodes = list(range(num_envs)) if world_episodes is None else list(world_episodes)
     kinds = layout.block_kind
-    zone = env_cfg.push_zone * env_cfg.scene.table_size / 2
+    zone = env_cfg.push_zone_half
     spans: dict[tuple[int, int], tuple[int, int]] = {}
     T = tracks["episode_end"].shape[0]
     for w in range(num_envs):

@@ -58,7 +58,7 @@ def action_to_push(action: jax.Array, cfg: EnvConfig) -> tuple[jax.Array, jax.Ar
     Returns:
       start: f32[2] table (x, y) in metres; theta: f32[] push direction (rad, from +x, CCW).
     """
-    half = cfg.push_zone * cfg.scene.table_size / 2
+    half = cfg.push_zone_half
     a = jnp.clip(action, -1.0, 1.0)
     return a[:2] * half, action_direction(a)
 
@@ -98,7 +98,7 @@ def push_to_action(x: float, y: float, theta: float, cfg: EnvConfig) -> list[flo
     Returns:
       [a1, a2, a3, a4], in [-1, 1] where the start lies in the push zone.
     """
-    half = cfg.push_zone * cfg.scene.table_size / 2
+    half = cfg.push_zone_half
     th = math.remainder(theta, 2 * math.pi)
     if -math.pi / 2 <= th < math.pi / 2:
         return [x / half, y / half, 0.5, th / (math.pi / 2)]

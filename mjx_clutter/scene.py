@@ -392,7 +392,7 @@ def random_packs(n: int, cfg: EnvConfig, seed: int = 0) -> list[list[dict]]:
     sc = cfg.scene
     cell = sc.cube_size[0] + PLACE_GAP
     slots = [LONG] * sc.n_long + [CUBE] * (sc.n_blocks - sc.n_long)
-    reach = 0.75 * cfg.push_zone * sc.table_size / 2  # 9 cm: the packs' centres
+    reach = 0.75 * cfg.push_zone_half  # 9 cm: the packs' centres
     edge = sc.table_size / 2 - 0.03
     out = []
     for p in range(n):

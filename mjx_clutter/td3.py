@@ -571,7 +571,10 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
     update = make_update(cfg, action_dim, axis)
     k_max = updates_per_decision(cfg)
     # Half the push zone's side in policy pixels (`symmetry.shift`): only a clutter env has one.
-    zone_px = env.cfg.push_zone * env.cfg.render.policy_res / 2 if cfg.augment_shift > 0 else 0.0
+    if cfg.augment_shift > 0:
+        zone_px = env.cfg.push_zone_half / env.cfg.render.table_size * env.cfg.render.policy_res
+    else:
+        zone_px = 0.0
     if cfg.buffer_size < n_env:
         raise ValueError(f"make_train: buffer_size {cfg.buffer_size} < num_envs {n_env}")
 

@@ -149,7 +149,7 @@ def arrangement_picture(objects: list[dict], cfg: EnvConfig, px: int = 200) -> n
     size = cfg.scene.table_size
     to_px = lambda xy: np.stack([(xy[:, 0] / size + 0.5), (0.5 - xy[:, 1] / size)], -1) * px  # noqa: E731
     img = np.full((px, px, 3), (40, 30, 30), np.uint8)
-    z = cfg.push_zone * size / 2
+    z = cfg.push_zone_half
     zone = to_px(np.array([[-z, -z], [z, -z], [z, z], [-z, z]]))
     cv2.polylines(img, [np.round(zone).astype(np.int32)], True, (90, 90, 90), 1, cv2.LINE_AA)
     for o in objects:
