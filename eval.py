@@ -106,6 +106,14 @@ def parse(argv=None) -> argparse.Namespace:
         "long as 1 with 160)",
     )
     p.add_argument(
+        "--push-edge-guard",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="cut a push's stroke where the objects on the fingers' path, pushed into one row, "
+        "would reach the table's edge (default: the checkpoint's, else off, the paper's full "
+        "stroke)",
+    )
+    p.add_argument(
         "--num-envs",
         type=int,
         default=None,
@@ -216,16 +224,17 @@ def main(argv=None) -> int:
             env_cfg = dataclasses.replace(
                 env_cfg, grasp=dataclasses.replace(env_cfg.grasp, mode=args.grasp_mode)
             )
-        timing = {
+        overrides = {
             k: v
             for k, v in (
                 ("decision_steps", args.decision_steps),
                 ("settle_decisions", args.settle_decisions),
+                ("push_edge_guard", args.push_edge_guard),
             )
             if v is not None
         }
         env_cfg = evaluate.protocol_config(
-            dataclasses.replace(env_cfg, scenario=scenario, **timing), args.drop_region_min
+            dataclasses.replace(env_cfg, scenario=scenario, **overrides), args.drop_region_min
         )
         env = ClutterEnv(env_cfg)
     except ValueError as e:

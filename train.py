@@ -89,6 +89,10 @@ class Args:
     """Decisions' worth of physics a fresh drop settles for before its first image (the reset
     step and settle steps after it, no decision of the episode): 2 with --decision-steps 80
     settles as long as 1 with 160 (blocks end within 6 um of it)."""
+    push_edge_guard: bool = False
+    """Cut a push's stroke where the objects on the fingers' path, pushed into one row ahead
+    of the finger, would reach the table's edge: no push knocks that row off. Off: the
+    paper's full 10 cm stroke."""
     workdir: str = "runs/default"
     """Directory for checkpoints, configs and logs."""
     checkpoint_every: int = 200
@@ -180,6 +184,7 @@ def configs(args: Args, hyper: dict):
         lost_push_reward=args.lost_push_reward,
         decision_steps=args.decision_steps,
         settle_decisions=args.settle_decisions,
+        push_edge_guard=args.push_edge_guard,
     )
     td3_cfg = TD3Config(
         num_envs=args.num_envs, total_pushes=args.pushes, seed=args.seed, gamma=args.gamma, **hyper

@@ -112,6 +112,10 @@ class Args:
     """Decisions' worth of physics a fresh drop settles for before its first image (the reset
     step and settle steps after it, no decision of the episode): 2 with --decision-steps 80
     settles as long as 1 with 160 (blocks end within 6 um of it)."""
+    push_edge_guard: bool = False
+    """Cut a push's stroke where the objects on the fingers' path, pushed into one row ahead
+    of the finger, would reach the table's edge: no push knocks that row off. Off: the
+    paper's full 10 cm stroke."""
     steps_per_interval: int = 4
     """Decisions of every world per jitted training interval (one host read per interval)."""
     action_octaves: int = 0
@@ -447,6 +451,7 @@ def main(argv=None) -> int:
             lost_push_reward=args.train_lost_push_reward,
             decision_steps=args.decision_steps,
             settle_decisions=args.settle_decisions,
+            push_edge_guard=args.push_edge_guard,
         )
         TD3Config(
             action_octaves=args.action_octaves, candidates=args.candidates, augment=args.augment,
@@ -722,8 +727,11 @@ def _eval_flags(args: dict) -> str:
         ("select", "--select"),
         ("decision_steps", "--decision-steps"),
         ("settle_decisions", "--settle-decisions"),
+        ("push_edge_guard", "--push-edge-guard"),
     )
-    return "".join(f" {f} {args[k]}" for k, f in flags if args.get(k))
+    return "".join(
+        f" {f}" if args[k] is True else f" {f} {args[k]}" for k, f in flags if args.get(k)
+    )
 
 
 def _is_variant(name: str) -> bool:

@@ -302,6 +302,7 @@ class ClutterEnv(Env):
             "grasp_success": success,
             "push_start": start,
             "push_theta": theta,
+            "push_stroke": prim.push_stroke(start, theta, info["height"], cfg),
             "episode_end": done,
             "episode": episode,
         }
@@ -383,6 +384,7 @@ class ClutterEnv(Env):
             "grasp_success": jnp.zeros((), bool),
             "push_start": jnp.zeros(2),
             "push_theta": jnp.zeros(()),
+            "push_stroke": jnp.zeros(()),
             "episode_end": jnp.zeros((), bool),
             "episode": {
                 k: jnp.zeros((), jnp.float32 if k in ("cleared", "total_reward") else jnp.int32)

@@ -73,7 +73,7 @@ class Result:
         active bool[T + 1, B, n_blocks], index t the state before step t (t + 1 after it);
         per step t: lost_after int[T, B] (the episode's lost-block counter after it), is_push,
         is_grasp, episode_end bool[T, B], push_start f32[T, B, 2] (m), push_theta f32[T, B]
-        (rad); else None.
+        (rad), push_stroke f32[T, B] (m); else None.
     """
 
     rows: list[dict]
@@ -213,6 +213,7 @@ def run_episodes(
                         "grasp_success",
                         "push_start",
                         "push_theta",
+                        "push_stroke",
                         "episode_end",
                     )
                 }
@@ -220,7 +221,9 @@ def run_episodes(
             for k, v in jax.device_get({k: v[:k_rec] for k, v in rec.items()}).items():
                 traj.setdefault(k, []).append(v[None])
         if track:
-            tracked = ("is_push", "is_grasp", "episode_end", "push_start", "push_theta")
+            tracked = (
+                "is_push", "is_grasp", "episode_end", "push_start", "push_theta", "push_stroke"
+            )  # fmt: skip
             keep({**poses(state), "lost_after": info["lost"], **{k: info[k] for k in tracked}})
         if progress is not None:
             progress(len(rows), episodes)

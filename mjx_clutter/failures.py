@@ -137,6 +137,7 @@ def episode_failures(
                         "by": "push",
                         "push_start": [float(v) for v in get("push_start", t)],
                         "push_theta": th,
+                        "push_stroke": float(get("push_stroke", t)),
                         "side": _side(th),
                     }
                 )
@@ -224,7 +225,7 @@ def picture(fails: list[dict], env_cfg: EnvConfig, px: int = 360):
     """Top view (BGR uint8 [px, px, 3]) over all episodes: the first episode's starting blocks
     (outlined), each lost block's
     position before the push that lost it (red cross) with that push (red arrow, start and
-    push distance), and the blocks left at a limit (orange dots). The push zone is outlined."""
+    stroke), and the blocks left at a limit (orange dots). The push zone is outlined."""
     import cv2
 
     from mjx_clutter import viz
@@ -244,7 +245,7 @@ def picture(fails: list[dict], env_cfg: EnvConfig, px: int = 360):
                 continue
             x0, y0 = b["push_start"]
             th = b["push_theta"]
-            d = env_cfg.push_distance
+            d = b.get("push_stroke", env_cfg.push_distance)
             cv2.arrowedLine(
                 img,
                 to_px(x0, y0),

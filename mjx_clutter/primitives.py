@@ -22,6 +22,7 @@ from flax import struct
 from mujoco import mjx
 
 from mjx_clutter.config import EnvConfig
+from mjx_clutter.render import table_to_pixel
 from mjx_clutter.scene import BLOCK_NQ, BLOCK_NV, GRIPPER_NQ, GRIPPER_PARK, Layout
 
 N_WAYPOINTS = 6
@@ -105,6 +106,49 @@ def push_to_action(x: float, y: float, theta: float, cfg: EnvConfig) -> list[flo
     return [x / half, y / half, -0.5, (th % (2 * math.pi) - math.pi) / (math.pi / 2)]
 
 
+STROKE_STEP = 0.0025
+"""Spacing (m) of the samples along a push's path that `push_stroke` reads the height map at."""
+
+
+def push_stroke(start: jax.Array, theta: jax.Array, height: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """Length (f32[], m) of the push stroke from table point `start` (f32[2], m) along `theta`
+    (f32[], rad) over the height map (f32[H, W], m): `push_distance`, or with
+    `EnvConfig.push_edge_guard` less where what lies ahead would leave the table.
+
+    The guard reads the path ahead of the leading finger's face (as wide as a block) up to the
+    table's edge, and treats it as a snowplough: the stroke pushes everything
+    on the path into one row ahead of the finger. The row's far end stays on the table when the
+    stroke is at most (distance to the edge) - (finger face offset) - (length of the path that
+    objects cover). A path with no object keeps the full stroke.
+    """
+    if not cfg.push_edge_guard:  # static: the paper's full stroke
+        return jnp.float32(cfg.push_distance)
+    sc = cfg.scene
+    half = sc.table_size / 2
+    u = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+    n = jnp.stack([-u[1], u[0]])
+    # Distance along u from the start to the table's edge (the first of the two lines hit).
+    ahead = jnp.where(u >= 0, half - start, half + start)
+    edge = jnp.min(jnp.where(jnp.abs(u) > 1e-6, ahead / jnp.maximum(jnp.abs(u), 1e-6), jnp.inf))
+    k = math.ceil(math.sqrt(2) * sc.table_size / STROKE_STEP)  # covers the longest path
+    face = sc.finger_thickness  # the leading finger's face, ahead of the gripper's centre
+    along = face + (jnp.arange(k) + 0.5) * STROKE_STEP
+    # As wide as a block across (4 cm, wider than the fingers): a pushed block pushes on what
+    # lies in front of its whole face.
+    w = max(sc.finger_width, sc.cube_size[1]) / 2
+    across = jnp.linspace(-w, w, 9)
+    pts = start + along[:, None, None] * u + across[None, :, None] * n  # [k, 9, 2]
+    res = height.shape[0]
+    ij = jnp.round(table_to_pixel(pts, res, sc.table_size)).astype(jnp.int32)
+    col, row = ij[..., 0], ij[..., 1]
+    inside = (col >= 0) & (col < res) & (row >= 0) & (row < res) & (along[:, None] <= edge)
+    h = height[jnp.clip(row, 0, res - 1), jnp.clip(col, 0, res - 1)]
+    occupied = jnp.any(inside & (h > cfg.grasp.height_threshold), axis=1)  # [k]
+    cover = jnp.sum(occupied) * STROKE_STEP
+    limit = jnp.clip(edge - face - cover, 0.0, cfg.push_distance)
+    return jnp.where(jnp.any(occupied), limit, cfg.push_distance).astype(jnp.float32)
+
+
 def _footprint_max(height: jax.Array, xy: jax.Array, radius: float, cfg: EnvConfig) -> jax.Array:
     """Max of a height map (f32[H, W], m) over a disc of `radius` (m) around table point xy."""
     res = height.shape[0]
@@ -130,12 +174,14 @@ def push_schedule(action: jax.Array, height: jax.Array, cfg: EnvConfig) -> Sched
 
     The closed gripper arrives above the start point, goes straight down to 1.5 cm above the table
     or onto whatever lies under its footprint (read from the height map, so the descent stops on
-    contact with the top of an object), pushes `push_distance` along theta, and lifts.
+    contact with the top of an object), pushes `push_stroke` (`push_distance`, or less near the
+    table's edge) along theta, and lifts.
     """
     start, theta = action_to_push(action, cfg)
     z = jnp.maximum(cfg.push_min_height, push_start_height(action, height, cfg) + 0.001)
     hover = jnp.maximum(cfg.hover_height, z + 0.02)
-    end = start + cfg.push_distance * jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+    stroke = push_stroke(start, theta, height, cfg)
+    end = start + stroke * jnp.stack([jnp.cos(theta), jnp.sin(theta)])
     # The closing axis (local x) points along the push: the leading finger's face pushes.
     yaw = theta
     v = lambda p, zz: jnp.stack([p[0], p[1], zz, yaw, 0.0])  # noqa: E731

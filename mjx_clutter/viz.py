@@ -42,7 +42,8 @@ def draw_decision(height: np.ndarray, step: dict, cfg: EnvConfig) -> np.ndarray:
     Args:
       height: f32[H, W] height map (m) before the decision.
       step: dict with is_push, is_grasp, grasp_success, reward, push_start (f32[2], m),
-        push_theta (rad) and grasp fields center (px), angle (rad), width (px) of the grasp used.
+        push_theta (rad), push_stroke (m; push_distance when absent) and grasp fields center
+        (px), angle (rad), width (px) of the grasp used.
       cfg: the environment's config (table size, push distance, finger sizes).
     Returns:
       BGR uint8 image.
@@ -55,9 +56,8 @@ def draw_decision(height: np.ndarray, step: dict, cfg: EnvConfig) -> np.ndarray:
     if step["is_push"]:
         start = np.asarray(table_to_pixel(np.asarray(step["push_start"]), res, size))
         th = float(step["push_theta"])
-        end_xy = np.asarray(step["push_start"]) + cfg.push_distance * np.array(
-            [np.cos(th), np.sin(th)]
-        )
+        d = float(step.get("push_stroke", cfg.push_distance))
+        end_xy = np.asarray(step["push_start"]) + d * np.array([np.cos(th), np.sin(th)])
         end = np.asarray(table_to_pixel(end_xy, res, size))
         color = (60, 220, 60) if float(step["reward"]) > 0 else (60, 60, 230)
         cv2.circle(img, _pt(start), 4, (255, 255, 255), -1, cv2.LINE_AA)
@@ -124,7 +124,7 @@ def frames_from_trajectory(traj: dict, world: int) -> list[dict]:
     Args:
       traj: dict of arrays with leading axes (steps, worlds): "height" (map before the step),
         "center", "angle", "width" (grasp used by the step), "is_push", "is_grasp",
-        "grasp_success", "reward", "push_start", "push_theta", "episode_end".
+        "grasp_success", "reward", "push_start", "push_theta", "push_stroke", "episode_end".
       world: which world.
     """
     frames = []

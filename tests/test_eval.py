@@ -420,6 +420,40 @@ def edge_run():
     return env, res
 
 
+@pytest.fixture(scope="module")
+def guarded_edge_run():
+    """edge_run's layout and push with the edge guard on (3 pushes an episode)."""
+    from mjx_clutter import primitives as prim
+
+    cfg = dataclasses.replace(EVAL_CFG, push_edge_guard=True, max_pushes=3)
+    env = ClutterEnv(cfg)
+    act = jnp.asarray(prim.push_to_action(0.08, 0.0, 0.0, cfg), jnp.float32)
+    policy = jax.jit(lambda obs, r: jnp.broadcast_to(act, (obs.shape[0], 4)))
+    res = evaluate.run_episodes(
+        env, policy, episodes=2, num_envs=2, seed=3, objects=EDGE_PAIR, track=True
+    )
+    return env, res
+
+
+def test_edge_guard_keeps_the_edge_pair(guarded_edge_run):
+    """With the edge guard the same east push stops where the pair's far end (0.18 m) reaches
+    the edge: 0.2 - 0.08 (start) - 0.01 (finger face) - 0.08 (pair) = 0.03 m, by hand; the
+    pair moves that far and no block is lost in any of the 3 pushes, so each episode ends at
+    the push limit."""
+    env, res = guarded_edge_run
+    for r in res.rows:
+        assert r["lost"] == 0 and r["pushes"] == 3 and not r["cleared"]
+    t = res.tracks
+    pushes = np.asarray(t["is_push"])
+    strokes = np.asarray(t["push_stroke"])[pushes]
+    assert strokes.size >= 6 and np.all(strokes < 0.035)
+    first = np.argmax(pushes[:, 0])
+    assert strokes[0] == pytest.approx(0.03, abs=0.004)
+    live = np.asarray(t["active"])[first, 0]
+    x = np.asarray(t["qpos"])[first + 1, 0][live][:, 0]
+    np.testing.assert_allclose(x, 0.14 + 0.03 - 0.01, atol=0.01)  # touched after 1 cm
+
+
 def test_failures_name_the_lost_blocks_and_the_push(edge_run):
     """The east push knocks the edge pair over: failures.episode_failures calls each episode
     lost and names as many blocks as the env's own lost counter, each with its position before
@@ -438,6 +472,7 @@ def test_failures_name_the_lost_blocks_and_the_push(edge_run):
             assert b["x"] == pytest.approx(0.14, abs=0.005) and b["side"] == "east (+x)"
             assert abs(b["y"]) == pytest.approx(0.02025, abs=0.005)
             assert b["push_start"] == pytest.approx([0.08, 0.0], abs=1e-6)
+            assert b["push_stroke"] == pytest.approx(0.1)  # no guard: the full stroke
         lost += r["lost"]
     s = failures.summary(fails)
     assert s["outcomes"] == {"lost": 2} and s["lost_by_side"] == {"east (+x)": lost}

@@ -57,6 +57,54 @@ def test_push_to_action_by_hand_and_inverse():
     np.testing.assert_allclose(d, 0.0, atol=1e-5)
 
 
+def _flat_map(objs, res=288):
+    """Hand-drawn height map f32[res, res] (m) of axis-aligned blocks (yaw 0) on the 0.4 m
+    table: 4 cm high over each footprint (cube 4 x 4 cm, long 8 cm along x)."""
+    c = (np.arange(res) + 0.5) * 0.4 / res - 0.2
+    x, y = np.meshgrid(c, -c)  # rows run along -y
+    h = np.zeros((res, res), np.float32)
+    for o in objs:
+        hx = 0.04 if o["size"] == "long" else 0.02
+        h[(np.abs(x - o["x"]) < hx) & (np.abs(y - o["y"]) < 0.02)] = 0.04
+    return jnp.asarray(h)
+
+
+GUARD = EnvConfig(push_edge_guard=True)
+
+
+def _cube(x, y=0.0):
+    return {"size": "cube", "x": x, "y": y, "yaw": 0.0}
+
+
+def test_push_stroke_by_hand():
+    """push_stroke with the edge guard: (distance to the edge) - (finger face, 1 cm) - (length
+    of the path the blocks cover), at most 10 cm, computed by hand; the full 10 cm on an empty
+    path, beside a block, and without the guard."""
+    f = jax.jit(lambda s, th, h: prim.push_stroke(s, th, h, GUARD))
+    cases = [  # blocks, start (m), theta, hand-computed stroke (m)
+        ([], (-0.12, 0.0), np.pi, 0.1),  # nothing on the path
+        ([_cube(-0.155)], (-0.12, 0.0), np.pi, 0.08 - 0.01 - 0.04),
+        ([_cube(-0.155), _cube(-0.115)], (-0.08, 0.0), np.pi, 0.12 - 0.01 - 0.08),
+        ([_cube(-0.155), _cube(-0.115), _cube(-0.075)], (-0.04, 0.0), np.pi, 0.16 - 0.01 - 0.12),
+        ([_cube(-0.155)], (-0.12, 0.05), np.pi, 0.1),  # beside the path: not pushed
+        ([_cube(-0.07)], (0.0, 0.0), np.pi, 0.1),  # 0.2 - 0.01 - 0.04 = 0.15: the full stroke
+        ([_cube(0.0, 0.16)], (0.0, 0.1), np.pi / 2, 0.1 - 0.01 - 0.04),  # north, along y
+        ([{"size": "long", "x": 0.15, "y": 0.0, "yaw": 0.0}], (0.1, 0.0), 0.0, 0.1 - 0.09),
+        ([_cube(0.155), _cube(0.115)], (0.04, 0.0), 0.0, 0.16 - 0.01 - 0.08),  # east, 2 cubes
+        ([_cube(0.155), _cube(-0.155)], (0.12, 0.0), 0.0, 0.03),  # one behind: not counted
+    ]
+    for objs, start, th, want in cases:
+        got = f(jnp.asarray(start, jnp.float32), jnp.float32(th), _flat_map(objs))
+        # The path is read every 2.5 mm, the map has 1.4 mm pixels: a few mm of tolerance.
+        assert float(got) == pytest.approx(want, abs=0.004), (objs, start, th)
+    h = _flat_map([_cube(-0.155)])
+    full = prim.push_stroke(jnp.array([-0.12, 0.0]), jnp.float32(np.pi), h, CFG)
+    assert float(full) == pytest.approx(0.1)
+    # The push's schedule ends where the stroke does.
+    sch = prim.push_schedule(jnp.array([-1.0, 0.0, -0.5, 0.0]), h, GUARD)
+    assert float(sch.values[3, 0]) == pytest.approx(-0.15, abs=0.004)
+
+
 @pytest.fixture(scope="module")
 def sim(rollout4):
     lay = rollout4["layout"]
@@ -162,3 +210,29 @@ def test_direction_features_join_the_two_sides():
     np.testing.assert_allclose(f[0], [0.2, -0.3, 0.0, 1.0], atol=1e-6)
     np.testing.assert_allclose(f[1], f[0], atol=1e-6)
     np.testing.assert_allclose(f[2], [0.5, 0.5, -1.0, 0.0], atol=1e-6)
+
+
+def test_edge_guard_keeps_pushed_blocks_on_the_table(sim):
+    """MJX: a cube just outside the push zone's west side, and a row of three touching cubes
+    reaching it, pushed west. The full 10 cm stroke pushes the westmost cube off the table
+    (centre past -0.2 m, the env's rule for a lost block); with the edge guard, reading the
+    same blocks' height map, each cube moves west and stays on it."""
+    make, run, lay = sim
+    one = [_cube(-0.155)]
+    row = [_cube(-0.155), _cube(-0.115), _cube(-0.075)]
+    worlds = [
+        (one, -1.0, CFG),
+        (one, -1.0, GUARD),
+        (row, -0.04 / 0.12, CFG),
+        (row, -0.04 / 0.12, GUARD),
+    ]
+    data, parked = zip(*[make(o) for o, _, _ in worlds], strict=True)
+    sched = [
+        prim.push_schedule(jnp.array([a1, 0.0, -0.5, 0.0]), _flat_map(o), c) for o, a1, c in worlds
+    ]
+    out = run(_batch(data), _batch(sched), _batch(parked))
+    pos = np.asarray(jax.vmap(lambda d: prim.block_positions(d, lay))(out))
+    live = ~np.asarray(_batch(parked))
+    west = np.array([pos[w][live[w]][:, 0].min() for w in range(4)])
+    assert west[0] < -0.2 and west[2] < -0.2  # full stroke: off the table
+    assert -0.2 < west[1] < -0.16 and -0.2 < west[3] < -0.16  # guarded: moved, still on it
