@@ -109,9 +109,8 @@ def parse(argv=None) -> argparse.Namespace:
         "--push-edge-guard",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="cut a push's stroke where the objects on the fingers' path, pushed into one row, "
-        "would reach the table's edge (default: the checkpoint's, else off, the paper's full "
-        "stroke)",
+        help="cut a push's stroke where the objects it can move (on its path or touching one) "
+        "could leave the table (default: the checkpoint's, else off, the paper's full stroke)",
     )
     p.add_argument(
         "--num-envs",

@@ -90,8 +90,8 @@ class Args:
     step and settle steps after it, no decision of the episode): 2 with --decision-steps 80
     settles as long as 1 with 160 (blocks end within 6 um of it)."""
     push_edge_guard: bool = False
-    """Cut a push's stroke where the objects on the fingers' path, pushed into one row ahead
-    of the finger, would reach the table's edge: no push knocks that row off. Off: the
+    """Cut a push's stroke where the objects it can move (on its path or touching one, each
+    moving at most the finger's travel after first contact) could leave the table. Off: the
     paper's full 10 cm stroke."""
     workdir: str = "runs/default"
     """Directory for checkpoints, configs and logs."""

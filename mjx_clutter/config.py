@@ -258,10 +258,10 @@ class EnvConfig:
     push_distance: float = 0.1
     """Length (m) of the straight push stroke."""
     push_edge_guard: bool = False
-    """Cut a push's stroke so that the objects on the fingers' path, pushed into one row ahead
-    of the leading finger, end with the row's far end on the table (`primitives.push_stroke`).
-    False: the full stroke wherever it ends (the paper limits where a push starts, not what it
-    pushes off)."""
+    """Cut a push's stroke where the objects it can move (those on its path and those touching
+    them), each moving at most the finger's travel after first contact, could leave the table
+    (`primitives.push_stroke`). False: the full stroke wherever it ends (the paper limits where
+    a push starts, not what it pushes off)."""
     push_zone: float = 0.6
     """Push start points cover a centred square of this fraction of the table side."""
     push_min_height: float = 0.015

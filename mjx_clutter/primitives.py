@@ -21,8 +21,9 @@ import jax.numpy as jnp
 from flax import struct
 from mujoco import mjx
 
+from mjx_clutter import grasp as grasp_lib
 from mjx_clutter.config import EnvConfig
-from mjx_clutter.render import table_to_pixel
+from mjx_clutter.render import pixel_to_table
 from mjx_clutter.scene import BLOCK_NQ, BLOCK_NV, GRIPPER_NQ, GRIPPER_PARK, Layout
 
 N_WAYPOINTS = 6
@@ -106,47 +107,51 @@ def push_to_action(x: float, y: float, theta: float, cfg: EnvConfig) -> list[flo
     return [x / half, y / half, -0.5, (th % (2 * math.pi) - math.pi) / (math.pi / 2)]
 
 
-STROKE_STEP = 0.0025
-"""Spacing (m) of the samples along a push's path that `push_stroke` reads the height map at."""
+GUARD_POOL = 3
+"""`push_stroke` reads the height map max-pooled by this factor (288 -> 96 pixels of 4.2 mm):
+blocks closer than a pooled pixel count as touching, as a push would move them together."""
 
 
 def push_stroke(start: jax.Array, theta: jax.Array, height: jax.Array, cfg: EnvConfig) -> jax.Array:
     """Length (f32[], m) of the push stroke from table point `start` (f32[2], m) along `theta`
     (f32[], rad) over the height map (f32[H, W], m): `push_distance`, or with
-    `EnvConfig.push_edge_guard` less where what lies ahead would leave the table.
+    `EnvConfig.push_edge_guard` less where what it pushes could leave the table.
 
-    The guard reads the path ahead of the leading finger's face (as wide as a block) up to the
-    table's edge, and treats it as a snowplough: the stroke pushes everything
-    on the path into one row ahead of the finger. The row's far end stays on the table when the
-    stroke is at most (distance to the edge) - (finger face offset) - (length of the path that
-    objects cover). A path with no object keeps the full stroke.
+    The guard finds the objects the push can move: every object on its path ahead of the
+    leading finger's face (a block's width wide, up to the table's edge) and every object
+    touching one (connected regions of the map). None of them moves further than the finger
+    travels after its first contact, so the stroke is cut where that travel would take one of
+    their pixels past the table's edge along theta. A path with no object keeps the full
+    stroke.
     """
     if not cfg.push_edge_guard:  # static: the paper's full stroke
         return jnp.float32(cfg.push_distance)
     sc = cfg.scene
     half = sc.table_size / 2
+    k = GUARD_POOL if height.shape[0] % GUARD_POOL == 0 else 1
+    res = height.shape[0] // k
+    pooled = height.reshape(res, k, res, k).max(axis=(1, 3))
+    binary = pooled > cfg.grasp.height_threshold
+    labels, _, _ = grasp_lib.label_components(binary)
+    ij = jnp.stack(jnp.meshgrid(jnp.arange(res), jnp.arange(res)), axis=-1)
+    p = pixel_to_table(ij.astype(jnp.float32), res, sc.table_size)  # pixel centres [res, res, 2]
     u = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
-    n = jnp.stack([-u[1], u[0]])
-    # Distance along u from the start to the table's edge (the first of the two lines hit).
-    ahead = jnp.where(u >= 0, half - start, half + start)
-    edge = jnp.min(jnp.where(jnp.abs(u) > 1e-6, ahead / jnp.maximum(jnp.abs(u), 1e-6), jnp.inf))
-    k = math.ceil(math.sqrt(2) * sc.table_size / STROKE_STEP)  # covers the longest path
+    d = p - start
+    along = d @ u
+    across = d @ jnp.stack([-u[1], u[0]])
+    pix = sc.table_size / res
     face = sc.finger_thickness  # the leading finger's face, ahead of the gripper's centre
-    along = face + (jnp.arange(k) + 0.5) * STROKE_STEP
-    # As wide as a block across (4 cm, wider than the fingers): a pushed block pushes on what
-    # lies in front of its whole face.
-    w = max(sc.finger_width, sc.cube_size[1]) / 2
-    across = jnp.linspace(-w, w, 9)
-    pts = start + along[:, None, None] * u + across[None, :, None] * n  # [k, 9, 2]
-    res = height.shape[0]
-    ij = jnp.round(table_to_pixel(pts, res, sc.table_size)).astype(jnp.int32)
-    col, row = ij[..., 0], ij[..., 1]
-    inside = (col >= 0) & (col < res) & (row >= 0) & (row < res) & (along[:, None] <= edge)
-    h = height[jnp.clip(row, 0, res - 1), jnp.clip(col, 0, res - 1)]
-    occupied = jnp.any(inside & (h > cfg.grasp.height_threshold), axis=1)  # [k]
-    cover = jnp.sum(occupied) * STROKE_STEP
-    limit = jnp.clip(edge - face - cover, 0.0, cfg.push_distance)
-    return jnp.where(jnp.any(occupied), limit, cfg.push_distance).astype(jnp.float32)
+    w = max(sc.finger_width, sc.cube_size[1]) / 2  # a pushed block's face is 4 cm wide
+    on_path = binary & (along + pix / 2 > face) & (jnp.abs(across) <= w + pix / 2)
+    hit = jnp.zeros(res * res + 1, bool).at[labels.ravel()].max(on_path.ravel())
+    moved = binary & hit[labels]
+    # Each moved pixel's distance to the table's edge along u (its far side's, half a pixel on).
+    ahead = jnp.where(u >= 0, half - p, half + p) - pix / 2
+    to_edge = jnp.min(jnp.where(jnp.abs(u) > 1e-6, ahead / jnp.maximum(jnp.abs(u), 1e-6), 1e9), -1)
+    room = jnp.min(jnp.where(moved, to_edge, jnp.inf))
+    contact = jnp.min(jnp.where(on_path, along - pix / 2, jnp.inf))  # first contact (m)
+    limit = jnp.clip(room + jnp.maximum(contact, face) - face, 0.0, cfg.push_distance)
+    return jnp.where(jnp.any(on_path), limit, cfg.push_distance).astype(jnp.float32)
 
 
 def _footprint_max(height: jax.Array, xy: jax.Array, radius: float, cfg: EnvConfig) -> jax.Array:

@@ -77,9 +77,10 @@ def _cube(x, y=0.0):
 
 
 def test_push_stroke_by_hand():
-    """push_stroke with the edge guard: (distance to the edge) - (finger face, 1 cm) - (length
-    of the path the blocks cover), at most 10 cm, computed by hand; the full 10 cm on an empty
-    path, beside a block, and without the guard."""
+    """push_stroke with the edge guard, by hand: the room the pushed blocks (those on the path
+    and those touching them) have before the table's edge, plus the finger's travel before
+    first contact (less the 1 cm finger face), at most 10 cm; the full 10 cm on an empty path,
+    beside a block, and without the guard."""
     f = jax.jit(lambda s, th, h: prim.push_stroke(s, th, h, GUARD))
     cases = [  # blocks, start (m), theta, hand-computed stroke (m)
         ([], (-0.12, 0.0), np.pi, 0.1),  # nothing on the path
@@ -92,17 +93,27 @@ def test_push_stroke_by_hand():
         ([{"size": "long", "x": 0.15, "y": 0.0, "yaw": 0.0}], (0.1, 0.0), 0.0, 0.1 - 0.09),
         ([_cube(0.155), _cube(0.115)], (0.04, 0.0), 0.0, 0.16 - 0.01 - 0.08),  # east, 2 cubes
         ([_cube(0.155), _cube(-0.155)], (0.12, 0.0), 0.0, 0.03),  # one behind: not counted
+        # A long block off the path touching the cube on it moves with it: its west end
+        # (-0.18 m) leaves 2 cm, first contact after 6 cm: 0.02 + 0.06 - 0.01.
+        (
+            [_cube(-0.08), {"size": "long", "x": -0.14, "y": 0.04, "yaw": 0.0}],
+            (0.0, -0.01),
+            np.pi,
+            0.07,
+        ),
+        ([{"size": "long", "x": -0.14, "y": 0.045, "yaw": 0.0}], (0.0, -0.01), np.pi, 0.1),  # alone
     ]
     for objs, start, th, want in cases:
         got = f(jnp.asarray(start, jnp.float32), jnp.float32(th), _flat_map(objs))
-        # The path is read every 2.5 mm, the map has 1.4 mm pixels: a few mm of tolerance.
-        assert float(got) == pytest.approx(want, abs=0.004), (objs, start, th)
+        # The guard reads a map pooled to 4.2 mm pixels, rounding every block out to whole
+        # pooled pixels at both ends: up to two such pixels short, never long.
+        assert want - 0.0085 <= float(got) <= want + 0.001, (objs, start, th, float(got))
     h = _flat_map([_cube(-0.155)])
     full = prim.push_stroke(jnp.array([-0.12, 0.0]), jnp.float32(np.pi), h, CFG)
     assert float(full) == pytest.approx(0.1)
     # The push's schedule ends where the stroke does.
     sch = prim.push_schedule(jnp.array([-1.0, 0.0, -0.5, 0.0]), h, GUARD)
-    assert float(sch.values[3, 0]) == pytest.approx(-0.15, abs=0.004)
+    assert -0.15 <= float(sch.values[3, 0]) <= -0.1415
 
 
 @pytest.fixture(scope="module")
