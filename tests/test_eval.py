@@ -407,25 +407,10 @@ EDGE_PAIR = [
 ]
 
 
-@pytest.fixture(scope="module")
-def edge_run():
+def _edge_pair_episodes(cfg):
+    """Two tracked episodes of EDGE_PAIR, every push the east push from (0.08, 0)."""
     from mjx_clutter import primitives as prim
 
-    env = ClutterEnv(EVAL_CFG)
-    act = jnp.asarray(prim.push_to_action(0.08, 0.0, 0.0, env.cfg), jnp.float32)
-    policy = jax.jit(lambda obs, r: jnp.broadcast_to(act, (obs.shape[0], 4)))
-    res = evaluate.run_episodes(
-        env, policy, episodes=2, num_envs=2, seed=3, objects=EDGE_PAIR, track=True
-    )
-    return env, res
-
-
-@pytest.fixture(scope="module")
-def guarded_edge_run():
-    """edge_run's layout and push with the edge guard on (3 pushes an episode)."""
-    from mjx_clutter import primitives as prim
-
-    cfg = dataclasses.replace(EVAL_CFG, push_edge_guard=True, max_pushes=3)
     env = ClutterEnv(cfg)
     act = jnp.asarray(prim.push_to_action(0.08, 0.0, 0.0, cfg), jnp.float32)
     policy = jax.jit(lambda obs, r: jnp.broadcast_to(act, (obs.shape[0], 4)))
@@ -433,6 +418,17 @@ def guarded_edge_run():
         env, policy, episodes=2, num_envs=2, seed=3, objects=EDGE_PAIR, track=True
     )
     return env, res
+
+
+@pytest.fixture(scope="module")
+def edge_run():
+    return _edge_pair_episodes(EVAL_CFG)
+
+
+@pytest.fixture(scope="module")
+def guarded_edge_run():
+    """edge_run's layout and push with the edge guard on (3 pushes an episode)."""
+    return _edge_pair_episodes(dataclasses.replace(EVAL_CFG, push_edge_guard=True, max_pushes=3))
 
 
 def test_edge_guard_keeps_the_edge_pair(guarded_edge_run):
