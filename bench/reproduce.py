@@ -1027,6 +1027,8 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                 arr += f", replay moved by up to {a['augment_shift']} px"
             if a.get("direction_head"):
                 arr += ", push direction as an angle"
+            if a.get("push_edge_guard"):
+                arr += ", edge guard on the stroke"
             head = (
                 f"| {label} | {len(names)} | {arr} | {r['worlds']} | "
                 f"{_span([runs[n]['pushes'] for n in names])} | "
