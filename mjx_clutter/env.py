@@ -168,7 +168,7 @@ class ClutterEnv(Env):
         drop_rng = jax.random.fold_in(info["rng"], info["episode_index"])
         episode_index = info["episode_index"] + needs_reset * info["episode_stride"]
 
-        sched, do_push, do_grasp, wants_push = self.decision_schedule(info, action)
+        sched, do_push, do_grasp, wants_push, stroke = self.decision_schedule(info, action)
 
         # Arrangement for a reset step; a reset also starts from clean solver state.
         drop_q, drop_active, drop_pack = scene.reset_arrangement(drop_rng, lay, cfg, self._packs)
@@ -302,7 +302,7 @@ class ClutterEnv(Env):
             "grasp_success": success,
             "push_start": start,
             "push_theta": theta,
-            "push_stroke": prim.push_stroke(start, theta, info["height"], cfg),
+            "push_stroke": stroke,
             "episode_end": done,
             "episode": episode,
         }
@@ -322,8 +322,9 @@ class ClutterEnv(Env):
         on a reset step and the settle steps after it. Chosen per world without a branch.
 
         Returns:
-          (primitives.Schedule, do_push bool[], do_grasp bool[], wants_push bool[]); wants_push
-          is a push that grasp-only mode refused.
+          (primitives.Schedule, do_push bool[], do_grasp bool[], wants_push bool[], stroke f32[]);
+          wants_push is a push that grasp-only mode refused, stroke the push's stroke (m,
+          `primitives.push_stroke`), computed once for the schedule and the step's info.
         """
         cfg = self.cfg
         settling = _settling(info)
@@ -335,16 +336,17 @@ class ClutterEnv(Env):
         do_push = wants_push & ~info["grasp_only"]
         height = info["height"]
         xy, yaw, width_m = grasp_lib.grasp_to_table(g, height.shape[0], cfg.scene.table_size)
+        stroke = prim.push_stroke(*prim.action_to_push(action, cfg), height, cfg)
         sched = prim.select(
             do_push,
-            prim.push_schedule(action, height, cfg),
+            prim.push_schedule(action, height, cfg, stroke),
             prim.select(
                 do_grasp,
                 prim.grasp_schedule(xy, yaw, width_m, self._grasp_depth(g, height), cfg),
                 prim.park_schedule(),
             ),
         )
-        return sched, do_push, do_grasp, wants_push
+        return sched, do_push, do_grasp, wants_push, stroke
 
     # -- helpers --------------------------------------------------------------------------------
     def _initial_info(self, rng: jax.Array, h288: jax.Array, h84: jax.Array) -> dict:

@@ -245,7 +245,7 @@ def picture(fails: list[dict], env_cfg: EnvConfig, px: int = 360):
                 continue
             x0, y0 = b["push_start"]
             th = b["push_theta"]
-            d = b.get("push_stroke", env_cfg.push_distance)
+            d = b["push_stroke"]
             cv2.arrowedLine(
                 img,
                 to_px(x0, y0),

@@ -174,18 +174,22 @@ def push_start_height(action: jax.Array, height: jax.Array, cfg: EnvConfig) -> j
     return _footprint_max(height, start, foot, cfg)
 
 
-def push_schedule(action: jax.Array, height: jax.Array, cfg: EnvConfig) -> Schedule:
+def push_schedule(
+    action: jax.Array, height: jax.Array, cfg: EnvConfig, stroke: jax.Array | None = None
+) -> Schedule:
     """The push for `action` (f32[4]) over the current height map (f32[H, W], m).
 
     The closed gripper arrives above the start point, goes straight down to 1.5 cm above the table
     or onto whatever lies under its footprint (read from the height map, so the descent stops on
     contact with the top of an object), pushes `push_stroke` (`push_distance`, or less near the
-    table's edge) along theta, and lifts.
+    table's edge) along theta, and lifts. `stroke` (f32[], m): that length where the caller
+    already has it.
     """
     start, theta = action_to_push(action, cfg)
     z = jnp.maximum(cfg.push_min_height, push_start_height(action, height, cfg) + 0.001)
     hover = jnp.maximum(cfg.hover_height, z + 0.02)
-    stroke = push_stroke(start, theta, height, cfg)
+    if stroke is None:
+        stroke = push_stroke(start, theta, height, cfg)
     end = start + stroke * jnp.stack([jnp.cos(theta), jnp.sin(theta)])
     # The closing axis (local x) points along the push: the leading finger's face pushes.
     yaw = theta

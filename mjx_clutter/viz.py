@@ -42,9 +42,9 @@ def draw_decision(height: np.ndarray, step: dict, cfg: EnvConfig) -> np.ndarray:
     Args:
       height: f32[H, W] height map (m) before the decision.
       step: dict with is_push, is_grasp, grasp_success, reward, push_start (f32[2], m),
-        push_theta (rad), push_stroke (m; push_distance when absent) and grasp fields center
+        push_theta (rad), push_stroke (m) and grasp fields center
         (px), angle (rad), width (px) of the grasp used.
-      cfg: the environment's config (table size, push distance, finger sizes).
+      cfg: the environment's config (table size, finger sizes).
     Returns:
       BGR uint8 image.
     """
@@ -56,7 +56,7 @@ def draw_decision(height: np.ndarray, step: dict, cfg: EnvConfig) -> np.ndarray:
     if step["is_push"]:
         start = np.asarray(table_to_pixel(np.asarray(step["push_start"]), res, size))
         th = float(step["push_theta"])
-        d = float(step.get("push_stroke", cfg.push_distance))
+        d = float(step["push_stroke"])
         end_xy = np.asarray(step["push_start"]) + d * np.array([np.cos(th), np.sin(th)])
         end = np.asarray(table_to_pixel(end_xy, res, size))
         color = (60, 220, 60) if float(step["reward"]) > 0 else (60, 60, 230)
