@@ -127,6 +127,7 @@ TD3_FLAGS = (
     "augment",
     "augment_shift",
     "direction_head",
+    "critic_patch",
 )
 CPU_DEFAULTS = {"buffer_size": 20_000}  # 20k depth transitions: about 0.56 GB
 
@@ -187,8 +188,9 @@ def configs(args: Args, hyper: dict):
         push_edge_guard=args.push_edge_guard,
     )
     td3_cfg = TD3Config(
-        num_envs=args.num_envs, total_pushes=args.pushes, seed=args.seed, gamma=args.gamma, **hyper
-    )
+        num_envs=args.num_envs, total_pushes=args.pushes, seed=args.seed, gamma=args.gamma,
+        critic_patch_zone=env_cfg.push_zone, **hyper,
+    )  # fmt: skip
     return env_cfg, td3_cfg
 
 

@@ -132,6 +132,9 @@ class Args:
     direction_head: bool = False
     """The actor gives the push direction as an angle and the critics read its cosine and sine
     (all runs; TD3Config.direction_head; off: the paper's tanh of four numbers)."""
+    critic_patch: int = 0
+    """Critics that read only a square of this many pixels around the push, turned into its
+    frame (all runs; TD3Config.critic_patch; 0: the paper's critics)."""
     eval_seed: int = 1000
     """Seed of the evaluation episodes (arrangements and noise)."""
     deadline: float = 1e9
@@ -456,6 +459,7 @@ def main(argv=None) -> int:
         TD3Config(
             action_octaves=args.action_octaves, candidates=args.candidates, augment=args.augment,
             augment_shift=args.augment_shift, direction_head=args.direction_head,
+            critic_patch=args.critic_patch, critic_patch_zone=train_env.push_zone,
         )  # fmt: skip
     except ValueError as e:
         return fail(str(e))
@@ -491,6 +495,8 @@ def main(argv=None) -> int:
             augment=args.augment,
             augment_shift=args.augment_shift,
             direction_head=args.direction_head,
+            critic_patch=args.critic_patch,
+            critic_patch_zone=train_env.push_zone,
             **small,
             **kw,
         )
@@ -1029,6 +1035,8 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                 arr += ", push direction as an angle"
             if a.get("push_edge_guard"):
                 arr += ", edge guard on the stroke"
+            if a.get("critic_patch"):
+                arr += f", critics on a {a['critic_patch']}-px push-frame patch"
             head = (
                 f"| {label} | {len(names)} | {arr} | {r['worlds']} | "
                 f"{_span([runs[n]['pushes'] for n in names])} | "

@@ -414,6 +414,15 @@ class TD3Config:
     of the direction (`networks.Actor`, `primitives.direction_features`). False: the paper's
     tanh of four numbers, whose side (a3's sign) the policy gradient cannot move across 0.
     Needs the 4-number push action."""
+    critic_patch: int = 0
+    """Critics that read only the map around the push, turned into the push's frame: a square
+    of this many policy pixels, a quarter of it behind the start (`networks.PatchCritic`; 40 at
+    84 pixels: 19 cm across). 0: the paper's critics, the whole image and the action's four
+    numbers. Needs image observations with square pixels and the 4-number push action."""
+    critic_patch_zone: float = 0.6
+    """The push zone's side as a fraction of the table's, for `critic_patch` (where an action's
+    start lies on the map); the training and evaluation commands copy `EnvConfig.push_zone`
+    here, and `td3.make_train` refuses a config where the two differ."""
     candidate_pull: float = 10.0
     """Weight of the actor's squared-distance pull toward the best-scored candidate (action
     units; against -Q1), used when `candidates` > 0. At 1 the two pulls balanced between the
@@ -437,6 +446,9 @@ class TD3Config:
         _require(self.candidate_pull >= 0, "candidate_pull", "must be >= 0")
         _require(self.augment in SYMMETRY_GROUPS, "augment", f"must be one of {SYMMETRY_GROUPS}")
         _require(0 <= self.augment_shift <= 16, "augment_shift", "must be in [0, 16] pixels")
+        _require(self.critic_patch == 0 or self.critic_patch >= 16, "critic_patch",
+                 "must be 0 (off) or >= 16 pixels")  # fmt: skip
+        _require(0 < self.critic_patch_zone <= 1, "critic_patch_zone", "must be in (0, 1]")
 
 
 def field_docs(cls: type) -> dict[str, str]:

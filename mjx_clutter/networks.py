@@ -49,6 +49,11 @@ OBS_LAYOUT = {1: "height", 3: "rgb", 4: "rgb+height"}
 """Channel layout of the policy observation per channel count (RGB in [0, 1], height in m)."""
 
 _KERNELS = ((8, 4), (4, 2), (3, 1))  # (kernel side, stride) of conv layers 1, 2, 3 (and later)
+PATCH_KERNELS = ((4, 2), (3, 2), (3, 1))  # the same for the push-frame patch (`PatchCritic`)
+PATCH_CHANNELS = (8, 16, 16)
+PATCH_FILL = -1.0
+"""Preprocessed value of patch points off the table (a block on it reads +0.4), so that a
+patch shows the table's edge."""
 
 
 def preprocess(obs: jnp.ndarray) -> jnp.ndarray:
@@ -159,21 +164,24 @@ def use_patch_conv() -> bool:
 
 
 class Trunk(nn.Module):
-    """Convolutional trunk + Dense(hidden) + SeLU: f32[B, H, W, C] -> f32[B, hidden].
+    """Convolutional trunk + Dense(hidden) + SeLU: f32[..., H, W, C] -> f32[..., hidden].
     `patch_conv`: convolve by `PatchConv` instead of `nn.Conv` (the same parameters);
     `space_to_depth`: the first layer by `SpaceToDepthConv` where the image divides by its
-    stride (the same parameters and function)."""
+    stride (the same parameters and function); `kernels`: (side, stride) of each layer, the
+    last repeated; `scaled`: the input is already `preprocess`ed."""
 
     channels: Sequence[int] = (32, 64, 64)
     hidden: int = 256
     patch_conv: bool = False
     space_to_depth: bool = False
+    kernels: Sequence[tuple[int, int]] = _KERNELS
+    scaled: bool = False
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
-        x = preprocess(obs)
+        x = obs if self.scaled else preprocess(obs)
         for i, ch in enumerate(self.channels):
-            k, s = _KERNELS[min(i, len(_KERNELS) - 1)]
+            k, s = self.kernels[min(i, len(self.kernels) - 1)]
             # Named as nn.Conv names itself, so both read the same parameters.
             regroup = i == 0 and k % s == 0 and x.shape[-3] % s == 0 and x.shape[-2] % s == 0
             if self.patch_conv:
@@ -259,9 +267,90 @@ class Critic(nn.Module):
         return nn.Dense(1)(x)[..., 0]
 
 
+def push_patch(x: jnp.ndarray, action: jnp.ndarray, size: int, zone: float) -> jnp.ndarray:
+    """The map around one push, in the push's own frame.
+
+    The map is resampled (bilinear) on a `size` x `size` grid of its own pixel spacing, turned
+    so that the push heads along +column and its left is up. The start sits at row size // 2,
+    column size // 4 (both on the grid, so the start's own pixel is read): a quarter of the
+    patch lies behind the start and three quarters ahead (84 pixels over the 0.4 m table, size
+    40: 4.8 cm behind, 14.3 cm ahead, 9.5 cm to each side). Points off the map read
+    `PATCH_FILL`. A push at 0 degrees from a pixel centre gives a plain crop of the map.
+
+    Args:
+      x: f32[H, W, C], H == W, the `preprocess`ed map (square pixels over the whole table).
+      action: f32[4] in [-1, 1] (`primitives.action_to_push`).
+      size: the patch side (pixels).
+      zone: the push zone's side as a fraction of the table's (`EnvConfig.push_zone`).
+
+    Returns:
+      f32[size, size, C].
+    """
+    h, w, c = x.shape
+    a = jnp.clip(action.astype(jnp.float32), -1.0, 1.0)
+    # Pixel (i, j) has its centre at table x = (j + 0.5) / W - 0.5, y = 0.5 - (i + 0.5) / H
+    # (in table sides); a start (a1, a2) lies at a * zone / 2 of them.
+    j0 = (a[0] * zone / 2 + 0.5) * w - 0.5
+    i0 = (0.5 - a[1] * zone / 2) * h - 0.5
+    theta = prim.action_direction(a)
+    u = jnp.arange(size, dtype=jnp.float32) - size // 4  # along the push
+    v = size // 2 - jnp.arange(size, dtype=jnp.float32)  # to its left
+    uu, vv = jnp.meshgrid(u, v)  # [rows (v), columns (u)]
+    cos, sin = jnp.cos(theta), jnp.sin(theta)
+    jj = j0 + uu * cos - vv * sin
+    ii = i0 - (uu * sin + vv * cos)  # table +y is image up
+    sample = lambda ch: jax.scipy.ndimage.map_coordinates(  # noqa: E731
+        ch, [ii, jj], order=1, mode="constant", cval=PATCH_FILL
+    )
+    return jnp.stack([sample(x[..., k]) for k in range(c)], axis=-1)
+
+
+class PatchCritic(nn.Module):
+    """One Q network that reads only the map around the push, in the push's frame
+    (`push_patch`): (f32[B, H, W, C], f32[B, A]) -> f32[B], or with f32[B, N, A] -> f32[B, N].
+
+    The patch fixes where and which way the push goes, so the action enters only through it:
+    the same blocks at the same place relative to a push get the same value anywhere on the
+    table and in any direction, which the paper's critic (the whole image, the action as four
+    numbers) has to learn separately for each place and direction. The patch's trunk
+    (`PATCH_KERNELS`, `PATCH_CHANNELS`), BatchNorm of its features (as `Critic`'s state
+    features), then `head_layers` Dense(hidden)-SeLU and Dense(1).
+    """
+
+    size: int = 40
+    zone: float = 0.6
+    channels: Sequence[int] = PATCH_CHANNELS
+    hidden: int = 256
+    bn_momentum: float = 0.99
+    train: bool = False
+    head_layers: int = 2
+    axis_name: str | None = None
+    patch_conv: bool = False
+
+    @nn.compact
+    def __call__(self, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
+        x = preprocess(obs)
+        one = lambda o, a: push_patch(o, a, self.size, self.zone)  # noqa: E731
+        if action.ndim == x.ndim - 1:  # N actions per observation
+            one = jax.vmap(one, in_axes=(None, 0))
+        p = jax.vmap(one)(x, action)
+        s = Trunk(self.channels, self.hidden, self.patch_conv, kernels=PATCH_KERNELS, scaled=True)(
+            p
+        )
+        bn = dict(
+            use_running_average=not self.train, momentum=self.bn_momentum,
+            axis_name=self.axis_name,
+        )  # fmt: skip
+        s = nn.BatchNorm(**bn)(s)
+        for _ in range(self.head_layers):
+            s = nn.selu(nn.Dense(self.hidden)(s))
+        return nn.Dense(1)(s)[..., 0]
+
+
 class TwinCritic(nn.Module):
     """Two independent critics "q1", "q2": (f32[B, H, W, C], f32[B, A]) -> f32[2, B] (Q1, Q2);
-    with actions f32[B, N, A], f32[2, B, N].
+    with actions f32[B, N, A], f32[2, B, N]. `patch` > 0: each is a `PatchCritic` on a patch of
+    that side (`patch_zone`: the push zone's fraction of the table), else the paper's `Critic`.
 
     Two explicit submodules rather than `nn.vmap`: a vmapped convolution becomes a grouped
     convolution, which XLA on CPU ran 4.5x slower (46 vs 10 ms for a gradient, batch 64).
@@ -274,9 +363,20 @@ class TwinCritic(nn.Module):
     octaves: int = 0
     patch_conv: bool = False
     direction_features: bool = False
+    patch: int = 0
+    patch_zone: float = 0.6
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray, train: bool = False) -> jnp.ndarray:
+        if self.patch > 0:
+            return jnp.stack([
+                PatchCritic(
+                    self.patch, self.patch_zone, hidden=self.hidden, bn_momentum=self.bn_momentum,
+                    train=train, axis_name=self.axis_name, patch_conv=self.patch_conv,
+                    name=f"q{i + 1}",
+                )(obs, action)
+                for i in range(2)
+            ])  # fmt: skip
         qs = [
             Critic(
                 self.channels, self.hidden, self.bn_momentum, train,
@@ -301,6 +401,6 @@ def make_networks(
     actor = Actor(channels, cfg.hidden, action_dim, patch_conv, direction_head=head)
     critic = TwinCritic(
         channels, cfg.hidden, cfg.bn_momentum, axis_name, cfg.action_octaves, patch_conv,
-        direction_features=head,
+        direction_features=head, patch=cfg.critic_patch, patch_zone=cfg.critic_patch_zone,
     )  # fmt: skip
     return actor, critic

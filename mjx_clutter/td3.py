@@ -575,6 +575,12 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
         zone_px = env.cfg.push_zone_half / env.cfg.render.table_size * env.cfg.render.policy_res
     else:
         zone_px = 0.0
+    env_zone = getattr(getattr(env, "cfg", None), "push_zone", None)
+    if cfg.critic_patch > 0 and env_zone is not None and env_zone != cfg.critic_patch_zone:
+        raise ValueError(
+            f"make_train: critic_patch_zone {cfg.critic_patch_zone} is not the env's push_zone"
+            f" {env_zone}"
+        )
     if cfg.buffer_size < n_env:
         raise ValueError(f"make_train: buffer_size {cfg.buffer_size} < num_envs {n_env}")
 

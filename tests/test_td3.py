@@ -593,6 +593,117 @@ def test_checkpoint_missing_and_corrupt(tmp_path):
         checkpoint.restore_policy(str(wd), 2)
 
 
+# --------------------------------------------------------------------------- push-frame patch
+
+
+def _pixel_centre(i: int, j: int, res: int, table: float) -> tuple[float, float]:
+    """Table (x, y) in m of pixel (i, j)'s centre (the frame contract of DESIGN.md)."""
+    return -table / 2 + (j + 0.5) * table / res, table / 2 - (i + 0.5) * table / res
+
+
+@pytest.mark.parametrize("dij", [(3, 4), (-4, 3), (0, -5), (4, -3)])
+def test_push_patch_reads_pixels_along_and_beside_the_push(dij):
+    """A push from a pixel centre, along a direction that makes 5 pixel spacings a whole
+    pixel step (3-4-5 triangles and a quarter turn): the patch reads the pixel 5 spacings
+    ahead of the start and the one 5 spacings to its left exactly, from the start and
+    direction `primitives.action_to_push` gives (not `push_patch`'s own formula)."""
+    from mjx_clutter import primitives as prim
+    from mjx_clutter.config import EnvConfig
+
+    env = EnvConfig()
+    res, table, size = 84, env.scene.table_size, 40
+    di, dj = dij  # image rows run along -y
+    i0, j0 = 40, 45
+    theta = np.arctan2(-di, dj)
+    x, y = _pixel_centre(i0, j0, res, table)
+    action = jnp.asarray(prim.push_to_action(x, y, float(theta), env), jnp.float32)
+    start, th = prim.action_to_push(action, env)
+    np.testing.assert_allclose(start, [x, y], atol=1e-6)
+    img = np.zeros((res, res, 1), np.float32)
+    img[i0 + di, j0 + dj] = 1.0  # ahead
+    img[i0 - dj, j0 + di] = 2.0  # to the left: (dx, dy) turned +90 degrees
+    img[i0, j0] = 3.0  # the start
+    p = np.asarray(networks.push_patch(jnp.asarray(img), action, size, env.push_zone))[..., 0]
+    r0, c0 = size // 2, size // 4
+    assert p.shape == (size, size)
+    assert p[r0, c0] == pytest.approx(3.0, abs=1e-5)
+    assert p[r0, c0 + 5] == pytest.approx(1.0, abs=1e-5)
+    assert p[r0 - 5, c0] == pytest.approx(2.0, abs=1e-5)
+    assert np.cos(float(th) - theta) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_push_patch_is_a_plain_crop_at_zero_degrees_and_fills_off_the_table():
+    """At 0 degrees the patch is the map's own pixels (an odd side puts the start on a pixel
+    row of the grid); pushing off the map's east edge, the columns past it read `PATCH_FILL`."""
+    from mjx_clutter import primitives as prim
+    from mjx_clutter.config import EnvConfig
+
+    env = EnvConfig()
+    res, table, size = 84, env.scene.table_size, 41
+    img = np.asarray(_obs(jax.random.PRNGKey(3), 1, 1)[0])
+    i0, j0 = 42, 66  # near the east end of the push zone
+    x, y = _pixel_centre(i0, j0, res, table)
+    action = jnp.asarray(prim.push_to_action(x, y, 0.0, env), jnp.float32)
+    p = np.asarray(networks.push_patch(jnp.asarray(img), action, size, env.push_zone))[..., 0]
+    c0, r0 = size // 4, size // 2
+    cols = res - (j0 - c0)  # patch columns still on the map
+    crop = img[i0 - r0 : i0 - r0 + size, j0 - c0 :, 0]
+    np.testing.assert_allclose(p[:, :cols], crop, atol=1e-6)
+    np.testing.assert_allclose(p[:, cols:], networks.PATCH_FILL, atol=1e-6)
+
+
+def test_patch_critic_gives_the_same_q_on_a_turned_table():
+    """Turning the table by quarter turns (image and action, `symmetry`) leaves the patch
+    critics' Q unchanged: the value depends on the blocks around the push, not on where the
+    table's axes are. The paper's critics do not have this property (checked beside it)."""
+    from mjx_clutter import symmetry
+
+    obs = _obs(jax.random.PRNGKey(0), 4, 1)
+    acts = jax.random.uniform(jax.random.PRNGKey(1), (4, 4), minval=-1, maxval=1)
+    qs = {}
+    for patch in (40, 0):
+        _, critic = networks.make_networks(TD3Config(**SMALL, critic_patch=patch))
+        v = critic.init(jax.random.PRNGKey(2), obs, acts)
+        rows = []
+        for k in range(4):
+            perm = symmetry.pixel_permutation(84, 84, k, False)
+            o = obs.reshape(4, -1, 1)[:, perm].reshape(obs.shape)
+            turn = jax.vmap(symmetry.transform_action, in_axes=(0, None, None))
+            a = turn(acts, jnp.int32(k), jnp.bool_(False))
+            rows.append(critic.apply(v, o, a))
+        qs[patch] = np.stack(rows)
+    for k in range(1, 4):
+        np.testing.assert_allclose(qs[40][k], qs[40][0], atol=1e-4)
+    assert np.abs(qs[0][1:] - qs[0][0]).max() > 1e-3
+
+
+def test_patch_critic_update_trains_and_keeps_shapes():
+    """One jitted TD3 update with patch critics (84x84 depth, candidates 4): finite losses,
+    changed critic and actor parameters of the shapes `create_train_state` made."""
+    cfg = TD3Config(**SMALL, critic_patch=24, candidates=4, batch_size=8, policy_delay=1)
+    ts = td3.create_train_state(cfg, jax.random.PRNGKey(0), (84, 84, 1), 4)
+    b = 8
+    batch = replay.Transition(
+        obs=_obs(jax.random.PRNGKey(1), b, 1),
+        action=jax.random.uniform(jax.random.PRNGKey(2), (b, 4), minval=-1, maxval=1),
+        reward=jnp.linspace(0.0, 1.0, b),
+        next_obs=_obs(jax.random.PRNGKey(3), b, 1),
+        done=jnp.zeros((b,), bool),
+    )
+    ts2, m = jax.jit(td3.make_update(cfg, 4))(ts, batch)
+    assert np.isfinite(float(m["critic_loss"])) and np.isfinite(float(m["actor_loss"]))
+    assert _shapes(ts2.critic_params) == _shapes(ts.critic_params)
+    moved = jax.tree.map(
+        lambda a, c: float(jnp.abs(a - c).max()), ts.critic_params, ts2.critic_params
+    )
+    assert max(jax.tree.leaves(moved)) > 0
+    moved = jax.tree.map(
+        lambda a, c: float(jnp.abs(a - c).max()), ts.actor_params, ts2.actor_params
+    )
+    assert max(jax.tree.leaves(moved)) > 0
+    assert "Trunk_0" in ts.critic_params["q1"]  # the patch trunk, not the paper's critic
+
+
 # --------------------------------------------------------------------------- candidates
 
 
