@@ -384,3 +384,32 @@ def test_push_window_bad_input_exits_2(capsys, bench_script, tmp_path, argv, wor
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and len(err) == 1 and word in err[0]
     assert not (tmp_path / "w").exists()
+
+
+@pytest.mark.parametrize(
+    "argv, word",
+    [
+        (["--updates", "0"], "--updates"),
+        (["--augment", "spin"], "--augment"),
+        (["--critic-patch", "8"], "critic_patch"),
+        (["--top", "300", "--test-pushes", "256"], "--top"),
+    ],
+)
+def test_critic_probe_bad_input_exits_2(capsys, bench_script, tmp_path, argv, word):
+    """bench/critic_probe.py: a bad count, group or patch exits 2 with one line, writing
+    nothing."""
+    cp = bench_script("critic_probe")
+    assert cp.main([*argv, "--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and word in err[0]
+    assert not (tmp_path / "c").exists()
+
+
+def test_critic_probe_auc_by_hand(bench_script):
+    """The AUC it reports: the share of (positive, negative) pairs the score orders right, ties
+    half (counted by hand), NaN without both classes."""
+    cp = bench_script("critic_probe")
+    s = np.array([0.9, 0.8, 0.3, 0.1])
+    assert cp.auc(s, np.array([True, False, True, False])) == 0.75  # 3 of 4 pairs
+    assert cp.auc(np.array([1.0, 1.0]), np.array([True, False])) == 0.5
+    assert np.isnan(cp.auc(s, np.zeros(4, bool)))
