@@ -287,6 +287,8 @@ def push_patch(x: jnp.ndarray, action: jnp.ndarray, size: int, zone: float) -> j
       f32[size, size, C].
     """
     h, w, c = x.shape
+    if h != w:
+        raise ValueError(f"push_patch: needs a square map of square pixels, got {h} x {w}")
     a = jnp.clip(action.astype(jnp.float32), -1.0, 1.0)
     # Pixel (i, j) has its centre at table x = (j + 0.5) / W - 0.5, y = 0.5 - (i + 0.5) / H
     # (in table sides); a start (a1, a2) lies at a * zone / 2 of them.
@@ -398,6 +400,8 @@ def make_networks(
     head = cfg.direction_head
     if head and action_dim != 4:
         raise ValueError(f"direction_head needs the 4-number push action, not {action_dim}")
+    if cfg.critic_patch and action_dim != 4:
+        raise ValueError(f"critic_patch needs the 4-number push action, not {action_dim}")
     actor = Actor(channels, cfg.hidden, action_dim, patch_conv, direction_head=head)
     critic = TwinCritic(
         channels, cfg.hidden, cfg.bn_momentum, axis_name, cfg.action_octaves, patch_conv,

@@ -650,6 +650,10 @@ def test_push_patch_is_a_plain_crop_at_zero_degrees_and_fills_off_the_table():
     crop = img[i0 - r0 : i0 - r0 + size, j0 - c0 :, 0]
     np.testing.assert_allclose(p[:, :cols], crop, atol=1e-6)
     np.testing.assert_allclose(p[:, cols:], networks.PATCH_FILL, atol=1e-6)
+    with pytest.raises(ValueError, match="square"):
+        networks.push_patch(jnp.zeros((84, 80, 1)), action, size, env.push_zone)
+    with pytest.raises(ValueError, match="critic_patch"):
+        networks.make_networks(TD3Config(critic_patch=40), action_dim=2)
 
 
 def test_patch_critic_gives_the_same_q_on_a_turned_table():
