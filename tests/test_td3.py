@@ -596,6 +596,9 @@ def test_checkpoint_missing_and_corrupt(tmp_path):
 # --------------------------------------------------------------------------- push-frame patch
 
 
+_patch = jax.jit(networks.push_patch, static_argnums=(2, 3))  # one compile per patch side
+
+
 def _pixel_centre(i: int, j: int, res: int, table: float) -> tuple[float, float]:
     """Table (x, y) in m of pixel (i, j)'s centre (the frame contract of DESIGN.md)."""
     return -table / 2 + (j + 0.5) * table / res, table / 2 - (i + 0.5) * table / res
@@ -623,7 +626,7 @@ def test_push_patch_reads_pixels_along_and_beside_the_push(dij):
     img[i0 + di, j0 + dj] = 1.0  # ahead
     img[i0 - dj, j0 + di] = 2.0  # to the left: (dx, dy) turned +90 degrees
     img[i0, j0] = 3.0  # the start
-    p = np.asarray(networks.push_patch(jnp.asarray(img), action, size, env.push_zone))[..., 0]
+    p = np.asarray(_patch(jnp.asarray(img), action, size, env.push_zone))[..., 0]
     r0, c0 = size // 2, size // 4
     assert p.shape == (size, size)
     assert p[r0, c0] == pytest.approx(3.0, abs=1e-5)
@@ -644,7 +647,7 @@ def test_push_patch_is_a_plain_crop_at_zero_degrees_and_fills_off_the_table():
     i0, j0 = 42, 66  # near the east end of the push zone
     x, y = _pixel_centre(i0, j0, res, table)
     action = jnp.asarray(prim.push_to_action(x, y, 0.0, env), jnp.float32)
-    p = np.asarray(networks.push_patch(jnp.asarray(img), action, size, env.push_zone))[..., 0]
+    p = np.asarray(_patch(jnp.asarray(img), action, size, env.push_zone))[..., 0]
     c0, r0 = size // 4, size // 2
     cols = res - (j0 - c0)  # patch columns still on the map
     crop = img[i0 - r0 : i0 - r0 + size, j0 - c0 :, 0]
@@ -667,14 +670,15 @@ def test_patch_critic_gives_the_same_q_on_a_turned_table():
     qs = {}
     for patch in (40, 0):
         _, critic = networks.make_networks(TD3Config(**SMALL, critic_patch=patch))
-        v = critic.init(jax.random.PRNGKey(2), obs, acts)
+        v = jax.jit(critic.init)(jax.random.PRNGKey(2), obs, acts)
+        q_fn = jax.jit(critic.apply)
         rows = []
         for k in range(4):
             perm = symmetry.pixel_permutation(84, 84, k, False)
             o = obs.reshape(4, -1, 1)[:, perm].reshape(obs.shape)
             turn = jax.vmap(symmetry.transform_action, in_axes=(0, None, None))
             a = turn(acts, jnp.int32(k), jnp.bool_(False))
-            rows.append(critic.apply(v, o, a))
+            rows.append(q_fn(v, o, a))
         qs[patch] = np.stack(rows)
     for k in range(1, 4):
         np.testing.assert_allclose(qs[40][k], qs[40][0], atol=1e-4)
