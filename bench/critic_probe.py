@@ -114,19 +114,14 @@ def auc(score: np.ndarray, positive: np.ndarray) -> float:
 
 
 def _first_images(env, world_objects: list, seed: int):
-    """Settled first states of worlds built from `world_objects` (one arrangement or None each:
-    the env's own reset), and which need a push (no grasp on the image, a block on the
-    table)."""
+    """`evaluate.settled_worlds` of `world_objects` (one arrangement or None each: the env's
+    own reset), keyed from `seed`: (state, need)."""
     import jax
 
     from mjx_clutter import evaluate
 
     keys = jax.random.split(jax.random.PRNGKey(seed), len(world_objects))
-    st = evaluate.init_worlds(env, keys, world_objects)
-    for _ in range(env.cfg.settle_decisions):  # the reset step and the settle after it
-        st = evaluate._step_fn(env)(st, np.zeros((len(world_objects), 4), np.float32))
-    need = ~np.asarray(st.info["grasp"].found) & np.asarray(st.info["active"]).any(axis=1)
-    return st, need
+    return evaluate.settled_worlds(env, keys, world_objects)
 
 
 def _push_rows(env, st, rows: np.ndarray, per: int, rng: np.random.Generator, chunk: int = 256):

@@ -155,15 +155,14 @@ def _scenes(env_cfg, n: int, seed: int):
         # A bank of n packs is enough for n scenes (the default bank holds 1024).
         env = ClutterEnv(dataclasses.replace(env_cfg, pack_fraction=frac, pack_bank=n))
         keys = jax.random.split(jax.random.PRNGKey(seed + (0 if frac else 1)), n)
-        st = evaluate.init_worlds(env, keys, [None] * n)
+        # Through the settle decisions too (2 with 80-step decisions), as evaluation does.
+        st, need = evaluate.settled_worlds(env, keys, [None] * n)
         step = evaluate._step_fn(env)
-        st = step(st, np.zeros((n, 4), np.float32))
-        found = np.asarray(st.info["grasp"].found)
         pos = np.asarray(
             jax.vmap(lambda d, lay=env.layout: block_positions(d, lay))(st.pipeline_state)
         )
         active = np.asarray(st.info["active"])
-        rows = np.flatnonzero(~found & active.any(axis=1))
+        rows = np.flatnonzero(need)
         for i in rows:
             out.append((np.asarray(st.obs[i]), np.asarray(st.info["h84"][i]),
                         pos[i, active[i], :2], kind))  # fmt: skip

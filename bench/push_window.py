@@ -86,9 +86,7 @@ def first_pushes(env, layout: list[dict], actions, batch: int, progress=None):
 
     step = evaluate._step_fn(env)
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
-    s0 = jax.vmap(lambda k: env.init_state(k, layout))(keys)
-    for _ in range(env.cfg.settle_decisions):
-        s0 = step(s0, jnp.zeros((batch, 4)))  # the reset and its settle decisions
+    s0, _ = evaluate.settled_worlds(env, keys, [layout] * batch)
     out = {"reward": [], "lost": [], "is_push": []}
     n = len(actions)
     for i in range(0, n, batch):

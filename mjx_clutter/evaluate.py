@@ -263,6 +263,25 @@ def init_worlds(env: ClutterEnv, keys: jax.Array, world_objects: list, grasp_onl
     return jax.tree.map(lambda x: x[inv], state)
 
 
+def settled_worlds(env: ClutterEnv, keys: jax.Array, world_objects: list):
+    """`init_worlds` stepped through the reset and its settle decisions (`settle_decisions`
+    zero-action steps of the evaluation's compiled step): the states whose images a policy sees
+    first, as in `run_episodes`.
+
+    Args:
+      keys: [N] PRNG keys; world_objects: N arrangements or None each (the env's random reset).
+    Returns:
+      (state with leading axis N, need bool[N]: no grasp on the image and a block on the table,
+      so the first decision is a push).
+    """
+    state = init_worlds(env, keys, world_objects)
+    step = _step_fn(env)
+    for _ in range(env.cfg.settle_decisions):
+        state = step(state, jnp.zeros((len(world_objects), 4), jnp.float32))
+    need = ~np.asarray(state.info["grasp"].found) & np.asarray(state.info["active"]).any(axis=1)
+    return state, need
+
+
 def stacked_policy(act: Callable, params_r, noise_std: float) -> Callable:
     """One policy over worlds grouped by run: worlds [r * W, (r + 1) * W) act with params of
     run r (`params_r`: a pytree with a leading axis R), in one jitted call.

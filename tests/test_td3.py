@@ -752,7 +752,9 @@ def test_best_candidate_by_hand():
     np.testing.assert_array_equal(kept, fixed[:, 0])
 
 
-CANDIDATE_INTERVALS = 40
+# The actor reached the narrow cone (reward > 0.99) between intervals 24 and 28 of this seed and
+# stayed there to 40; 32 keeps a margin.
+CANDIDATE_INTERVALS = 32
 
 
 @pytest.fixture(scope="module")
