@@ -190,6 +190,25 @@ def test_episode_arrangements_follow_the_seed_alone(baseline_runs):
     assert len(set(want)) > 1  # the seed draws different arrangements
 
 
+def test_settled_worlds_are_at_rest_and_say_which_need_a_push(baseline_runs):
+    """evaluate.settled_worlds (the probes' first states): past the reset and its settle
+    decisions, every placed block rests on the table (centre 2 cm up, as the 4 cm blocks are
+    tall), and a push is needed where no grasp exists: not beside OBJECTS' lone cube, but on
+    EDGE_PAIR's two long blocks side by side (8 x 8 cm, wider than the 6 cm opening)."""
+    from mjx_clutter.primitives import block_positions
+
+    env = ClutterEnv(EVAL_CFG)  # evaluation's compiled step, which baseline_runs built
+    keys = jax.random.split(jax.random.PRNGKey(7), 2)
+    st, need = evaluate.settled_worlds(env, keys, [OBJECTS, EDGE_PAIR])
+    assert need.tolist() == [False, True]
+    assert np.all(np.asarray(st.info["settle_left"]) == 0)
+    assert not np.asarray(st.info["needs_reset"]).any()
+    pos = np.asarray(jax.vmap(lambda d: block_positions(d, env.layout))(st.pipeline_state))
+    active = np.asarray(st.info["active"])
+    assert active.sum(1).tolist() == [3, 2]
+    np.testing.assert_allclose(pos[active][:, 2], 0.02, atol=0.002)
+
+
 def test_cleared_without_push_is_the_grasp_only_completion(baseline_runs):
     """On the same episodes, random pushes and no pushes go alike until the first push: an
     episode is cleared by grasp-only exactly when the pushing run cleared it without a push."""
