@@ -146,10 +146,7 @@ def run_episodes(
         world_episodes = list(range(num_envs))
     elif world_objects is None or len(world_episodes) != num_envs:
         raise ValueError("run_episodes: world_episodes needs world_objects, one index a world")
-    info = dict(state.info)
-    info["episode_index"] = jnp.asarray(world_episodes, dtype=jnp.int32)
-    info["episode_stride"] = jnp.full(num_envs, num_envs, jnp.int32)
-    state = state.replace(info=info)
+    state = _number_episodes(state, world_episodes)
     k_rec = min(record, num_envs)
     step = _step_fn(env)
     random_actions = jax.jit(
@@ -263,6 +260,16 @@ def init_worlds(env: ClutterEnv, keys: jax.Array, world_objects: list, grasp_onl
     return jax.tree.map(lambda x: x[inv], state)
 
 
+def _number_episodes(state, world_episodes) -> object:
+    """`state` with the episode numbering `env.step` reads at a reset: world i runs episode
+    world_episodes[i] first, then every N-th after it (N worlds)."""
+    n = len(world_episodes)
+    info = dict(state.info)
+    info["episode_index"] = jnp.asarray(list(world_episodes), dtype=jnp.int32)
+    info["episode_stride"] = jnp.full(n, n, jnp.int32)
+    return state.replace(info=info)
+
+
 def settled_worlds(env: ClutterEnv, keys: jax.Array, world_objects: list):
     """`init_worlds` stepped through the reset and its settle decisions (`settle_decisions`
     zero-action steps of the evaluation's compiled step): the states whose images a policy sees
@@ -274,10 +281,15 @@ def settled_worlds(env: ClutterEnv, keys: jax.Array, world_objects: list):
       (state with leading axis N, need bool[N]: no grasp on the image and a block on the table,
       so the first decision is a push).
     """
-    state = init_worlds(env, keys, world_objects)
+    # Numbered and committed to the device as in run_episodes, so that both share one
+    # compiled step (a jitted call's cache tells committed inputs from uncommitted ones).
+    dev = jax.devices()[0]
+    state = _number_episodes(init_worlds(env, keys, world_objects), range(len(world_objects)))
+    state = jax.device_put(state, dev)
     step = _step_fn(env)
+    zeros = jax.device_put(jnp.zeros((len(world_objects), 4), jnp.float32), dev)
     for _ in range(env.cfg.settle_decisions):
-        state = step(state, jnp.zeros((len(world_objects), 4), jnp.float32))
+        state = step(state, zeros)
     need = ~np.asarray(state.info["grasp"].found) & np.asarray(state.info["active"]).any(axis=1)
     return state, need
 
