@@ -79,7 +79,6 @@ def first_pushes(env, layout: list[dict], actions, batch: int, progress=None):
     """Reward and blocks lost of one push per action (f32[N, 4]) from the settled `layout`:
     (reward f32[N], lost i32[N], is_push bool[N]). One compiled step serves every call."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from mjx_clutter import evaluate
@@ -93,7 +92,7 @@ def first_pushes(env, layout: list[dict], actions, batch: int, progress=None):
         a = np.zeros((batch, 4), np.float32)
         chunk = np.asarray(actions[i : i + batch], np.float32)
         a[: len(chunk)] = chunk
-        s = step(s0, jnp.asarray(a))
+        s = step(s0, jax.device_put(a, jax.devices()[0]))  # committed, as settled_worlds steps
         for key, v in (
             ("reward", s.reward),
             ("lost", s.info["lost"]),
