@@ -139,7 +139,7 @@ def _push_rows(env, st, rows: np.ndarray, per: int, rng: np.random.Generator, ch
         idx = src[a : a + chunk]
         pad = np.concatenate([idx, np.repeat(idx[-1:], chunk - len(idx))])  # one compile
         act = np.concatenate([acts[a : a + chunk], np.zeros((chunk - len(idx), 4), np.float32)])
-        nxt = step(jax.tree.map(lambda x, i=pad: x[i], st), jax.device_put(act, jax.devices()[0]))
+        nxt = step(jax.tree.map(lambda x, i=pad: x[i], st), act)
         if not np.asarray(nxt.info["is_push"])[: len(idx)].all():
             raise RuntimeError("critic_probe: a scene that needed a push did not push")
         rewards.append(np.asarray(nxt.reward)[: len(idx)])

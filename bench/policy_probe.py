@@ -177,7 +177,7 @@ def _scenes(env_cfg, n: int, seed: int):
         for step, st, rows in batches:
             a = np.zeros((n, 4), np.float32)
             a[rows] = actions[at : at + len(rows)]
-            nxt = step(st, jax.device_put(a, jax.devices()[0]))
+            nxt = step(st, a)
             if not np.asarray(nxt.info["is_push"])[rows].all():
                 raise RuntimeError("policy_probe: a scene that needed a push did not push")
             rewards.append(np.asarray(nxt.reward)[rows])

@@ -92,7 +92,7 @@ def first_pushes(env, layout: list[dict], actions, batch: int, progress=None):
         a = np.zeros((batch, 4), np.float32)
         chunk = np.asarray(actions[i : i + batch], np.float32)
         a[: len(chunk)] = chunk
-        s = step(s0, jax.device_put(a, jax.devices()[0]))  # committed, as settled_worlds steps
+        s = step(s0, a)
         for key, v in (
             ("reward", s.reward),
             ("lost", s.info["lost"]),

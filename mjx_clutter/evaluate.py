@@ -159,11 +159,9 @@ def run_episodes(
     qadr = jnp.asarray(env.layout.block_qadr)[:, None] + jnp.arange(scene.BLOCK_NQ)
     attempts = 0
     rng = policy_rng
-    # The step's inputs committed to one device: a fresh state and an action from another jitted
-    # call differ in that, and each mix of committed and uncommitted arguments is another
-    # compile of the whole step.
-    dev = jax.devices()[0]
-    state = jax.device_put(state, dev)
+    # Committed like every state the step returns, so that the policy's jitted call sees one
+    # kind of observation (the step commits its own inputs, `_step_fn`).
+    state = jax.device_put(state, jax.devices()[0])
 
     def keep(rec):  # host copies of a step's tracked arrays
         for k, v in jax.device_get(rec).items():
@@ -179,7 +177,7 @@ def run_episodes(
         rng, r = jax.random.split(rng)
         action = random_actions(r) if policy is None else policy(state.obs, r)
         prev = state
-        state = step(state, jax.device_put(action, dev))
+        state = step(state, action)
         info = state.info
         end, episode = jax.device_get((info["episode_end"], info["episode"]))
         for w in np.nonzero(end)[0]:
@@ -281,15 +279,11 @@ def settled_worlds(env: ClutterEnv, keys: jax.Array, world_objects: list):
       (state with leading axis N, need bool[N]: no grasp on the image and a block on the table,
       so the first decision is a push).
     """
-    # Numbered and committed to the device as in run_episodes, so that both share one
-    # compiled step (a jitted call's cache tells committed inputs from uncommitted ones).
-    dev = jax.devices()[0]
+    # Numbered as in run_episodes, so that both share one compiled step.
     state = _number_episodes(init_worlds(env, keys, world_objects), range(len(world_objects)))
-    state = jax.device_put(state, dev)
     step = _step_fn(env)
-    zeros = jax.device_put(jnp.zeros((len(world_objects), 4), jnp.float32), dev)
     for _ in range(env.cfg.settle_decisions):
-        state = step(state, zeros)
+        state = step(state, jnp.zeros((len(world_objects), 4), jnp.float32))
     need = ~np.asarray(state.info["grasp"].found) & np.asarray(state.info["active"]).any(axis=1)
     return state, need
 
@@ -342,7 +336,17 @@ def _step_fn(env: ClutterEnv):
     the state, so envs of equal config share one traced and compiled step."""
     key = (type(env), env.cfg)
     if key not in _STEPS:
-        _STEPS[key] = jax.jit(jax.vmap(env.step))
+        jitted = jax.jit(jax.vmap(env.step))
+        dev = jax.devices()[0]
+
+        def step(state, action):
+            # Inputs committed to one device whatever the caller passes (a fresh state, numpy
+            # actions, another jitted call's output): each mix of committed and uncommitted
+            # arguments is another compile of the whole step.
+            return jitted(*jax.device_put((state, action), dev))
+
+        step._cache_size = jitted._cache_size  # the traces so far (trace-count tests)
+        _STEPS[key] = step
     return _STEPS[key]
 
 
