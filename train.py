@@ -81,6 +81,10 @@ class Args:
     lost_push_reward: float = EnvConfig.lost_push_reward
     """Reward of a push that knocks a block off the table: 0 by default, the reward of a push
     that moves nothing; below 0 it is worse, as a lost block fails the episode."""
+    strand_push_reward: float = EnvConfig.strand_push_reward
+    """Reward of a push that freed no grasp and left more blocks beyond the push zone (where no
+    push start lies behind them) than it found there, in place of the 0.5 of a push that
+    changed the image: 0.5 by default (the paper's rule); lower teaches that it strands them."""
     decision_steps: int = EnvConfig.decision_steps
     """Physics steps of one decision, a push or a grasp (5 ms each); the primitives keep their
     waypoints at the same fractions of it. Fewer is faster; a fresh drop still needs
@@ -183,6 +187,7 @@ def configs(args: Args, hyper: dict):
         drop_region_min=args.drop_region_min,
         pack_fraction=args.pack_fraction,
         lost_push_reward=args.lost_push_reward,
+        strand_push_reward=args.strand_push_reward,
         decision_steps=args.decision_steps,
         settle_decisions=args.settle_decisions,
         push_edge_guard=args.push_edge_guard,

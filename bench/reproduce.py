@@ -104,6 +104,10 @@ class Args:
     train_lost_push_reward: float = EnvConfig.lost_push_reward
     """Training reward of a push that knocks a block off the table (below 0: worse than a push
     that moves nothing); evaluation's reward per step always uses EnvConfig's."""
+    train_strand_push_reward: float = EnvConfig.strand_push_reward
+    """Training reward of a push that freed no grasp and left more blocks beyond the push zone
+    than it found there, in place of 0.5 for a changed image (0.5: the paper's rule);
+    evaluation's always uses EnvConfig's."""
     decision_steps: int = EnvConfig.decision_steps
     """Physics steps of one decision in training and in the runs' evaluation (5 ms each); the
     baselines and Table I keep EnvConfig's. Fewer is faster; a fresh drop still needs
@@ -452,6 +456,7 @@ def main(argv=None) -> int:
             drop_region_min=args.train_drop_region_min,
             pack_fraction=args.train_pack_fraction,
             lost_push_reward=args.train_lost_push_reward,
+            strand_push_reward=args.train_strand_push_reward,
             decision_steps=args.decision_steps,
             settle_decisions=args.settle_decisions,
             push_edge_guard=args.push_edge_guard,
@@ -1019,6 +1024,9 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             )
             if a.get("train_lost_push_reward"):
                 arr += f", lost-block push reward {a['train_lost_push_reward']:g}"
+            strand = a.get("train_strand_push_reward", EnvConfig.strand_push_reward)
+            if strand != EnvConfig.strand_push_reward:
+                arr += f", stranding push reward {strand:g}"
             n_steps, n_settle = _decision_length(a)
             if n_steps != FORMER_DECISION[0]:
                 arr += f", {n_steps}-step decisions (settle {n_settle})"

@@ -284,6 +284,12 @@ class EnvConfig:
     """Reward of a push that knocks a block off the table, in place of the paper's rule (whose
     image-change term would pay 0.5 for it): a lost block makes the episode uncleared. The paper
     only says that start points are limited so as not to push objects off the table."""
+    strand_push_reward: float = 0.5
+    """Reward of a push that changed the image, freed no grasp, and left more blocks beyond the
+    push zone than it found there, in place of the change term's 0.5 (the paper's rule, the
+    default). No push start lies behind a block beyond the zone, so a push can only move it
+    along the edge or further out: a pair stranded there is the paper's "double objects"
+    failure. Below 0.5 the critic learns that stranding is worse than other changes."""
     max_pushes: int = 15
     """An episode ends after this many pushes."""
     max_failed_grasps: int = 2
@@ -318,7 +324,8 @@ class EnvConfig:
             "must be in (0, drop_region]",
         )
         _require(0 <= self.pack_fraction <= 1, "pack_fraction", "must be in [0, 1]")
-        _require(-1 <= self.lost_push_reward <= 1, "lost_push_reward", "must be in [-1, 1]")
+        for name in ("lost_push_reward", "strand_push_reward"):
+            _require(-1 <= getattr(self, name) <= 1, name, "must be in [-1, 1]")
         _require(self.pack_bank >= 1, "pack_bank", "must be >= 1")
         _require(
             abs(self.render.table_size - self.scene.table_size) < 1e-9,

@@ -17,11 +17,14 @@ else 0.
 
 A block is removed when a grasp lifts it above `lift_success_height`; it is lost when its centre
 leaves the table top (pushed or knocked off); both are parked. A push that loses a block earns
-`lost_push_reward` (0) instead. A block that falls off while a fresh drop settles was never in
-play: the episode's `n_blocks` counts the blocks on the table after the settle. An episode ends
-when no block is left on the table, after `max_pushes` pushes, after `max_decisions` decisions, or
-when the world's state became invalid (non-finite, a block far outside the workspace, exploding
-speed), which is counted in the episode's metrics and answered by the usual reset.
+`lost_push_reward` (0) instead; one that freed no grasp and left more blocks beyond the push zone
+(where no push start lies behind them) than it found there earns `strand_push_reward` in place
+of the change term's 0.5 (the default, the paper's rule). A block that falls off while a fresh
+drop settles was never in play: the episode's `n_blocks` counts the blocks on the table after
+the settle. An episode ends when no block is left on the table, after `max_pushes` pushes, after
+`max_decisions` decisions, or when the world's state became invalid (non-finite, a block far
+outside the workspace, exploding speed), which is counted in the episode's metrics and answered
+by the usual reset.
 """
 
 from __future__ import annotations
@@ -183,6 +186,8 @@ class ClutterEnv(Env):
         data = data.replace(qpos=jnp.where(needs_reset, data.qpos.at[qadr].set(drop_q), data.qpos))
         active = jnp.where(needs_reset, drop_active, info["active"])
 
+        # Blocks beyond the push zone before the push (a reset step pushes nothing: unused there).
+        beyond_before = jnp.sum(info["active"] & self._beyond_zone(state.pipeline_state))
         data, _ = prim.rollout(self.mjx_model, data, sched, ~active, lay, cfg.decision_steps)
 
         # Outcomes: lifted blocks are removed, blocks off the table lost; both are parked.
@@ -208,9 +213,13 @@ class ClutterEnv(Env):
         changed = jnp.mean(jnp.abs(h84 - info["h84"]) > cfg.change_threshold)
         # Strongly typed f32 (Python-float branches alone give a weak type): the state a step
         # returns must have the avals of the one it got, or the next call traces it again.
+        stranded = jnp.sum(active & self._beyond_zone(data)) > beyond_before
+        change_reward = jnp.where(stranded, cfg.strand_push_reward, 0.5)
         reward = jnp.where(
             do_push,
-            jnp.where(new_g.found, 1.0, jnp.where(changed > cfg.change_fraction, 0.5, 0.0)),
+            jnp.where(
+                new_g.found, 1.0, jnp.where(changed > cfg.change_fraction, change_reward, 0.0)
+            ),
             0.0,
         ).astype(jnp.float32)
         # A push that knocks a block off the table has changed the image, but it has lost the
@@ -406,6 +415,12 @@ class ClutterEnv(Env):
             jnp.maximum(top - self.cfg.grasp_depth, jnp.max(ends) + 0.003),
             self.cfg.grasp_min_height,
         )
+
+    def _beyond_zone(self, data: mjx.Data) -> jax.Array:
+        """bool[n_blocks]: the block's centre lies beyond the push zone (outside the centred
+        square of side `push_zone * table_size`, as failures.py counts them)."""
+        pos = prim.block_positions(data, self.layout)
+        return jnp.max(jnp.abs(pos[:, :2]), axis=1) > self.cfg.push_zone_half
 
     def _images(self, data: mjx.Data):
         rc = self.cfg.render

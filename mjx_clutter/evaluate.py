@@ -315,9 +315,9 @@ _STEPS: dict = {}
 
 def protocol_config(cfg: EnvConfig, drop_region_min: float | None = None) -> EnvConfig:
     """`cfg` with the evaluation protocol's random drops (EnvConfig's drop square, no random
-    packs) unless `drop_region_min` (m) is given, and its lost-push reward: a policy trained on
-    other drops, on packs or with another penalty is scored on the same arrangements and
-    rewards as every other policy."""
+    packs) unless `drop_region_min` (m) is given, and its lost- and strand-push rewards: a
+    policy trained on other drops, on packs or with other penalties is scored on the same
+    arrangements and rewards as every other policy."""
     base = EnvConfig()
     if drop_region_min is None:
         drop_region_min = base.drop_region_min
@@ -326,6 +326,7 @@ def protocol_config(cfg: EnvConfig, drop_region_min: float | None = None) -> Env
         drop_region_min=drop_region_min,
         pack_fraction=0.0,
         lost_push_reward=base.lost_push_reward,
+        strand_push_reward=base.strand_push_reward,
     )
 
 

@@ -35,7 +35,8 @@ class CountingEnv(ClutterEnv):
 def sim():
     # Random resets place packs (pack_fraction 1): every other test fixes its worlds' layouts,
     # which the packs leave alone, and the pack test then shares this one compiled step.
-    env = CountingEnv(EnvConfig(pack_fraction=1.0, pack_bank=4))
+    # strand_push_reward off its default (0.5, the change term's) so the stranding test sees it.
+    env = CountingEnv(EnvConfig(pack_fraction=1.0, pack_bank=4, strand_push_reward=-0.25))
     wrapped = VmapWrapper(EpisodeWrapper(env, episode_length=1000, action_repeat=1))
     jitted = jax.jit(wrapped.step)
     dev = jax.devices()[0]
@@ -115,6 +116,40 @@ def test_grasps_rewards_and_clearing(sim):
     assert not np_(s.info["is_push"])[:2].any()  # worlds 0, 1 take their reset step
     assert np_(s.info["is_grasp"])[2]  # the split-off block is grasped
     assert np_(s.info["is_push"])[3] and np_(s.reward)[3] == 0.0
+
+
+def test_a_push_that_strands_blocks_beyond_the_push_zone_earns_strand_push_reward(sim):
+    """The same shove of a side-by-side pair along +y (it stays one piece, no grasp on it)
+    earns 0.5 where the pair stays inside the push zone (|y| <= 12 cm) and
+    strand_push_reward where it carries a block beyond it; a push that frees a grasp beyond the
+    zone still earns 1, and one beyond the zone that strands nothing new earns 0.5."""
+    env, step, init = sim
+    zone = env.cfg.push_zone_half
+    pair = lambda y, x=0.0: [LONG(x, y - LONG_GAP / 2), LONG(x, y + LONG_GAP / 2)]  # noqa: E731
+    # World 3: a pair already beyond the zone (x 15 cm).
+    s = init([pair(0.0), pair(0.04), pair(0.04, x=0.06), pair(0.0, x=0.15)])
+    s = step(s, jnp.zeros((N, 4)))
+    lower_face = lambda y: y - LONG_GAP / 2 - 0.02  # noqa: E731
+    start = lambda y: (lower_face(y) - 0.014) / zone  # noqa: E731
+    actions = jnp.array(
+        [
+            [0.0, start(0.0), -0.5, -1.0],  # the pair moves, stays inside: 0.5
+            [0.0, start(0.04), -0.5, -1.0],  # its upper block ends beyond the zone
+            # slide the upper block out along +x, beyond the zone, from 6 cm left of its centre:
+            # a grasp appears on it (1)
+            [0.0, (0.04 + LONG_GAP / 2) / zone, 0.5, 0.0],
+            # shove that pair along +y from the zone's edge: it moves, stays beyond, nothing new
+            [1.0, start(0.0), -0.5, -1.0],
+        ]
+    )
+    s = step(s, actions)
+    i = s.info
+    pos = np_(jax.vmap(prim.block_positions, (0, None))(s.pipeline_state, env.layout))[..., :2]
+    beyond = (np.abs(pos).max(-1) > zone) & np_(i["active"])
+    assert np_(i["is_push"]).all() and np_(i["lost"]).tolist() == [0] * N, pos
+    assert beyond.sum(-1).tolist() == [0, 1, 1, 2], pos
+    assert np_(i["grasp"].found).tolist() == [False, False, True, False]
+    assert np_(s.reward).tolist() == [0.5, env.cfg.strand_push_reward, 1.0, 0.5]
 
 
 def test_rules_failures_push_limit_and_invalid_state(sim):
