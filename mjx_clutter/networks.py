@@ -225,6 +225,20 @@ class Actor(nn.Module):
         )
 
 
+def _batch_norm(train: bool, momentum: float, axis_name: str | None) -> nn.BatchNorm:
+    """The critics' BatchNorm: batch statistics when `train` (over `axis_name` too), else the
+    running averages."""
+    return nn.BatchNorm(use_running_average=not train, momentum=momentum, axis_name=axis_name)
+
+
+def _q_head(x: jnp.ndarray, hidden: int, layers: int) -> jnp.ndarray:
+    """f32[..., F] -> f32[...]: `layers` Dense(hidden)-SeLU, then Dense(1). Called inside a
+    critic's compact `__call__`, so its layers are the critic's own (same names as inline)."""
+    for _ in range(layers):
+        x = nn.selu(nn.Dense(hidden)(x))
+    return nn.Dense(1)(x)[..., 0]
+
+
 class Critic(nn.Module):
     """One Q network: (f32[B, H, W, C], f32[B, A]) -> f32[B], or (f32[B, H, W, C],
     f32[B, N, A]) -> f32[B, N] for N actions per observation (the trunk runs once per image).
@@ -253,18 +267,12 @@ class Critic(nn.Module):
         if self.direction_features:
             action = prim.direction_features(action)
         s = Trunk(self.channels, self.hidden, self.patch_conv)(obs)
-        bn = dict(
-            use_running_average=not train, momentum=self.bn_momentum, axis_name=self.axis_name
-        )
-        s = nn.BatchNorm(**bn)(s)
+        s = _batch_norm(train, self.bn_momentum, self.axis_name)(s)
         a = nn.Dense(self.hidden)(fourier_features(action, self.octaves))
-        a = nn.BatchNorm(**bn)(a)
+        a = _batch_norm(train, self.bn_momentum, self.axis_name)(a)
         if a.ndim > s.ndim:  # N candidate actions per observation: one trunk pass for all N
             s = jnp.broadcast_to(s[:, None, :], a.shape[:-1] + s.shape[-1:])
-        x = jnp.concatenate([s, a], axis=-1)
-        for _ in range(self.head_layers):
-            x = nn.selu(nn.Dense(self.hidden)(x))
-        return nn.Dense(1)(x)[..., 0]
+        return _q_head(jnp.concatenate([s, a], axis=-1), self.hidden, self.head_layers)
 
 
 def push_patch(x: jnp.ndarray, action: jnp.ndarray, size: int, zone: float) -> jnp.ndarray:
@@ -339,14 +347,8 @@ class PatchCritic(nn.Module):
         s = Trunk(self.channels, self.hidden, self.patch_conv, kernels=PATCH_KERNELS, scaled=True)(
             p
         )
-        bn = dict(
-            use_running_average=not self.train, momentum=self.bn_momentum,
-            axis_name=self.axis_name,
-        )  # fmt: skip
-        s = nn.BatchNorm(**bn)(s)
-        for _ in range(self.head_layers):
-            s = nn.selu(nn.Dense(self.hidden)(s))
-        return nn.Dense(1)(s)[..., 0]
+        s = _batch_norm(self.train, self.bn_momentum, self.axis_name)(s)
+        return _q_head(s, self.hidden, self.head_layers)
 
 
 class TwinCritic(nn.Module):
