@@ -113,10 +113,14 @@ def test_bad_env_flag_exits_2_and_writes_nothing(tmp_path, capsys, flag, value, 
 
 
 def test_protocol_config_restores_the_papers_drops():
-    """A policy trained on tight drops, random packs and a lost-block penalty is evaluated on
-    the protocol's drops and rewards."""
+    """A policy trained on tight drops, random packs and lost- and strand-push penalties is
+    evaluated on the protocol's drops and rewards."""
     trained = EnvConfig(
-        drop_region_min=0.06, pack_fraction=0.5, lost_push_reward=-1.0, scenario="test1"
+        drop_region_min=0.06,
+        pack_fraction=0.5,
+        lost_push_reward=-1.0,
+        strand_push_reward=0.0,
+        scenario="test1",
     )
     assert evaluate.protocol_config(trained) == EnvConfig(scenario="test1")
     assert evaluate.protocol_config(trained, 0.1) == EnvConfig(
