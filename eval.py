@@ -68,7 +68,9 @@ def parse(argv=None) -> argparse.Namespace:
         default=None,
         help="push with the best, by the checkpoint's critics, of the actor's pushes on the "
         "image turned by each of the table's symmetries (mirror: x -> -x; d4: the 8 of a "
-        "square), each turned back; needs critics as --select does (default: the actor alone)",
+        "square), each turned back; needs critics as --select does; with --select N, these "
+        "and the N random ones are scored together on the image itself (default: the actor "
+        "alone)",
     )
     p.add_argument("--episodes", type=int, default=50, help="episodes to evaluate (default 50)")
     g = p.add_mutually_exclusive_group()
@@ -164,8 +166,6 @@ def main(argv=None) -> int:
         return fail("--select needs --checkpoint DIR")
     if args.symmetries and not args.checkpoint:
         return fail("--symmetries needs --checkpoint DIR")
-    if args.symmetries and args.select:
-        return fail("--symmetries and --select are two ways to choose a push: give one")
     policy_name = args.policy or ("checkpoint" if args.checkpoint else None)
     if args.grasp_trials is not None:
         policy_name = "grasp-only"
@@ -254,7 +254,8 @@ def main(argv=None) -> int:
     if policy_name in ("random-push", "grasp-only"):
         policy = None
     elif args.select:
-        policy = lambda obs, r: pol.select(obs, r, args.select)  # noqa: E731
+        group = args.symmetries or "none"
+        policy = lambda obs, r: pol.select(obs, r, args.select, group=group)  # noqa: E731
     elif args.symmetries:
         policy = lambda obs, r: pol.turned(obs, r, args.symmetries)  # noqa: E731
     else:
@@ -292,7 +293,12 @@ def main(argv=None) -> int:
     }[policy_name]
     if args.select:
         label = f"TD3 push (critic-scored, {args.select} candidates) + rule grasp"
-    if args.symmetries:
+        if args.symmetries:
+            label = (
+                f"TD3 push (critic-scored: {args.select} candidates and the actor's "
+                f"{args.symmetries}-turned pushes) + rule grasp"
+            )
+    elif args.symmetries:
         label = f"TD3 push (critic-picked orientation, {args.symmetries}) + rule grasp"
     where = args.arrangement or args.scenario
     metrics = dict(res.metrics)

@@ -199,11 +199,12 @@ class Policy:
     is jitted, with the evaluation rule (Gaussian noise on every component but a3).
 
     Where the checkpoint holds the critics (`save_policy(..., critic_vars=...)`), `select(obs,
-    rng, n, noise_std)` is the critic-scored policy: the best by min(Q1, Q2) of the actor's
-    noise-free action and n uniform random ones (`td3.best_candidate`), then the same evaluation
-    noise; and `turned(obs, rng, group, noise_std)` the policy that picks the orientation: the
-    actor's push on the image turned by each symmetry of `group`, the best by the critics
-    (`td3.make_turned_select`). Otherwise both are None.
+    rng, n, noise_std, group="none")` is the critic-scored policy: the best by min(Q1, Q2) of
+    the actor's noise-free action (with `group`, its actions on the image turned by each of the
+    group's symmetries, turned back) and n uniform random ones (`td3.best_candidate`), then the
+    same evaluation noise; and `turned(obs, rng, group, noise_std)` the policy that picks the
+    orientation: the actor's push on the image turned by each symmetry of `group`, the best by
+    the critics (`td3.make_turned_select`). Otherwise both are None.
     """
 
     params: Any
@@ -318,13 +319,19 @@ def restore_policy(workdir: str, step: int | None = None) -> Policy:
 
     select = turned = None
     if critic_vars is not None:
-        raw_select = jax.jit(make_select(cfg, a_dim), static_argnums=4)
+        select_fns = {}
 
         def select(
-            obs: jnp.ndarray, rng: jax.Array, n: int, noise_std: float | None = None
+            obs: jnp.ndarray,
+            rng: jax.Array,
+            n: int,
+            noise_std: float | None = None,
+            group: str = "none",
         ) -> jnp.ndarray:
+            if group not in select_fns:
+                select_fns[group] = jax.jit(make_select(cfg, a_dim, group=group), static_argnums=4)
             std = cfg.eval_noise if noise_std is None else noise_std
-            return raw_select(params, critic_vars, obs, rng, int(n), jnp.float32(std))
+            return select_fns[group](params, critic_vars, obs, rng, int(n), jnp.float32(std))
 
         turned_fns = {}
 

@@ -283,9 +283,14 @@ def make_act(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = None) 
     return act
 
 
-def make_select(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = None) -> Callable:
+def make_select(
+    cfg: TD3Config,
+    action_dim: int = 4,
+    axis_name: str | None = None,
+    group: str = "none",
+) -> Callable:
     """The critic-scored policy: training's acting with `cfg.candidates` (`make_explore`) and
-    evaluation's with `eval.py --select`.
+    evaluation's with `eval.py --select` (and `--select --symmetries`).
 
     Returns `select(actor_params, critic_vars, obs, rng, n, noise_std, noise_a3=False) ->
     f32[B, A]`: the best by min(Q1, Q2) (`best_candidate` with the key fold_in(rng, 1);
@@ -294,14 +299,30 @@ def make_select(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = Non
     every component, a3 only when `noise_a3`, clipped to [-1, 1]. obs is f32[B, H, W, C]. Pure;
     jit it or call it inside a jitted function. With `axis_name` (inside `shard_map`), obs is
     this device's block and the draws its rows of the global draw (see `_noise`).
+
+    `group` (`symmetry.GROUPS`, static): the actor's action on the image turned by each of its
+    elements, turned back (as `make_turned_select` proposes them), in place of the actor's one
+    action; all candidates are scored on the image itself, the random ones' frame. "none":
+    the actor's action alone.
     """
+    symmetry.check_group(group, "make_select")
     actor, critic = make_networks(cfg, action_dim, axis_name)
 
+    def proposals(actor_params, obs):
+        """f32[B, G, A]: the actor's pushes, the untouched image's first."""
+        if group == "none":  # static: the actor's one push, as training acts
+            return actor.apply({"params": actor_params}, obs)[:, None]
+        turned = symmetry.turned_images(obs, group)  # [G, B, H, W, C]
+        g, b = turned.shape[:2]
+        a = actor.apply({"params": actor_params}, turned.reshape(g * b, *turned.shape[2:]))
+        back = symmetry.untransform_actions(a.reshape(g, b, action_dim), group)
+        return jnp.swapaxes(back, 0, 1)
+
     def select(actor_params, critic_vars, obs, rng, n: int, noise_std, noise_a3: bool = False):
-        a = actor.apply({"params": actor_params}, obs)
+        fixed = proposals(actor_params, obs)
         q_fn = lambda o, c: critic.apply(critic_vars, o, c, train=False)  # noqa: E731
         k = jax.random.fold_in(rng, 1)
-        best, _, _ = best_candidate(obs, a[:, None], k, n, q_fn, axis_name=axis_name)
+        best, _, _ = best_candidate(obs, fixed, k, n, q_fn, axis_name=axis_name)
         eps = noise_std * _noise(jax.random.normal, rng, best.shape, axis_name)
         if not noise_a3:
             eps = eps * a3_mask(action_dim)

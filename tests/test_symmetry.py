@@ -185,6 +185,39 @@ def test_turned_select_is_equivariant(small_policy):
         td3.make_turned_select(cfg, "rot45")
 
 
+def test_select_with_a_group_scores_the_turned_pushes_and_random_ones_together(small_policy):
+    """`td3.make_select(group="d4")` with no random candidates picks, of the 8 turned-back
+    pushes `make_turned_select` proposes, the one with the highest min(Q1, Q2) on the image
+    itself (computed here by hand); with random candidates its pick scores at least that. The
+    "none" group is the plain critic-scored policy."""
+    from mjx_clutter import td3
+
+    cfg, actor_params, cv = small_policy
+    obs = jax.random.uniform(jax.random.PRNGKey(5), (5, 36, 36, 1))
+    key = jax.random.PRNGKey(1)
+    actor, critic = td3.make_networks(cfg, 4)
+    turned = symmetry.turned_images(obs, "d4")
+    props = jnp.stack([actor.apply({"params": actor_params}, t) for t in turned])  # [8, B, 4]
+    props = jnp.swapaxes(symmetry.untransform_actions(props, "d4"), 0, 1)  # [B, 8, 4]
+
+    def score(a):  # f32[B, K, 4] -> min(Q1, Q2) f32[B, K] on the untouched image
+        q1, q2 = critic.apply(cv, obs, a, train=False)
+        return np.minimum(np.asarray(q1), np.asarray(q2))
+
+    q = score(props)
+    want = np.asarray(props)[np.arange(5), q.argmax(1)]
+    sel = jax.jit(td3.make_select(cfg, group="d4"), static_argnums=4)
+    np.testing.assert_allclose(sel(actor_params, cv, obs, key, 0, 0.0), want, atol=1e-5)
+    with_random = sel(actor_params, cv, obs, key, 16, 0.0)
+    assert (score(with_random[:, None])[:, 0] >= q.max(1) - 1e-5).all()
+    plain = td3.make_select(cfg)(actor_params, cv, obs, key, 16, 0.0)
+    np.testing.assert_array_equal(
+        td3.make_select(cfg, group="none")(actor_params, cv, obs, key, 16, 0.0), plain
+    )
+    with pytest.raises(ValueError, match="group"):
+        td3.make_select(cfg, group="rot45")
+
+
 def test_shifted_rows_are_the_moved_clutter_and_push(model):
     """symmetry.shift on an mj_ray image equals the mj_ray image of the clutter moved by hand by
     its pixel shift (4.76 mm a pixel, up to pixels on a block's edge); the push start moves
