@@ -349,15 +349,15 @@ def test_packs_picture(tmp_path):
 def test_select_scores_candidates_with_saved_critics(
     baseline_runs, tmp_path, monkeypatch, layout_file
 ):
-    """--select N pushes with the checkpoint's critic-scored choice (`Policy.select`), never
-    the bare actor; a checkpoint without critics, or no checkpoint, exits 2 writing nothing,
-    for --select and --symmetries alike."""
+    """--select N (here with --symmetries) pushes with the checkpoint's critic-scored choice
+    (`Policy.select`, the group passed on), never the bare actor; a checkpoint without
+    critics, or no checkpoint, exits 2 writing nothing, for --select and --symmetries alike."""
     out = tmp_path / "none"
     assert eval_cli.main(["--checkpoint", POLICY, "--select", "4", "--out", str(out)]) == 2
     assert eval_cli.main(["--policy", "random-push", "--select", "4", "--out", str(out)]) == 2
     rp = ["--checkpoint", POLICY, "--policy", "random-push", "--select", "4", "--out", str(out)]
     assert eval_cli.main(rp) == 2  # random pushes have nothing to score
-    for bad in (  # --symmetries needs critics too, and is not given beside --select
+    for bad in (  # --symmetries needs critics too, beside --select or alone
         ["--checkpoint", POLICY, "--symmetries", "d4"],
         ["--policy", "grasp-only", "--symmetries", "mirror"],
         ["--checkpoint", POLICY, "--symmetries", "d4", "--select", "4"],
@@ -382,16 +382,18 @@ def test_select_scores_candidates_with_saved_critics(
         def act(*a, **k):
             raise AssertionError("the bare actor was consulted")
 
-        def select(obs, rng, n, noise_std=None):
-            calls.append(n)
-            return p.select(obs, rng, n, noise_std)
+        def select(obs, rng, n, noise_std=None, group="none"):
+            calls.append((n, group))
+            return p.select(obs, rng, n, noise_std, group=group)
 
         return dataclasses.replace(p, act=act, select=select)
 
     monkeypatch.setattr(ckpt, "restore_policy", watched)
-    args = ["--checkpoint", pc, "--select", "4", "--episodes", "2", "--num-envs", "2"]
-    m = _eval([*args, "--arrangement", layout_file, "--out", str(tmp_path / "sel")])
-    assert m["select"] == 4 and calls and set(calls) == {4}
+    # With --symmetries beside it, the critics also score the actor's mirrored push.
+    args = ["--checkpoint", pc, "--select", "4", "--symmetries", "mirror", "--episodes", "2"]
+    args += ["--num-envs", "2", "--arrangement", layout_file, "--out", str(tmp_path / "sel")]
+    m = _eval(args)
+    assert m["select"] == 4 and m["symmetries"] == "mirror" and set(calls) == {(4, "mirror")}
     assert sum(r["pushes"] for r in m["rows"]) > 0
 
 
