@@ -312,10 +312,7 @@ def make_select(
         """f32[B, G, A]: the actor's pushes, the untouched image's first."""
         if group == "none":  # static: the actor's one push, as training acts
             return actor.apply({"params": actor_params}, obs)[:, None]
-        turned = symmetry.turned_images(obs, group)  # [G, B, H, W, C]
-        g, b = turned.shape[:2]
-        a = actor.apply({"params": actor_params}, turned.reshape(g * b, *turned.shape[2:]))
-        back = symmetry.untransform_actions(a.reshape(g, b, action_dim), group)
+        _, _, back = _turned_pushes(actor, actor_params, obs, group, action_dim)
         return jnp.swapaxes(back, 0, 1)
 
     def select(actor_params, critic_vars, obs, rng, n: int, noise_std, noise_a3: bool = False):
@@ -329,6 +326,17 @@ def make_select(
         return jnp.clip(best + eps, -1.0, 1.0)
 
     return select
+
+
+def _turned_pushes(actor, actor_params, obs: jnp.ndarray, group: str, action_dim: int):
+    """The actor's pushes on obs f32[B, H, W, C] turned by each of the G elements of `group`:
+    (the turned images f32[G * B, H, W, C], the pushes on them f32[G * B, A] in their frames,
+    those pushes turned back into the table's frame f32[G, B, A])."""
+    turned = symmetry.turned_images(obs, group)  # [G, B, H, W, C]
+    g, b = turned.shape[:2]
+    flat = turned.reshape(g * b, *turned.shape[2:])
+    a = actor.apply({"params": actor_params}, flat)
+    return flat, a, symmetry.untransform_actions(a.reshape(g, b, action_dim), group)
 
 
 def make_turned_select(cfg: TD3Config, group: str, action_dim: int = 4) -> Callable:
@@ -348,13 +356,9 @@ def make_turned_select(cfg: TD3Config, group: str, action_dim: int = 4) -> Calla
     actor, critic = make_networks(cfg, action_dim)
 
     def select(actor_params, critic_vars, obs, rng, noise_std):
-        turned = symmetry.turned_images(obs, group)  # [G, B, H, W, C]
-        g, b = turned.shape[:2]
-        flat = turned.reshape(g * b, *turned.shape[2:])
-        a = actor.apply({"params": actor_params}, flat)
+        flat, a, back = _turned_pushes(actor, actor_params, obs, group, action_dim)
         q1, q2 = critic.apply(critic_vars, flat, a, train=False)
-        q = jnp.minimum(q1, q2).reshape(g, b)
-        back = symmetry.untransform_actions(a.reshape(g, b, action_dim), group)
+        q = jnp.minimum(q1, q2).reshape(back.shape[:2])
         best = jnp.take_along_axis(back, jnp.argmax(q, axis=0)[None, :, None], axis=0)[0]
         eps = noise_std * jax.random.normal(rng, best.shape) * a3_mask(action_dim)
         return jnp.clip(best + eps, -1.0, 1.0)
