@@ -132,6 +132,7 @@ TD3_FLAGS = (
     "augment_shift",
     "direction_head",
     "critic_patch",
+    "critic_zone_channel",
 )
 CPU_DEFAULTS = {"buffer_size": 20_000}  # 20k depth transitions: about 0.56 GB
 

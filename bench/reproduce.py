@@ -139,6 +139,9 @@ class Args:
     critic_patch: int = 0
     """Critics that read only a square of this many pixels around the push, turned into its
     frame (all runs; TD3Config.critic_patch; 0: the paper's critics)."""
+    critic_zone_channel: bool = False
+    """The critics' patch also shows where the push zone ends (all runs;
+    TD3Config.critic_zone_channel; needs --critic-patch)."""
     eval_seed: int = 1000
     """Seed of the evaluation episodes (arrangements and noise)."""
     deadline: float = 1e9
@@ -465,6 +468,7 @@ def main(argv=None) -> int:
             action_octaves=args.action_octaves, candidates=args.candidates, augment=args.augment,
             augment_shift=args.augment_shift, direction_head=args.direction_head,
             critic_patch=args.critic_patch, critic_patch_zone=train_env.push_zone,
+            critic_zone_channel=args.critic_zone_channel,
         )  # fmt: skip
     except ValueError as e:
         return fail(str(e))
@@ -502,6 +506,7 @@ def main(argv=None) -> int:
             direction_head=args.direction_head,
             critic_patch=args.critic_patch,
             critic_patch_zone=train_env.push_zone,
+            critic_zone_channel=args.critic_zone_channel,
             **small,
             **kw,
         )
@@ -1045,6 +1050,8 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                 arr += ", edge guard on the stroke"
             if a.get("critic_patch"):
                 arr += f", critics on a {a['critic_patch']}-px push-frame patch"
+                if a.get("critic_zone_channel"):
+                    arr += " with the push zone"
             head = (
                 f"| {label} | {len(names)} | {arr} | {r['worlds']} | "
                 f"{_span([runs[n]['pushes'] for n in names])} | "

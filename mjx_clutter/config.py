@@ -430,6 +430,10 @@ class TD3Config:
     """The push zone's side as a fraction of the table's, for `critic_patch` (where an action's
     start lies on the map); the training and evaluation commands copy `EnvConfig.push_zone`
     here, and `td3.make_train` refuses a config where the two differ."""
+    critic_zone_channel: bool = False
+    """The `critic_patch` patch carries a second channel: 1 where it lies inside the push zone,
+    0 beyond, so the critics see where a push would strand blocks out of the pushes' reach
+    (`networks.push_patch`). Needs `critic_patch`."""
     candidate_pull: float = 10.0
     """Weight of the actor's squared-distance pull toward the best-scored candidate (action
     units; against -Q1), used when `candidates` > 0. At 1 the two pulls balanced between the
@@ -456,6 +460,8 @@ class TD3Config:
         _require(self.critic_patch == 0 or self.critic_patch >= 16, "critic_patch",
                  "must be 0 (off) or >= 16 pixels")  # fmt: skip
         _require(0 < self.critic_patch_zone <= 1, "critic_patch_zone", "must be in (0, 1]")
+        _require(not self.critic_zone_channel or self.critic_patch > 0, "critic_zone_channel",
+                 "needs critic_patch > 0")  # fmt: skip
 
 
 def field_docs(cls: type) -> dict[str, str]:

@@ -275,7 +275,9 @@ class Critic(nn.Module):
         return _q_head(jnp.concatenate([s, a], axis=-1), self.hidden, self.head_layers)
 
 
-def push_patch(x: jnp.ndarray, action: jnp.ndarray, size: int, zone: float) -> jnp.ndarray:
+def push_patch(
+    x: jnp.ndarray, action: jnp.ndarray, size: int, zone: float, zone_channel: bool = False
+) -> jnp.ndarray:
     """The map around one push, in the push's own frame.
 
     The map is resampled (bilinear) on a `size` x `size` grid of its own pixel spacing, turned
@@ -284,15 +286,18 @@ def push_patch(x: jnp.ndarray, action: jnp.ndarray, size: int, zone: float) -> j
     patch lies behind the start and three quarters ahead (84 pixels over the 0.4 m table, size
     40: 4.8 cm behind, 14.3 cm ahead, 9.5 cm to each side). Points off the map read
     `PATCH_FILL`. A push at 0 degrees from a pixel centre gives a plain crop of the map.
+    `zone_channel` appends where the push zone lies: 1 at points inside it, 0 beyond (computed
+    exactly at each point, not interpolated), so that a patch shows where blocks would strand.
 
     Args:
       x: f32[H, W, C], H == W, the `preprocess`ed map (square pixels over the whole table).
       action: f32[4] in [-1, 1] (`primitives.action_to_push`).
       size: the patch side (pixels).
       zone: the push zone's side as a fraction of the table's (`EnvConfig.push_zone`).
+      zone_channel: append the push zone's mask as channel C.
 
     Returns:
-      f32[size, size, C].
+      f32[size, size, C] (C + 1 with `zone_channel`).
     """
     h, w, c = x.shape
     if h != w:
@@ -312,7 +317,12 @@ def push_patch(x: jnp.ndarray, action: jnp.ndarray, size: int, zone: float) -> j
     sample = lambda ch: jax.scipy.ndimage.map_coordinates(  # noqa: E731
         ch, [ii, jj], order=1, mode="constant", cval=PATCH_FILL
     )
-    return jnp.stack([sample(x[..., k]) for k in range(c)], axis=-1)
+    chans = [sample(x[..., k]) for k in range(c)]
+    if zone_channel:
+        # The point's table coordinates in table sides, as the start's above.
+        tx, ty = (jj + 0.5) / w - 0.5, 0.5 - (ii + 0.5) / h
+        chans.append((jnp.maximum(jnp.abs(tx), jnp.abs(ty)) <= zone / 2).astype(jnp.float32))
+    return jnp.stack(chans, axis=-1)
 
 
 class PatchCritic(nn.Module):
@@ -324,11 +334,13 @@ class PatchCritic(nn.Module):
     table and in any direction, which the paper's critic (the whole image, the action as four
     numbers) has to learn separately for each place and direction. The patch's trunk
     (`PATCH_KERNELS`, `PATCH_CHANNELS`), BatchNorm of its features (as `Critic`'s state
-    features), then `head_layers` Dense(hidden)-SeLU and Dense(1).
+    features), then `head_layers` Dense(hidden)-SeLU and Dense(1). `zone_channel`: the patch
+    also shows where the push zone ends (`push_patch`).
     """
 
     size: int = 40
     zone: float = 0.6
+    zone_channel: bool = False
     channels: Sequence[int] = PATCH_CHANNELS
     hidden: int = 256
     bn_momentum: float = 0.99
@@ -340,7 +352,7 @@ class PatchCritic(nn.Module):
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
         x = preprocess(obs)
-        one = lambda o, a: push_patch(o, a, self.size, self.zone)  # noqa: E731
+        one = lambda o, a: push_patch(o, a, self.size, self.zone, self.zone_channel)  # noqa: E731
         if action.ndim == x.ndim - 1:  # N actions per observation
             one = jax.vmap(one, in_axes=(None, 0))
         p = jax.vmap(one)(x, action)
@@ -354,7 +366,8 @@ class PatchCritic(nn.Module):
 class TwinCritic(nn.Module):
     """Two independent critics "q1", "q2": (f32[B, H, W, C], f32[B, A]) -> f32[2, B] (Q1, Q2);
     with actions f32[B, N, A], f32[2, B, N]. `patch` > 0: each is a `PatchCritic` on a patch of
-    that side (`patch_zone`: the push zone's fraction of the table), else the paper's `Critic`.
+    that side (`patch_zone`: the push zone's fraction of the table; `zone_channel`: the patch
+    shows it), else the paper's `Critic`.
 
     Two explicit submodules rather than `nn.vmap`: a vmapped convolution becomes a grouped
     convolution, which XLA on CPU ran 4.5x slower (46 vs 10 ms for a gradient, batch 64).
@@ -369,6 +382,7 @@ class TwinCritic(nn.Module):
     direction_features: bool = False
     patch: int = 0
     patch_zone: float = 0.6
+    zone_channel: bool = False
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray, train: bool = False) -> jnp.ndarray:
@@ -377,7 +391,7 @@ class TwinCritic(nn.Module):
                 PatchCritic(
                     self.patch, self.patch_zone, hidden=self.hidden, bn_momentum=self.bn_momentum,
                     train=train, axis_name=self.axis_name, patch_conv=self.patch_conv,
-                    name=f"q{i + 1}",
+                    zone_channel=self.zone_channel, name=f"q{i + 1}",
                 )(obs, action)
                 for i in range(2)
             ])  # fmt: skip
@@ -408,5 +422,6 @@ def make_networks(
     critic = TwinCritic(
         channels, cfg.hidden, cfg.bn_momentum, axis_name, cfg.action_octaves, patch_conv,
         direction_features=head, patch=cfg.critic_patch, patch_zone=cfg.critic_patch_zone,
+        zone_channel=cfg.critic_zone_channel,
     )  # fmt: skip
     return actor, critic

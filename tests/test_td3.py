@@ -596,7 +596,7 @@ def test_checkpoint_missing_and_corrupt(tmp_path):
 # --------------------------------------------------------------------------- push-frame patch
 
 
-_patch = jax.jit(networks.push_patch, static_argnums=(2, 3))  # one compile per patch side
+_patch = jax.jit(networks.push_patch, static_argnums=(2, 3, 4))  # one compile per patch side
 
 
 def _pixel_centre(i: int, j: int, res: int, table: float) -> tuple[float, float]:
@@ -657,6 +657,37 @@ def test_push_patch_is_a_plain_crop_at_zero_degrees_and_fills_off_the_table():
         networks.push_patch(jnp.zeros((84, 80, 1)), action, size, env.push_zone)
     with pytest.raises(ValueError, match="critic_patch"):
         networks.make_networks(TD3Config(critic_patch=40), action_dim=2)
+    with pytest.raises(ValueError, match="critic_zone_channel"):
+        TD3Config(critic_zone_channel=True)  # no patch to draw the zone on
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_push_patch_zone_channel_marks_the_points_inside_the_push_zone(seed):
+    """The zone channel is 1 exactly at the patch points whose table position, placed from the
+    start and direction `primitives.action_to_push` gives and the map's pixel spacing, lies in
+    the env's push zone (`EnvConfig.push_zone_half`); the map's channel is the plain patch."""
+    from mjx_clutter import primitives as prim
+    from mjx_clutter.config import EnvConfig
+
+    env = EnvConfig()
+    res, table, size = 84, env.scene.table_size, 40
+    # Starts near the zone's edge, so the patch crosses it.
+    action = jax.random.uniform(jax.random.PRNGKey(seed), (4,), minval=-1, maxval=1)
+    action = action.at[:2].set(jnp.sign(action[:2]) * jnp.array([0.9, 0.6]))
+    img = _obs(jax.random.PRNGKey(10 + seed), 1, 1)[0]
+    p = np.asarray(_patch(img, action, size, env.push_zone, True))
+    plain = np.asarray(_patch(img, action, size, env.push_zone))
+    np.testing.assert_allclose(p[..., :1], plain, atol=1e-6)  # XLA may fuse it otherwise
+    start, th = (np.asarray(v, np.float64) for v in prim.action_to_push(action, env))
+    u = np.arange(size) - size // 4  # along the push, in pixel spacings
+    v = size // 2 - np.arange(size)  # to its left
+    uu, vv = (g * (table / res) for g in np.meshgrid(u, v))
+    x = start[0] + uu * np.cos(th) - vv * np.sin(th)
+    y = start[1] + uu * np.sin(th) + vv * np.cos(th)
+    d = env.push_zone_half - np.maximum(np.abs(x), np.abs(y))  # > 0 inside the zone
+    clear = np.abs(d) > 1e-6  # points on the zone's edge could round either way
+    np.testing.assert_array_equal(p[..., 1][clear], (d > 0)[clear].astype(np.float32))
+    assert 0 < (d > 0).mean() < 1  # the patch crosses the zone's edge
 
 
 def test_patch_critic_gives_the_same_q_on_a_turned_table():
@@ -668,8 +699,10 @@ def test_patch_critic_gives_the_same_q_on_a_turned_table():
     obs = _obs(jax.random.PRNGKey(0), 4, 1)
     acts = jax.random.uniform(jax.random.PRNGKey(1), (4, 4), minval=-1, maxval=1)
     qs = {}
-    for patch in (40, 0):
-        _, critic = networks.make_networks(TD3Config(**SMALL, critic_patch=patch))
+    # The zone channel keeps it: the push zone is a centred square, turned into itself.
+    for patch, zone in ((40, False), (40, True), (0, False)):
+        cfg = TD3Config(**SMALL, critic_patch=patch, critic_zone_channel=zone)
+        _, critic = networks.make_networks(cfg)
         v = jax.jit(critic.init)(jax.random.PRNGKey(2), obs, acts)
         q_fn = jax.jit(critic.apply)
         rows = []
@@ -679,10 +712,13 @@ def test_patch_critic_gives_the_same_q_on_a_turned_table():
             turn = jax.vmap(symmetry.transform_action, in_axes=(0, None, None))
             a = turn(acts, jnp.int32(k), jnp.bool_(False))
             rows.append(q_fn(v, o, a))
-        qs[patch] = np.stack(rows)
+        qs[patch, zone] = np.stack(rows)
+        if zone:  # the mask is a second input channel of the patch trunk
+            assert v["params"]["q1"]["Trunk_0"]["Conv_0"]["kernel"].shape[2] == 2
     for k in range(1, 4):
-        np.testing.assert_allclose(qs[40][k], qs[40][0], atol=1e-4)
-    assert np.abs(qs[0][1:] - qs[0][0]).max() > 1e-3
+        np.testing.assert_allclose(qs[40, False][k], qs[40, False][0], atol=1e-4)
+        np.testing.assert_allclose(qs[40, True][k], qs[40, True][0], atol=1e-4)
+    assert np.abs(qs[0, False][1:] - qs[0, False][0]).max() > 1e-3
 
 
 def test_patch_critic_update_trains_and_keeps_shapes():
