@@ -432,47 +432,41 @@ EDGE_PAIR = [
 ]
 
 
-def _edge_pair_episodes(cfg):
-    """Two tracked episodes of EDGE_PAIR, every push the east push from (0.08, 0)."""
-    from mjx_clutter import primitives as prim
-
-    env = ClutterEnv(cfg)
-    act = jnp.asarray(prim.push_to_action(0.08, 0.0, 0.0, cfg), jnp.float32)
-    policy = jax.jit(lambda obs, r: jnp.broadcast_to(act, (obs.shape[0], 4)))
-    res = evaluate.run_episodes(
-        env, policy, episodes=2, num_envs=2, seed=3, objects=EDGE_PAIR, track=True
-    )
-    return env, res
+EDGE_PUSH = (0.08, 0.0, 0.0)  # start x, y (m), theta (rad): east, toward the pair
 
 
 @pytest.fixture(scope="module")
 def edge_run():
-    return _edge_pair_episodes(EVAL_CFG)
+    """Two tracked episodes of EDGE_PAIR (the first world recorded), every push EDGE_PUSH."""
+    from mjx_clutter import primitives as prim
+
+    env = ClutterEnv(EVAL_CFG)
+    act = jnp.asarray(prim.push_to_action(*EDGE_PUSH, EVAL_CFG), jnp.float32)
+    policy = jax.jit(lambda obs, r: jnp.broadcast_to(act, (obs.shape[0], 4)))
+    res = evaluate.run_episodes(
+        env, policy, episodes=2, num_envs=2, seed=3, objects=EDGE_PAIR, track=True, record=1
+    )
+    return env, res
 
 
-@pytest.fixture(scope="module")
-def guarded_edge_run():
-    """edge_run's layout and push with the edge guard on (3 pushes an episode)."""
-    return _edge_pair_episodes(dataclasses.replace(EVAL_CFG, push_edge_guard=True, max_pushes=3))
+def test_edge_guard_shortens_the_envs_push_at_the_edge_pair(edge_run):
+    """The env with the edge guard decides the east push on the settled pair's own image (the
+    unguarded run's first pushed map) with a stroke that stops where the pair's far end (0.18 m)
+    reaches the edge: 0.2 - 0.08 (start) - 0.01 (finger face) - 0.08 (pair) = 0.03 m, by hand;
+    the env without it takes the full 0.1 m. (That a guarded stroke keeps pushed blocks on the
+    table, in MJX, is test_primitives'; one env program serves this module.)"""
+    from mjx_clutter import primitives as prim
 
-
-def test_edge_guard_keeps_the_edge_pair(guarded_edge_run):
-    """With the edge guard the same east push stops where the pair's far end (0.18 m) reaches
-    the edge: 0.2 - 0.08 (start) - 0.01 (finger face) - 0.08 (pair) = 0.03 m, by hand; the
-    pair moves that far and no block is lost in any of the 3 pushes, so each episode ends at
-    the push limit."""
-    env, res = guarded_edge_run
-    for r in res.rows:
-        assert r["lost"] == 0 and r["pushes"] == 3 and not r["cleared"]
-    t = res.tracks
-    pushes = np.asarray(t["is_push"])
-    strokes = np.asarray(t["push_stroke"])[pushes]
-    assert strokes.size >= 6 and np.all(strokes < 0.035)
-    first = np.argmax(pushes[:, 0])
-    assert strokes[0] == pytest.approx(0.03, abs=0.004)
-    live = np.asarray(t["active"])[first, 0]
-    x = np.asarray(t["qpos"])[first + 1, 0][live][:, 0]
-    np.testing.assert_allclose(x, 0.14 + 0.03 - 0.01, atol=0.01)  # touched after 1 cm
+    env, res = edge_run
+    t = res.trajectories
+    first = int(np.argmax(t["is_push"][:, 0]))
+    assert t["is_push"][first, 0] and t["push_stroke"][first, 0] == pytest.approx(0.1)
+    guarded = ClutterEnv(dataclasses.replace(EVAL_CFG, push_edge_guard=True))
+    act = jnp.asarray(prim.push_to_action(*EDGE_PUSH, EVAL_CFG), jnp.float32)
+    info = guarded.init_state(jax.random.PRNGKey(0), EDGE_PAIR).info
+    info = {**info, "height": jnp.asarray(t["height"][first, 0])}
+    stroke = jax.jit(lambda i, a: guarded.decision_schedule(i, a)[4])
+    assert float(stroke(info, act)) == pytest.approx(0.03, abs=0.004)
 
 
 def test_failures_name_the_lost_blocks_and_the_push(edge_run):

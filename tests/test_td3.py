@@ -50,13 +50,17 @@ def test_network_shapes(channels):
         cv = critic.init(jax.random.PRNGKey(2), obs, act)
         return cv, actor.apply(ap, obs), critic.apply(cv, obs, act)
 
-    cv, a, q = build(obs, act)
-    assert a.shape == (3, 4) and bool(jnp.all(jnp.abs(a) < 1))
-    assert q.shape == (2, 3)
+    # Shapes alone for RGB and RGB-D, which differ only in the input's channels: abstract
+    # evaluation, no compile (each costs tens of seconds on a small CPU).
+    cv, a, q = build(obs, act) if channels == 1 else jax.eval_shape(build, obs, act)
+    assert a.shape == (3, 4) and q.shape == (2, 3)
     assert set(cv) == {"params", "batch_stats"}
     assert set(cv["params"]) == {"q1", "q2"}
-    # The twins are independent: different initial weights, different outputs.
-    assert not np.allclose(q[0], q[1])
+    assert cv["params"]["q1"]["Trunk_0"]["Conv_0"]["kernel"].shape[2] == channels
+    if channels == 1:
+        assert bool(jnp.all(jnp.abs(a) < 1))
+        # The twins are independent: different initial weights, different outputs.
+        assert not np.allclose(q[0], q[1])
 
 
 def _ascend_direction(head: bool, steps: int = 150) -> np.ndarray:
