@@ -115,6 +115,14 @@ def parse(argv=None) -> argparse.Namespace:
         "could leave the table (default: the checkpoint's, else off, the paper's full stroke)",
     )
     p.add_argument(
+        "--push-zone-guard",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="cut a push's stroke, by --push-edge-guard's rule, where a block it moves would "
+        "leave the push zone (its far side 2 cm past the zone's edge), so that blocks are not "
+        "stranded beyond the pushes' reach (default: the checkpoint's, else off)",
+    )
+    p.add_argument(
         "--num-envs",
         type=int,
         default=None,
@@ -229,6 +237,7 @@ def main(argv=None) -> int:
                 ("decision_steps", args.decision_steps),
                 ("settle_decisions", args.settle_decisions),
                 ("push_edge_guard", args.push_edge_guard),
+                ("push_zone_guard", args.push_zone_guard),
             )
             if v is not None
         }

@@ -262,6 +262,14 @@ class EnvConfig:
     them), each moving at most the finger's travel after first contact, could leave the table
     (`primitives.push_stroke`). False: the full stroke wherever it ends (the paper limits where
     a push starts, not what it pushes off)."""
+    push_zone_guard: bool = False
+    """Cut the stroke as `push_edge_guard` does, at a line `push_zone_margin` beyond the push
+    zone's edge in place of the table's (the nearer of the two where both guards are on): a
+    pushed block's centre then stays inside the zone, where later pushes can still start
+    behind it, rather than stranding beyond their reach. False: no such cut (the paper's)."""
+    push_zone_margin: float = 0.02
+    """How far (m) beyond the push zone's edge `push_zone_guard` lets a pushed block's far side
+    go: half a block's narrow side keeps the centre of a block square to the push inside."""
     push_zone: float = 0.6
     """Push start points cover a centred square of this fraction of the table side."""
     push_min_height: float = 0.015
@@ -327,6 +335,7 @@ class EnvConfig:
         for name in ("lost_push_reward", "strand_push_reward"):
             _require(-1 <= getattr(self, name) <= 1, name, "must be in [-1, 1]")
         _require(self.pack_bank >= 1, "pack_bank", "must be >= 1")
+        _require(self.push_zone_margin >= 0, "push_zone_margin", "must be >= 0")
         _require(
             abs(self.render.table_size - self.scene.table_size) < 1e-9,
             "render.table_size",
