@@ -692,6 +692,23 @@ def test_push_patch_zone_channel_marks_the_points_inside_the_push_zone(seed):
     clear = np.abs(d) > 1e-6  # points on the zone's edge could round either way
     np.testing.assert_array_equal(p[..., 1][clear], (d > 0)[clear].astype(np.float32))
     assert 0 < (d > 0).mean() < 1  # the patch crosses the zone's edge
+    # The zone is a centred square: turning the table by quarter turns (image and action) turns
+    # it into itself, so both channels, and the patch critic's Q (tested below for the map),
+    # stay the same.
+    from mjx_clutter import symmetry
+
+    for k in range(1, 4):
+        perm = symmetry.pixel_permutation(res, res, k, False)
+        turned = img.reshape(-1, 1)[perm].reshape(img.shape)
+        a = symmetry.transform_action(action, jnp.int32(k), jnp.bool_(False))
+        pk = np.asarray(_patch(turned, a, size, env.push_zone, True))
+        np.testing.assert_allclose(pk[..., 0], p[..., 0], atol=1e-4)  # coordinates' rounding
+        np.testing.assert_array_equal(pk[..., 1][clear], p[..., 1][clear])
+    # The mask enters the patch trunk as a second input channel (shapes only: no compile).
+    cfg = TD3Config(**SMALL, critic_patch=size, critic_zone_channel=True)
+    _, critic = networks.make_networks(cfg)
+    v = jax.eval_shape(critic.init, jax.random.PRNGKey(0), img[None], action[None])
+    assert v["params"]["q1"]["Trunk_0"]["Conv_0"]["kernel"].shape[2] == 2
 
 
 def test_patch_critic_gives_the_same_q_on_a_turned_table():
@@ -703,10 +720,8 @@ def test_patch_critic_gives_the_same_q_on_a_turned_table():
     obs = _obs(jax.random.PRNGKey(0), 4, 1)
     acts = jax.random.uniform(jax.random.PRNGKey(1), (4, 4), minval=-1, maxval=1)
     qs = {}
-    # The zone channel keeps it: the push zone is a centred square, turned into itself.
-    for patch, zone in ((40, False), (40, True), (0, False)):
-        cfg = TD3Config(**SMALL, critic_patch=patch, critic_zone_channel=zone)
-        _, critic = networks.make_networks(cfg)
+    for patch in (40, 0):
+        _, critic = networks.make_networks(TD3Config(**SMALL, critic_patch=patch))
         v = jax.jit(critic.init)(jax.random.PRNGKey(2), obs, acts)
         q_fn = jax.jit(critic.apply)
         rows = []
@@ -716,13 +731,10 @@ def test_patch_critic_gives_the_same_q_on_a_turned_table():
             turn = jax.vmap(symmetry.transform_action, in_axes=(0, None, None))
             a = turn(acts, jnp.int32(k), jnp.bool_(False))
             rows.append(q_fn(v, o, a))
-        qs[patch, zone] = np.stack(rows)
-        if zone:  # the mask is a second input channel of the patch trunk
-            assert v["params"]["q1"]["Trunk_0"]["Conv_0"]["kernel"].shape[2] == 2
+        qs[patch] = np.stack(rows)
     for k in range(1, 4):
-        np.testing.assert_allclose(qs[40, False][k], qs[40, False][0], atol=1e-4)
-        np.testing.assert_allclose(qs[40, True][k], qs[40, True][0], atol=1e-4)
-    assert np.abs(qs[0, False][1:] - qs[0, False][0]).max() > 1e-3
+        np.testing.assert_allclose(qs[40][k], qs[40][0], atol=1e-4)
+    assert np.abs(qs[0][1:] - qs[0][0]).max() > 1e-3
 
 
 def test_patch_critic_update_trains_and_keeps_shapes():
