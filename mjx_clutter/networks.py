@@ -340,7 +340,6 @@ class PatchCritic(nn.Module):
 
     size: int = 40
     zone: float = 0.6
-    zone_channel: bool = False
     channels: Sequence[int] = PATCH_CHANNELS
     hidden: int = 256
     bn_momentum: float = 0.99
@@ -348,6 +347,7 @@ class PatchCritic(nn.Module):
     head_layers: int = 2
     axis_name: str | None = None
     patch_conv: bool = False
+    zone_channel: bool = False
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
