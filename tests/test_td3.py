@@ -547,7 +547,9 @@ def test_vmapped_runs_match_separate_runs():
     init, interval = td3.make_train(benv, cfg)  # gamma is data: one program for both runs
     for r, (k, g) in enumerate(zip(keys, gammas, strict=True)):
         c1 = init(k)
-        c1 = c1.replace(train_state=c1.train_state.replace(gamma=jnp.float32(g)))
+        # Committed as init's carry is: an uncommitted gamma would lower another program.
+        gamma = jax.device_put(jnp.float32(g), c1.train_state.gamma.sharding)
+        c1 = c1.replace(train_state=c1.train_state.replace(gamma=gamma))
         for _ in range(3):
             c1, _ = interval(c1)
         ts1 = c1.train_state
