@@ -1,7 +1,8 @@
 """Evaluation: metric definitions by hand, baselines, eval.py on a train.py checkpoint (the
-shipped policy), and eval.py's handling of bad input. Every episode here runs on the config eval.py
-gives the shipped policy, in 2 worlds: the baselines, eval.py's random-push run and its
-checkpoint run share one compiled step (asserted)."""
+shipped packs policy), and eval.py's handling of bad input. Every episode here runs on the config
+eval.py gives that policy, in 2 worlds: the baselines, eval.py's random-push run and its
+checkpoint run share one compiled step (asserted). That policy trained at 80-step decisions, so
+each episode here costs half the physics that the default 160 steps would."""
 
 import dataclasses
 import json
@@ -140,7 +141,8 @@ def test_missing_and_corrupt_checkpoint_exit_2(tmp_path, capsys):
     assert len(err) == 3 and all(e.startswith("error: ") for e in err) and not out.exists()
 
 
-POLICY = str(Path(__file__).resolve().parent.parent / "mjx_clutter" / "policies" / "depth")
+POLICY = str(Path(__file__).resolve().parent.parent / "mjx_clutter" / "policies" / "depth_packs80")
+assert ckpt.restore_env_config(POLICY).decision_steps == 80
 # A lone cube (grasped at once) and a pair of long blocks side by side (no grasp until a push
 # splits it): short episodes that consult the policy.
 OBJECTS = [
