@@ -13,6 +13,12 @@ What it answers: how large is the part of the action space that frees a grasp on
 push, and whether the hand-made push still does under the evaluation noise. Nothing is learned
 here; it runs on a CPU (about 35 minutes on 2 cores at the defaults, 9,216 grid pushes).
 
+`--failures RESULTS/failures.json` (eval.py's) maps the end states of an evaluation's episodes
+that stopped at the push limit instead: each is laid out from the blocks it left (pose as they
+ended), on the env config of that evaluation (its config.json beside the file). What it
+answers there: whether any push from the zone frees a grasp on a state the policy could not
+clear, i.e. whether a better choice among pushes would have done.
+
 Writes OUT/window.json (the summary, and every grid push's reward and blocks lost),
 OUT/window_<layout>.png (the layout with each grid start coloured by the best reward over the
 directions, and a second panel for the direction with most reward-1 starts) and
@@ -45,8 +51,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
     p.add_argument(
         "--layouts",
-        default="test1,test2",
-        help="fixed layouts, comma-separated (default test1,test2)",
+        default=None,
+        help="fixed layouts, comma-separated (default test1,test2; none with --failures)",
+    )
+    p.add_argument(
+        "--failures",
+        default=None,
+        help="an eval.py failures.json: map the end states of its push-limit episodes, on the "
+        "env config of its config.json",
+    )
+    p.add_argument(
+        "--max-layouts",
+        type=int,
+        default=8,
+        help="most push-limit end states taken from --failures, first ones first (default 8)",
     )
     p.add_argument(
         "--grid",
@@ -68,11 +86,42 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="seed of the noise draws (default 0)")
     p.add_argument("--out", default="results/push_window", help="output directory")
     args = p.parse_args(argv)
-    if min(args.grid, args.directions, args.batch) < 1 or args.noisy < 0:
-        p.exit(2, "error: --grid, --directions and --batch must be >= 1, --noisy >= 0\n")
+    if min(args.grid, args.directions, args.batch, args.max_layouts) < 1 or args.noisy < 0:
+        p.exit(
+            2, "error: --grid, --directions, --batch and --max-layouts must be >= 1, --noisy >= 0\n"
+        )
+    if args.layouts is None:
+        args.layouts = "" if args.failures else "test1,test2"
     if (pathlib.Path(args.out) / "window.json").exists():
         p.exit(2, f"error: {args.out} already holds window.json: choose another --out\n")
     return args
+
+
+def failure_layouts(path: str, most: int) -> tuple[dict, dict]:
+    """The end states of the push-limit episodes in eval.py's `failures.json` at `path`, and the
+    env config of that evaluation (`config.json` beside it, key "env").
+
+    Returns ({"ep<N>": arrangement (list of {"size", "x", "y", "yaw"}, m and rad), ...} for the
+    first `most` such episodes, env config dict). ValueError (one line) if either file is
+    missing or malformed, or no episode stopped at the push limit.
+    """
+    f = pathlib.Path(path)
+    try:
+        rows = json.loads(f.read_text())
+        env = json.loads((f.parent / "config.json").read_text())["env"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ValueError(f"--failures {path}: not an eval.py failures.json with config.json "
+                         f"beside it ({type(e).__name__}: {e})") from None  # fmt: skip
+    if not isinstance(rows, list):
+        raise ValueError(f"--failures {path}: not a list of episodes")
+    ends = {}
+    for r in rows:
+        if isinstance(r, dict) and r.get("outcome") == "push limit" and r.get("left"):
+            keys = ("size", "x", "y", "yaw")
+            ends[f"ep{r['episode']}"] = [{k: o[k] for k in keys} for o in r["left"]]
+    if not ends:
+        raise ValueError(f"--failures {path}: no episode stopped at the push limit")
+    return dict(list(ends.items())[:most]), env
 
 
 def first_pushes(env, layout: list[dict], actions, batch: int, progress=None):
@@ -147,6 +196,7 @@ def main(argv=None) -> int:
     import numpy as np
     from tqdm import tqdm
 
+    from mjx_clutter import config as config_lib
     from mjx_clutter import evaluate, viz
     from mjx_clutter import primitives as prim
     from mjx_clutter.config import EnvConfig, TD3Config
@@ -154,12 +204,17 @@ def main(argv=None) -> int:
 
     env_cfg = evaluate.protocol_config(EnvConfig())
     layouts = {}
-    for name in (s for s in args.layouts.split(",") if s):
-        try:
+    try:
+        if args.failures:
+            ends, env_dict = failure_layouts(args.failures, args.max_layouts)
+            env_cfg = config_lib.from_dict(EnvConfig, env_dict)
+            for name, objects in ends.items():
+                layouts[name] = scene.validate_arrangement(objects, env_cfg.scene)
+        for name in (s for s in args.layouts.split(",") if s):
             layouts[name] = scene.fixed_arrangement(name, env_cfg.scene)
-        except ValueError as e:
-            print(f"error: {e}", file=sys.stderr)
-            raise SystemExit(2) from None
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
     env = ClutterEnv(env_cfg)
     cfg = env.cfg
     noise = TD3Config().eval_noise if args.noise is None else args.noise
@@ -187,6 +242,11 @@ def main(argv=None) -> int:
         acts = [prim.push_to_action(x, y, th, cfg) for x, y in grid_xy for th in thetas]
         r, lost, is_push = first_pushes(env, layout, acts, args.batch, bar(f"{name} grid"))
         if not is_push.all():
+            if args.failures and not is_push.any():
+                # An end state whose last push freed a grasp: the episode ran out of pushes.
+                summary[name] = {"grasp_free": True}
+                print(name, json.dumps(summary[name]))
+                continue
             raise RuntimeError(f"{name}: a first decision was not a push (a grasp was free)")
         shape = (len(grid_xy), len(thetas))
         per_dir = {"reward": r.reshape(shape), "lost": lost.reshape(shape)}

@@ -386,6 +386,46 @@ def test_push_window_bad_input_exits_2(capsys, bench_script, tmp_path, argv, wor
     assert not (tmp_path / "w").exists()
 
 
+def _failures_file(tmp_path, rows, env=None):
+    d = tmp_path / "ev"
+    d.mkdir()
+    (d / "failures.json").write_text(json.dumps(rows))
+    (d / "config.json").write_text(json.dumps({"args": {}, "env": env or {}}))
+    return str(d / "failures.json")
+
+
+def test_push_window_reads_the_push_limit_end_states(bench_script, tmp_path):
+    """bench/push_window.py --failures: the push-limit episodes' left blocks become layouts in
+    file order, at most --max-layouts of them; cleared episodes are skipped."""
+    pw = bench_script("push_window")
+    cube = {"slot": 0, "size": "cube", "x": 0.1, "y": -0.05, "yaw": 0.3}
+    long = {"slot": 5, "size": "long", "x": -0.13, "y": 0.02, "yaw": -0.35}
+    rows = [
+        {"episode": 0, "outcome": "cleared", "left": []},
+        {"episode": 3, "outcome": "push limit", "left": [cube, long]},
+        {"episode": 7, "outcome": "push limit", "left": [long]},
+        {"episode": 9, "outcome": "push limit", "left": [cube]},
+    ]
+    f = _failures_file(tmp_path, rows, {"decision_steps": 80})
+    ends, env = pw.failure_layouts(f, 2)
+    assert list(ends) == ["ep3", "ep7"] and env == {"decision_steps": 80}
+    assert ends["ep3"] == [{k: o[k] for k in ("size", "x", "y", "yaw")} for o in (cube, long)]
+
+
+@pytest.mark.parametrize(
+    "rows, word",
+    [(None, "not an eval.py failures.json"), ([{"outcome": "cleared"}], "no episode stopped")],
+)
+def test_push_window_bad_failures_exit_2(capsys, bench_script, tmp_path, rows, word):
+    pw = bench_script("push_window")
+    f = str(tmp_path / "none.json") if rows is None else _failures_file(tmp_path, rows)
+    with pytest.raises(SystemExit) as e:
+        pw.main(["--failures", f, "--out", str(tmp_path / "w")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and word in err[0]
+    assert not (tmp_path / "w").exists()
+
+
 @pytest.mark.parametrize(
     "argv, word",
     [
