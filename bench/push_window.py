@@ -203,13 +203,19 @@ def main(argv=None) -> int:
     from mjx_clutter.env import ClutterEnv
 
     env_cfg = evaluate.protocol_config(EnvConfig())
-    layouts = {}
+    layouts, skipped = {}, {}
     try:
         if args.failures:
             ends, env_dict = failure_layouts(args.failures, args.max_layouts)
             env_cfg = config_lib.from_dict(EnvConfig, env_dict)
             for name, objects in ends.items():
-                layouts[name] = scene.validate_arrangement(objects, env_cfg.scene)
+                try:
+                    layouts[name] = scene.validate_arrangement(objects, env_cfg.scene)
+                except ValueError as e:  # e.g. a block overhanging the table's edge
+                    skipped[name] = str(e)
+            if not layouts:
+                raise ValueError(f"--failures {args.failures}: no end state is a valid layout "
+                                 f"({next(iter(skipped.values()))})")  # fmt: skip
         for name in (s for s in args.layouts.split(",") if s):
             layouts[name] = scene.fixed_arrangement(name, env_cfg.scene)
     except ValueError as e:
@@ -224,7 +230,7 @@ def main(argv=None) -> int:
     thetas = [2 * math.pi * k / args.directions for k in range(args.directions)]
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    summary, t0 = {}, time.perf_counter()
+    summary, t0 = {name: {"skipped": why} for name, why in skipped.items()}, time.perf_counter()
 
     def bar(desc):
         b = tqdm(total=1, desc=desc, unit="push", dynamic_ncols=True)

@@ -414,7 +414,21 @@ def test_push_window_reads_the_push_limit_end_states(bench_script, tmp_path):
 
 @pytest.mark.parametrize(
     "rows, word",
-    [(None, "not an eval.py failures.json"), ([{"outcome": "cleared"}], "no episode stopped")],
+    [
+        (None, "not an eval.py failures.json"),
+        ([{"outcome": "cleared"}], "no episode stopped"),
+        # A block whose corner overhangs the table's edge (0.2 m) is no layout.
+        (
+            [
+                {
+                    "episode": 1,
+                    "outcome": "push limit",
+                    "left": [{"size": "cube", "x": 0.195, "y": 0.0, "yaw": 0.0}],
+                }
+            ],
+            "no end state is a valid layout",
+        ),
+    ],
 )
 def test_push_window_bad_failures_exit_2(capsys, bench_script, tmp_path, rows, word):
     pw = bench_script("push_window")
