@@ -196,10 +196,9 @@ def main(argv=None) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from mjx_clutter import config as config_lib
     from mjx_clutter import evaluate, viz
     from mjx_clutter import primitives as prim
-    from mjx_clutter.config import EnvConfig, TD3Config
+    from mjx_clutter.config import EnvConfig, TD3Config, from_dict
     from mjx_clutter.env import ClutterEnv
 
     env_cfg = evaluate.protocol_config(EnvConfig())
@@ -207,7 +206,7 @@ def main(argv=None) -> int:
     try:
         if args.failures:
             ends, env_dict = failure_layouts(args.failures, args.max_layouts)
-            env_cfg = config_lib.from_dict(EnvConfig, env_dict)
+            env_cfg = from_dict(EnvConfig, env_dict)
             for name, objects in ends.items():
                 try:
                     layouts[name] = scene.validate_arrangement(objects, env_cfg.scene)
