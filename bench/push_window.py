@@ -114,19 +114,23 @@ def failure_layouts(path: str, most: int) -> tuple[dict, dict]:
                          f"beside it ({type(e).__name__}: {e})") from None  # fmt: skip
     if not isinstance(rows, list):
         raise ValueError(f"--failures {path}: not a list of episodes")
-    ends = {}
+    ends, keys = {}, ("size", "x", "y", "yaw")
     for r in rows:
         if isinstance(r, dict) and r.get("outcome") == "push limit" and r.get("left"):
-            keys = ("size", "x", "y", "yaw")
             ends[f"ep{r['episode']}"] = [{k: o[k] for k in keys} for o in r["left"]]
     if not ends:
         raise ValueError(f"--failures {path}: no episode stopped at the push limit")
     return dict(list(ends.items())[:most]), env
 
 
+class GraspFree(Exception):
+    """The settled layout already shows a grasp: its first decision is that grasp, not a push."""
+
+
 def first_pushes(env, layout: list[dict], actions, batch: int, progress=None):
     """Reward and blocks lost of one push per action (f32[N, 4]) from the settled `layout`:
-    (reward f32[N], lost i32[N], is_push bool[N]). One compiled step serves every call."""
+    (reward f32[N], lost i32[N], is_push bool[N]). One compiled step serves every call.
+    Raises GraspFree, before any push is stepped, if the settled layout needs none."""
     import jax
     import numpy as np
 
@@ -134,7 +138,9 @@ def first_pushes(env, layout: list[dict], actions, batch: int, progress=None):
 
     step = evaluate._step_fn(env)
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
-    s0, _ = evaluate.settled_worlds(env, keys, [layout] * batch)
+    s0, need = evaluate.settled_worlds(env, keys, [layout] * batch)
+    if not need.any():
+        raise GraspFree
     out = {"reward": [], "lost": [], "is_push": []}
     n = len(actions)
     for i in range(0, n, batch):
@@ -245,13 +251,16 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(args.seed)
     for name, layout in layouts.items():
         acts = [prim.push_to_action(x, y, th, cfg) for x, y in grid_xy for th in thetas]
-        r, lost, is_push = first_pushes(env, layout, acts, args.batch, bar(f"{name} grid"))
+        try:
+            r, lost, is_push = first_pushes(env, layout, acts, args.batch, bar(f"{name} grid"))
+        except GraspFree:
+            if not args.failures:
+                raise RuntimeError(f"{name}: a grasp is free on the settled layout") from None
+            # An end state whose last push freed a grasp: the episode ran out of pushes.
+            summary[name] = {"grasp_free": True}
+            print(name, json.dumps(summary[name]))
+            continue
         if not is_push.all():
-            if args.failures and not is_push.any():
-                # An end state whose last push freed a grasp: the episode ran out of pushes.
-                summary[name] = {"grasp_free": True}
-                print(name, json.dumps(summary[name]))
-                continue
             raise RuntimeError(f"{name}: a first decision was not a push (a grasp was free)")
         shape = (len(grid_xy), len(thetas))
         per_dir = {"reward": r.reshape(shape), "lost": lost.reshape(shape)}
