@@ -11,12 +11,13 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import np_init as npi
 import numpy as np
 import pytest
 
 import eval as eval_cli
 from mjx_clutter import checkpoint as ckpt
-from mjx_clutter import evaluate, scene, td3
+from mjx_clutter import evaluate, scene
 from mjx_clutter.config import EnvConfig
 from mjx_clutter.env import EPISODE_KEYS, ClutterEnv
 
@@ -369,7 +370,7 @@ def test_select_scores_candidates_with_saved_critics(
 
     # The shipped actor with freshly initialised critics beside it.
     pol = ckpt.restore_policy(POLICY)
-    fresh = td3.create_train_state(pol.cfg, jax.random.PRNGKey(0), pol.obs_shape, pol.action_dim)
+    fresh = npi.train_state(pol.cfg, 0, pol.obs_shape, pol.action_dim)
     pc = str(tmp_path / "with_critics")
     ckpt.save_policy(
         pc, pol.step, pol.params, pol.cfg, obs_shape=pol.obs_shape, env_cfg=EVAL_CFG,

@@ -6,6 +6,7 @@ import math
 import jax
 import jax.numpy as jnp
 import mujoco
+import np_init as npi
 import numpy as np
 import pytest
 from test_render import _c_image
@@ -153,10 +154,9 @@ def test_inverse_undoes_each_element():
 
 @pytest.fixture(scope="module")
 def small_policy():
-    from mjx_clutter import td3
 
     cfg = TD3Config(trunk_channels=(2,), hidden=8, batch_size=4, buffer_size=8)
-    ts = td3.create_train_state(cfg, jax.random.PRNGKey(3), (36, 36, 1))
+    ts = npi.train_state(cfg, 3, (36, 36, 1))
     cv = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
     return cfg, ts.actor_params, cv
 
@@ -169,7 +169,7 @@ def test_turned_select_is_equivariant(small_policy):
     from mjx_clutter import td3
 
     cfg, actor_params, cv = small_policy
-    obs = jax.random.uniform(jax.random.PRNGKey(4), (5, 36, 36, 1))
+    obs = npi.uniform(4, (5, 36, 36, 1))
     sel = jax.jit(td3.make_turned_select(cfg, "d4"))
     key = jax.random.PRNGKey(0)
     base = sel(actor_params, cv, obs, key, 0.0)
@@ -193,7 +193,7 @@ def test_select_with_a_group_scores_the_turned_pushes_and_random_ones_together(s
     from mjx_clutter import td3
 
     cfg, actor_params, cv = small_policy
-    obs = jax.random.uniform(jax.random.PRNGKey(5), (5, 36, 36, 1))
+    obs = npi.uniform(5, (5, 36, 36, 1))
     key = jax.random.PRNGKey(1)
     actor, critic = td3.make_networks(cfg, 4)
     turned = symmetry.turned_images(obs, "d4")

@@ -14,6 +14,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import np_init as npi
 import numpy as np
 import probe_envs as pe
 import pytest
@@ -30,8 +31,9 @@ def _shapes(tree):
     return jax.tree.map(lambda a: a.shape, tree)
 
 
-def _obs(rng, b, c, side=84):
-    return jax.random.uniform(rng, (b, side, side, c), jnp.float32, 0.0, 0.1)
+def _obs(seed: int, b, c, side=84):
+    """f32[b, side, side, c] heights in [0, 0.1) m (NumPy's draw, see np_init)."""
+    return npi.uniform(seed, (b, side, side, c), 0.0, 0.1)
 
 
 # --------------------------------------------------------------------------- networks
@@ -41,7 +43,7 @@ def _obs(rng, b, c, side=84):
 def test_network_shapes(channels):
     cfg = TD3Config(**SMALL)
     actor, critic = networks.make_networks(cfg)
-    obs = _obs(jax.random.PRNGKey(0), 3, channels)
+    obs = _obs(0, 3, channels)
     act = jnp.zeros((3, 4))
 
     @jax.jit  # one compile (op by op, each op compiles on its own)
@@ -72,7 +74,7 @@ def _ascend_direction(head: bool, steps: int = 150) -> np.ndarray:
 
     cfg = TD3Config(trunk_channels=(2,), hidden=4, direction_head=head)
     actor, _ = networks.make_networks(cfg)
-    obs = _obs(jax.random.PRNGKey(0), 1, 1, side=36)
+    obs = _obs(0, 1, 1, side=36)
     params = actor.init(jax.random.PRNGKey(1), obs)["params"]
     last = params["Dense_0"]
     # Start west: the tanh head's a3 = -0.76, a4 = 0; the angle head's vector (-1, 0).
@@ -107,7 +109,7 @@ def test_direction_features_give_one_q_to_both_encodings():
     """With direction_head the critics read the push direction's cosine and sine: the two
     encodings of a 90-degree push, (a3 > 0, a4 = 1) and (a3 < 0, a4 = -1), get the same Q;
     the paper's critics tell them apart. The actor's pushes keep |a3| = 1, (a1, a2) in (-1, 1)."""
-    obs = _obs(jax.random.PRNGKey(0), 2, 1, side=36)
+    obs = _obs(0, 2, 1, side=36)
     a = jnp.asarray([[0.1, 0.2, 0.6, 1.0], [0.1, 0.2, -0.3, -1.0]])
     for head in (True, False):
         cfg = TD3Config(trunk_channels=(2,), hidden=4, direction_head=head)
@@ -142,10 +144,10 @@ def test_patch_conv_matches_xla_convolution(module, k, s, c):
     import flax.linen as nn
 
     side = {8: 84, 4: 20, 3: 9}[k]  # the trunk's input side at that layer
-    x = jax.random.normal(jax.random.PRNGKey(0), (2, side, side, c))
+    x = npi.uniform(0, (2, side, side, c), -2.0, 2.0)
     ref = nn.Conv(16, (k, k), strides=(s, s), padding="VALID")
     ours = getattr(networks, module)(16, k, s)
-    params = jax.jit(ref.init)(jax.random.PRNGKey(1), x)
+    params = npi.variables(ref, 1, x)
     assert _shapes(jax.eval_shape(ours.init, jax.random.PRNGKey(1), x)) == _shapes(params)
 
     @jax.jit  # one compile (op by op, each op compiles on its own)
@@ -166,13 +168,13 @@ def test_trunk_parameters_do_not_depend_on_the_convolution():
     convolutions on a CPU) and the acting ones (XLA's) share parameters and give the same
     features."""
     assert networks.use_patch_conv() == (jax.default_backend() == "cpu")
-    obs = jax.random.uniform(jax.random.PRNGKey(1), (2, 84, 84, 1)) * 0.08
+    obs = npi.uniform(1, (2, 84, 84, 1), 0.0, 0.08)
     trunks = [
         networks.Trunk((8, 8, 8), 16),
         networks.Trunk((8, 8, 8), 16, patch_conv=True),
         networks.Trunk((8, 8, 8), 16, space_to_depth=True),
     ]
-    params = jax.jit(trunks[0].init)(jax.random.PRNGKey(0), obs)
+    params = npi.variables(trunks[0], 0, obs)
     for other in trunks[1:]:
         assert _shapes(jax.eval_shape(other.init, jax.random.PRNGKey(0), obs)) == _shapes(params)
     assert sorted(params["params"]) == ["Conv_0", "Conv_1", "Conv_2", "Dense_0"]
@@ -194,9 +196,9 @@ def test_preprocess_scales_heights_and_centres_rgb():
 def test_batchnorm_train_vs_inference():
     cfg = TD3Config(**SMALL)
     _, critic = networks.make_networks(cfg)
-    obs = _obs(jax.random.PRNGKey(0), 8, 1)
-    act = jax.random.uniform(jax.random.PRNGKey(1), (8, 4), minval=-1, maxval=1) * 3 + 1
-    v = critic.init(jax.random.PRNGKey(2), obs, act)
+    obs = _obs(0, 8, 1)
+    act = npi.uniform(1, (8, 4), -1.0, 1.0) * 3 + 1
+    v = npi.variables(critic, 2, obs, act)
     q_inf = critic.apply(v, obs, act, train=False)
     q_tr, upd = critic.apply(v, obs, act, train=True, mutable=["batch_stats"])
     assert not np.allclose(q_inf, q_tr, atol=1e-4)
@@ -212,11 +214,10 @@ def test_batchnorm_train_vs_inference():
 # --------------------------------------------------------------------------- replay
 
 
-def _batch(ids, obs_shape=(84, 84, 1), rng=None):
+def _batch(ids, obs_shape=(84, 84, 1), seed=None):
     ids = np.asarray(ids, np.float32)
     b = len(ids)
-    rng = jax.random.PRNGKey(int(ids.sum())) if rng is None else rng
-    obs = jax.random.uniform(rng, (b, *obs_shape), jnp.float32, 0.0, 0.1)
+    obs = npi.uniform(int(ids.sum()) if seed is None else seed, (b, *obs_shape), 0.0, 0.1)
     return replay.Transition(
         obs=obs,
         action=jnp.tile(jnp.asarray(ids)[:, None], (1, 4)),
@@ -253,9 +254,9 @@ def test_replay_compact_round_trip(channels):
         assert buf.obs[k].dtype == jnp.uint8
     for k in h_parts:
         assert buf.obs[k].dtype == jnp.uint16
-    b = _batch([1, 2, 3, 4], shape, jax.random.PRNGKey(7))
+    b = _batch([1, 2, 3, 4], shape, 7)
     if channels >= 3:  # RGB channels in [0, 1]
-        obs = b.obs.at[..., :3].set(jax.random.uniform(jax.random.PRNGKey(8), (4, 84, 84, 3)))
+        obs = b.obs.at[..., :3].set(npi.uniform(8, (4, 84, 84, 3)))
         b = b.replace(obs=obs, next_obs=obs[::-1])
     buf = replay.insert(buf, b, jnp.array([True, True, False, True]))
     s = replay.sample(buf, jax.random.PRNGKey(3), 64)
@@ -323,8 +324,8 @@ def test_td3_target_by_hand():
 def test_act_noise_rules():
     cfg = TD3Config(**SMALL)
     act = td3.make_act(cfg)
-    ts = td3.create_train_state(cfg, jax.random.PRNGKey(0), (84, 84, 1))
-    obs = _obs(jax.random.PRNGKey(1), 16, 1)
+    ts = npi.train_state(cfg, 0, (84, 84, 1))
+    obs = _obs(1, 16, 1)
     clean = act(ts.actor_params, obs, jax.random.PRNGKey(2), 0.0)
     ev = act(ts.actor_params, obs, jax.random.PRNGKey(2), 0.1)
     tr = act(ts.actor_params, obs, jax.random.PRNGKey(2), 0.2, noise_a3=True)
@@ -500,7 +501,7 @@ def test_checkpoint_round_trip(probe_run, tmp_path):
     # noise-free, the best of the actor's action and n random ones by min(Q1, Q2).
     assert pol2.select is None
     # Freshly initialised critics, so that random candidates beat the trained actor's action.
-    fresh = td3.create_train_state(PROBE_CFG, jax.random.PRNGKey(3), shape, 4)
+    fresh = npi.train_state(PROBE_CFG, 3, shape, 4)
     cv = {"params": fresh.critic_params, "batch_stats": fresh.critic_batch_stats}
     pc = str(tmp_path / "policy_critic")
     checkpoint.save_policy(pc, 12, ts.actor_params, PROBE_CFG, obs_shape=shape, critic_vars=cv)
@@ -649,7 +650,7 @@ def test_push_patch_is_a_plain_crop_at_zero_degrees_and_fills_off_the_table():
 
     env = EnvConfig()
     res, table, size = 84, env.scene.table_size, 41
-    img = np.asarray(_obs(jax.random.PRNGKey(3), 1, 1)[0])
+    img = np.asarray(_obs(3, 1, 1)[0])
     i0, j0 = 42, 66  # near the east end of the push zone
     x, y = _pixel_centre(i0, j0, res, table)
     action = jnp.asarray(prim.push_to_action(x, y, 0.0, env), jnp.float32)
@@ -680,7 +681,7 @@ def test_push_patch_zone_channel_marks_the_points_inside_the_push_zone(seed):
     # Starts near the zone's edge, so the patch crosses it.
     action = jax.random.uniform(jax.random.PRNGKey(seed), (4,), minval=-1, maxval=1)
     action = action.at[:2].set(jnp.sign(action[:2]) * jnp.array([0.9, 0.6]))
-    img = _obs(jax.random.PRNGKey(10 + seed), 1, 1)[0]
+    img = _obs(10 + seed, 1, 1)[0]
     p = np.asarray(_patch(img, action, size, env.push_zone, True))
     plain = np.asarray(_patch(img, action, size, env.push_zone))
     np.testing.assert_allclose(p[..., :1], plain, atol=1e-6)  # XLA may fuse it otherwise
@@ -719,12 +720,12 @@ def test_patch_critic_gives_the_same_q_on_a_turned_table():
     table's axes are. The paper's critics do not have this property (checked beside it)."""
     from mjx_clutter import symmetry
 
-    obs = _obs(jax.random.PRNGKey(0), 4, 1)
-    acts = jax.random.uniform(jax.random.PRNGKey(1), (4, 4), minval=-1, maxval=1)
+    obs = _obs(0, 4, 1)
+    acts = npi.uniform(1, (4, 4), -1.0, 1.0)
     qs = {}
     for patch in (40, 0):
         _, critic = networks.make_networks(TD3Config(**SMALL, critic_patch=patch))
-        v = jax.jit(critic.init)(jax.random.PRNGKey(2), obs, acts)
+        v = npi.variables(critic, 2, obs, acts)
         q_fn = jax.jit(critic.apply)
         rows = []
         for k in range(4):
@@ -743,13 +744,13 @@ def test_patch_critic_update_trains_and_keeps_shapes():
     """One jitted TD3 update with patch critics (84x84 depth, candidates 4): finite losses,
     changed critic and actor parameters of the shapes `create_train_state` made."""
     cfg = TD3Config(**SMALL, critic_patch=24, candidates=4, batch_size=8, policy_delay=1)
-    ts = td3.create_train_state(cfg, jax.random.PRNGKey(0), (84, 84, 1), 4)
+    ts = npi.train_state(cfg, 0, (84, 84, 1), 4)
     b = 8
     batch = replay.Transition(
-        obs=_obs(jax.random.PRNGKey(1), b, 1),
-        action=jax.random.uniform(jax.random.PRNGKey(2), (b, 4), minval=-1, maxval=1),
+        obs=_obs(1, b, 1),
+        action=npi.uniform(2, (b, 4), -1.0, 1.0),
         reward=jnp.linspace(0.0, 1.0, b),
-        next_obs=_obs(jax.random.PRNGKey(3), b, 1),
+        next_obs=_obs(3, b, 1),
         done=jnp.zeros((b,), bool),
     )
     ts2, m = jax.jit(td3.make_update(cfg, 4))(ts, batch)
@@ -772,9 +773,9 @@ def test_patch_critic_update_trains_and_keeps_shapes():
 def test_critic_scores_candidates_in_one_pass():
     cfg = TD3Config(**SMALL)
     _, critic = networks.make_networks(cfg)
-    obs = _obs(jax.random.PRNGKey(0), 3, 1)
-    cands = jax.random.uniform(jax.random.PRNGKey(1), (3, 5, 4), minval=-1, maxval=1)
-    v = critic.init(jax.random.PRNGKey(2), obs, cands[:, 0])
+    obs = _obs(0, 3, 1)
+    cands = npi.uniform(1, (3, 5, 4), -1.0, 1.0)
+    v = npi.variables(critic, 2, obs, cands[:, 0])
     q = critic.apply(v, obs, cands)
     assert q.shape == (2, 3, 5)
     for k in range(5):  # the same Q as one action per observation
