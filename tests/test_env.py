@@ -127,13 +127,14 @@ def test_a_push_that_strands_blocks_beyond_the_push_zone_earns_strand_push_rewar
     zone = env.cfg.push_zone_half
     pair = lambda y, x=0.0: [LONG(x, y - LONG_GAP / 2), LONG(x, y + LONG_GAP / 2)]  # noqa: E731
     # World 3: a pair already beyond the zone (x 15 cm).
-    s = init([pair(0.0), pair(0.04), pair(0.04, x=0.06), pair(0.0, x=0.15)])
+    # World 0's upper block ends about 2 cm inside the zone (its pair 2 cm below the centre).
+    s = init([pair(-0.02), pair(0.04), pair(0.04, x=0.06), pair(0.0, x=0.15)])
     s = step(s, jnp.zeros((N, 4)))
     lower_face = lambda y: y - LONG_GAP / 2 - 0.02  # noqa: E731
     start = lambda y: (lower_face(y) - 0.014) / zone  # noqa: E731
     actions = jnp.array(
         [
-            [0.0, start(0.0), -0.5, -1.0],  # the pair moves, stays inside: 0.5
+            [0.0, start(-0.02), -0.5, -1.0],  # the pair moves, stays inside: 0.5
             [0.0, start(0.04), -0.5, -1.0],  # its upper block ends beyond the zone
             # slide the upper block out along +x, beyond the zone, from 6 cm left of its centre:
             # a grasp appears on it (1)
