@@ -154,7 +154,6 @@ def test_inverse_undoes_each_element():
 
 @pytest.fixture(scope="module")
 def small_policy():
-
     cfg = TD3Config(trunk_channels=(2,), hidden=8, batch_size=4, buffer_size=8)
     ts = npi.train_state(cfg, 3, (36, 36, 1))
     cv = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
