@@ -125,22 +125,37 @@ def create_train_state(
     act = jnp.zeros((1, action_dim), jnp.float32)
     actor_params = actor.init(k_a, obs)["params"]
     cvars = critic.init(k_c, obs, act)
+    return train_state_from(cfg, actor_params, cvars, k_state)
+
+
+def train_state_from(
+    cfg: TD3Config, actor_params: Any, critic_vars: Any, rng: jax.Array
+) -> TrainState:
+    """A fresh TrainState around given networks: targets equal to them, fresh optimiser states,
+    zero counters, gamma from cfg.
+
+    Args:
+      cfg: the TD3 configuration (learning rates, gamma).
+      actor_params: the actor's flax "params".
+      critic_vars: the critics' flax variables ("params" and "batch_stats").
+      rng: the state's PRNG key (typed, or raw uint32[2]).
+    """
     actor_opt, critic_opt = _optimizers(cfg)
     return TrainState(
         actor_params=actor_params,
-        critic_params=cvars["params"],
+        critic_params=critic_vars["params"],
         target_actor_params=actor_params,
-        target_critic_params=cvars["params"],
-        critic_batch_stats=cvars["batch_stats"],
-        target_critic_batch_stats=cvars["batch_stats"],
+        target_critic_params=critic_vars["params"],
+        critic_batch_stats=critic_vars["batch_stats"],
+        target_critic_batch_stats=critic_vars["batch_stats"],
         actor_opt_state=actor_opt.init(actor_params),
-        critic_opt_state=critic_opt.init(cvars["params"]),
+        critic_opt_state=critic_opt.init(critic_vars["params"]),
         critic_steps=jnp.zeros((), jnp.int32),
         actor_steps=jnp.zeros((), jnp.int32),
         decisions=jnp.zeros((), jnp.int32),
         pushes=jnp.zeros((), jnp.int32),
         update_credit=jnp.zeros((), jnp.float32),
-        rng=jax.random.key_data(k_state) if _is_typed(k_state) else k_state,
+        rng=jax.random.key_data(rng) if _is_typed(rng) else rng,
         gamma=jnp.asarray(cfg.gamma, jnp.float32),
     )
 

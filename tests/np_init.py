@@ -35,23 +35,10 @@ def variables(module, seed: int, *args, **kwargs):
 
 
 def train_state(cfg, seed: int, obs_shape: tuple[int, ...], action_dim: int = 4) -> td3.TrainState:
-    """A fresh `td3.create_train_state` state (its structure, zero counters and optimiser
-    moments, targets equal to the networks, gamma from cfg) with `variables`' networks."""
-    shapes = jax.eval_shape(
-        lambda k: td3.create_train_state(cfg, k, obs_shape, action_dim), jax.random.PRNGKey(0)
-    )
-    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    """A fresh TrainState (`td3.train_state_from`, as `td3.create_train_state` makes it) around
+    `variables`' networks."""
     actor, critic = networks.make_networks(cfg, action_dim)
     obs = jnp.zeros((1, *obs_shape), jnp.float32)
     ap = variables(actor, seed, obs)["params"]
     cv = variables(critic, seed + 1, obs, jnp.zeros((1, action_dim), jnp.float32))
-    return zeros.replace(
-        actor_params=ap,
-        critic_params=cv["params"],
-        target_actor_params=ap,
-        target_critic_params=cv["params"],
-        critic_batch_stats=cv["batch_stats"],
-        target_critic_batch_stats=cv["batch_stats"],
-        rng=jnp.asarray([0, seed], jnp.uint32),
-        gamma=jnp.asarray(cfg.gamma, jnp.float32),
-    )
+    return td3.train_state_from(cfg, ap, cv, jnp.asarray([0, seed], jnp.uint32))
