@@ -531,6 +531,21 @@ def updates_per_decision(cfg: TD3Config) -> int:
     return int(math.ceil(cfg.updates_per_step * cfg.num_envs - 1e-9))
 
 
+def init_compiler_options(platform: str) -> dict[str, int] | None:
+    """XLA compiler options for a training `init` (`make_train`'s, `make_train_runs`'s) on
+    devices of `platform` (a `jax.Device.platform`: "cpu", "gpu", ...).
+
+    On a CPU: LLVM optimisation level 1 in place of XLA's default. An `init` is mostly the
+    threefry bits of every parameter tensor's draw plus one env reset, run once; at level 1 it
+    compiles 3 to 5 times faster (2-core CPU: the probe networks' `create_train_state` 15.3 s ->
+    3.9 s; a clutter env's `init`, default network sizes, patch critics: 32.9 s -> 6.4 s) and
+    gave the same carry bit for bit in every case measured (the probe's, the clutter env's with
+    its settling physics; tests/test_td3.py checks the probe's). None elsewhere (XLA's
+    defaults): a GPU compile with it has not been measured.
+    """
+    return {"xla_backend_optimization_level": 1} if platform == "cpu" else None
+
+
 def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = None):
     """The training loop over a batched brax env (see the module docstring's env contract).
 
@@ -542,7 +557,8 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
         `sharding.make_mesh(k)`) for data-parallel training; see "Several devices" below.
 
     Returns:
-      init: `init(rng) -> Carry`, jitted: resets the worlds, fresh `TrainState`, empty buffer.
+      init: `init(rng) -> Carry`, jitted (with `init_compiler_options`): resets the worlds,
+        fresh `TrainState`, empty buffer.
       train_interval: `train_interval(carry) -> (carry, metrics)`, jitted (with `donate`, the
         input carry's buffers are donated: do not reuse it). Runs `cfg.steps_per_interval`
         decisions of every world. Each decision: actions uniform in [-1, 1] while fewer than
@@ -760,13 +776,15 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
         return _strong(carry), out
 
     donate_argnums = (0,) if donate else ()
+    devices = jax.devices() if mesh is None else list(mesh.devices.flat)
+    init_options = init_compiler_options(devices[0].platform)
     if mesh is None:
         # Init's carry committed to the device, as a restored one is (orbax): jit compiles a
         # committed, an uncommitted and a partly committed carry as programs of their own, and a
         # resumed run would compile the interval twice and miss the fresh run's in the cache.
         one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
         return (
-            jax.jit(init, out_shardings=one),
+            jax.jit(init, out_shardings=one, compiler_options=init_options),
             jax.jit(train_interval, donate_argnums=donate_argnums),
         )
     specs = carry_specs(axis)
@@ -776,7 +794,7 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
     # (an mjx.Data has several) replicated, and a carry that comes back with other shardings
     # than it went in with would compile the interval a second time.
     return (
-        jax.jit(init, out_shardings=shardings),
+        jax.jit(init, out_shardings=shardings, compiler_options=init_options),
         jax.jit(
             interval,
             donate_argnums=donate_argnums,
@@ -822,7 +840,6 @@ def make_train_runs(env, cfg: TD3Config, runs: int, *, donate: bool = True):
     init1, interval1 = make_train(env, cfg, donate=False)
     init_v = jax.vmap(init1)
 
-    @jax.jit
     def init(rngs: jax.Array, gammas: jax.Array | None = None) -> Carry:
         if rngs.shape[0] != runs:
             raise ValueError(f"make_train_runs: {rngs.shape[0]} keys for {runs} runs")
@@ -832,5 +849,6 @@ def make_train_runs(env, cfg: TD3Config, runs: int, *, donate: bool = True):
             carry = carry.replace(train_state=ts)
         return carry
 
+    init = jax.jit(init, compiler_options=init_compiler_options(jax.devices()[0].platform))
     interval = jax.jit(jax.vmap(interval1), donate_argnums=(0,) if donate else ())
     return init, interval

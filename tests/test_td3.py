@@ -369,12 +369,26 @@ def probe_run():
         history.append(jax.device_get(m))
     jax.block_until_ready(carry)
     wall = time.perf_counter() - t0
-    return {"env": env, "carry": carry, "history": history, "wall": wall}
+    return {"env": env, "carry": carry, "history": history, "wall": wall, "init": init}
 
 
 def test_probe_compiles_once(probe_run):
     # env.step is traced once per trace of train_interval: 14 calls, one compilation.
     assert probe_run["env"].step_traces == 1
+
+
+def test_init_compiler_options_keep_the_carry_bit_for_bit(probe_run):
+    # make_train compiles init with init_compiler_options (on a CPU, LLVM level 1, to compile
+    # faster): it must give what XLA's default compile of the same function gives.
+    assert td3.init_compiler_options("cpu") == {"xla_backend_optimization_level": 1}
+    assert td3.init_compiler_options("gpu") is None
+    init = probe_run["init"]
+    key = jax.random.PRNGKey(0)
+    fast, default = init(key), jax.jit(init.__wrapped__)(key)
+    leaves = jax.tree.leaves(fast)
+    assert len(leaves) > 50  # the networks, optimiser states, buffer and env state
+    for a, b in zip(leaves, jax.tree.leaves(default), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_probe_loop_bookkeeping(probe_run):
