@@ -803,7 +803,11 @@ def stage_train(b: Bench) -> None:
         out["steps_per_interval"] = cfg.steps_per_interval
         init, interval = td3.make_train(BatchedEnv(env, n), cfg, donate=True)
         key = jax.random.PRNGKey(6)
-        carry = b.compile("train_init", n, init, key)(key)
+        # init's two programs (td3.make_train), each compiled ahead of time for the table
+        (env_state, policy_ep), k = b.compile("train_init", n, init.worlds, key)(key)
+        learner = b.compile("train_init_learner", n, init.learner, k, env_state.obs)
+        ts, buf = learner(k, env_state.obs)
+        carry = td3.Carry(train_state=ts, env_state=env_state, buffer=buf, policy_episode=policy_ep)
         f = b.compile("train_interval", n, interval, carry)
         carry, m = f(carry)  # warm-up: includes every world's reset step
         jax.block_until_ready(m)

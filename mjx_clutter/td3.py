@@ -36,6 +36,7 @@ Env contract (a brax `Env` already batched over `num_envs`, e.g. `VmapWrapper(en
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from typing import Any
@@ -532,18 +533,65 @@ def updates_per_decision(cfg: TD3Config) -> int:
 
 
 def init_compiler_options(platform: str) -> dict[str, int] | None:
-    """XLA compiler options for a training `init` (`make_train`'s, `make_train_runs`'s) on
-    devices of `platform` (a `jax.Device.platform`: "cpu", "gpu", ...).
+    """XLA compiler options for the learner's part of a training `init` (`make_train`'s,
+    `make_train_runs`'s: fresh networks, optimiser states, empty buffer) on devices of
+    `platform` (a `jax.Device.platform`: "cpu", "gpu", ...).
 
-    On a CPU: LLVM optimisation level 1 in place of XLA's default. An `init` is mostly the
-    threefry bits of every parameter tensor's draw plus one env reset, run once; at level 1 it
-    compiles 3 to 5 times faster (2-core CPU: the probe networks' `create_train_state` 15.3 s ->
-    3.9 s; a clutter env's `init`, default network sizes, patch critics: 32.9 s -> 6.4 s) and
-    gave the same carry bit for bit in every case measured (the probe's, the clutter env's with
-    its settling physics; tests/test_td3.py checks the probe's). None elsewhere (XLA's
-    defaults): a GPU compile with it has not been measured.
+    On a CPU: LLVM optimisation level 1 in place of XLA's default. That part is mostly the
+    threefry bits of every parameter tensor's draw, run once; at level 1 it compiles about 4x
+    faster (2-core CPU: the probe networks' `create_train_state` 15.3 s -> 3.9 s) and gave the
+    same parameters bit for bit in every case measured (tests/test_td3.py checks the probe's).
+    The worlds' reset keeps XLA's defaults, as every program that runs physics: level 1 was
+    seen to round MJX physics differently. None elsewhere (XLA's defaults): a GPU compile with
+    it has not been measured.
     """
     return {"xla_backend_optimization_level": 1} if platform == "cpu" else None
+
+
+def _init_parts(env, cfg: TD3Config, axis: str | None):
+    """`make_train`'s init in two pure functions, jitted apart:
+
+    - `init_worlds(rng) -> ((env_state, policy_episode bool[num_envs]), k_learner)`: the worlds'
+      reset (physics: compiled with XLA's defaults, as every program that steps the env);
+    - `init_learner(k_learner, obs f32[num_envs, H, W, C]) -> (TrainState, ReplayBuffer)`:
+      fresh networks, optimiser states and an empty buffer for observations of obs's shape
+      (obs only gives the shape); compiled with `init_compiler_options`.
+    """
+    n_env = cfg.num_envs
+    action_dim = int(env.action_size)
+
+    def reset(rng):
+        if getattr(env, "batch_size", None) is None:
+            return env.reset(jax.random.split(rng, n_env))
+        return env.reset(rng)
+
+    def init_worlds(rng: jax.Array):
+        k_env, k_ts = jax.random.split(rng)
+        env_state = reset(k_env)
+        obs_shape = env_state.obs.shape
+        if obs_shape[0] != n_env:
+            raise ValueError(
+                f"make_train: env observations have leading size {obs_shape[0]}, expected "
+                f"num_envs={n_env} (wrap the env with VmapWrapper(env, batch_size=num_envs))"
+            )
+        if "is_push" not in env_state.info:
+            raise ValueError("make_train: env state.info must hold 'is_push' bool[num_envs]")
+        if axis is not None:
+            bad = [x.shape for x in jax.tree.leaves(env_state) if x.shape[:1] != (n_env,)]
+            if bad:
+                raise ValueError(
+                    f"make_train: with a mesh every env state leaf needs the leading world axis "
+                    f"{n_env} (split over devices); got leaves of shapes {bad[:3]}"
+                )
+        policy_ep = jnp.full((n_env,), cfg.warmup_pushes <= 0)
+        return _strong((env_state, policy_ep)), k_ts
+
+    def init_learner(k_ts: jax.Array, obs: jax.Array):
+        obs_shape = tuple(obs.shape[1:])
+        ts = create_train_state(cfg, k_ts, obs_shape, action_dim)
+        return _strong((ts, replay.init(cfg.buffer_size, obs_shape, action_dim)))
+
+    return init_worlds, init_learner
 
 
 def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = None):
@@ -557,8 +605,11 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
         `sharding.make_mesh(k)`) for data-parallel training; see "Several devices" below.
 
     Returns:
-      init: `init(rng) -> Carry`, jitted (with `init_compiler_options`): resets the worlds,
-        fresh `TrainState`, empty buffer.
+      init: `init(rng) -> Carry`: resets the worlds, fresh `TrainState`, empty buffer. Two
+        jitted programs, `init.worlds(rng) -> ((env_state, policy_episode), k)` with XLA's
+        defaults and `init.learner(k, env_state.obs) -> (train_state, buffer)` with
+        `init_compiler_options` (a compiler option can only be given to a top-level jit, so
+        `init` is not jitted as a whole and cannot be called inside another jit).
       train_interval: `train_interval(carry) -> (carry, metrics)`, jitted (with `donate`, the
         input carry's buffers are donated: do not reuse it). Runs `cfg.steps_per_interval`
         decisions of every world. Each decision: actions uniform in [-1, 1] while fewer than
@@ -643,34 +694,12 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
     def total(x):  # over every device's worlds
         return x if axis is None else jax.lax.psum(x, axis)
 
-    def reset(rng):
-        if getattr(env, "batch_size", None) is None:
-            return env.reset(jax.random.split(rng, n_env))
-        return env.reset(rng)
+    init_worlds, init_learner = _init_parts(env, cfg, axis)
 
     def init(rng: jax.Array) -> Carry:
-        k_env, k_ts = jax.random.split(rng)
-        env_state = reset(k_env)
-        obs_shape = env_state.obs.shape
-        if obs_shape[0] != n_env:
-            raise ValueError(
-                f"make_train: env observations have leading size {obs_shape[0]}, expected "
-                f"num_envs={n_env} (wrap the env with VmapWrapper(env, batch_size=num_envs))"
-            )
-        if "is_push" not in env_state.info:
-            raise ValueError("make_train: env state.info must hold 'is_push' bool[num_envs]")
-        if axis is not None:
-            bad = [x.shape for x in jax.tree.leaves(env_state) if x.shape[:1] != (n_env,)]
-            if bad:
-                raise ValueError(
-                    f"make_train: with a mesh every env state leaf needs the leading world axis "
-                    f"{n_env} (split over devices); got leaves of shapes {bad[:3]}"
-                )
-        ts = create_train_state(cfg, k_ts, tuple(obs_shape[1:]), action_dim)
-        buf = replay.init(cfg.buffer_size, tuple(obs_shape[1:]), action_dim)
-        policy_ep = jnp.full((n_env,), cfg.warmup_pushes <= 0)
-        return _strong(Carry(train_state=ts, env_state=env_state, buffer=buf,
-                             policy_episode=policy_ep))  # fmt: skip
+        (env_state, policy_ep), k_ts = worlds(rng)
+        ts, buf = learner(k_ts, env_state.obs)
+        return Carry(train_state=ts, env_state=env_state, buffer=buf, policy_episode=policy_ep)
 
     def decision(carry: Carry, _):
         ts, env_state, buf = carry.train_state, carry.env_state, carry.buffer
@@ -777,24 +806,34 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
 
     donate_argnums = (0,) if donate else ()
     devices = jax.devices() if mesh is None else list(mesh.devices.flat)
-    init_options = init_compiler_options(devices[0].platform)
+    learner_options = init_compiler_options(devices[0].platform)
     if mesh is None:
         # Init's carry committed to the device, as a restored one is (orbax): jit compiles a
         # committed, an uncommitted and a partly committed carry as programs of their own, and a
         # resumed run would compile the interval twice and miss the fresh run's in the cache.
         one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-        return (
-            jax.jit(init, out_shardings=one, compiler_options=init_options),
-            jax.jit(train_interval, donate_argnums=donate_argnums),
-        )
+        worlds = jax.jit(init_worlds, out_shardings=one)
+        learner = jax.jit(init_learner, out_shardings=one, compiler_options=learner_options)
+        init.worlds, init.learner = worlds, learner  # for ahead-of-time compiles (bench/run.py)
+        return init, jax.jit(train_interval, donate_argnums=donate_argnums)
     specs = carry_specs(axis)
     interval = sharding.shard_map(train_interval, mesh, in_specs=(specs,), out_specs=(specs, P()))
     shardings = sharding.named(mesh, specs)
+    rep = sharding.named(mesh, P())
+    worlds = jax.jit(
+        init_worlds, out_shardings=((shardings.env_state, shardings.policy_episode), rep)
+    )
+    learner = jax.jit(
+        init_learner,
+        out_shardings=(shardings.train_state, shardings.buffer),
+        compiler_options=learner_options,
+    )
+    init.worlds, init.learner = worlds, learner
     # The interval's output shardings are pinned to init's: shard_map leaves zero-size leaves
     # (an mjx.Data has several) replicated, and a carry that comes back with other shardings
     # than it went in with would compile the interval a second time.
     return (
-        jax.jit(init, out_shardings=shardings, compiler_options=init_options),
+        init,
         jax.jit(
             interval,
             donate_argnums=donate_argnums,
@@ -837,18 +876,24 @@ def make_train_runs(env, cfg: TD3Config, runs: int, *, donate: bool = True):
     """
     if runs < 1:
         raise ValueError(f"make_train_runs: runs must be >= 1, got {runs}")
-    init1, interval1 = make_train(env, cfg, donate=False)
-    init_v = jax.vmap(init1)
+    _, interval1 = make_train(env, cfg, donate=False)
+    init_worlds, init_learner = _init_parts(env, cfg, None)
+    worlds = jax.jit(jax.vmap(init_worlds))
+    options = init_compiler_options(jax.devices()[0].platform)
+
+    @functools.partial(jax.jit, compiler_options=options)
+    def learner(keys: jax.Array, obs: jax.Array, gammas: jax.Array | None):
+        ts, buf = jax.vmap(init_learner)(keys, obs)
+        if gammas is not None:
+            ts = ts.replace(gamma=jnp.asarray(gammas, jnp.float32))
+        return ts, buf
 
     def init(rngs: jax.Array, gammas: jax.Array | None = None) -> Carry:
         if rngs.shape[0] != runs:
             raise ValueError(f"make_train_runs: {rngs.shape[0]} keys for {runs} runs")
-        carry = init_v(rngs)
-        if gammas is not None:
-            ts = carry.train_state.replace(gamma=jnp.asarray(gammas, jnp.float32))
-            carry = carry.replace(train_state=ts)
-        return carry
+        (env_state, policy_ep), keys = worlds(rngs)
+        ts, buf = learner(keys, env_state.obs, gammas)
+        return Carry(train_state=ts, env_state=env_state, buffer=buf, policy_episode=policy_ep)
 
-    init = jax.jit(init, compiler_options=init_compiler_options(jax.devices()[0].platform))
     interval = jax.jit(jax.vmap(interval1), donate_argnums=(0,) if donate else ())
     return init, interval

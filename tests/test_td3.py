@@ -377,18 +377,22 @@ def test_probe_compiles_once(probe_run):
     assert probe_run["env"].step_traces == 1
 
 
-def test_init_compiler_options_keep_the_carry_bit_for_bit(probe_run):
-    # make_train compiles init with init_compiler_options (on a CPU, LLVM level 1, to compile
-    # faster): it must give what XLA's default compile of the same function gives.
+def test_init_compiler_options_keep_the_networks_bit_for_bit(probe_run):
+    # make_train compiles its learner's init with init_compiler_options (on a CPU, LLVM level 1,
+    # to compile faster): the same networks as XLA's default compile of create_train_state.
     assert td3.init_compiler_options("cpu") == {"xla_backend_optimization_level": 1}
     assert td3.init_compiler_options("gpu") is None
-    init = probe_run["init"]
     key = jax.random.PRNGKey(0)
-    fast, default = init(key), jax.jit(init.__wrapped__)(key)
-    leaves = jax.tree.leaves(fast)
-    assert len(leaves) > 50  # the networks, optimiser states, buffer and env state
+    carry = probe_run["init"](key)  # compiled already
+    shape = tuple(carry.env_state.obs.shape[1:])
+    default = jax.jit(lambda k: td3.create_train_state(PROBE_CFG, k, shape, 4))(
+        jax.random.split(key)[1]
+    )
+    leaves = jax.tree.leaves(carry.train_state)
+    assert len(leaves) > 50  # networks, targets, optimiser states
     for a, b in zip(leaves, jax.tree.leaves(default), strict=True):
         np.testing.assert_array_equal(a, b)
+    assert not any(np.any(np.asarray(x)) for x in jax.tree.leaves(carry.buffer))  # empty
 
 
 def test_probe_loop_bookkeeping(probe_run):
