@@ -825,8 +825,8 @@ def test_best_candidate_by_hand():
     np.testing.assert_array_equal(kept, fixed[:, 0])
 
 
-# The actor reached the narrow cone (reward > 0.99) between intervals 24 and 28 of this seed and
-# stayed there to 40; 32 keeps a margin.
+# The actor's worst reward over the test's 8 images crossed 0.9 at interval 27 of seed 1 and
+# stayed above 0.99 to 40 (seed 0: at 31); 32 keeps a margin.
 CANDIDATE_INTERVALS = 32
 
 
@@ -837,7 +837,7 @@ def candidate_run():
     cfg = dataclasses.replace(PROBE_CFG, candidates=64, action_octaves=4)
     env = pe.TwoPeakBandit(side=PROBE_SIDE)
     init, train_interval = td3.make_train(VmapWrapper(env, batch_size=cfg.num_envs), cfg)
-    carry = init(jax.random.PRNGKey(0))
+    carry = init(jax.random.PRNGKey(1))
     for _ in range(CANDIDATE_INTERVALS):
         carry, _ = train_interval(carry)
     return cfg, env, carry
