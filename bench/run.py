@@ -804,7 +804,7 @@ def stage_train(b: Bench) -> None:
         init, interval = td3.make_train(BatchedEnv(env, n), cfg, donate=True)
         key = jax.random.PRNGKey(6)
         # init's two programs (td3.make_train), each compiled ahead of time for the table
-        (env_state, policy_ep), k = b.compile("train_init", n, init.worlds, key)(key)
+        (env_state, policy_ep), k = b.compile("train_init_worlds", n, init.worlds, key)(key)
         learner = b.compile("train_init_learner", n, init.learner, k, env_state.obs)
         ts, buf = learner(k, env_state.obs)
         carry = td3.Carry(train_state=ts, env_state=env_state, buffer=buf, policy_episode=policy_ep)

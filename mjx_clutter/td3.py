@@ -811,7 +811,7 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
         # Init's carry committed to the device, as a restored one is (orbax): jit compiles a
         # committed, an uncommitted and a partly committed carry as programs of their own, and a
         # resumed run would compile the interval twice and miss the fresh run's in the cache.
-        one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        one = jax.sharding.SingleDeviceSharding(devices[0])
         worlds = jax.jit(init_worlds, out_shardings=one)
         learner = jax.jit(init_learner, out_shardings=one, compiler_options=learner_options)
         init.worlds, init.learner = worlds, learner  # for ahead-of-time compiles (bench/run.py)

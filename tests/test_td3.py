@@ -379,15 +379,14 @@ def test_probe_compiles_once(probe_run):
 
 def test_init_compiler_options_keep_the_networks_bit_for_bit(probe_run):
     # make_train compiles its learner's init with init_compiler_options (on a CPU, LLVM level 1,
-    # to compile faster): the same networks as XLA's default compile of create_train_state.
+    # to compile faster): the same state as XLA's default compile of the same function.
     assert td3.init_compiler_options("cpu") == {"xla_backend_optimization_level": 1}
     assert td3.init_compiler_options("gpu") is None
+    init = probe_run["init"]
     key = jax.random.PRNGKey(0)
-    carry = probe_run["init"](key)  # compiled already
-    shape = tuple(carry.env_state.obs.shape[1:])
-    default = jax.jit(lambda k: td3.create_train_state(PROBE_CFG, k, shape, 4))(
-        jax.random.split(key)[1]
-    )
+    carry = init(key)  # compiled already
+    _, k_learner = init.worlds(key)
+    default, _ = jax.jit(init.learner.__wrapped__)(k_learner, carry.env_state.obs)
     leaves = jax.tree.leaves(carry.train_state)
     assert len(leaves) > 50  # networks, targets, optimiser states
     for a, b in zip(leaves, jax.tree.leaves(default), strict=True):
