@@ -123,6 +123,15 @@ def parse(argv=None) -> argparse.Namespace:
         "stranded beyond the pushes' reach (default: the checkpoint's, else off)",
     )
     p.add_argument(
+        "--push-zone",
+        type=float,
+        default=None,
+        help="side of the square that push starts cover, as a fraction of the table's side, in "
+        "(0, 1] (default: the checkpoint's, else 0.6, the paper's); a checkpoint's patch "
+        "critics read the map around the starts in the new square, the actor's (a1, a2) scale "
+        "with it",
+    )
+    p.add_argument(
         "--num-envs",
         type=int,
         default=None,
@@ -170,6 +179,8 @@ def main(argv=None) -> int:
         return fail("--pictures must be >= 0")
     if args.select < 0:
         return fail("--select must be >= 0")
+    if args.push_zone is not None and not 0 < args.push_zone <= 1:
+        return fail("--push-zone must be in (0, 1]")
     if args.select and not args.checkpoint:
         return fail("--select needs --checkpoint DIR")
     if args.symmetries and not args.checkpoint:
@@ -203,7 +214,7 @@ def main(argv=None) -> int:
         from mjx_clutter import checkpoint as ckpt
 
         try:
-            pol = ckpt.restore_policy(args.checkpoint)
+            pol = ckpt.restore_policy(args.checkpoint, push_zone=args.push_zone)
             env_cfg = ckpt.restore_env_config(args.checkpoint)
         except (FileNotFoundError, ValueError, TypeError, KeyError) as e:
             return fail(f"checkpoint {args.checkpoint}: {e}")
@@ -238,6 +249,7 @@ def main(argv=None) -> int:
                 ("settle_decisions", args.settle_decisions),
                 ("push_edge_guard", args.push_edge_guard),
                 ("push_zone_guard", args.push_zone_guard),
+                ("push_zone", args.push_zone),
             )
             if v is not None
         }

@@ -23,6 +23,7 @@ saved config and observation shape.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from collections.abc import Callable
@@ -296,16 +297,24 @@ def restore_env_config(workdir: str) -> config_lib.EnvConfig:
         return config_lib.from_dict(config_lib.EnvConfig, json.load(f))
 
 
-def restore_policy(workdir: str, step: int | None = None) -> Policy:
+def restore_policy(
+    workdir: str, step: int | None = None, push_zone: float | None = None
+) -> Policy:
     """Rebuild the actor (and the critics, where saved) from a checkpoint's config alone and
     return its params, `act` and `select`.
 
+    `push_zone` (a fraction of the table side, in (0, 1]): patch critics locate a push's start
+    on the map in a push zone of this side rather than the one they trained with
+    (`TD3Config.critic_patch_zone`); their parameters do not depend on it, since a patch
+    critic sees a push only through the map around it. None: the trained zone.
     Works on full training checkpoints and on policy-only ones (`save_policy`).
     Raises FileNotFoundError / ValueError as `restore` does.
     """
     step = _existing_step(workdir, step)
     meta = _read_meta(workdir, step)
     cfg, a_dim = meta["cfg"], meta["action_dim"]
+    if push_zone is not None and cfg.critic_patch > 0:
+        cfg = dataclasses.replace(cfg, critic_patch_zone=float(push_zone))
     raw_act = make_act(cfg, a_dim)
     params, critic_vars = _policy_vars(workdir, step, meta)
 

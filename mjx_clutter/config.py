@@ -336,6 +336,7 @@ class EnvConfig:
             _require(-1 <= getattr(self, name) <= 1, name, "must be in [-1, 1]")
         _require(self.pack_bank >= 1, "pack_bank", "must be >= 1")
         _require(self.push_zone_margin >= 0, "push_zone_margin", "must be >= 0")
+        _require(self.push_zone <= 1, "push_zone", "must be <= 1 (starts on the table)")
         _require(
             abs(self.render.table_size - self.scene.table_size) < 1e-9,
             "render.table_size",

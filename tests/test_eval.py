@@ -105,6 +105,8 @@ def test_bad_arrangement_exits_2_and_writes_nothing(tmp_path, capsys, content, w
         ("--drop-region-min", "0.3", "drop_region_min"),
         ("--decision-steps", "0", "decision_steps"),
         ("--settle-decisions", "0", "settle_decisions"),
+        ("--push-zone", "1.2", "--push-zone"),
+        ("--push-zone", "0", "--push-zone"),
     ],
 )
 def test_bad_env_flag_exits_2_and_writes_nothing(tmp_path, capsys, flag, value, why):
@@ -349,6 +351,26 @@ def test_packs_picture(tmp_path):
     assert viz.main(["--packs", "-1", "--out", str(bad)]) == 2 and not bad.exists()
 
 
+def test_a_wider_push_zone_moves_where_patch_critics_read(tmp_path):
+    """`restore_policy(..., push_zone=z)` (eval.py --push-zone): patch critics place a push's
+    start in the zone of side z; the paper's critics, which read (a1, a2) as numbers, and the
+    actor keep the trained config."""
+    from mjx_clutter.config import TD3Config
+
+    cfg = TD3Config(trunk_channels=(4,), hidden=8, critic_patch=16, critic_patch_zone=0.6)
+    fresh = npi.train_state(cfg, 0, (84, 84, 1), 4)
+    wd = str(tmp_path / "patch")
+    ckpt.save_policy(
+        wd, 1, fresh.actor_params, cfg, obs_shape=(84, 84, 1),
+        critic_vars={"params": fresh.critic_params, "batch_stats": fresh.critic_batch_stats},
+    )  # fmt: skip
+    assert ckpt.restore_policy(wd).cfg.critic_patch_zone == 0.6
+    assert ckpt.restore_policy(wd, push_zone=0.8).cfg == dataclasses.replace(
+        cfg, critic_patch_zone=0.8
+    )
+    assert ckpt.restore_policy(POLICY, push_zone=0.8).cfg == ckpt.restore_policy(POLICY).cfg
+
+
 def test_select_scores_candidates_with_saved_critics(
     baseline_runs, tmp_path, monkeypatch, layout_file
 ):
@@ -379,8 +401,8 @@ def test_select_scores_candidates_with_saved_critics(
     real = ckpt.restore_policy
     calls = []
 
-    def watched(workdir, step=None):
-        p = real(workdir, step)
+    def watched(workdir, step=None, push_zone=None):
+        p = real(workdir, step, push_zone)
 
         def act(*a, **k):
             raise AssertionError("the bare actor was consulted")

@@ -628,16 +628,19 @@ def _pixel_centre(i: int, j: int, res: int, table: float) -> tuple[float, float]
     return -table / 2 + (j + 0.5) * table / res, table / 2 - (i + 0.5) * table / res
 
 
-@pytest.mark.parametrize("dij", [(3, 4), (-4, 3), (0, -5), (4, -3)])
-def test_push_patch_reads_pixels_along_and_beside_the_push(dij):
+@pytest.mark.parametrize(
+    "dij, zone", [((3, 4), 0.6), ((-4, 3), 0.6), ((0, -5), 0.6), ((4, -3), 0.6), ((3, 4), 0.8)]
+)
+def test_push_patch_reads_pixels_along_and_beside_the_push(dij, zone):
     """A push from a pixel centre, along a direction that makes 5 pixel spacings a whole
     pixel step (3-4-5 triangles and a quarter turn): the patch reads the pixel 5 spacings
     ahead of the start and the one 5 spacings to its left exactly, from the start and
-    direction `primitives.action_to_push` gives (not `push_patch`'s own formula)."""
+    direction `primitives.action_to_push` gives (not `push_patch`'s own formula), in the
+    paper's push zone and in a wider one (`eval.py --push-zone`)."""
     from mjx_clutter import primitives as prim
     from mjx_clutter.config import EnvConfig
 
-    env = EnvConfig()
+    env = EnvConfig(push_zone=zone)
     res, table, size = 84, env.scene.table_size, 40
     di, dj = dij  # image rows run along -y
     i0, j0 = 40, 45
