@@ -297,9 +297,7 @@ def restore_env_config(workdir: str) -> config_lib.EnvConfig:
         return config_lib.from_dict(config_lib.EnvConfig, json.load(f))
 
 
-def restore_policy(
-    workdir: str, step: int | None = None, push_zone: float | None = None
-) -> Policy:
+def restore_policy(workdir: str, step: int | None = None, push_zone: float | None = None) -> Policy:
     """Rebuild the actor (and the critics, where saved) from a checkpoint's config alone and
     return its params, `act` and `select`.
 
