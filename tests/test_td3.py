@@ -524,24 +524,31 @@ def test_checkpoint_round_trip(probe_run, tmp_path):
     checkpoint.save_policy(pc, 12, ts.actor_params, PROBE_CFG, obs_shape=shape, critic_vars=cv)
     pol3 = checkpoint.restore_policy(pc)
     _, critic = networks.make_networks(PROBE_CFG)
-    q_fn = lambda o, c: critic.apply(cv, o, c, train=False)  # noqa: E731
-    a = td3.make_act(PROBE_CFG)(ts.actor_params, obs, jax.random.PRNGKey(0), 0.0)
     key = jax.random.PRNGKey(4)
-    best, q_best, q_pi = td3.best_candidate(obs, a[:, None], jax.random.fold_in(key, 1), 8, q_fn)
+    trained = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
+
+    @jax.jit  # one compile for the references (op by op, each op compiles on its own)
+    def references(ts, cv, obs):
+        a = td3.make_act(PROBE_CFG)(ts.actor_params, obs, jax.random.PRNGKey(0), 0.0)
+        best = [
+            td3.best_candidate(
+                obs, a[:, None], jax.random.fold_in(key, 1), 8,
+                lambda o, c, v=v: critic.apply(v, o, c, train=False),
+            )
+            for v in (cv, trained)
+        ]  # fmt: skip
+        want = td3.make_turned_select(PROBE_CFG, "mirror")(ts.actor_params, cv, obs, key, 0.0)
+        return a, best[0], best[1][0], want
+
+    a, (best, q_best, q_pi), best_trained, want = references(ts, cv, obs)
     np.testing.assert_allclose(pol3.select(obs, key, 8, 0.0), best, rtol=1e-6, atol=1e-6)
     assert bool(jnp.all(q_best >= q_pi)) and not np.allclose(best, a)
-    np.testing.assert_array_equal(pol.select(obs, key, 8, 0.0), td3.best_candidate(  # trained
-        obs, a[:, None], jax.random.fold_in(key, 1), 8,
-        lambda o, c: critic.apply(
-            {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}, o, c, train=False
-        ),
-    )[0])  # fmt: skip
+    np.testing.assert_allclose(pol.select(obs, key, 8, 0.0), best_trained, rtol=1e-6, atol=1e-6)
     noisy = pol3.select(obs, key, 8)  # evaluation noise on every component but a3
     np.testing.assert_array_equal(noisy[:, td3.A3], best[:, td3.A3])
     assert not np.allclose(noisy, best)
     # `turned` is the orientation-picking policy on the saved critics; none without them.
     assert pol2.turned is None
-    want = td3.make_turned_select(PROBE_CFG, "mirror")(ts.actor_params, cv, obs, key, 0.0)
     np.testing.assert_allclose(pol3.turned(obs, key, "mirror", 0.0), want, atol=1e-6)
 
 
