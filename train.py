@@ -97,6 +97,10 @@ class Args:
     """Cut a push's stroke where the objects it can move (on its path or touching one, each
     moving at most the finger's travel after first contact) could leave the table. Off: the
     paper's full 10 cm stroke."""
+    push_zone: float = EnvConfig.push_zone
+    """Side of the square that push starts cover, as a fraction of the table's side, in (0, 1]:
+    0.6 by default (the paper's, which keeps pushes from knocking blocks off the table); with
+    --push-edge-guard keeping them on it, a wider zone reaches blocks near the edges."""
     workdir: str = "runs/default"
     """Directory for checkpoints, configs and logs."""
     checkpoint_every: int = 200
@@ -192,6 +196,7 @@ def configs(args: Args, hyper: dict):
         decision_steps=args.decision_steps,
         settle_decisions=args.settle_decisions,
         push_edge_guard=args.push_edge_guard,
+        push_zone=args.push_zone,
     )
     td3_cfg = TD3Config(
         num_envs=args.num_envs, total_pushes=args.pushes, seed=args.seed, gamma=args.gamma,

@@ -120,6 +120,10 @@ class Args:
     """Cut a push's stroke where the objects it can move (on its path or touching one, each
     moving at most the finger's travel after first contact) could leave the table. Off: the
     paper's full 10 cm stroke."""
+    push_zone: float = EnvConfig.push_zone
+    """Side of the square that push starts cover, as a fraction of the table's side, in (0, 1]:
+    0.6 by default (the paper's, which keeps pushes from knocking blocks off the table); with
+    --push-edge-guard keeping them on it, a wider zone reaches blocks near the edges."""
     steps_per_interval: int = 4
     """Decisions of every world per jitted training interval (one host read per interval)."""
     action_octaves: int = 0
@@ -463,6 +467,7 @@ def main(argv=None) -> int:
             decision_steps=args.decision_steps,
             settle_decisions=args.settle_decisions,
             push_edge_guard=args.push_edge_guard,
+            push_zone=args.push_zone,
         )
         TD3Config(
             action_octaves=args.action_octaves, candidates=args.candidates, augment=args.augment,
@@ -745,9 +750,10 @@ def _eval_flags(args: dict) -> str:
         ("settle_decisions", "--settle-decisions"),
         ("push_edge_guard", "--push-edge-guard"),
     )
+    zone = args.get("push_zone")  # None (eval.py's default) or the paper's: unsaid
     return "".join(
         f" {f}" if args[k] is True else f" {f} {args[k]}" for k, f in flags if args.get(k)
-    )
+    ) + (f" --push-zone {zone}" if zone not in (None, EnvConfig.push_zone) else "")
 
 
 def _is_variant(name: str) -> bool:
@@ -1048,6 +1054,8 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                 arr += ", push direction as an angle"
             if a.get("push_edge_guard"):
                 arr += ", edge guard on the stroke"
+            if a.get("push_zone", EnvConfig.push_zone) != EnvConfig.push_zone:
+                arr += f", push zone {a['push_zone']} of the table"
             if a.get("critic_patch"):
                 arr += f", critics on a {a['critic_patch']}-px push-frame patch"
                 if a.get("critic_zone_channel"):

@@ -338,6 +338,7 @@ def test_report_says_when_the_crossing_was_not_measured(tmp_path, repro):
         (["--train-drop-region-min", "0.5"], "drop_region_min"),
         (["--decision-steps", "0"], "decision_steps"),
         (["--settle-decisions", "0"], "settle_decisions"),
+        (["--push-zone", "1.5"], "push_zone"),
         (["--inputs", "rgb,lidar"], "--inputs"),
     ],
 )
@@ -346,3 +347,13 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, repro, capsys, args, why
     assert repro.main([*args, "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and why in err[0] and not out.exists()
+
+
+def test_eval_flags_name_what_changes_the_episodes(repro):
+    """A report's eval.py command carries the flags that changed its episodes, the push zone
+    only where it is not the paper's (eval.py saves None for the checkpoint's own)."""
+    flags = repro._eval_flags
+    want = " --select 64 --push-edge-guard --push-zone 0.8"
+    assert flags({"select": 64, "push_edge_guard": True, "push_zone": 0.8}) == want
+    assert flags({"select": 0, "push_edge_guard": False, "push_zone": None}) == ""
+    assert flags({"push_zone": 0.6}) == ""

@@ -82,6 +82,7 @@ def rows(workdir):
         (["--lost-push-reward", "-2"], "lost_push_reward"),
         (["--decision-steps", "0"], "decision_steps"),
         (["--settle-decisions", "0"], "settle_decisions"),
+        (["--push-zone", "0"], "push_zone"),
         (["--resume"], "no checkpoint"),
     ],
 )
