@@ -1,7 +1,9 @@
 """The trained depth policies shipped in the package (`depth`, trained on random drops at
-160-step decisions; `depth_packs80`, on half random packs at 80-step decisions): each loads from
-its directory alone, is small, and acts on a rendered image on the CPU (docs/RESULTS.md says how
-each was trained and how well it clears tables; eval.py reads them through the same
+160-step decisions; `depth_packs80`, on half random packs at 80-step decisions;
+`depth_p40_guard`, with patch critics, the edge guard and the strand reward, its critics kept
+beside the actor): each loads from its directory alone, is small, and acts on a rendered image
+on the CPU, and the critics, where shipped, pick pushes (docs/RESULTS.md says how each was
+trained and how well it clears tables; eval.py reads them through the same
 checkpoint.restore_policy)."""
 
 import json
@@ -36,11 +38,13 @@ def _image(env: ClutterEnv, layout: str, render) -> jnp.ndarray:
     return render(mjx.put_data(m, d), env.cfg.render.policy_res)[..., None]
 
 
-@pytest.mark.parametrize("name", ["depth", "depth_packs80"])
+@pytest.mark.parametrize("name", ["depth", "depth_packs80", "depth_p40_guard"])
 def test_shipped_policy_loads_and_acts(name):
     policy = POLICIES / name
     size = sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(policy) for f in fs)
-    assert size < 5e6, f"shipped policy is {size / 1e6:.1f} MB"
+    critics = name == "depth_p40_guard"
+    # The paper's actor is about 3.2 MB; two patch critics add about 2.5 MB.
+    assert size < (6e6 if critics else 4e6), f"shipped policy is {size / 1e6:.1f} MB"
     pol = ckpt.restore_policy(str(policy))
     # The paper's network and input: depth 84x84, trunk (32, 64, 64), 256 hidden units.
     assert pol.obs_shape == (84, 84, 1) and pol.action_dim == 4
@@ -62,3 +66,8 @@ def test_shipped_policy_loads_and_acts(name):
     an = np.asarray(pol.act(obs, jax.random.PRNGKey(1)))
     np.testing.assert_array_equal(an[:, 2], a[:, 2])
     assert np.abs(an - a)[:, [0, 1, 3]].min() > 0
+    assert (pol.select is not None) == critics and pol.cfg.critic_patch == (40 if critics else 0)
+    if critics:  # eval.py --select: the best of the actor's push and 8 random ones, noise-free
+        s = np.asarray(pol.select(obs, key, 8, 0.0))
+        assert s.shape == (2, 4) and np.all(np.abs(s) <= 1.0)
+        np.testing.assert_array_equal(s, pol.select(obs, key, 8, 0.0))
