@@ -316,8 +316,8 @@ def test_random_push_never_consults_the_policy(baseline_runs, tmp_path, monkeypa
     called: an actor that raises when called changes nothing."""
     real = ckpt.restore_policy
 
-    def booby_trapped(workdir, step=None):
-        pol = real(workdir, step)
+    def booby_trapped(workdir, step=None, push_zone=None):
+        pol = real(workdir, step, push_zone)
 
         def act(*a, **k):
             raise AssertionError("the policy was consulted")
