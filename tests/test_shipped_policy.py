@@ -1,7 +1,8 @@
 """The trained depth policies shipped in the package (`depth`, trained on random drops at
 160-step decisions; `depth_packs80`, on half random packs at 80-step decisions;
 `depth_p40_guard`, with patch critics, the edge guard and the strand reward, its critics kept
-beside the actor): each loads from its directory alone, is small, and acts on a rendered image
+beside the actor; `depth_p40_zone1`, the same trained with push starts over the whole table):
+each loads from its directory alone, is small, and acts on a rendered image
 on the CPU, and the critics, where shipped, pick pushes (docs/RESULTS.md says how each was
 trained and how well it clears tables; eval.py reads them through the same
 checkpoint.restore_policy)."""
@@ -38,11 +39,11 @@ def _image(env: ClutterEnv, layout: str, render) -> jnp.ndarray:
     return render(mjx.put_data(m, d), env.cfg.render.policy_res)[..., None]
 
 
-@pytest.mark.parametrize("name", ["depth", "depth_packs80", "depth_p40_guard"])
+@pytest.mark.parametrize("name", ["depth", "depth_packs80", "depth_p40_guard", "depth_p40_zone1"])
 def test_shipped_policy_loads_and_acts(name):
     policy = POLICIES / name
     size = sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(policy) for f in fs)
-    critics = name == "depth_p40_guard"
+    critics = name.startswith("depth_p40")
     # The paper's actor is about 3.2 MB; two patch critics add about 2.5 MB.
     assert size < (6e6 if critics else 4e6), f"shipped policy is {size / 1e6:.1f} MB"
     pol = ckpt.restore_policy(str(policy))
@@ -52,6 +53,10 @@ def test_shipped_policy_loads_and_acts(name):
     assert pol.cfg.hidden == TD3Config().hidden
     env_cfg = from_dict(EnvConfig, json.loads((policy / ckpt.ENV_CONFIG_FILE).read_text()))
     assert env_cfg.input == "depth"
+    # Push starts over the whole table for the zone-1 policy, the paper's 0.6 otherwise; patch
+    # critics place a push's start in the zone they trained with.
+    assert env_cfg.push_zone == (1.0 if name.endswith("zone1") else 0.6)
+    assert not critics or pol.cfg.critic_patch_zone == env_cfg.push_zone
     env = ClutterEnv(env_cfg)
     # Jitted, as the env renders: op by op, the renderer's many small ops each compile (seconds).
     render = jax.jit(env.renderer.height_map, static_argnums=1)
