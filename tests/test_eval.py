@@ -316,8 +316,8 @@ def test_random_push_never_consults_the_policy(baseline_runs, tmp_path, monkeypa
     called: an actor that raises when called changes nothing."""
     real = ckpt.restore_policy
 
-    def booby_trapped(workdir, step=None, push_zone=None):
-        pol = real(workdir, step, push_zone)
+    def booby_trapped(*args, **kwargs):  # restore_policy's arguments, whatever they are
+        pol = real(*args, **kwargs)
 
         def act(*a, **k):
             raise AssertionError("the policy was consulted")
@@ -401,8 +401,8 @@ def test_select_scores_candidates_with_saved_critics(
     real = ckpt.restore_policy
     calls = []
 
-    def watched(workdir, step=None, push_zone=None):
-        p = real(workdir, step, push_zone)
+    def watched(*args, **kwargs):  # restore_policy's arguments, whatever they are
+        p = real(*args, **kwargs)
 
         def act(*a, **k):
             raise AssertionError("the bare actor was consulted")

@@ -2,10 +2,9 @@
 160-step decisions; `depth_packs80`, on half random packs at 80-step decisions;
 `depth_p40_guard`, with patch critics, the edge guard and the strand reward, its critics kept
 beside the actor; `depth_p40_zone1`, the same trained with push starts over the whole table):
-each loads from its directory alone, is small, and acts on a rendered image
-on the CPU, and the critics, where shipped, pick pushes (docs/RESULTS.md says how each was
-trained and how well it clears tables; eval.py reads them through the same
-checkpoint.restore_policy)."""
+each loads from its directory alone, is small, and acts on a rendered image on the CPU, and the
+critics, where shipped, pick pushes (docs/RESULTS.md says how each was trained and how well it
+clears tables; eval.py reads them through the same checkpoint.restore_policy)."""
 
 import json
 import os
@@ -39,11 +38,19 @@ def _image(env: ClutterEnv, layout: str, render) -> jnp.ndarray:
     return render(mjx.put_data(m, d), env.cfg.render.policy_res)[..., None]
 
 
-@pytest.mark.parametrize("name", ["depth", "depth_packs80", "depth_p40_guard", "depth_p40_zone1"])
-def test_shipped_policy_loads_and_acts(name):
+# Each shipped policy, whether its patch critics ship beside the actor, and its push zone.
+SHIPPED = [
+    ("depth", False, 0.6),
+    ("depth_packs80", False, 0.6),
+    ("depth_p40_guard", True, 0.6),
+    ("depth_p40_zone1", True, 1.0),
+]
+
+
+@pytest.mark.parametrize("name,critics,zone", SHIPPED)
+def test_shipped_policy_loads_and_acts(name, critics, zone):
     policy = POLICIES / name
     size = sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(policy) for f in fs)
-    critics = name.startswith("depth_p40")
     # The paper's actor is about 3.2 MB; two patch critics add about 2.5 MB.
     assert size < (6e6 if critics else 4e6), f"shipped policy is {size / 1e6:.1f} MB"
     pol = ckpt.restore_policy(str(policy))
@@ -53,9 +60,8 @@ def test_shipped_policy_loads_and_acts(name):
     assert pol.cfg.hidden == TD3Config().hidden
     env_cfg = from_dict(EnvConfig, json.loads((policy / ckpt.ENV_CONFIG_FILE).read_text()))
     assert env_cfg.input == "depth"
-    # Push starts over the whole table for the zone-1 policy, the paper's 0.6 otherwise; patch
-    # critics place a push's start in the zone they trained with.
-    assert env_cfg.push_zone == (1.0 if name.endswith("zone1") else 0.6)
+    # Patch critics place a push's start in the zone they trained with.
+    assert env_cfg.push_zone == zone
     assert not critics or pol.cfg.critic_patch_zone == env_cfg.push_zone
     env = ClutterEnv(env_cfg)
     # Jitted, as the env renders: op by op, the renderer's many small ops each compile (seconds).
