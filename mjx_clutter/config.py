@@ -262,6 +262,10 @@ class EnvConfig:
     them), each moving at most the finger's travel after first contact, could leave the table
     (`primitives.push_stroke`). False: the full stroke wherever it ends (the paper limits where
     a push starts, not what it pushes off)."""
+    push_edge_margin: float = 0.0
+    """How far (m) inside the table's edge `push_edge_guard` stops a moved block's far side:
+    room for what slides on after the finger stops (a block struck at the finger's 0.45 m/s of
+    an 80-step decision slides about 1.3 cm at the blocks' friction of 0.8). 0: at the edge."""
     push_zone_guard: bool = False
     """Cut the stroke as `push_edge_guard` does, at a line `push_zone_margin` beyond the push
     zone's edge in place of the table's (the nearer of the two where both guards are on): a
@@ -336,6 +340,11 @@ class EnvConfig:
             _require(-1 <= getattr(self, name) <= 1, name, "must be in [-1, 1]")
         _require(self.pack_bank >= 1, "pack_bank", "must be >= 1")
         _require(self.push_zone_margin >= 0, "push_zone_margin", "must be >= 0")
+        _require(
+            0 <= self.push_edge_margin < self.scene.table_size / 2,
+            "push_edge_margin",
+            "must be >= 0 and less than half the table",
+        )
         _require(self.push_zone <= 1, "push_zone", "must be <= 1 (starts on the table)")
         _require(
             abs(self.render.table_size - self.scene.table_size) < 1e-9,

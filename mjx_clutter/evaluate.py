@@ -98,6 +98,7 @@ def run_episodes(
     grasp_attempts: int | None = None,
     progress: Callable[[int, int], None] | None = None,
     track: bool = False,
+    observe: Callable[[object, jax.Array, object], None] | None = None,
 ) -> Result:
     """Run `episodes` episodes in `num_envs` parallel worlds.
 
@@ -123,6 +124,8 @@ def run_episodes(
       progress: called as progress(done, total) between chunks.
       track: also keep every world's block poses before the first step and after every step
         (`Result.tracks`, for `failures.episode_failures`): one small host read a step.
+      observe: called as observe(state_before, action, state_after) after every step, with the
+        batched device states and actions f32[num_envs, 4] (for diagnostics that replay a step).
     """
     t0 = time.perf_counter()
     num_envs = max(1, min(num_envs, episodes))
@@ -178,6 +181,8 @@ def run_episodes(
         action = random_actions(r) if policy is None else policy(state.obs, r)
         prev = state
         state = step(state, action)
+        if observe is not None:
+            observe(prev, action, state)
         info = state.info
         end, episode = jax.device_get((info["episode_end"], info["episode"]))
         for w in np.nonzero(end)[0]:

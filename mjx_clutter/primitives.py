@@ -122,14 +122,15 @@ def push_stroke(start: jax.Array, theta: jax.Array, height: jax.Array, cfg: EnvC
     leading finger's face (a block's width wide, up to the table's edge) and every object
     touching one (connected regions of the map). None of them moves further than the finger
     travels after its first contact, so the stroke is cut where that travel would take one of
-    their pixels past the table's edge along theta (the zone guard's line where it is nearer).
+    their pixels past the table's edge along theta (`EnvConfig.push_edge_margin` inside it; the
+    zone guard's line where it is nearer).
     A path with no object keeps the full stroke.
     """
     if not (cfg.push_edge_guard or cfg.push_zone_guard):  # static: the paper's full stroke
         return jnp.float32(cfg.push_distance)
     sc = cfg.scene
     # The line no moved pixel may pass, at this distance from the table's centre along x or y.
-    half = sc.table_size / 2 if cfg.push_edge_guard else float("inf")
+    half = sc.table_size / 2 - cfg.push_edge_margin if cfg.push_edge_guard else float("inf")
     if cfg.push_zone_guard:
         half = min(half, cfg.push_zone_half + cfg.push_zone_margin)
     k = GUARD_POOL if height.shape[0] % GUARD_POOL == 0 else 1

@@ -146,6 +146,27 @@ def test_push_zone_guard_stroke_by_hand():
             assert max(want - 0.0085, 0.0) <= got <= want + 0.001, (objs, start, c, got)
 
 
+def test_push_edge_margin_stroke_by_hand():
+    """push_edge_margin moves the edge guard's line inside the table by the margin: a binding
+    stroke is that much shorter, one with room to spare keeps the full stroke, and a block
+    already past the line stops the push at first contact."""
+    m3 = EnvConfig(push_edge_guard=True, push_edge_margin=0.03)
+    f = jax.jit(lambda s, th, h: prim.push_stroke(s, th, h, m3))
+    cases = [  # blocks, start (m), theta, hand-computed stroke (m)
+        # West cube at -0.155: far side -0.175, line at -0.17; contact after 0.08 - 0.04.
+        ([_cube(-0.155)], (-0.12, 0.0), np.pi, 0.0),
+        # Cube at -0.10: far side -0.12, 0.05 to the line; contact after 0.03: 0.05 + 0.03 - 0.01.
+        ([_cube(-0.10)], (-0.05, 0.0), np.pi, 0.07),
+        # North cube at 0.08: far side 0.10, 0.07 to the line; contact after 0.04: full 0.1.
+        ([_cube(0.0, 0.08)], (0.0, 0.02), np.pi / 2, 0.1),
+    ]
+    for objs, start, th, want in cases:
+        got = float(f(jnp.asarray(start, jnp.float32), jnp.float32(th), _flat_map(objs)))
+        assert max(want - 0.0085, 0.0) <= got <= want + 0.001, (objs, start, got)
+    with pytest.raises(ValueError, match="push_edge_margin"):
+        EnvConfig(push_edge_margin=-0.01)
+
+
 @pytest.fixture(scope="module")
 def sim(rollout4):
     lay = rollout4["layout"]
