@@ -122,7 +122,8 @@ def main(argv=None) -> int:
         )
         worlds = np.nonzero((after > before) & ~reset)[0]
         if len(worlds):  # the whole batch: its replay runs the evaluation's batched program
-            losses.append((step_no[0], [int(w) for w in worlds], *jax.device_get((prev, action, state))))
+            batch = jax.device_get((prev, action, state))
+            losses.append((step_no[0], [int(w) for w in worlds], *batch))
 
     res = evaluate.run_episodes(
         env,
@@ -168,9 +169,10 @@ def main(argv=None) -> int:
         for w in worlds:
             pick = lambda x, w=w: x[w]  # noqa: E731
             cases.append((t, w, *jax.tree.map(pick, (st_b, action_b, after_b, out_b))))
-    for t, w, st, action, after, out in cases:
+    for t, w, st, _, after, out in cases:
         pos, grip, do_push, do_grasp, stroke, start, theta, gxy, gyaw, gwidth = out
         pos0 = np.asarray(prim.block_positions(st.pipeline_state, lay))
+        qvel = np.asarray(st.pipeline_state.qvel)
         active = np.asarray(st.info["active"])
         after_active = np.asarray(after.info["active"])
         end_pos = np.asarray(prim.block_positions(after.pipeline_state, lay))
@@ -197,7 +199,7 @@ def main(argv=None) -> int:
                 "edge_gap_start": round(float(half - np.dot(nrm, pos0[i, :2])), 4),
                 "crossed_at": round((k + 1) / n, 3),
                 "max_z": round(float(pos[:, i, 2].max()), 4),
-                "speed_before": round(float(np.linalg.norm(st.pipeline_state.qvel[vadr[i] : vadr[i] + 3])), 3),
+                "speed_before": round(float(np.linalg.norm(qvel[vadr[i] : vadr[i] + 3])), 3),
                 "reproduced": reproduced,
                 "moved_blocks": int(np.sum(moved & active)),
             }
@@ -236,11 +238,16 @@ def main(argv=None) -> int:
     (outd / "lost.json").write_text(
         json.dumps({"args": vars(args), "metrics": res.metrics, "losses": rows}, indent=1)
     )
-    lines = [f"# Blocks lost: {args.checkpoint}, {args.scenario}, seed {args.seed}, "
-             f"{args.episodes} episodes\n", f"completion {res.metrics['completion']:.2f}\n",
-             "| by | block | edge | relation | start gap (m) | crossed at | speed at stop (m/s) "
-             "| gap at stop (m) | stroke (m) | max z (m) | speed before (m/s) | grasped this | replayed |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    cols = ["by", "block", "edge", "relation", "start gap (m)", "crossed at",
+            "speed at stop (m/s)", "gap at stop (m)", "stroke (m)", "max z (m)",
+            "speed before (m/s)", "grasped this", "replayed"]  # fmt: skip
+    lines = [
+        f"# Blocks lost: {args.checkpoint}, {args.scenario}, seed {args.seed}, "
+        f"{args.episodes} episodes\n",
+        f"completion {res.metrics['completion']:.2f}\n",
+        "| " + " | ".join(cols) + " |",
+        "|" + " --- |" * len(cols),
+    ]
     for r in rows:
         lines.append(
             f"| {r['by']} | {r['slot']} {r['size']} | {r['edge']} | {r.get('relation', '-')} | "
