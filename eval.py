@@ -123,6 +123,14 @@ def parse(argv=None) -> argparse.Namespace:
         "stranded beyond the pushes' reach (default: the checkpoint's, else off)",
     )
     p.add_argument(
+        "--push-edge-margin",
+        type=float,
+        default=None,
+        help="with the edge guard, how far (m) inside the table's edge it stops a moved block's "
+        "far side: room for what slides on after the finger stops (default: the checkpoint's, "
+        "else 0, at the edge)",
+    )
+    p.add_argument(
         "--push-zone",
         type=float,
         default=None,
@@ -249,6 +257,7 @@ def main(argv=None) -> int:
                 ("settle_decisions", args.settle_decisions),
                 ("push_edge_guard", args.push_edge_guard),
                 ("push_zone_guard", args.push_zone_guard),
+                ("push_edge_margin", args.push_edge_margin),
                 ("push_zone", args.push_zone),
             )
             if v is not None

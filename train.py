@@ -97,6 +97,9 @@ class Args:
     """Cut a push's stroke where the objects it can move (on its path or touching one, each
     moving at most the finger's travel after first contact) could leave the table. Off: the
     paper's full 10 cm stroke."""
+    push_edge_margin: float = EnvConfig.push_edge_margin
+    """With --push-edge-guard, how far (m) inside the table's edge the guard stops a moved
+    block's far side: room for what slides on after the finger stops. 0: at the edge."""
     push_zone: float = EnvConfig.push_zone
     """Side of the square that push starts cover, as a fraction of the table's side, in (0, 1]:
     0.6 by default (the paper's, which keeps pushes from knocking blocks off the table); with
@@ -196,6 +199,7 @@ def configs(args: Args, hyper: dict):
         decision_steps=args.decision_steps,
         settle_decisions=args.settle_decisions,
         push_edge_guard=args.push_edge_guard,
+        push_edge_margin=args.push_edge_margin,
         push_zone=args.push_zone,
     )
     td3_cfg = TD3Config(
