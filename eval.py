@@ -72,6 +72,16 @@ def parse(argv=None) -> argparse.Namespace:
         "and the N random ones are scored together on the image itself (default: the actor "
         "alone)",
     )
+    p.add_argument(
+        "--ensemble",
+        nargs="+",
+        metavar="DIR",
+        default=None,
+        help="more trained checkpoints (each holding its critics) that join --checkpoint's: "
+        "every actor proposes its push (with --symmetries, on each turned image), --select's "
+        "random ones join them, and each candidate scores the minimum over all the critics "
+        "(the environment is --checkpoint's)",
+    )
     p.add_argument("--episodes", type=int, default=50, help="episodes to evaluate (default 50)")
     g = p.add_mutually_exclusive_group()
     g.add_argument(
@@ -191,6 +201,8 @@ def main(argv=None) -> int:
         return fail("--push-zone must be in (0, 1]")
     if args.select and not args.checkpoint:
         return fail("--select needs --checkpoint DIR")
+    if args.ensemble and not args.checkpoint:
+        return fail("--ensemble needs --checkpoint DIR")
     if args.symmetries and not args.checkpoint:
         return fail("--symmetries needs --checkpoint DIR")
     policy_name = args.policy or ("checkpoint" if args.checkpoint else None)
@@ -202,7 +214,7 @@ def main(argv=None) -> int:
         return fail("give --checkpoint DIR or --policy random-push|grasp-only")
     if policy_name == "checkpoint" and not args.checkpoint:
         return fail("--policy checkpoint needs --checkpoint DIR")
-    if (args.select or args.symmetries) and policy_name != "checkpoint":
+    if (args.select or args.symmetries or args.ensemble) and policy_name != "checkpoint":
         return fail(
             "--select / --symmetries score the checkpoint's pushes: not with --policy or "
             "--grasp-trials"
@@ -217,7 +229,7 @@ def main(argv=None) -> int:
 
     # Everything that can fail on bad input is checked before anything is written.
     env_cfg = EnvConfig()
-    pol = None
+    pol = ensemble = None
     if args.checkpoint:
         from mjx_clutter import checkpoint as ckpt
 
@@ -229,6 +241,14 @@ def main(argv=None) -> int:
         if (args.select or args.symmetries) and pol.critic_vars is None:
             flag = "--select" if args.select else "--symmetries"
             return fail(f"{flag}: checkpoint {args.checkpoint} holds no critics")
+        if args.ensemble:
+            try:
+                members = [pol] + [
+                    ckpt.restore_policy(d, push_zone=args.push_zone) for d in args.ensemble
+                ]
+                ensemble = ckpt.ensemble_select(members, args.symmetries or "none")
+            except (FileNotFoundError, ValueError, TypeError, KeyError) as e:
+                return fail(f"--ensemble: {e}")
     objects = None
     scenario = args.scenario
     try:
@@ -283,6 +303,8 @@ def main(argv=None) -> int:
     num_envs = args.num_envs or (min(episodes, 16) if on_cpu else episodes)
     if policy_name in ("random-push", "grasp-only"):
         policy = None
+    elif ensemble is not None:
+        policy = lambda obs, r: ensemble(obs, r, args.select)  # noqa: E731
     elif args.select:
         group = args.symmetries or "none"
         policy = lambda obs, r: pol.select(obs, r, args.select, group=group)  # noqa: E731
@@ -330,6 +352,12 @@ def main(argv=None) -> int:
             )
     elif args.symmetries:
         label = f"TD3 push (critic-picked orientation, {args.symmetries}) + rule grasp"
+    if args.ensemble:
+        turned = f" on each {args.symmetries}-turned image" if args.symmetries else ""
+        label = (
+            f"TD3 push (ensemble of {1 + len(args.ensemble)} runs: every actor's pushes{turned} "
+            f"and {args.select} random ones, scored by every critic) + rule grasp"
+        )
     where = args.arrangement or args.scenario
     metrics = dict(res.metrics)
     if grasp_trials is not None:
@@ -359,6 +387,7 @@ def main(argv=None) -> int:
         policy=policy_name,
         select=args.select,
         symmetries=args.symmetries,
+        ensemble=args.ensemble,
         scenario=where,
         seed=args.seed,
         seconds=res.seconds,

@@ -42,6 +42,7 @@ from mjx_clutter.td3 import (
     TrainState,
     create_train_state,
     make_act,
+    make_ensemble_select,
     make_select,
     make_turned_select,
 )
@@ -361,6 +362,39 @@ def restore_policy(workdir: str, step: int | None = None, push_zone: float | Non
         critic_vars=critic_vars,
         turned=turned,
     )
+
+
+def ensemble_select(policies: list[Policy], group: str = "none") -> Callable:
+    """The critic-scored policy of an ensemble of restored policies (`td3.make_ensemble_select`):
+    every actor proposes, every critic scores, the minimum over all of them ranks.
+
+    Returns `select(obs f32[B, H, W, C], rng, n, noise_std=None) -> f32[B, A]`, jitted per n;
+    the noise defaults to the first policy's `eval_noise`.
+    Raises ValueError where a policy holds no critics or their observations or actions differ.
+    """
+    if not policies:
+        raise ValueError("ensemble_select: no policies")
+    first = policies[0]
+    for p in policies:
+        if p.critic_vars is None:
+            raise ValueError("ensemble_select: every policy needs its critics")
+        if tuple(p.obs_shape) != tuple(first.obs_shape) or p.action_dim != first.action_dim:
+            raise ValueError(
+                f"ensemble_select: observations {tuple(p.obs_shape)} / actions {p.action_dim} "
+                f"differ from {tuple(first.obs_shape)} / {first.action_dim}"
+            )
+    fn = jax.jit(
+        make_ensemble_select([p.cfg for p in policies], first.action_dim, group),
+        static_argnums=4,
+    )
+    actors = [p.params for p in policies]
+    critics = [p.critic_vars for p in policies]
+
+    def select(obs: jnp.ndarray, rng: jax.Array, n: int, noise_std: float | None = None):
+        std = first.cfg.eval_noise if noise_std is None else noise_std
+        return fn(actors, critics, obs, rng, int(n), jnp.float32(std))
+
+    return select
 
 
 # ---------------------------------------------------------------------------------------------

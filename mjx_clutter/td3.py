@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -253,14 +253,15 @@ def best_candidate(
     axis_name: str | None = None,
 ) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """The best of F given and `n_random` uniform random actions per observation, scored by the
-    twin critic's min(Q1, Q2) (ties go to the first, so to fixed[:, 0]).
+    critics' minimum: the twin critic's min(Q1, Q2), or over every critic of an ensemble (ties
+    go to the first, so to fixed[:, 0]).
 
     Args:
       obs: [B, H, W, C] observations.
       fixed: f32[B, F, A] actions to score in any case (fixed[:, 0]: the actor's).
       rng: key of the random actions (uniform in [-1, 1]^A).
       n_random: static count of random actions (>= 0).
-      q_fn: (obs, actions f32[B, K, A]) -> f32[2, B, K].
+      q_fn: (obs, actions f32[B, K, A]) -> f32[C, B, K], the values of C critics (2: a twin).
       axis_name: inside `shard_map`, obs is this device's block and the draws its rows of the
         global draw (see `_noise`).
 
@@ -270,8 +271,7 @@ def best_candidate(
     b, _, a_dim = fixed.shape
     rand = _noise(jax.random.uniform, rng, (b, n_random, a_dim), axis_name, minval=-1.0, maxval=1.0)
     cands = jnp.concatenate([fixed, rand], axis=1)
-    q = q_fn(obs, cands)
-    q = jnp.minimum(q[0], q[1])
+    q = jnp.min(jnp.stack(q_fn(obs, cands)), axis=0)
     k = jnp.argmax(q, axis=1)
     best = jnp.take_along_axis(cands, k[:, None, None], axis=1)[:, 0]
     return best, jnp.max(q, axis=1), q[:, 0]
@@ -324,15 +324,8 @@ def make_select(
     symmetry.check_group(group, "make_select")
     actor, critic = make_networks(cfg, action_dim, axis_name)
 
-    def proposals(actor_params, obs):
-        """f32[B, G, A]: the actor's pushes, the untouched image's first."""
-        if group == "none":  # static: the actor's one push, as training acts
-            return actor.apply({"params": actor_params}, obs)[:, None]
-        _, _, back = _turned_pushes(actor, actor_params, obs, group, action_dim)
-        return jnp.swapaxes(back, 0, 1)
-
     def select(actor_params, critic_vars, obs, rng, n: int, noise_std, noise_a3: bool = False):
-        fixed = proposals(actor_params, obs)
+        fixed = _proposals(actor, actor_params, obs, group, action_dim)
         q_fn = lambda o, c: critic.apply(critic_vars, o, c, train=False)  # noqa: E731
         k = jax.random.fold_in(rng, 1)
         best, _, _ = best_candidate(obs, fixed, k, n, q_fn, axis_name=axis_name)
@@ -342,6 +335,48 @@ def make_select(
         return jnp.clip(best + eps, -1.0, 1.0)
 
     return select
+
+
+def make_ensemble_select(cfgs: Sequence[TD3Config], action_dim: int = 4, group: str = "none"):
+    """`make_select` over an ensemble of M trained runs (evaluation's `eval.py --ensemble`).
+
+    Every run's actor proposes its push (with `group`, its pushes on the turned images, turned
+    back), `n` uniform random pushes join them, and each candidate scores the minimum over all
+    2M critics: a candidate wins only where every critic values it, so one critic's error no
+    longer wins the argmax on its own.
+
+    Returns `select(actor_params, critic_vars, obs, rng, n, noise_std) -> f32[B, A]`, where
+    actor_params and critic_vars are sequences of the M runs' (in the order of `cfgs`), obs is
+    f32[B, H, W, C], `n` static; the best candidate plus Gaussian noise of std `noise_std` on
+    every component but a3, clipped to [-1, 1]. Pure; jit it.
+    """
+    symmetry.check_group(group, "make_ensemble_select")
+    nets = [make_networks(c, action_dim) for c in cfgs]
+
+    def select(actor_params, critic_vars, obs, rng, n: int, noise_std):
+        members = list(zip(nets, actor_params, critic_vars, strict=True))
+        fixed = jnp.concatenate(
+            [_proposals(a, p, obs, group, action_dim) for (a, _), p, _ in members], axis=1
+        )
+
+        def q_fn(o, c):
+            qs = [cr.apply(v, o, c, train=False) for (_, cr), _, v in members]
+            return jnp.concatenate([jnp.stack(q) for q in qs], axis=0)  # [2M, B, K]
+
+        best, _, _ = best_candidate(obs, fixed, jax.random.fold_in(rng, 1), n, q_fn)
+        eps = noise_std * jax.random.normal(rng, best.shape) * a3_mask(action_dim)
+        return jnp.clip(best + eps, -1.0, 1.0)
+
+    return select
+
+
+def _proposals(actor, actor_params, obs: jnp.ndarray, group: str, action_dim: int):
+    """f32[B, G, A]: the actor's pushes on obs f32[B, H, W, C] (with `group`, on each turned
+    image, turned back), the untouched image's first."""
+    if group == "none":  # static: the actor's one push, as training acts
+        return actor.apply({"params": actor_params}, obs)[:, None]
+    _, _, back = _turned_pushes(actor, actor_params, obs, group, action_dim)
+    return jnp.swapaxes(back, 0, 1)
 
 
 def _turned_pushes(actor, actor_params, obs: jnp.ndarray, group: str, action_dim: int):

@@ -217,6 +217,38 @@ def test_select_with_a_group_scores_the_turned_pushes_and_random_ones_together(s
         td3.make_select(cfg, group="rot45")
 
 
+def test_ensemble_select_scores_every_actors_pushes_by_every_critic(small_policy):
+    """`td3.make_ensemble_select` over two runs with no random candidates picks, of both actors'
+    d4 proposals (16), the one with the highest minimum over all four critics (computed here by
+    hand); an ensemble of one run is `make_select`, random candidates included."""
+    from mjx_clutter import td3
+
+    cfg, actor_a, cv_a = small_policy
+    other = npi.train_state(cfg, 7, (36, 36, 1))  # a second run: other parameters
+    actor_b = other.actor_params
+    cv_b = {"params": other.critic_params, "batch_stats": other.critic_batch_stats}
+    obs = npi.uniform(6, (5, 36, 36, 1))
+    key = jax.random.PRNGKey(2)
+    actor, critic = td3.make_networks(cfg, 4)
+    props = []
+    for p in (actor_a, actor_b):
+        turned = jnp.stack(
+            [actor.apply({"params": p}, t) for t in symmetry.turned_images(obs, "d4")]
+        )
+        props.append(jnp.swapaxes(symmetry.untransform_actions(turned, "d4"), 0, 1))
+    props = np.concatenate(props, axis=1)  # [B, 16, 4]
+    qs = [np.asarray(q) for v in (cv_a, cv_b) for q in critic.apply(v, obs, props, train=False)]
+    score = np.min(np.stack(qs), axis=0)  # [B, 16]
+    want = props[np.arange(5), score.argmax(1)]
+    sel = jax.jit(td3.make_ensemble_select([cfg, cfg], group="d4"), static_argnums=4)
+    got = sel([actor_a, actor_b], [cv_a, cv_b], obs, key, 0, 0.0)
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    assert not np.allclose(score.argmax(1), 0)  # the pick is not always run A's first push
+    one = td3.make_ensemble_select([cfg])([actor_a], [cv_a], obs, key, 16, 0.0)
+    plain = td3.make_select(cfg)(actor_a, cv_a, obs, key, 16, 0.0)
+    np.testing.assert_allclose(one, plain, atol=1e-6)
+
+
 def test_shifted_rows_are_the_moved_clutter_and_push(model):
     """symmetry.shift on an mj_ray image equals the mj_ray image of the clutter moved by hand by
     its pixel shift (4.76 mm a pixel, up to pixels on a block's edge); the push start moves
