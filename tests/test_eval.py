@@ -174,7 +174,12 @@ def baseline_runs():
     # Random clutter, two rounds of the two worlds (seed 41 drops 1, 5, 3 and 3 blocks: short
     # episodes, of which grasps alone clear all but the third), grasp-only and random pushes.
     drops = evaluate.run_episodes(env, None, episodes=4, num_envs=2, seed=41, grasp_only=True)
-    pushed = evaluate.run_episodes(env, None, episodes=4, num_envs=2, seed=41)
+    seen = []  # observe's calls: the states before and after each step, and its actions
+    pushed = evaluate.run_episodes(
+        env, None, episodes=4, num_envs=2, seed=41,
+        observe=lambda a, act, b: seen.append((id(a), id(b), act.shape, a.info["decisions"])),
+    )  # fmt: skip
+    pushed.observed = seen
     # A mixed batch (bench/reproduce.py's): a fixed layout beside a random world that runs
     # episode 2 of the seed.
     mixed = evaluate.run_episodes(
@@ -233,6 +238,18 @@ def test_cleared_without_push_is_the_grasp_only_completion(baseline_runs):
         == only.metrics["completion"]
         == only.metrics["cleared_without_push"]
     )
+
+
+def test_observe_sees_every_step_in_order(baseline_runs):
+    """run_episodes' observe hook gets each step's states in sequence (the state after one step
+    is the one before the next) with the batch's actions f32[2, 4], and the episodes' decision
+    counters move on between its calls."""
+    seen = baseline_runs[3].observed
+    assert len(seen) > 10
+    for (_, after, shape, _), (before, _, _, _) in zip(seen[:-1], seen[1:], strict=True):
+        assert after == before and shape == (2, 4)
+    decisions = np.stack([np.asarray(d) for *_, d in seen])
+    assert decisions.max() > 0 and (np.diff(decisions, axis=0) != 0).any()
 
 
 def test_mixed_batch_runs_the_episodes_it_is_given(baseline_runs):
