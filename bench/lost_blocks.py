@@ -236,7 +236,16 @@ def main(argv=None) -> int:
     outd = pathlib.Path(args.out)
     outd.mkdir(parents=True, exist_ok=True)
     (outd / "lost.json").write_text(
-        json.dumps({"args": vars(args), "metrics": res.metrics, "losses": rows}, indent=1)
+        json.dumps(
+            {
+                "args": vars(args),
+                "env": dataclasses.asdict(env_cfg),
+                "metrics": res.metrics,
+                "losses": rows,
+            },
+            indent=1,
+            default=str,
+        )
     )
     cols = ["by", "block", "edge", "relation", "start gap (m)", "crossed at",
             "speed at stop (m/s)", "gap at stop (m)", "stroke (m)", "max z (m)",

@@ -1,7 +1,8 @@
 """The trained depth policies shipped in the package (`depth`, trained on random drops at
 160-step decisions; `depth_packs80`, on half random packs at 80-step decisions;
 `depth_p40_guard`, with patch critics, the edge guard and the strand reward, its critics kept
-beside the actor; `depth_p40_zone1`, the same trained with push starts over the whole table):
+beside the actor; `depth_p40_zone1`, the same trained with push starts over the whole table;
+`depth_p40_zone1_seed1`, its second seed, which `eval.py --ensemble` scores pushes with beside it):
 each loads from its directory alone, is small, and acts on a rendered image on the CPU, and the
 critics, where shipped, pick pushes (docs/RESULTS.md says how each was trained and how well it
 clears tables; eval.py reads them through the same checkpoint.restore_policy)."""
@@ -44,6 +45,7 @@ SHIPPED = [
     ("depth_packs80", False, 0.6),
     ("depth_p40_guard", True, 0.6),
     ("depth_p40_zone1", True, 1.0),
+    ("depth_p40_zone1_seed1", True, 1.0),
 ]
 
 
@@ -82,3 +84,38 @@ def test_shipped_policy_loads_and_acts(name, critics, zone):
         s = np.asarray(pol.select(obs, key, 8, 0.0))
         assert s.shape == (2, 4) and np.all(np.abs(s) <= 1.0)
         np.testing.assert_array_equal(s, pol.select(obs, key, 8, 0.0))
+
+
+def test_shipped_seeds_score_pushes_as_one_ensemble():
+    """The two whole-table seeds as `eval.py --ensemble` uses them (`checkpoint.ensemble_select`):
+    on Test 1 and Test 2 images each pick, noise-free, is one of the 16 d4 proposals of the two
+    actors (no random candidates), the same on a second call; with the default noise a3 stays."""
+    pols = [
+        ckpt.restore_policy(str(POLICIES / n)) for n in ("depth_p40_zone1", "depth_p40_zone1_seed1")
+    ]
+    env = ClutterEnv(
+        from_dict(
+            EnvConfig, json.loads((POLICIES / "depth_p40_zone1" / ckpt.ENV_CONFIG_FILE).read_text())
+        )
+    )
+    render = jax.jit(env.renderer.height_map, static_argnums=1)
+    obs = jnp.stack([_image(env, "test1", render), _image(env, "test2", render)])
+    sel = ckpt.ensemble_select(pols, "d4")
+    key = jax.random.PRNGKey(3)
+    a = np.asarray(sel(obs, key, 0, 0.0))
+    np.testing.assert_array_equal(a, sel(obs, key, 0, 0.0))
+    from mjx_clutter import symmetry
+
+    props = []
+    for p in pols:
+        turned = jnp.stack(
+            [p.act(t, key, noise_std=0.0) for t in symmetry.turned_images(obs, "d4")]
+        )
+        props.append(np.swapaxes(np.asarray(symmetry.untransform_actions(turned, "d4")), 0, 1))
+    props = np.concatenate(props, axis=1)  # [2, 16, 4]
+    for b in range(2):
+        assert np.abs(props[b] - a[b]).max(axis=1).min() < 1e-5, b
+    noisy = np.asarray(sel(obs, key, 0))
+    np.testing.assert_array_equal(noisy[:, 2], a[:, 2])
+    with pytest.raises(ValueError, match="critics"):
+        ckpt.ensemble_select([ckpt.restore_policy(str(POLICIES / "depth"))])
