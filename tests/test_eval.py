@@ -107,6 +107,8 @@ def test_bad_arrangement_exits_2_and_writes_nothing(tmp_path, capsys, content, w
         ("--settle-decisions", "0", "settle_decisions"),
         ("--push-zone", "1.2", "--push-zone"),
         ("--push-zone", "0", "--push-zone"),
+        ("--push-edge-margin", "-0.01", "push_edge_margin"),
+        ("--push-edge-margin", "0.2", "push_edge_margin"),
     ],
 )
 def test_bad_env_flag_exits_2_and_writes_nothing(tmp_path, capsys, flag, value, why):
@@ -142,6 +144,18 @@ def test_missing_and_corrupt_checkpoint_exit_2(tmp_path, capsys):
     assert eval_cli.main(["--out", str(out)]) == 2  # neither a checkpoint nor a baseline
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(e.startswith("error: ") for e in err) and not out.exists()
+
+
+def test_bad_ensemble_exits_2_and_writes_nothing(tmp_path, capsys):
+    """--ensemble needs --checkpoint, and every member its critics (the packs policy ships its
+    actor alone)."""
+    out = tmp_path / "out"
+    assert eval_cli.main(["--ensemble", POLICY, "--out", str(out)]) == 2
+    zone1 = str(Path(POLICY).parent / "depth_p40_zone1")
+    assert eval_cli.main(["--checkpoint", zone1, "--ensemble", POLICY, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "--ensemble needs --checkpoint" in err[0] and "critics" in err[1]
+    assert not out.exists()
 
 
 POLICY = str(Path(__file__).resolve().parent.parent / "mjx_clutter" / "policies" / "depth_packs80")
