@@ -327,14 +327,21 @@ def make_select(
     def select(actor_params, critic_vars, obs, rng, n: int, noise_std, noise_a3: bool = False):
         fixed = _proposals(actor, actor_params, obs, group, action_dim)
         q_fn = lambda o, c: critic.apply(critic_vars, o, c, train=False)  # noqa: E731
-        k = jax.random.fold_in(rng, 1)
-        best, _, _ = best_candidate(obs, fixed, k, n, q_fn, axis_name=axis_name)
-        eps = noise_std * _noise(jax.random.normal, rng, best.shape, axis_name)
-        if not noise_a3:
-            eps = eps * a3_mask(action_dim)
-        return jnp.clip(best + eps, -1.0, 1.0)
+        return _choose(obs, fixed, q_fn, rng, n, noise_std, noise_a3, action_dim, axis_name)
 
     return select
+
+
+def _choose(obs, fixed, q_fn, rng, n: int, noise_std, noise_a3: bool, action_dim: int, axis_name):
+    """`make_select`'s rule: the best by `q_fn` (`best_candidate`, key fold_in(rng, 1)) of the
+    actions `fixed` f32[B, F, A] and `n` random ones, plus Gaussian noise of std `noise_std`
+    (key rng; on a3 only when `noise_a3`), clipped to [-1, 1]."""
+    k = jax.random.fold_in(rng, 1)
+    best, _, _ = best_candidate(obs, fixed, k, n, q_fn, axis_name=axis_name)
+    eps = noise_std * _noise(jax.random.normal, rng, best.shape, axis_name)
+    if not noise_a3:
+        eps = eps * a3_mask(action_dim)
+    return jnp.clip(best + eps, -1.0, 1.0)
 
 
 def make_ensemble_select(cfgs: Sequence[TD3Config], action_dim: int = 4, group: str = "none"):
@@ -363,9 +370,7 @@ def make_ensemble_select(cfgs: Sequence[TD3Config], action_dim: int = 4, group: 
             qs = [cr.apply(v, o, c, train=False) for (_, cr), _, v in members]
             return jnp.concatenate([jnp.stack(q) for q in qs], axis=0)  # [2M, B, K]
 
-        best, _, _ = best_candidate(obs, fixed, jax.random.fold_in(rng, 1), n, q_fn)
-        eps = noise_std * jax.random.normal(rng, best.shape) * a3_mask(action_dim)
-        return jnp.clip(best + eps, -1.0, 1.0)
+        return _choose(obs, fixed, q_fn, rng, n, noise_std, False, action_dim, None)
 
     return select
 
