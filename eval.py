@@ -303,15 +303,8 @@ def main(argv=None) -> int:
     num_envs = args.num_envs or (min(episodes, 16) if on_cpu else episodes)
     if policy_name in ("random-push", "grasp-only"):
         policy = None
-    elif ensemble is not None:
-        policy = lambda obs, r: ensemble(obs, r, args.select)  # noqa: E731
-    elif args.select:
-        group = args.symmetries or "none"
-        policy = lambda obs, r: pol.select(obs, r, args.select, group=group)  # noqa: E731
-    elif args.symmetries:
-        policy = lambda obs, r: pol.turned(obs, r, args.symmetries)  # noqa: E731
     else:
-        policy = lambda obs, r: pol.act(obs, r)  # noqa: E731
+        policy = ckpt.push_policy(pol, args.select, args.symmetries, ensemble)
 
     from tqdm import tqdm
 

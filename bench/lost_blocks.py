@@ -28,8 +28,8 @@ import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-EDGES = {"east (+x)": (1.0, 0.0), "west (-x)": (-1.0, 0.0), "north (+y)": (0.0, 1.0),
-         "south (-y)": (0.0, -1.0)}  # fmt: skip
+# Outward normals of the table's four edges.
+NORMALS = np.array([(1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)])
 
 
 def parse(argv):
@@ -79,7 +79,7 @@ def main(argv=None) -> int:
 
     import mjx_clutter
     from mjx_clutter import checkpoint as ckpt
-    from mjx_clutter import evaluate, viz
+    from mjx_clutter import evaluate, failures, grasp, viz
     from mjx_clutter import primitives as prim
     from mjx_clutter.env import ClutterEnv
 
@@ -104,15 +104,12 @@ def main(argv=None) -> int:
     except (ValueError, TypeError) as e:
         print(f"lost_blocks: {e}", file=sys.stderr)
         return 2
-    group = args.symmetries or "none"
-    if args.select:
-        policy = lambda obs, r: pol.select(obs, r, args.select, group=group)  # noqa: E731
-    elif args.symmetries:
-        policy = lambda obs, r: pol.turned(obs, r, args.symmetries)  # noqa: E731
-    else:
-        policy = lambda obs, r: pol.act(obs, r)  # noqa: E731
+    if (args.select or args.symmetries) and pol.critic_vars is None:
+        print(f"lost_blocks: checkpoint {args.checkpoint} holds no critics", file=sys.stderr)
+        return 2
+    policy = ckpt.push_policy(pol, args.select, args.symmetries)
 
-    losses = []  # (episode step, world, single-world state before, action)
+    losses = []  # (step, losing worlds, the batch's states before, its actions, states after)
     step_no = [0]
 
     def observe(prev, action, state):
@@ -155,7 +152,7 @@ def main(argv=None) -> int:
 
         _, (pos, grip) = jax.lax.scan(body, data, jnp.arange(n, dtype=jnp.float32))
         start, theta = prim.action_to_push(action, cfg)
-        xy, yaw, width = prim.grasp_lib.grasp_to_table(
+        xy, yaw, width = grasp.grasp_to_table(
             info["grasp"], info["height"].shape[0], cfg.scene.table_size
         )
         return pos, grip, do_push, do_grasp, stroke, start, theta, xy, yaw, width
@@ -186,8 +183,8 @@ def main(argv=None) -> int:
         for i in lost_slots:
             k = int(np.argmax(off[:, i]))
             p = pos[k, i]
-            edge = max(EDGES, key=lambda e: np.dot(EDGES[e], p[:2]))
-            nrm = np.array(EDGES[edge])
+            nrm = NORMALS[np.argmax(NORMALS @ p[:2])]  # the edge it crossed
+            edge = failures._side(math.atan2(nrm[1], nrm[0]))
             row = {
                 "step": t,
                 "world": w,

@@ -397,6 +397,22 @@ def ensemble_select(policies: list[Policy], group: str = "none") -> Callable:
     return select
 
 
+def push_policy(
+    pol: Policy, select: int = 0, symmetries: str | None = None, ensemble: Callable | None = None
+) -> Callable:
+    """The push policy `policy(obs f32[B, H, W, C], rng) -> f32[B, A]` that eval.py runs for a
+    restored policy: `ensemble` (an `ensemble_select`) with `select` random candidates where
+    given; else the critic-scored `pol.select` with `select` candidates (and the `symmetries`
+    group's turned pushes); else `pol.turned` for `symmetries` alone; else the actor."""
+    if ensemble is not None:
+        return lambda obs, r: ensemble(obs, r, select)
+    if select:
+        return lambda obs, r: pol.select(obs, r, select, group=symmetries or "none")
+    if symmetries:
+        return lambda obs, r: pol.turned(obs, r, symmetries)
+    return lambda obs, r: pol.act(obs, r)
+
+
 # ---------------------------------------------------------------------------------------------
 # Whole training loop state, for an exact resume.
 
