@@ -228,6 +228,12 @@ def parse_args(argv=None) -> argparse.Namespace:
 # Compiling and timing
 
 
+def _relative(arg: str) -> str:
+    """A command-line argument, with a path inside the checkout written relative to it."""
+    p = pathlib.Path(arg)
+    return str(p.relative_to(ROOT)) if p.is_absolute() and p.is_relative_to(ROOT) else arg
+
+
 def _footprint(compiled) -> dict | None:
     """Bytes of one call of a compiled function (arguments, outputs, temporaries; aliased
     (donated) buffers counted once), or None where the backend does not say."""
@@ -614,7 +620,8 @@ def stage_policy(b: Bench) -> None:
     sc = b.scenes()
     n = max(a.worlds)
     obs = b.render_fn(b.env.cfg.render.policy_res, n, sc["data"])(sc["data"])[..., None]
-    actor, _ = networks.make_networks(TD3Config())
+    # The baseline is XLA's convolution throughout, whatever the backend's default.
+    actor, _ = networks.make_networks(TD3Config(), space_to_depth=False)
     params = jax.jit(actor.init)(jax.random.PRNGKey(0), obs[:1])
     big = b.compile("actor", n, actor.apply, params, obs)
     one = b.compile("actor", 1, actor.apply, params, obs[:1])
@@ -878,8 +885,9 @@ def _meta(args, argv) -> dict:
         "cpu_threads": os.cpu_count(),
         "baseline_threads": args.threads,
         "xla_flags": os.environ.get("XLA_FLAGS", "").strip(),
-        "compilation_cache": None if args.no_cache else str(CACHE_DIR),
-        "argv": list(sys.argv[1:] if argv is None else argv),
+        # Relative to the checkout: the results file is committed, the machine's paths are not.
+        "compilation_cache": None if args.no_cache else str(CACHE_DIR.relative_to(ROOT)),
+        "argv": [_relative(a) for a in (sys.argv[1:] if argv is None else argv)],
     }
 
 

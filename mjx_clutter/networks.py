@@ -406,19 +406,33 @@ class TwinCritic(nn.Module):
         return jnp.stack(qs)
 
 
+def use_space_to_depth() -> bool:
+    """Whether the actor's first layer runs as `SpaceToDepthConv`: on a GPU, where it took the
+    actor from 1.197 to 0.966 ms for 4096 images (H100, docs/PERFORMANCE.md). Elsewhere XLA's
+    convolution stays; the parameters and the function are the same either way."""
+    return jax.default_backend() == "gpu"
+
+
 def make_networks(
-    cfg, action_dim: int = 4, axis_name: str | None = None, patch_conv: bool = False
+    cfg,
+    action_dim: int = 4,
+    axis_name: str | None = None,
+    patch_conv: bool = False,
+    space_to_depth: bool | None = None,
 ) -> tuple[Actor, TwinCritic]:
     """The actor and twin critic that a `TD3Config` describes (`axis_name`: the critics'
     BatchNorm statistics span that mesh axis, see the module docstring; `patch_conv`: their
-    trunks convolve by `PatchConv`, the same parameters)."""
+    trunks convolve by `PatchConv`, the same parameters; `space_to_depth`: the actor's first
+    layer by `SpaceToDepthConv`, `use_space_to_depth()` when None; `patch_conv` wins)."""
+    if space_to_depth is None:
+        space_to_depth = use_space_to_depth()
     channels = tuple(cfg.trunk_channels)
     head = cfg.direction_head
     if head and action_dim != 4:
         raise ValueError(f"direction_head needs the 4-number push action, not {action_dim}")
     if cfg.critic_patch and action_dim != 4:
         raise ValueError(f"critic_patch needs the 4-number push action, not {action_dim}")
-    actor = Actor(channels, cfg.hidden, action_dim, patch_conv, direction_head=head)
+    actor = Actor(channels, cfg.hidden, action_dim, patch_conv, space_to_depth, head)
     critic = TwinCritic(
         channels, cfg.hidden, cfg.bn_momentum, axis_name, cfg.action_octaves, patch_conv,
         direction_features=head, patch=cfg.critic_patch, patch_zone=cfg.critic_patch_zone,

@@ -293,6 +293,16 @@ def test_report_only_regenerates_from_json(tmp_path, bench_script):
     assert (tmp_path / "bench_scaling.png").exists()
 
 
+def test_run_record_writes_checkout_paths_relative(bench_script):
+    """The committed results file names paths inside the checkout relative to it, others as
+    given."""
+    run = bench_script("run")
+    assert run._relative(str(run.ROOT / "docs" / "bench.json")) == "docs/bench.json"
+    assert run._relative("docs/bench.json") == "docs/bench.json"
+    assert run._relative("/elsewhere/bench.json") == "/elsewhere/bench.json"
+    assert run._relative("--stages") == "--stages"
+
+
 def test_report_tolerates_incomplete_stages():
     res = _fake_results()
     res["stages"]["env"] = {"run": "r1", "error": "XlaRuntimeError: RESOURCE_EXHAUSTED"}

@@ -184,6 +184,18 @@ def test_trunk_parameters_do_not_depend_on_the_convolution():
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
 
 
+def test_make_networks_picks_the_first_layer_by_backend():
+    """The actor regroups its first layer on a GPU only (`use_space_to_depth`), and an
+    explicit choice overrides it."""
+    cfg = TD3Config()
+    assert networks.use_space_to_depth() == (jax.default_backend() == "gpu")
+    assert networks.make_networks(cfg)[0].space_to_depth == networks.use_space_to_depth()
+    assert networks.make_networks(cfg, space_to_depth=True)[0].space_to_depth
+    assert not networks.make_networks(cfg, space_to_depth=False)[0].space_to_depth
+    # Trunk convolves by PatchConv first whatever space_to_depth says (its own test above).
+    assert networks.make_networks(cfg, patch_conv=True)[0].patch_conv
+
+
 def test_preprocess_scales_heights_and_centres_rgb():
     h = jnp.full((1, 2, 2, 1), 0.05)
     np.testing.assert_allclose(networks.preprocess(h), 0.5, rtol=1e-6)
