@@ -948,8 +948,22 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             )
         L.append("")
 
-    def ev(name, scen, key):
-        return runs[name].get("eval", {}).get(scen, {}).get(key)
+    def ev(name, scen, key, which="eval"):
+        return runs[name].get(which, {}).get(scen, {}).get(key)
+
+    def choosers(name):
+        """(metrics key, label) of each policy a run was evaluated as: the actor, and the
+        critic-scored choice where the run trained with candidates."""
+        r = runs[name]
+        out = [("eval", "actor")]
+        if "eval_select" in r:
+            n_cand = meta[name]["args"].get("candidates", "?")
+            out.append(("eval_select", f"critic-scored, {n_cand} candidates"))
+        return out
+
+    def shared_choosers(names):
+        """The choosers every run of `names` was evaluated as."""
+        return [c for c in choosers(names[0]) if all(c in choosers(n) for n in names)]
 
     if "main" in runs:
         r = runs["main"]
@@ -981,20 +995,25 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             k: f"{v['completion']} / {v.get('grasp_rate', '-')} / {v['reward_per_step']}"
             for k, v in PAPER.items()
         }
-        for scen in ("random", "test1", "test2"):
-            e = r.get("eval", {}).get(scen)
-            if not e:
-                continue
-            vals = _cells(e, blank="n/a")
-            on = (
-                f"{e['pushes_on_objects']} / {e['pushes']}"
-                if "pushes_on_objects" in e and "pushes" in e
-                else "-"  # evaluated before the count existed
-            )
-            L.append(
-                f"| {scen} | {e['episodes']} | {vals} | {paper[scen]} | "
-                f"{e['push_limit']} / {e['lost']} | {on} | {_ms([e.get('cleared_without_push')])} |"
-            )
+        main_choosers = choosers("main")
+        for which, label in main_choosers:
+            for scen in ("random", "test1", "test2"):
+                e = r.get(which, {}).get(scen)
+                if not e:
+                    continue
+                vals = _cells(e, blank="n/a")
+                on = (
+                    f"{e['pushes_on_objects']} / {e['pushes']}"
+                    if "pushes_on_objects" in e and "pushes" in e
+                    else "-"  # evaluated before the count existed
+                )
+                # A run evaluated as one policy keeps the plain scenario names.
+                name = scen if len(main_choosers) == 1 else f"{scen} ({label})"
+                L.append(
+                    f"| {name} | {e['episodes']} | {vals} | {paper[scen]} | "
+                    f"{e['push_limit']} / {e['lost']} | {on} | "
+                    f"{_ms([e.get('cleared_without_push')])} |"
+                )
         L.append("")
         if strips.get("main"):
             L += [
@@ -1064,11 +1083,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
                 f"| {label} | {len(names)} | {arr} | {r['worlds']} | "
                 f"{_span([runs[n]['pushes'] for n in names])} | "
             )
-            pols = [("eval", "actor")]
-            if all("eval_select" in runs[n] for n in names):
-                pols.append(
-                    ("eval_select", f"critic-scored, {a.get('candidates', '?')} candidates")
-                )
+            pols = shared_choosers(names)
             for key, pol in pols:
 
                 def cell(scen, k, key=key, names=names):
@@ -1188,14 +1203,18 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             for names in (g for g in groups if g):
                 ps = [runs[n]["pushes"] for n in names]
                 pushes = _span(ps)
-                L.append(
-                    f"| {scen} | {', '.join(names)} | {pushes} | "
-                    + " | ".join(
-                        _ms([ev(n, scen, k) for n in names])
-                        for k in ("grasp_rate", "reward_per_step", "completion")
+                # The group's choosers are those every run of it was evaluated as.
+                shared = shared_choosers(names)
+                for which, label in shared:
+                    runs_cell = ", ".join(names) + ("" if len(shared) == 1 else f" ({label})")
+                    L.append(
+                        f"| {scen} | {runs_cell} | {pushes} | "
+                        + " | ".join(
+                            _ms([ev(n, scen, k, which) for n in names])
+                            for k in ("grasp_rate", "reward_per_step", "completion")
+                        )
+                        + f" | {pg} / {pr} / {pc} |"
                     )
-                    + f" | {pg} / {pr} / {pc} |"
-                )
         L.append("")
     if curves:
         _plot_curves(curves, out_md.parent / "learning_curves.png")

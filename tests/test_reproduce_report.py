@@ -277,6 +277,31 @@ def test_report_seed_groups_and_critic_scored_rows(tmp_path, repro):
     assert _row(lines, "| depth | 2 | 0.")[3] == "0.700 +- 0.141 (n=2)"
 
 
+def test_report_main_run_critic_scored_rows(tmp_path, repro):
+    """A main run trained with candidates and evaluated both ways has an actor row and a
+    critic-scored row per scenario in its table and in Table IV; the gamma runs (actor only)
+    keep one row."""
+    d = _results(tmp_path)
+    data = json.loads((d / "results.json").read_text())
+    main = data["runs"]["main"]
+    main["eval_select"] = {
+        "random": _metrics(1.0, 1.0, 0.5, 0.9, 50),
+        "test1": _metrics(0.95, 0.98, 0.6, 0.6, 20),
+        "test2": _metrics(1.0, 0.97, 0.62, 0.6, 20),
+    }
+    (d / "results.json").write_text(json.dumps({**data, "args": {"candidates": 64}}))
+    md = tmp_path / "RESULTS.md"
+    assert repro.write_report([str(d)], md) == 0
+    lines = md.read_text().splitlines()
+    actor, scored = "(actor)", "(critic-scored, 64 candidates)"
+    assert _row(lines, f"| test1 {actor} | 20 |")[2] == "0.950"  # the actor's eval
+    assert _row(lines, f"| test2 {scored} | 20 |")[2:5] == ["1.000", "0.970", "0.620"]
+    assert _row(lines, f"| random {scored} | 50 |")[2] == "1.000"
+    assert _row(lines, f"| test2 | main {actor} |")[5] == "1.000"  # _results' actor: 1.0
+    assert _row(lines, f"| test1 | main {scored} |")[3:6] == ["0.980", "0.600", "0.950"]
+    assert _row(lines, "| test1 | gamma0.5_seed1 |")[5] == "0.950"
+
+
 def test_report_keeps_hand_written_subsections(tmp_path, repro):
     """Regenerating the report keeps each "###" subsection written under a section, once, at
     that section's end; a subsection whose section is gone comes back with its heading."""
