@@ -746,13 +746,22 @@ def _eval_flags(args: dict) -> str:
     (" --select 64 --decision-steps 80", say; "" for none)."""
     flags = (
         ("select", "--select"),
+        ("symmetries", "--symmetries"),
+        ("ensemble", "--ensemble"),
         ("decision_steps", "--decision-steps"),
         ("settle_decisions", "--settle-decisions"),
         ("push_edge_guard", "--push-edge-guard"),
+        ("push_edge_margin", "--push-edge-margin"),
     )
+
+    def value(v) -> str:
+        return " ".join(map(str, v)) if isinstance(v, list) else str(v)
+
     zone = args.get("push_zone")  # None (eval.py's default) or the paper's: unsaid
     return "".join(
-        f" {f}" if args[k] is True else f" {f} {args[k]}" for k, f in flags if args.get(k)
+        f" {f}" if args[k] is True else f" {f} {value(args[k])}"
+        for k, f in flags
+        if args.get(k) and args[k] != "none"
     ) + (f" --push-zone {zone}" if zone not in (None, EnvConfig.push_zone) else "")
 
 

@@ -382,3 +382,7 @@ def test_eval_flags_name_what_changes_the_episodes(repro):
     assert flags({"select": 64, "push_edge_guard": True, "push_zone": 0.8}) == want
     assert flags({"select": 0, "push_edge_guard": False, "push_zone": None}) == ""
     assert flags({"push_zone": 0.6}) == ""
+    # The chooser's other flags: turned images, more runs' critics, the guard's margin.
+    ens = {"select": 64, "symmetries": "d4", "ensemble": ["a/b", "c"], "push_edge_margin": 0.03}
+    assert flags(ens) == " --select 64 --symmetries d4 --ensemble a/b c --push-edge-margin 0.03"
+    assert flags({"symmetries": "none", "ensemble": None}) == ""
