@@ -1,8 +1,9 @@
 """The trained depth policies shipped in the package (`depth`, trained on random drops at
 160-step decisions; `depth_packs80`, on half random packs at 80-step decisions;
-`depth_p40_guard`, with patch critics, the edge guard and the strand reward, its critics kept
-beside the actor; `depth_p40_zone1`, the same trained with push starts over the whole table;
-`depth_p40_zone1_seed1`, its second seed, which `eval.py --ensemble` scores pushes with beside it):
+`depth_p40_zone1`, with patch critics and the edge guard, push starts over the whole table,
+its critics kept beside the actor; `depth_p40_zone1_seed1`, its second seed, which `eval.py
+--ensemble` scores pushes with beside it; `depth_p40_zone1_h100`, the same recipe trained for
+150 s on an H100):
 each loads from its directory alone, is small, and acts on a rendered image on the CPU, and the
 critics, where shipped, pick pushes (docs/RESULTS.md says how each was trained and how well it
 clears tables; eval.py reads them through the same checkpoint.restore_policy)."""
@@ -43,9 +44,9 @@ def _image(env: ClutterEnv, layout: str, render) -> jnp.ndarray:
 SHIPPED = [
     ("depth", False, 0.6),
     ("depth_packs80", False, 0.6),
-    ("depth_p40_guard", True, 0.6),
     ("depth_p40_zone1", True, 1.0),
     ("depth_p40_zone1_seed1", True, 1.0),
+    ("depth_p40_zone1_h100", True, 1.0),
 ]
 
 
