@@ -1281,15 +1281,21 @@ def _plot_curves(curves: list[dict], path: pathlib.Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(2, 2, figsize=(11, 7), constrained_layout=True)
+    fig, ax = plt.subplots(2, 2, figsize=(14, 7), layout="constrained")
     groups: dict = {}
     for row in curves:
         label = row["part"] if row["part"] != "gamma" else f"gamma {row['gamma']:g}"
         groups.setdefault((label, int(row["run"])), []).append(row)
-    colours: dict = {}
+    # One colour a label, spread over a colour map: the default cycle repeats after ten.
+    names = sorted({label for label, _run in groups})
+    cmap = matplotlib.colormaps["turbo" if len(names) > 10 else "tab10"]
+    colours = {n: cmap(i / max(len(names) - 1, 1) if len(names) > 10 else i)
+               for i, n in enumerate(names)}  # fmt: skip
+    seen: set = set()
     for (label, _run), rows in sorted(groups.items()):
-        new = label not in colours  # one legend entry per label (a gamma's seeds share it)
-        c = colours.setdefault(label, f"C{len(colours)}")
+        new = label not in seen  # one legend entry per label (a gamma's seeds share it)
+        seen.add(label)
+        c = colours[label]
         kw = dict(color=c, lw=2 if label == "main" else 0.8, label=label if new else None)
         x_p = [r["pushes"] for r in rows]
         x_s = [r["seconds_from_launch"] for r in rows]
@@ -1319,7 +1325,9 @@ def _plot_curves(curves: list[dict], path: pathlib.Path) -> None:
         for a in ax[j]:
             a.grid(alpha=0.3)
             a.set_ylim(0, 1.02)
-    ax[0, 0].legend(loc="lower right", fontsize=8)
+    # Beside the plots, not on them: a report gathers dozens of runs. Every run has a reward
+    # line, so that panel's handles name each label once.
+    fig.legend(*ax[1, 0].get_legend_handles_labels(), loc="outside right upper", fontsize=7)
     fig.suptitle(
         "completion: solid over episodes begun after the warm-up, dotted over every episode; "
         "dashed: the 3 minutes of the time-to-target",
