@@ -34,7 +34,16 @@ from collections import deque
 
 # Pure Python (no jax yet), so imported here.
 from mjx_clutter import COMPILE_CACHE_HELP, use_compile_cache  # noqa: E402
-from mjx_clutter.config import EnvConfig, TD3Config, dumps, field_docs, from_dict  # noqa: E402
+from mjx_clutter.config import (  # noqa: E402
+    PRESETS,
+    EnvConfig,
+    TD3Config,
+    dumps,
+    expand_preset,
+    field_docs,
+    from_dict,
+    preset_help,
+)
 
 INT_FIELDS = ("interval", "pushes", "decisions")
 CSV_FIELDS = [
@@ -151,6 +160,8 @@ def parse(argv=None) -> tuple[Args, dict]:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=__doc__.split("\n", 2)[2],
     )
+    p.add_argument("--preset", choices=sorted(PRESETS), default=None, help=preset_help())
+    argv = expand_preset(argv)
     td3 = TD3Config(**CPU_DEFAULTS)
     # The cache's help is shared with eval.py and bench/reproduce.py.
     arg_docs = {**field_docs(Args), "compile_cache": COMPILE_CACHE_HELP}
@@ -170,6 +181,7 @@ def parse(argv=None) -> tuple[Args, dict]:
             default = ",".join(str(v) for v in default)
         p.add_argument(flag, type=kind, default=default, help=f"{docs[f.name]} (default {default})")
     ns = vars(p.parse_args(argv))
+    ns.pop("preset")  # expanded into its flags above
     hyper = {k: ns.pop(k) for k in TD3_FLAGS}
     return Args(**ns), hyper
 

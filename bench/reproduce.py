@@ -48,7 +48,16 @@ from eval import PAPER, PAPER_TABLE1  # noqa: E402  (the paper's numbers: one co
 
 # Pure Python (no jax yet), so imported here.
 from mjx_clutter import use_compile_cache  # noqa: E402
-from mjx_clutter.config import EnvConfig, TD3Config, field_docs, from_dict, to_dict  # noqa: E402
+from mjx_clutter.config import (  # noqa: E402
+    PRESETS,
+    EnvConfig,
+    TD3Config,
+    expand_preset,
+    field_docs,
+    from_dict,
+    preset_help,
+    to_dict,
+)
 
 PAPER_TABLE3 = {"rgb": (0.32, 0.76), "depth": (0.57, 0.94), "rgbd": (0.58, 0.92)}
 """The paper's Table III: (reward per step, completion) per input type."""
@@ -178,12 +187,23 @@ QUICK = dict(
 """What --quick sets (with a small network and 1 + 1 + 2 evaluation episodes per run)."""
 
 
+PRESET_RENAME = {
+    "pack_fraction": "train_pack_fraction",
+    "strand_push_reward": "train_strand_push_reward",
+}
+"""The preset fields this script names for training's env (the rest keep their names)."""
+
+
 def parse(argv=None) -> tuple[Args, tuple[list[str] | None, pathlib.Path]]:
     p = argparse.ArgumentParser(
         description=__doc__.split("\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=__doc__.split("\n", 2)[2],
     )
+    p.add_argument(
+        "--preset", choices=sorted(PRESETS), default=None, help=preset_help(PRESET_RENAME)
+    )
+    argv = expand_preset(argv, PRESET_RENAME)
     docs = field_docs(Args)
     for f in dataclasses.fields(Args):
         flag = "--" + f.name.replace("_", "-")
@@ -207,6 +227,7 @@ def parse(argv=None) -> tuple[Args, tuple[list[str] | None, pathlib.Path]]:
         help="Markdown file that --report writes (default docs/RESULTS.md)",
     )
     ns = vars(p.parse_args(argv))
+    ns.pop("preset")  # expanded into its flags above
     report = ns.pop("report"), pathlib.Path(ns.pop("report_to"))
     if ns["quick"]:
         ns.update(QUICK)

@@ -483,6 +483,65 @@ class TD3Config:
                  "needs critic_patch > 0")  # fmt: skip
 
 
+PRESETS: dict[str, dict[str, Any]] = {
+    "recommended": {
+        # EnvConfig fields (training's; evaluation keeps the protocol's arrangements).
+        "pack_fraction": 0.5,
+        "decision_steps": 80,
+        "settle_decisions": 2,
+        "push_edge_guard": True,
+        "strand_push_reward": 0.0,
+        "push_zone": 1.0,
+        # TD3Config fields.
+        "critic_patch": 40,
+        "augment": "d4",
+        "candidates": 64,
+    },
+}
+"""Named bundles of settings beyond the paper's defaults, by config field name. "recommended":
+those of the shipped `depth_p40_zone1_h100` (0.95 / 0.965 of Test 1 / Test 2 over 200 episodes
+a layout, docs/RESULTS.md): random packs in half of training's resets, 80-step decisions,
+the edge guard, push starts over the whole table with no stranding reward, patch critics,
+the table's symmetries in the replay and 64 critic-scored candidates."""
+
+
+def preset_argv(name: str, rename: dict[str, str] | None = None) -> list[str]:
+    """The command-line flags that set preset `name` ("--pack-fraction", "0.5", ...), each
+    field's flag named by `rename` where a script names it otherwise. KeyError for an
+    unknown name."""
+    out: list[str] = []
+    for key, value in PRESETS[name].items():
+        flag = "--" + (rename or {}).get(key, key).replace("_", "-")
+        if value is True:
+            out.append(flag)
+        else:
+            out += [flag, str(value)]
+    return out
+
+
+def preset_help(rename: dict[str, str] | None = None) -> str:
+    """--preset's help text: each preset's flags (named by `rename` as in `preset_argv`)."""
+    return (
+        "Start from a named bundle of settings; the flags given beside it override its values "
+        "(its switches, such as --push-edge-guard, stay on). "
+        + "; ".join(f"{n}: {' '.join(preset_argv(n, rename))}" for n in sorted(PRESETS))
+        + " (mjx_clutter.config.PRESETS says why)"
+    )
+
+
+def expand_preset(argv: list[str] | None, rename: dict[str, str] | None = None) -> list[str]:
+    """`argv` (sys.argv[1:] when None) with "--preset NAME" replaced by NAME's flags, put
+    first so that the flags the user gives override them; argparse's exit 2 for an unknown
+    NAME."""
+    import argparse
+    import sys
+
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", choices=sorted(PRESETS), default=None)
+    known, rest = pre.parse_known_args(sys.argv[1:] if argv is None else argv)
+    return (preset_argv(known.preset, rename) if known.preset else []) + rest
+
+
 def field_docs(cls: type) -> dict[str, str]:
     """The docstring under each field of dataclass `cls` (what command lines show as --help)."""
     import ast

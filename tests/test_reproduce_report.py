@@ -374,6 +374,17 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, repro, capsys, args, why
     assert len(err) == 1 and why in err[0] and not out.exists()
 
 
+def test_preset_names_training_fields_as_this_script_does(repro):
+    """--preset recommended sets bench/reproduce.py's own flags (training's env fields under
+    their train_ names), and a flag beside it wins."""
+    args, _ = repro.parse(["--preset", "recommended", "--candidates", "32"])
+    assert (args.train_pack_fraction, args.train_strand_push_reward) == (0.5, 0.0)
+    assert (args.decision_steps, args.settle_decisions, args.push_edge_guard) == (80, 2, True)
+    assert (args.push_zone, args.critic_patch, args.augment) == (1.0, 40, "d4")
+    assert args.candidates == 32
+    assert repro.parse([])[0].train_pack_fraction == 0.0
+
+
 def test_eval_flags_name_what_changes_the_episodes(repro):
     """A report's eval.py command carries the flags that changed its episodes, the push zone
     only where it is not the paper's (eval.py saves None for the checkpoint's own)."""

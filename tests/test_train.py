@@ -96,6 +96,30 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, why):
     assert not wd.exists()
 
 
+def test_preset_sets_its_fields_and_other_flags_win(capsys):
+    """--preset recommended gives train.py's configs the bundle's values (each field named in
+    config.PRESETS, env and TD3 alike), a flag beside it overrides its value wherever it
+    stands, and an unknown preset exits 2."""
+    import train as train_cli
+    from mjx_clutter.config import PRESETS
+
+    want = PRESETS["recommended"]
+    env_cfg, td3_cfg = train_cli.configs(*train_cli.parse(["--preset", "recommended"]))
+    for key, value in want.items():
+        assert getattr(env_cfg if hasattr(env_cfg, key) else td3_cfg, key) == value, key
+    assert td3_cfg.critic_patch_zone == 1.0  # the patch critics follow the preset's zone
+    for argv in (["--push-zone", "0.8", "--preset", "recommended"],
+                 ["--preset", "recommended", "--push-zone", "0.8"]):  # fmt: skip
+        env_cfg, _ = train_cli.configs(*train_cli.parse(argv))
+        assert env_cfg.push_zone == 0.8 and env_cfg.pack_fraction == 0.5
+    # Without it, the paper's defaults.
+    env_cfg, td3_cfg = train_cli.configs(*train_cli.parse([]))
+    assert env_cfg.pack_fraction == 0.0 and td3_cfg.critic_patch == 0
+    with pytest.raises(SystemExit) as e:
+        train_cli.parse(["--preset", "fastest"])
+    assert e.value.code == 2 and "--preset" in capsys.readouterr().err
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("train")
