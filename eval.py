@@ -305,6 +305,12 @@ def main(argv=None) -> int:
         policy = None
     else:
         policy = ckpt.push_policy(pol, args.select, args.symmetries, ensemble)
+        # An ensemble always scores by its critics: no note there.
+        hint = (
+            None if ensemble is not None else ckpt.chooser_hint(pol, args.select, args.symmetries)
+        )
+        if hint:
+            print(hint, file=sys.stderr)
 
     from tqdm import tqdm
 

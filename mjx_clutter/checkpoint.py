@@ -413,6 +413,20 @@ def push_policy(
     return lambda obs, r: pol.act(obs, r)
 
 
+def chooser_hint(pol: Policy, select: int, symmetries: str | None) -> str | None:
+    """A one-line note for eval.py when a policy trained with critic-scored candidates is about
+    to act by its actor alone (no `select`, no `symmetries`): such actors learned to propose
+    and their critics to choose, so the actor alone clears far less (docs/RESULTS.md: 0.05 /
+    0.00 of Test 1 / Test 2 against 0.95 / 1.00 scored). None otherwise."""
+    if select or symmetries or pol.critic_vars is None or not pol.cfg.candidates:
+        return None
+    return (
+        f"note: this policy trained with {pol.cfg.candidates} critic-scored candidates and "
+        f"acts here by its actor alone; --select {pol.cfg.candidates} scores pushes by its "
+        "critics as in training"
+    )
+
+
 # ---------------------------------------------------------------------------------------------
 # Whole training loop state, for an exact resume.
 

@@ -120,3 +120,15 @@ def test_shipped_seeds_score_pushes_as_one_ensemble():
     np.testing.assert_array_equal(noisy[:, 2], a[:, 2])
     with pytest.raises(ValueError, match="critics"):
         ckpt.ensemble_select([ckpt.restore_policy(str(POLICIES / "depth"))])
+
+
+def test_chooser_hint_names_the_trained_candidates():
+    """eval.py's note for an actor trained to propose for its critics: given where such a
+    policy would act alone, with the candidate count it trained with; not otherwise."""
+    pol = ckpt.restore_policy(str(POLICIES / "depth_p40_zone1_h100"))
+    hint = ckpt.chooser_hint(pol, 0, None)
+    assert hint is not None and "--select 64" in hint and pol.cfg.candidates == 64
+    assert ckpt.chooser_hint(pol, 64, None) is None
+    assert ckpt.chooser_hint(pol, 0, "d4") is None
+    # The paper's actor, trained without candidates or critics kept: no note.
+    assert ckpt.chooser_hint(ckpt.restore_policy(str(POLICIES / "depth")), 0, None) is None
