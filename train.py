@@ -35,14 +35,12 @@ from collections import deque
 # Pure Python (no jax yet), so imported here.
 from mjx_clutter import COMPILE_CACHE_HELP, use_compile_cache  # noqa: E402
 from mjx_clutter.config import (  # noqa: E402
-    PRESETS,
     EnvConfig,
     TD3Config,
     dumps,
     expand_preset,
     field_docs,
     from_dict,
-    preset_help,
 )
 
 INT_FIELDS = ("interval", "pushes", "decisions")
@@ -160,8 +158,7 @@ def parse(argv=None) -> tuple[Args, dict]:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=__doc__.split("\n", 2)[2],
     )
-    p.add_argument("--preset", choices=sorted(PRESETS), default=None, help=preset_help())
-    argv = expand_preset(argv)
+    argv = expand_preset(p, argv)
     td3 = TD3Config(**CPU_DEFAULTS)
     # The cache's help is shared with eval.py and bench/reproduce.py.
     arg_docs = {**field_docs(Args), "compile_cache": COMPILE_CACHE_HELP}

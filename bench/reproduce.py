@@ -49,13 +49,11 @@ from eval import PAPER, PAPER_TABLE1  # noqa: E402  (the paper's numbers: one co
 # Pure Python (no jax yet), so imported here.
 from mjx_clutter import use_compile_cache  # noqa: E402
 from mjx_clutter.config import (  # noqa: E402
-    PRESETS,
     EnvConfig,
     TD3Config,
     expand_preset,
     field_docs,
     from_dict,
-    preset_help,
     to_dict,
 )
 
@@ -200,10 +198,7 @@ def parse(argv=None) -> tuple[Args, tuple[list[str] | None, pathlib.Path]]:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=__doc__.split("\n", 2)[2],
     )
-    p.add_argument(
-        "--preset", choices=sorted(PRESETS), default=None, help=preset_help(PRESET_RENAME)
-    )
-    argv = expand_preset(argv, PRESET_RENAME)
+    argv = expand_preset(p, argv, PRESET_RENAME)
     docs = field_docs(Args)
     for f in dataclasses.fields(Args):
         flag = "--" + f.name.replace("_", "-")

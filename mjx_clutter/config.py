@@ -529,15 +529,22 @@ def preset_help(rename: dict[str, str] | None = None) -> str:
     )
 
 
-def expand_preset(argv: list[str] | None, rename: dict[str, str] | None = None) -> list[str]:
-    """`argv` (sys.argv[1:] when None) with "--preset NAME" replaced by NAME's flags, put
-    first so that the flags the user gives override them; argparse's exit 2 for an unknown
-    NAME."""
+def expand_preset(
+    parser, argv: list[str] | None, rename: dict[str, str] | None = None
+) -> list[str]:
+    """Add --preset to `parser` (an argparse parser, for its --help) and return `argv`
+    (sys.argv[1:] when None) with "--preset NAME" replaced by NAME's flags, put first so that
+    the flags the user gives override them; argparse's exit 2 for an unknown NAME. `parser`
+    then parses the result; its namespace's `preset` is None."""
     import argparse
     import sys
 
+    def add(p, **kw):
+        p.add_argument("--preset", choices=sorted(PRESETS), default=None, **kw)
+
+    add(parser, help=preset_help(rename))
     pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--preset", choices=sorted(PRESETS), default=None)
+    add(pre)
     known, rest = pre.parse_known_args(sys.argv[1:] if argv is None else argv)
     return (preset_argv(known.preset, rename) if known.preset else []) + rest
 
