@@ -305,10 +305,7 @@ def main(argv=None) -> int:
         policy = None
     else:
         policy = ckpt.push_policy(pol, args.select, args.symmetries, ensemble)
-        # An ensemble always scores by its critics: no note there.
-        hint = (
-            None if ensemble is not None else ckpt.chooser_hint(pol, args.select, args.symmetries)
-        )
+        hint = ckpt.chooser_hint(pol, args.select, args.symmetries, ensemble)
         if hint:
             print(hint, file=sys.stderr)
 

@@ -413,12 +413,16 @@ def push_policy(
     return lambda obs, r: pol.act(obs, r)
 
 
-def chooser_hint(pol: Policy, select: int, symmetries: str | None) -> str | None:
+def chooser_hint(
+    pol: Policy, select: int = 0, symmetries: str | None = None, ensemble: Callable | None = None
+) -> str | None:
     """A one-line note for eval.py when a policy trained with critic-scored candidates is about
-    to act by its actor alone (no `select`, no `symmetries`): such actors learned to propose
-    and their critics to choose, so the actor alone clears far less (docs/RESULTS.md: 0.05 /
-    0.00 of Test 1 / Test 2 against 0.95 / 1.00 scored). None otherwise."""
-    if select or symmetries or pol.critic_vars is None or not pol.cfg.candidates:
+    to act by its actor alone (`push_policy`'s last case, for the same arguments): such actors
+    learned to propose and their critics to choose, so the actor alone clears far less
+    (docs/RESULTS.md: 0.05 / 0.00 of Test 1 / Test 2 against 0.95 / 1.00 scored). None
+    otherwise."""
+    critic_scored = ensemble is not None or select or symmetries
+    if critic_scored or pol.critic_vars is None or not pol.cfg.candidates:
         return None
     return (
         f"note: this policy trained with {pol.cfg.candidates} critic-scored candidates and "

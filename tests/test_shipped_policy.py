@@ -130,5 +130,6 @@ def test_chooser_hint_names_the_trained_candidates():
     assert hint is not None and "--select 64" in hint and pol.cfg.candidates == 64
     assert ckpt.chooser_hint(pol, 64, None) is None
     assert ckpt.chooser_hint(pol, 0, "d4") is None
+    assert ckpt.chooser_hint(pol, 0, None, ensemble=lambda obs, r, n: obs) is None
     # The paper's actor, trained without candidates or critics kept: no note.
     assert ckpt.chooser_hint(ckpt.restore_policy(str(POLICIES / "depth")), 0, None) is None
