@@ -54,9 +54,10 @@ def merge_base(old: dict | None, quick: bool) -> tuple[dict, str | None]:
 def merge_stage(old: dict | None, new: dict, run_id: str) -> dict:
     """A stage's entry after a call measured `new` (figures of run `run_id`): batches under
     "worlds" that this call did not measure keep their figures (tagged with their run) from
-    `old`, and so do compile records of functions it did not compile; everything else is
-    `new`'s. A call that measured nothing for the stage (it failed at once) keeps `old`'s
-    figures and records its error."""
+    `old`, and so do their compile records (a record is "function@batch"); everything else is
+    `new`'s, so a function renamed since leaves no stale record at a batch measured again. A
+    call that measured nothing for the stage (it failed at once) keeps `old`'s figures and
+    records its error."""
     new = {"run": run_id, **new}
     for v in new.get("worlds", {}).values():
         v.setdefault("run", run_id)
@@ -68,11 +69,13 @@ def merge_stage(old: dict | None, new: dict, run_id: str) -> dict:
             "last_error": new["error"],
             "compile": {**old.get("compile", {}), **new.get("compile", {})},
         }
+    measured = {str(k) for k in new.get("worlds", {})}
     if "worlds" in new:
         for k, v in old.get("worlds", {}).items():
             new["worlds"].setdefault(k, {**v, "run": v.get("run", old["run"])})
     for k, v in old.get("compile", {}).items():
-        new["compile"].setdefault(k, v)
+        if k.rpartition("@")[2] not in measured:
+            new["compile"].setdefault(k, v)
     return new
 
 

@@ -1185,13 +1185,21 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
         for k, names in inp.items():
             pr = PAPER_TABLE3[k]
             ps = [runs[n]["pushes"] for n in names]
-            stuck = sum(ev(n, "random", "push_limit") or 0 for n in names)
-            L.append(
-                f"| {k} | {len(names)} | {_ms([ev(n, 'random', 'reward_per_step') for n in names])}"
-                f" | {_ms([ev(n, 'random', 'completion') for n in names])} | {pr[0]} / {pr[1]} | "
-                + _span(ps)
-                + f" | {stuck} | {_floor(names, ev)} |"
-            )
+            # Runs trained with candidates: a critic-scored row beside the actor's.
+            pols = shared_choosers(names) if names else [("eval", "actor")]
+            for which, label in pols:
+
+                def e(n, scen, key, which=which):
+                    return ev(n, scen, key, which)
+
+                stuck = sum(e(n, "random", "push_limit") or 0 for n in names)
+                L.append(
+                    f"| {k if len(pols) == 1 else f'{k} ({label})'} | {len(names)} | "
+                    f"{_ms([e(n, 'random', 'reward_per_step') for n in names])} | "
+                    f"{_ms([e(n, 'random', 'completion') for n in names])} | {pr[0]} / {pr[1]} | "
+                    + _span(ps)
+                    + f" | {stuck} | {_floor(names, e)} |"
+                )
         # What nothing learned clears on the same arrangements: the bar a trained row must pass.
         go = [
             b["metrics"]["completion"]

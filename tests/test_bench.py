@@ -316,9 +316,14 @@ def test_report_tolerates_incomplete_stages():
 
 def test_merge_keeps_batches_a_later_call_did_not_measure():
     t = {"median_s": 1.0, "times_s": [1.0]}
-    old = {"run": "a", "worlds": {"256": dict(t), "1024": dict(t)}, "compile": {"x@256": {}}}
+    old = {
+        "run": "a",
+        "worlds": {"256": dict(t), "1024": dict(t)},
+        "compile": {"x@256": {}, "renamed@1024": {}},
+    }
     new = {"worlds": {"1024": {"median_s": 0.5, "times_s": [0.5]}}, "compile": {"x@1024": {}}}
     m = bench_report.merge_stage(old, new, "b")
+    # 1024 measured again: its records are the new call's alone (no stale "renamed@1024").
     assert m["run"] == "b" and set(m["compile"]) == {"x@256", "x@1024"}
     assert m["worlds"]["256"]["run"] == "a" and m["worlds"]["1024"] == {**new["worlds"]["1024"]}
     assert m["worlds"]["1024"]["run"] == "b"

@@ -273,8 +273,15 @@ def test_report_seed_groups_and_critic_scored_rows(tmp_path, repro):
     assert [(r[1], r[2], r[4], r[5]) for r in b] == [
         ("2", "packs 0, drop squares from 0.24 m", "900", "actor")
     ]
-    # Table III's depth row is optA's two runs, not the four depth runs of optA and ctlB.
-    assert _row(lines, "| depth | 2 | 0.")[3] == "0.700 +- 0.141 (n=2)"
+    # Table III's depth rows are optA's two runs, not the four depth runs of optA and ctlB:
+    # the actor's and the critic-scored policy's (no random-clutter metrics in `sel`); rgb
+    # evaluated by its actor alone keeps one plain row.
+    assert _row(lines, "| depth (actor) | 2 | 0.")[3] == "0.700 +- 0.141 (n=2)"
+    scored = base["eval"]["random"]["completion"]  # `sel`'s random clutter: the base eval's
+    assert _row(lines, "| depth (critic-scored, 64 candidates) | 2 |")[3] == (
+        f"{scored:.3f} +- 0.000 (n=2)"
+    )
+    assert _row(lines, "| rgb | 1 |")[1] == "1"
 
 
 def test_report_main_run_critic_scored_rows(tmp_path, repro):
