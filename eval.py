@@ -238,9 +238,6 @@ def main(argv=None) -> int:
             env_cfg = ckpt.restore_env_config(args.checkpoint)
         except (FileNotFoundError, ValueError, TypeError, KeyError) as e:
             return fail(f"checkpoint {args.checkpoint}: {e}")
-        if (args.select or args.symmetries) and pol.critic_vars is None:
-            flag = "--select" if args.select else "--symmetries"
-            return fail(f"{flag}: checkpoint {args.checkpoint} holds no critics")
         if args.ensemble:
             try:
                 members = [pol] + [
@@ -304,7 +301,10 @@ def main(argv=None) -> int:
     if policy_name in ("random-push", "grasp-only"):
         policy = None
     else:
-        policy = ckpt.push_policy(pol, args.select, args.symmetries, ensemble)
+        try:
+            policy = ckpt.push_policy(pol, args.select, args.symmetries, ensemble)
+        except ValueError as e:
+            return fail(f"{e} ({args.checkpoint})")
         hint = ckpt.chooser_hint(pol, args.select, args.symmetries, ensemble)
         if hint:
             print(hint, file=sys.stderr)

@@ -104,10 +104,11 @@ def main(argv=None) -> int:
     except (ValueError, TypeError) as e:
         print(f"lost_blocks: {e}", file=sys.stderr)
         return 2
-    if (args.select or args.symmetries) and pol.critic_vars is None:
-        print(f"lost_blocks: checkpoint {args.checkpoint} holds no critics", file=sys.stderr)
+    try:
+        policy = ckpt.push_policy(pol, args.select, args.symmetries)
+    except ValueError as e:
+        print(f"lost_blocks: {e} ({args.checkpoint})", file=sys.stderr)
         return 2
-    policy = ckpt.push_policy(pol, args.select, args.symmetries)
 
     losses = []  # (step, losing worlds, the batch's states before, its actions, states after)
     step_no = [0]

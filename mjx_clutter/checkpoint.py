@@ -403,7 +403,13 @@ def push_policy(
     """The push policy `policy(obs f32[B, H, W, C], rng) -> f32[B, A]` that eval.py runs for a
     restored policy: `ensemble` (an `ensemble_select`) with `select` random candidates where
     given; else the critic-scored `pol.select` with `select` candidates (and the `symmetries`
-    group's turned pushes); else `pol.turned` for `symmetries` alone; else the actor."""
+    group's turned pushes); else `pol.turned` for `symmetries` alone; else the actor.
+
+    Raises ValueError (one line naming the flag) when `select` or `symmetries` asks for
+    critics that `pol` does not hold, before anything is traced."""
+    if ensemble is None and (select or symmetries) and pol.critic_vars is None:
+        flag = "--select" if select else "--symmetries"
+        raise ValueError(f"{flag}: the checkpoint holds no critics")
     if ensemble is not None:
         return lambda obs, r: ensemble(obs, r, select)
     if select:

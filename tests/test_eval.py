@@ -158,6 +158,17 @@ def test_bad_ensemble_exits_2_and_writes_nothing(tmp_path, capsys):
     assert not out.exists()
 
 
+@pytest.mark.parametrize("flag", [["--select", "8"], ["--symmetries", "d4"]])
+def test_critic_choosers_need_critics_exit_2(tmp_path, capsys, flag):
+    """--select and --symmetries score pushes by the checkpoint's critics: on a policy that
+    ships its actor alone they stop with one line naming the flag, and write nothing."""
+    out = tmp_path / "out"
+    assert eval_cli.main(["--checkpoint", POLICY, *flag, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {flag[0]}: ") and "no critics" in err[0]
+    assert not out.exists()
+
+
 POLICY = str(Path(__file__).resolve().parent.parent / "mjx_clutter" / "policies" / "depth_packs80")
 assert ckpt.restore_env_config(POLICY).decision_steps == 80
 # A lone cube (grasped at once) and a pair of long blocks side by side (no grasp until a push
