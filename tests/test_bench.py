@@ -284,6 +284,24 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, bench_script):
     assert not any(tmp_path.iterdir())
 
 
+def test_lost_blocks_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, bench_script):
+    """bench/lost_blocks.py: one line and exit 2 for bad counts and scenarios, a missing
+    checkpoint, and critic-scored pushes asked of a policy that ships its actor alone."""
+    lost = bench_script("lost_blocks")
+    out = tmp_path / "out"
+    packs = str(bench_script("run").ROOT / "mjx_clutter" / "policies" / "depth_packs80")
+    for argv, why in (
+        (["--checkpoint", packs, "--episodes", "0"], "--episodes"),
+        (["--checkpoint", packs, "--scenario", "test3"], "--scenario"),
+        (["--checkpoint", str(tmp_path / "nope")], "nope"),
+        (["--checkpoint", packs, "--select", "8"], "--select: the checkpoint holds no critics"),
+    ):
+        assert lost.main([*argv, "--out", str(out)]) == 2, why
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("lost_blocks: ") and why in err[0], err
+    assert not out.exists()
+
+
 def test_report_only_regenerates_from_json(tmp_path, bench_script):
     run = bench_script("run")
     j = tmp_path / "bench.json"
