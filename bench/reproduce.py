@@ -655,6 +655,9 @@ def evaluate_saved(out: pathlib.Path, results: dict, args: Args) -> None:
             results["runs"][lab]["eval_device"] = jax.devices()[0].device_kind
         results.setdefault("eval_seconds", {})[inp] = secs
         log(f"evaluated {inp} in {secs:.1f} s")
+        # Saved before the critic-scored pass: a failure there (out of memory on a shared card,
+        # 2026-12-21) keeps the actor's metrics.
+        _save_results(out, results)
         if pols[0].cfg.candidates and all(p.critic_vars is not None for p in pols):
             # Runs trained with candidates: also the critic-scored policy over as many, on the
             # same episodes (other runs: `eval.py --select N`).

@@ -1,9 +1,12 @@
-"""bench/reproduce.py's report, from small hand-written result files (no JAX work): every table
-shows the numbers of its runs beside the paper's, and bad input fails with one line."""
+"""bench/reproduce.py's report, from small hand-written result files (no JAX work but one policy
+restore): every table shows the numbers of its runs beside the paper's, bad input fails with
+one line, and evaluation results are saved as they come."""
 
 from __future__ import annotations
 
 import json
+import pathlib
+import shutil
 
 import pytest
 
@@ -404,3 +407,26 @@ def test_eval_flags_name_what_changes_the_episodes(repro):
     ens = {"select": 64, "symmetries": "d4", "ensemble": ["a/b", "c"], "push_edge_margin": 0.03}
     assert flags(ens) == " --select 64 --symmetries d4 --ensemble a/b c --push-edge-margin 0.03"
     assert flags({"symmetries": "none", "ensemble": None}) == ""
+
+
+def test_actor_metrics_are_saved_before_the_critic_scored_pass(tmp_path, repro, monkeypatch):
+    """evaluate_saved writes the actor's metrics before the critic-scored evaluation of runs
+    trained with candidates, so a failure there (out of memory on a shared card) keeps them."""
+    shipped = pathlib.Path(repro.ROOT) / "mjx_clutter" / "policies" / "depth_p40_zone1_h100"
+    out = tmp_path / "run"
+    shutil.copytree(shipped, out / "policies" / "main")
+    results = {"runs": {"main": {"input": "depth"}}}
+    calls = []
+
+    def fake_runs(env, cfg, actor_r, args, record, critic_r=None):
+        calls.append(critic_r is not None)
+        if critic_r is not None:
+            raise RuntimeError("RESOURCE_EXHAUSTED")
+        return [{"random": _metrics(0.9, 1.0, 0.1, 0.5, 50)}], None, 1.0
+
+    monkeypatch.setattr(repro, "evaluate_runs", fake_runs)
+    with pytest.raises(RuntimeError):
+        repro.evaluate_saved(out, results, repro.Args())
+    assert calls == [False, True]
+    saved = json.loads((out / "results.json").read_text())["runs"]["main"]
+    assert saved["eval"]["random"]["completion"] == 0.9 and "eval_select" not in saved
