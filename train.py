@@ -178,7 +178,6 @@ def parse(argv=None) -> tuple[Args, dict]:
             default = ",".join(str(v) for v in default)
         p.add_argument(flag, type=kind, default=default, help=f"{docs[f.name]} (default {default})")
     ns = vars(p.parse_args(argv))
-    ns.pop("preset")  # expanded into its flags above
     hyper = {k: ns.pop(k) for k in TD3_FLAGS}
     return Args(**ns), hyper
 

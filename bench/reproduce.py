@@ -222,7 +222,6 @@ def parse(argv=None) -> tuple[Args, tuple[list[str] | None, pathlib.Path]]:
         help="Markdown file that --report writes (default docs/RESULTS.md)",
     )
     ns = vars(p.parse_args(argv))
-    ns.pop("preset")  # expanded into its flags above
     report = ns.pop("report"), pathlib.Path(ns.pop("report_to"))
     if ns["quick"]:
         ns.update(QUICK)
@@ -990,7 +989,9 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
         return out
 
     def shared_choosers(names):
-        """The choosers every run of `names` was evaluated as."""
+        """The choosers every run of `names` was evaluated as (the actor where there are none)."""
+        if not names:
+            return [("eval", "actor")]
         return [c for c in choosers(names[0]) if all(c in choosers(n) for n in names)]
 
     if "main" in runs:
@@ -1189,7 +1190,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             pr = PAPER_TABLE3[k]
             ps = [runs[n]["pushes"] for n in names]
             # Runs trained with candidates: a critic-scored row beside the actor's.
-            pols = shared_choosers(names) if names else [("eval", "actor")]
+            pols = shared_choosers(names)
             for which, label in pols:
 
                 def e(n, scen, key, which=which):

@@ -535,16 +535,16 @@ def expand_preset(
     """Add --preset to `parser` (an argparse parser, for its --help) and return `argv`
     (sys.argv[1:] when None) with "--preset NAME" replaced by NAME's flags, put first so that
     the flags the user gives override them; argparse's exit 2 for an unknown NAME. `parser`
-    then parses the result; its namespace's `preset` is None."""
+    then parses the result, whose namespace holds no `preset` (it never sees the flag)."""
     import argparse
     import sys
 
     def add(p, **kw):
-        p.add_argument("--preset", choices=sorted(PRESETS), default=None, **kw)
+        p.add_argument("--preset", choices=sorted(PRESETS), **kw)
 
-    add(parser, help=preset_help(rename))
+    add(parser, help=preset_help(rename), default=argparse.SUPPRESS)
     pre = argparse.ArgumentParser(add_help=False)
-    add(pre)
+    add(pre, default=None)
     known, rest = pre.parse_known_args(sys.argv[1:] if argv is None else argv)
     return (preset_argv(known.preset, rename) if known.preset else []) + rest
 
