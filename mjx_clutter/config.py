@@ -19,9 +19,18 @@ LONG = "long"
 BLOCK_KINDS = (CUBE, LONG)
 
 
+class ConfigError(ValueError):
+    """A bad config value; `field` names the dataclass field (the command line maps it to a
+    flag)."""
+
+    def __init__(self, field: str, msg: str):
+        super().__init__(f"{field}: {msg}")
+        self.field, self.msg = field, msg
+
+
 def _require(cond: bool, name: str, msg: str) -> None:
     if not cond:
-        raise ValueError(f"{name}: {msg}")
+        raise ConfigError(name, msg)
 
 
 @dataclass(frozen=True)
@@ -229,12 +238,7 @@ class EnvConfig:
     max_blocks: int = 8
     """Upper end of k for random drops (at most scene.n_blocks)."""
     drop_region: float = 0.24
-    """Side (m) of the central square over which random drops are spread (its largest side when
-    `drop_region_min` is smaller)."""
-    drop_region_min: float = 0.24
-    """Smallest side (m) of the drop square: each random drop draws its side uniformly in
-    [drop_region_min, drop_region]. Equal to drop_region (the default), every drop spreads over
-    the same square; smaller, some drops pile their blocks into tight, touching clutter."""
+    """Side (m) of the central square over which random drops are spread."""
     pack_fraction: float = 0.0
     """Fraction of random-scenario resets that place a random tight pack of touching blocks
     (`scene.random_packs`, one or two packs on a 4 cm grid, like the hand-placed Test 1 and
@@ -244,10 +248,6 @@ class EnvConfig:
     """Distinct random packs drawn at env construction (seed 0) when `pack_fraction` > 0."""
     drop_height: float = 0.03
     """Height (m) of the lowest dropped block's centre; each further block is 0.045 m higher."""
-    settle_steps: int = 200
-    """Unused. A fresh arrangement settles for one decision (`decision_steps`, the gripper
-    parked), in `ClutterEnv.reset` and on a reset step alike, so that a world's arrangement k
-    is the same wherever it starts; the field stays so that saved configs load."""
     decision_steps: int = 160
     """Physics steps of one decision (a push or a grasp), the same for both (0.8 s at 5 ms)."""
     settle_decisions: int = 1
@@ -262,18 +262,6 @@ class EnvConfig:
     them), each moving at most the finger's travel after first contact, could leave the table
     (`primitives.push_stroke`). False: the full stroke wherever it ends (the paper limits where
     a push starts, not what it pushes off)."""
-    push_edge_margin: float = 0.0
-    """How far (m) inside the table's edge `push_edge_guard` stops a moved block's far side:
-    room for what slides on after the finger stops (a block struck at the finger's 0.45 m/s of
-    an 80-step decision slides about 1.3 cm at the blocks' friction of 0.8). 0: at the edge."""
-    push_zone_guard: bool = False
-    """Cut the stroke as `push_edge_guard` does, at a line `push_zone_margin` beyond the push
-    zone's edge in place of the table's (the nearer of the two where both guards are on): a
-    pushed block's centre then stays inside the zone, where later pushes can still start
-    behind it, rather than stranding beyond their reach. False: no such cut (the paper's)."""
-    push_zone_margin: float = 0.02
-    """How far (m) beyond the push zone's edge `push_zone_guard` lets a pushed block's far side
-    go: half a block's narrow side keeps the centre of a block square to the push inside."""
     push_zone: float = 0.6
     """Push start points cover a centred square of this fraction of the table side."""
     push_min_height: float = 0.015
@@ -321,7 +309,6 @@ class EnvConfig:
         )
         _require(self.input in ("depth", "rgb", "rgbd"), "input", "must be depth, rgb or rgbd")
         for name in (
-            "settle_steps",
             "decision_steps",
             "settle_decisions",
             "max_pushes",
@@ -330,21 +317,10 @@ class EnvConfig:
             _require(getattr(self, name) >= 1, name, "must be >= 1")
         for name in ("push_distance", "push_zone", "drop_region", "hover_height", "lift_height"):
             _require(getattr(self, name) > 0, name, "must be positive")
-        _require(
-            0 < self.drop_region_min <= self.drop_region,
-            "drop_region_min",
-            "must be in (0, drop_region]",
-        )
         _require(0 <= self.pack_fraction <= 1, "pack_fraction", "must be in [0, 1]")
         for name in ("lost_push_reward", "strand_push_reward"):
             _require(-1 <= getattr(self, name) <= 1, name, "must be in [-1, 1]")
         _require(self.pack_bank >= 1, "pack_bank", "must be >= 1")
-        _require(self.push_zone_margin >= 0, "push_zone_margin", "must be >= 0")
-        _require(
-            0 <= self.push_edge_margin < self.scene.table_size / 2,
-            "push_edge_margin",
-            "must be >= 0 and less than half the table",
-        )
         _require(self.push_zone <= 1, "push_zone", "must be <= 1 (starts on the table)")
         _require(
             abs(self.render.table_size - self.scene.table_size) < 1e-9,
@@ -366,7 +342,7 @@ class EnvConfig:
 
 SYMMETRY_GROUPS = ("none", "mirror", "d4")
 """Names of the table's symmetry groups (`symmetry.GROUPS` holds their elements): replay
-augmentation (`TD3Config.augment`) and `eval.py --symmetries`."""
+augmentation (`TD3Config.augment`) and the push chooser (`ChooserConfig.symmetries`)."""
 
 
 @dataclass(frozen=True)
@@ -414,10 +390,6 @@ class TD3Config:
     action features and of its layer after the concatenation."""
     bn_momentum: float = 0.99
     """Decay of the critics' BatchNorm running averages per critic update (flax `momentum`)."""
-    action_octaves: int = 0
-    """Sine and cosine features of the action at 2^k pi, k < action_octaves, beside the action
-    itself, as the critics' action input (`networks.fourier_features`); 0: the action alone
-    (the paper's critic)."""
     candidates: int = 0
     """Uniform random actions that the twin critic scores (min of Q1, Q2) beside the actor's own,
     in training only: a world pushes with the best-scored one (exploration noise added), and the
@@ -428,18 +400,6 @@ class TD3Config:
     """Replay augmentation by the table's symmetries (`symmetry`): "none" (the paper's), "mirror"
     (each minibatch row mirrored x -> -x or not, at random) or "d4" (each row turned by one of
     the square's 8 symmetries). Needs image observations and the 4-number push action."""
-    augment_shift: int = 0
-    """Replay augmentation by translation (`symmetry.shift`): each minibatch row's images and
-    push start move together by a random whole number of pixels, up to this many along each
-    axis (each 84-pixel map's pixel is 4.8 mm); rows whose start would leave the push zone stay.
-    Applied after `augment`. 0: off (the paper's). Needs image observations and the 4-number
-    push action."""
-    direction_head: bool = False
-    """The push direction as an angle: the actor's last two outputs are a vector whose angle is
-    the direction, encoded into (a3, a4) with |a3| = 1, and the critics read (a1, a2, cos, sin)
-    of the direction (`networks.Actor`, `primitives.direction_features`). False: the paper's
-    tanh of four numbers, whose side (a3's sign) the policy gradient cannot move across 0.
-    Needs the 4-number push action."""
     critic_patch: int = 0
     """Critics that read only the map around the push, turned into the push's frame: a square
     of this many policy pixels, a quarter of it behind the start (`networks.PatchCritic`; 40 at
@@ -449,10 +409,6 @@ class TD3Config:
     """The push zone's side as a fraction of the table's, for `critic_patch` (where an action's
     start lies on the map); the training and evaluation commands copy `EnvConfig.push_zone`
     here, and `td3.make_train` refuses a config where the two differ."""
-    critic_zone_channel: bool = False
-    """The `critic_patch` patch carries a second channel: 1 where it lies inside the push zone,
-    0 beyond, so the critics see where a push would strand blocks out of the pushes' reach
-    (`networks.push_patch`). Needs `critic_patch`."""
     candidate_pull: float = 10.0
     """Weight of the actor's squared-distance pull toward the best-scored candidate (action
     units; against -Q1), used when `candidates` > 0. At 1 the two pulls balanced between the
@@ -472,94 +428,97 @@ class TD3Config:
         _require(self.hidden >= 1, "hidden", "must be >= 1")
         _require(0 <= self.bn_momentum < 1, "bn_momentum", "must be in [0, 1)")
         _require(self.candidates >= 0, "candidates", "must be >= 0")
-        _require(self.action_octaves >= 0, "action_octaves", "must be >= 0")
         _require(self.candidate_pull >= 0, "candidate_pull", "must be >= 0")
         _require(self.augment in SYMMETRY_GROUPS, "augment", f"must be one of {SYMMETRY_GROUPS}")
-        _require(0 <= self.augment_shift <= 16, "augment_shift", "must be in [0, 16] pixels")
         _require(self.critic_patch == 0 or self.critic_patch >= 16, "critic_patch",
                  "must be 0 (off) or >= 16 pixels")  # fmt: skip
         _require(0 < self.critic_patch_zone <= 1, "critic_patch_zone", "must be in (0, 1]")
-        _require(not self.critic_zone_channel or self.critic_patch > 0, "critic_zone_channel",
-                 "needs critic_patch > 0")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class ChooserConfig:
+    """How a trained policy picks its push at evaluation time (saved beside the policy)."""
+
+    select: int = 0
+    """Uniform random pushes that the twin critics score (min of Q1, Q2) beside the actor's own;
+    the best-scored one runs, evaluation noise added. 0: the actor alone (the paper's policy).
+    A policy trained with `TD3Config.candidates` acts best with as many here."""
+    symmetries: str = "none"
+    """Also score the actor's pushes on the image turned by each of the table's symmetries
+    ("mirror": x -> -x; "d4": the square's 8), each turned back. "none": the image itself."""
+
+    def __post_init__(self) -> None:
+        _require(self.select >= 0, "select", "must be >= 0")
+        _require(
+            self.symmetries in SYMMETRY_GROUPS, "symmetries", f"must be one of {SYMMETRY_GROUPS}"
+        )
+
+    @property
+    def critic_scored(self) -> bool:
+        """Whether this chooser needs the policy's critics."""
+        return self.select > 0 or self.symmetries != "none"
+
+    def describe(self) -> str:
+        """One phrase naming the chooser, for reports."""
+        if not self.critic_scored:
+            return "actor alone"
+        parts = [f"{self.select} random candidates"] if self.select else []
+        if self.symmetries != "none":
+            parts.append(f"the actor's {self.symmetries}-turned pushes")
+        return "critic-scored: the actor's push, " + " and ".join(parts)
+
+
+@dataclass(frozen=True)
+class Config:
+    """One run's whole configuration: the environment, the learner and the push chooser."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    td3: TD3Config = field(default_factory=TD3Config)
+    chooser: ChooserConfig = field(default_factory=ChooserConfig)
 
 
 PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
     "recommended": {
-        # EnvConfig fields (training's; evaluation keeps the protocol's arrangements).
-        "pack_fraction": 0.5,
-        "decision_steps": 80,
-        "settle_decisions": 2,
-        "push_edge_guard": True,
-        "strand_push_reward": 0.0,
-        "push_zone": 1.0,
-        # TD3Config fields.
-        "critic_patch": 40,
-        "augment": "d4",
-        "candidates": 64,
+        "env.pack_fraction": 0.5,
+        "env.decision_steps": 80,
+        "env.settle_decisions": 2,
+        "env.push_edge_guard": True,
+        "env.strand_push_reward": 0.0,
+        "env.push_zone": 1.0,
+        "td3.critic_patch": 40,
+        "td3.augment": "d4",
+        "td3.candidates": 64,
+        "chooser.select": 64,
     },
 }
-"""Named bundles of settings beyond the paper's defaults, by config field name. "recommended":
-those of the shipped `depth_p40_zone1_h100` (0.95 / 0.965 of Test 1 / Test 2 over 200 episodes
-a layout, docs/RESULTS.md): random packs in half of training's resets, 80-step decisions,
-the edge guard, push starts over the whole table with no stranding reward, patch critics,
-the table's symmetries in the replay and 64 critic-scored candidates."""
+"""Named bundles of settings over `Config()`, by dotted field path. "paper": the paper's method
+(the dataclass defaults). "recommended" (train.py's default): that of the shipped
+`depth_p40_zone1_h100` (0.95 / 0.965 of Test 1 / Test 2 over 200 episodes a layout,
+docs/RESULTS.md): random packs in half of training's resets, 80-step decisions, the edge guard,
+push starts over the whole table with no stranding reward, patch critics, the table's
+symmetries in the replay, 64 critic-scored candidates in training and in evaluation."""
 
+RETIRED: dict[str, dict[str, Any]] = {
+    "EnvConfig": {
+        "settle_steps": None,
+        "drop_region_min": 0.24,
+        "push_edge_margin": 0.0,
+        "push_zone_guard": False,
+        "push_zone_margin": None,
+    },
+    "TD3Config": {
+        "action_octaves": 0,
+        "augment_shift": 0,
+        "direction_head": False,
+        "critic_zone_channel": False,
+    },
+}
+"""Fields that measurements retired, by class, with the one value under which a saved config
+still means what it meant (None: any value). `from_dict` drops them with a one-line notice, and
+refuses a config that set one otherwise (it trained something this version cannot rebuild)."""
 
-def preset_argv(name: str, rename: dict[str, str] | None = None) -> list[str]:
-    """The command-line flags that set preset `name` ("--pack-fraction", "0.5", ...), each
-    field's flag named by `rename` where a script names it otherwise. KeyError for an
-    unknown name."""
-    out: list[str] = []
-    for key, value in PRESETS[name].items():
-        flag = "--" + (rename or {}).get(key, key).replace("_", "-")
-        if value is True:
-            out.append(flag)
-        else:
-            out += [flag, str(value)]
-    return out
-
-
-def preset_help(rename: dict[str, str] | None = None) -> str:
-    """--preset's help text: each preset's flags (named by `rename` as in `preset_argv`)."""
-    return (
-        "Start from a named bundle of settings; the flags given beside it override its values "
-        "(its switches, such as --push-edge-guard, stay on). "
-        + "; ".join(f"{n}: {' '.join(preset_argv(n, rename))}" for n in sorted(PRESETS))
-        + " (mjx_clutter.config.PRESETS says why)"
-    )
-
-
-def expand_preset(
-    parser, argv: list[str] | None, rename: dict[str, str] | None = None
-) -> list[str]:
-    """Add --preset to `parser` (an argparse parser, for its --help) and return `argv`
-    (sys.argv[1:] when None) with "--preset NAME" replaced by NAME's flags, put first so that
-    the flags the user gives override them; argparse's exit 2 for an unknown NAME. `parser`
-    then parses the result, whose namespace holds no `preset` (it never sees the flag)."""
-    import argparse
-    import sys
-
-    def add(p, **kw):
-        p.add_argument("--preset", choices=sorted(PRESETS), **kw)
-
-    add(parser, help=preset_help(rename), default=argparse.SUPPRESS)
-    pre = argparse.ArgumentParser(add_help=False)
-    add(pre, default=None)
-    known, rest = pre.parse_known_args(sys.argv[1:] if argv is None else argv)
-    return (preset_argv(known.preset, rename) if known.preset else []) + rest
-
-
-def field_docs(cls: type) -> dict[str, str]:
-    """The docstring under each field of dataclass `cls` (what command lines show as --help)."""
-    import ast
-    import inspect
-
-    body = ast.parse(inspect.getsource(cls)).body[0].body
-    return {
-        a.target.id: b.value.value.strip()
-        for a, b in zip(body, body[1:], strict=False)
-        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr)
-    }
+_NESTED = {"scene": SceneConfig, "render": RenderConfig, "grasp": GraspConfig}
 
 
 def to_dict(cfg: Any) -> dict:
@@ -567,20 +526,40 @@ def to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def from_dict(cls: type, data: dict) -> Any:
-    """Rebuild a config dataclass from `to_dict` output; unknown keys raise ValueError."""
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = set(data) - set(names)
-    if unknown:
-        raise ValueError(f"{cls.__name__}: unknown fields {sorted(unknown)}")
-    kwargs = {}
+def from_dict(cls: type, data: dict, notice=None) -> Any:
+    """Rebuild a config dataclass from `to_dict` output. Retired keys (`RETIRED`) at their
+    neutral value are dropped with a one-line notice to `notice` (stderr when None); other
+    unknown keys, and retired ones set otherwise, raise ValueError."""
+    import sys
+
+    names = {f.name for f in dataclasses.fields(cls)}
+    retired = RETIRED.get(cls.__name__, {})
+    kwargs, dropped = {}, []
     for k, v in data.items():
-        sub = {"scene": SceneConfig, "render": RenderConfig, "grasp": GraspConfig}.get(k)
+        if k not in names:
+            if k not in retired:
+                raise ValueError(f"{cls.__name__}: unknown field {k!r}")
+            neutral = retired[k]
+            if neutral is not None and v != neutral and not (
+                isinstance(v, (int, float)) and isinstance(neutral, (int, float))
+                and float(v) == float(neutral)
+            ):
+                raise ValueError(
+                    f"{cls.__name__}: {k}={v!r} is a retired option (this version supports "
+                    f"only {neutral!r}); load it with an earlier release"
+                )
+            dropped.append(k)
+            continue
+        sub = _NESTED.get(k)
         if sub is not None and isinstance(v, dict):
-            v = from_dict(sub, v)
+            v = from_dict(sub, v, notice)
         elif isinstance(v, list):
             v = tuple(v)
         kwargs[k] = v
+    if dropped:
+        (notice or (lambda m: print(m, file=sys.stderr)))(
+            f"note: {cls.__name__} dropped retired fields {', '.join(sorted(dropped))}"
+        )
     return cls(**kwargs)
 
 
