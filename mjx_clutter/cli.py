@@ -41,7 +41,9 @@ def _tuple_of(kind):
         try:
             return tuple(kind(v) for v in text.split(","))
         except ValueError as e:
-            raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from e
+            raise argparse.ArgumentTypeError(
+                f"expected comma-separated numbers, got {text!r}"
+            ) from e
 
     return parse
 

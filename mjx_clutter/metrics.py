@@ -1,0 +1,86 @@
+"""What the numbers mean: the paper's reference figures, the running training completion, and
+strict JSON for every file a run writes (pure Python: no jax)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+from collections import deque
+from typing import Any
+
+PAPER = {
+    "random": {"completion": 0.94, "reward_per_step": 0.57, "episodes": 50},
+    "test1": {"completion": 0.85, "grasp_rate": 0.742, "reward_per_step": 0.58, "episodes": 20},
+    "test2": {"completion": 0.90, "grasp_rate": 0.728, "reward_per_step": 0.62, "episodes": 20},
+}
+"""The paper's Table II figures (its depth policy) per evaluation scenario."""
+
+PAPER_TABLE1 = {
+    ("single", "original"): 0.96,
+    ("clutter", "original"): 0.54,
+    ("clutter", "optimized"): 0.84,
+}
+"""The paper's Table I grasp rates by (scene, detector mode); it gives the single-object rate
+(96%) in its "original" column only."""
+
+
+class RunningCompletion:
+    """Completion (cleared / ended episodes) over the most recent whole intervals that hold at
+    least `episodes` ended episodes, in time order: each interval enters as one (ended, cleared)
+    pair, so the order of episodes inside an interval cannot bias it."""
+
+    def __init__(self, episodes: int = 50):
+        self.episodes = episodes
+        self._window: deque[tuple[float, float]] = deque()
+
+    def add(self, ended: float, cleared: float) -> None:
+        """Add one interval's ended and cleared episode counts."""
+        self._window.append((float(ended), float(cleared)))
+        while len(self._window) > 1 and sum(e for e, _ in list(self._window)[1:]) >= self.episodes:
+            self._window.popleft()
+
+    @property
+    def value(self) -> float:
+        """The window's completion, NaN before any episode ended."""
+        ended = sum(e for e, _ in self._window)
+        return sum(c for _, c in self._window) / ended if ended else math.nan
+
+
+def interval_completion(ended: float, cleared: float) -> float:
+    """One interval's completion: cleared / ended, NaN when none ended."""
+    return cleared / ended if ended else math.nan
+
+
+def finite(x: Any) -> Any:
+    """`x` with every non-finite float (NaN, inf), at any depth, replaced by None."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [finite(v) for v in x]
+    return x
+
+
+def dumps(x: Any, indent: int | None = 2) -> str:
+    """Strict JSON text (NaN and inf written as null, `allow_nan=False`)."""
+    return json.dumps(finite(x), indent=indent, allow_nan=False, default=str)
+
+
+def write_json(path: str | os.PathLike, x: Any, indent: int | None = 2) -> None:
+    """Write `x` as strict JSON atomically: a temporary file beside `path`, then a rename."""
+    write_text(path, dumps(x, indent))
+
+
+def write_text(path: str | os.PathLike, text: str) -> None:
+    """Write `text` atomically (a temporary file in the same folder, flushed, then renamed), so
+    that a reader or a kill sees the old file or the new one, never a part."""
+    path = pathlib.Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
