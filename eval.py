@@ -1,319 +1,200 @@
 """Evaluate a trained push policy, or a baseline, on the paper's protocol.
 
+    python eval.py --checkpoint mjx_clutter/policies/recommended --scenario test1 --episodes 20 \
+        --seed 1000 --out results/test1
     python eval.py --checkpoint runs/cpu --episodes 50 --out results/random
-    python eval.py --checkpoint runs/cpu --scenario test1 --episodes 20 --out results/test1
     python eval.py --policy random-push --episodes 50 --out results/random_push
-    python eval.py --grasp-trials 50 --scenario clutter --grasp-mode optimized --out results/t1
+    python eval.py --grasp-trials 50 --scenario clutter --env.grasp.mode original --out results/t1
+
+A checkpoint acts as it was trained: its push chooser (chooser.json: the actor alone or
+critic-scored candidates, their number, symmetries) and its environment (decision steps, edge
+guard, push zone) come from the checkpoint; flags override them (`--select 0`, `--no-push-edge-
+guard`, ...) and report.md names the chooser that ran. Training-only settings (random packs,
+lost- and strand-push rewards) are reset to the protocol's.
 
 Writes OUT/metrics.json (completion, grasp_rate, reward_per_step, action_efficiency, episodes,
-cleared_without_push: the grasp-only completion of the same episodes, per-episode rows, failure
-counts), OUT/report.md (with a "Failure modes" table: why each uncleared episode failed, see
-mjx_clutter/failures.py), OUT/failures.json (each episode's outcome, lost blocks and the pushes
-that lost them, blocks left), OUT/failures.png (those on a top view), OUT/config.json, and with
---pictures K, K episode strips.
-Bad input (missing or corrupt checkpoint, a malformed arrangement) prints one line on stderr and
-exits with code 2, writing nothing.
+cleared_without_push, per-episode rows, failure counts), OUT/report.md (with a "Failure modes"
+table, mjx_clutter/failures.py), OUT/failures.json, OUT/failures.png, OUT/config.json and with
+--pictures K, K episode strips. Bad input (a missing or corrupt checkpoint, a malformed
+arrangement, an --out that holds results) prints one line on stderr and exits with code 2,
+writing nothing.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import pathlib
 import sys
 
 import mjx_clutter  # before jax starts: sets XLA's CPU scheduler flag
-from mjx_clutter.config import SYMMETRY_GROUPS  # pure Python, no jax
+from mjx_clutter import cli, metrics  # pure Python, no jax
+from mjx_clutter.config import ChooserConfig, Config
+from mjx_clutter.metrics import PAPER, PAPER_TABLE1
 
-PAPER = {
-    "random": {"completion": 0.94, "reward_per_step": 0.57, "episodes": 50},
-    "test1": {"completion": 0.85, "grasp_rate": 0.742, "reward_per_step": 0.58, "episodes": 20},
-    "test2": {"completion": 0.90, "grasp_rate": 0.728, "reward_per_step": 0.62, "episodes": 20},
-}
-# The paper's Table I gives the single-object rate (96%) in its "original" column only.
-PAPER_TABLE1 = {
-    ("single", "original"): 0.96,
-    ("clutter", "original"): 0.54,
-    ("clutter", "optimized"): 0.84,
-}
+POLICIES = ("checkpoint", "random-push", "grasp-only")
+OUT_FILES = ("metrics.json", "report.md", "failures.json", "config.json")
 
 
-def parse(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n")[1].strip(),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("--checkpoint", help="training workdir (its latest checkpoint's policy)")
-    p.add_argument(
-        "--policy",
-        choices=["checkpoint", "random-push", "grasp-only"],
-        default=None,
-        help="what pushes: the checkpoint's policy (default when "
-        "--checkpoint is given), uniform random pushes, or never push",
-    )
-    p.add_argument(
-        "--select",
-        type=int,
-        default=0,
-        metavar="N",
-        help="push with the best, by the checkpoint's critics (min(Q1, Q2)), of the actor's "
-        "action and N uniform random ones, then the evaluation noise; needs a checkpoint that "
-        "holds the critics (a training workdir, or a policy saved with them). 0: the actor "
-        "alone, the paper's policy (default 0)",
-    )
-    p.add_argument(
-        "--symmetries",
-        choices=[g for g in SYMMETRY_GROUPS if g != "none"],
-        default=None,
-        help="push with the best, by the checkpoint's critics, of the actor's pushes on the "
-        "image turned by each of the table's symmetries (mirror: x -> -x; d4: the 8 of a "
-        "square), each turned back; needs critics as --select does; with --select N, these "
-        "and the N random ones are scored together on the image itself (default: the actor "
-        "alone)",
-    )
-    p.add_argument(
-        "--ensemble",
-        nargs="+",
-        metavar="DIR",
-        default=None,
-        help="more trained checkpoints (each holding its critics) that join --checkpoint's: "
-        "every actor proposes its push (with --symmetries, on each turned image), --select's "
-        "random ones join them, and each candidate scores the minimum over all the critics "
-        "(the environment is --checkpoint's)",
-    )
-    p.add_argument("--episodes", type=int, default=50, help="episodes to evaluate (default 50)")
-    g = p.add_mutually_exclusive_group()
-    g.add_argument(
-        "--scenario",
-        default="random",
-        help="random | test1 | test2 (with --grasp-trials: single | clutter)",
-    )
-    g.add_argument(
-        "--arrangement",
-        help="arrangement JSON file, "
-        '{"objects": [{"size": "cube"|"long", "x": m, "y": m, "yaw": rad}, ...]}',
-    )
-    p.add_argument("--seed", type=int, default=0, help="seed of arrangements and noise")
-    p.add_argument(
-        "--drop-region-min",
-        type=float,
-        default=None,
-        help="smallest side (m) of random drop squares, each drawn up to 0.24 m (default: 0.24, "
-        "the evaluation protocol, whatever the checkpoint was trained on)",
-    )
-    p.add_argument(
-        "--decision-steps",
-        type=int,
-        default=None,
-        help="physics steps of one decision (5 ms each; default: the checkpoint's, else "
-        "EnvConfig's 160)",
-    )
-    p.add_argument(
-        "--settle-decisions",
-        type=int,
-        default=None,
-        help="decisions' worth of physics a fresh drop settles for before its first image "
-        "(default: the checkpoint's, else EnvConfig's 1; 2 with --decision-steps 80 settles as "
-        "long as 1 with 160)",
-    )
-    p.add_argument(
-        "--push-edge-guard",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="cut a push's stroke where the objects it can move (on its path or touching one) "
-        "could leave the table (default: the checkpoint's, else off, the paper's full stroke)",
-    )
-    p.add_argument(
-        "--push-zone-guard",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="cut a push's stroke, by --push-edge-guard's rule, where a block it moves would "
-        "leave the push zone (its far side 2 cm past the zone's edge), so that blocks are not "
-        "stranded beyond the pushes' reach (default: the checkpoint's, else off)",
-    )
-    p.add_argument(
-        "--push-edge-margin",
-        type=float,
-        default=None,
-        help="with the edge guard, how far (m) inside the table's edge it stops a moved block's "
-        "far side: room for what slides on after the finger stops (default: the checkpoint's, "
-        "else 0, at the edge)",
-    )
-    p.add_argument(
-        "--push-zone",
-        type=float,
-        default=None,
-        help="side of the square that push starts cover, as a fraction of the table's side, in "
-        "(0, 1] (default: the checkpoint's, else 0.6, the paper's); a checkpoint's patch "
-        "critics read the map around the starts in the new square, the actor's (a1, a2) scale "
-        "with it",
-    )
-    p.add_argument(
-        "--num-envs",
-        type=int,
-        default=None,
-        help="parallel worlds (default: min(episodes, 16) on CPU, episodes on GPU)",
-    )
-    p.add_argument(
-        "--grasp-trials",
-        type=int,
-        default=None,
-        help="Table I: run the grasp check alone for this many grasp attempts",
-    )
-    p.add_argument(
-        "--grasp-mode",
-        choices=["original", "optimized"],
-        default="optimized",
-        help="grasp detector mode (Table I compares both; default optimized)",
-    )
-    p.add_argument("--pictures", type=int, default=0, help="episode strips to write (PNG)")
-    p.add_argument(
-        "--timing",
-        action="store_true",
-        help="also time one push decision and one grasp detection (single, batch)",
-    )
-    p.add_argument(
-        "--compile-cache", default="auto", help=f"{mjx_clutter.COMPILE_CACHE_HELP} (default auto)"
-    )
-    p.add_argument("--out", required=True, help="output directory")
-    return p.parse_args(argv)
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Run arguments of eval.py (the checkpoint's env and chooser flags follow them)."""
+
+    checkpoint: str = ""
+    """Policy or training folder to evaluate (its newest step), acting as trained."""
+    policy: str = ""
+    """What pushes: "checkpoint" (the default with --checkpoint), "random-push" (uniform
+    random pushes) or "grasp-only" (never push)."""
+    episodes: int = 50
+    """Episodes to evaluate."""
+    scenario: str = "random"
+    """random, test1 or test2 (with --grasp-trials: single or clutter)."""
+    arrangement: str = ""
+    """An arrangement JSON file to evaluate on instead of --scenario:
+    {"objects": [{"size": "cube"|"long", "x": m, "y": m, "yaw": rad}, ...]}."""
+    seed: int = 0
+    """Seed of the arrangements and the noise."""
+    num_envs: int = 0
+    """Parallel worlds; 0: min(episodes, 16) on a CPU, episodes on a GPU."""
+    grasp_trials: int = 0
+    """Table I: run the grasp check alone for this many grasp attempts (0: off)."""
+    pictures: int = 0
+    """Episode strips to write (PNG)."""
+    timing: bool = False
+    """Also time one push decision and one grasp detection."""
+    compile_cache: str = "auto"
+    """JAX's persistent compilation cache: a folder, 'auto' or 'off'."""
+    out: str = ""
+    """Output folder (required); one that holds results is refused unless --overwrite."""
+    overwrite: bool = False
+    """Replace the results an --out folder holds."""
 
 
-def fail(msg: str) -> int:
-    print(f"error: {msg}", file=sys.stderr)
-    return 2
+def command_line() -> cli.CommandLine:
+    """eval.py's parser: Args, then the env and chooser parts of the config tree."""
+    doc = __doc__.split("\n")
+    return cli.CommandLine(
+        Args,
+        Config,
+        description=doc[0],
+        epilog="\n".join(doc[2:]) + f"\n--compile-cache: {mjx_clutter.COMPILE_CACHE_HELP}",
+        exclude=("td3", "env.scenario"),
+        tree_note="Default: the checkpoint's (else the paper's).",
+    )
+
+
+def check(args: Args) -> str | None:
+    """Why the run arguments are refused (None when they are not)."""
+    if not args.out:
+        return "--out DIR is required"
+    out = pathlib.Path(args.out)
+    if out.exists() and not out.is_dir():
+        return f"--out {out}: exists and is not a folder"
+    if out.is_dir() and not args.overwrite and any((out / f).exists() for f in OUT_FILES):
+        return f"--out {out} holds results: pass --overwrite to replace them, or another --out"
+    for name in ("episodes",):
+        if getattr(args, name) < 1:
+            return f"--{name} must be >= 1"
+    for name in ("num_envs", "grasp_trials", "pictures"):
+        if getattr(args, name) < 0:
+            return f"--{name.replace('_', '-')} must be >= 0"
+    if args.policy and args.policy not in POLICIES:
+        return f"--policy must be one of {', '.join(POLICIES)}, got {args.policy!r}"
+    if args.policy == "checkpoint" and not args.checkpoint:
+        return "--policy checkpoint needs --checkpoint DIR"
+    if args.grasp_trials:
+        if args.scenario not in ("single", "clutter"):
+            return "--grasp-trials needs --scenario single or clutter"
+    elif not args.arrangement and args.scenario not in ("random", "test1", "test2"):
+        return f"--scenario must be random, test1 or test2, got {args.scenario!r}"
+    if not (args.checkpoint or args.policy or args.grasp_trials):
+        return "give --checkpoint DIR or --policy random-push|grasp-only"
+    return None
 
 
 def main(argv=None) -> int:
-    args = parse(argv)
-    if args.episodes < 1:
-        return fail("--episodes must be >= 1")
-    if args.num_envs is not None and args.num_envs < 1:
-        return fail("--num-envs must be >= 1")
-    if args.grasp_trials is not None and args.grasp_trials < 1:
-        return fail("--grasp-trials must be >= 1")
-    if args.pictures < 0:
-        return fail("--pictures must be >= 0")
-    if args.select < 0:
-        return fail("--select must be >= 0")
-    if args.push_zone is not None and not 0 < args.push_zone <= 1:
-        return fail("--push-zone must be in (0, 1]")
-    if args.select and not args.checkpoint:
-        return fail("--select needs --checkpoint DIR")
-    if args.ensemble and not args.checkpoint:
-        return fail("--ensemble needs --checkpoint DIR")
-    if args.symmetries and not args.checkpoint:
-        return fail("--symmetries needs --checkpoint DIR")
+    cl = command_line()
+    args, over, _ = cl.parse(argv)
+    why = check(args)
+    if why:
+        return cli.fail(why)
     policy_name = args.policy or ("checkpoint" if args.checkpoint else None)
-    if args.grasp_trials is not None:
+    if args.grasp_trials:
         policy_name = "grasp-only"
-        if args.scenario not in ("single", "clutter"):
-            return fail("--grasp-trials needs --scenario single or clutter")
-    elif policy_name is None:
-        return fail("give --checkpoint DIR or --policy random-push|grasp-only")
-    if policy_name == "checkpoint" and not args.checkpoint:
-        return fail("--policy checkpoint needs --checkpoint DIR")
-    if (args.select or args.symmetries or args.ensemble) and policy_name != "checkpoint":
-        return fail(
-            "--select / --symmetries score the checkpoint's pushes: not with --policy or "
-            "--grasp-trials"
+    chooser_over = {k: v for k, v in over.items() if k.startswith("chooser.")}
+    if chooser_over and policy_name != "checkpoint":
+        return cli.fail(
+            f"{cl.flag_of[next(iter(chooser_over))]} chooses the checkpoint's pushes: not with "
+            "--policy or --grasp-trials"
         )
 
     import jax
 
     mjx_clutter.use_compile_cache(args.compile_cache)
     from mjx_clutter import evaluate, scene, viz
-    from mjx_clutter.config import EnvConfig, GraspConfig
     from mjx_clutter.env import ClutterEnv
 
     # Everything that can fail on bad input is checked before anything is written.
-    env_cfg = EnvConfig()
-    pol = ensemble = None
+    base = Config()
+    pol = None
     if args.checkpoint:
         from mjx_clutter import checkpoint as ckpt
 
         try:
-            pol = ckpt.restore_policy(args.checkpoint, push_zone=args.push_zone)
-            env_cfg = ckpt.restore_env_config(args.checkpoint)
+            pol = ckpt.restore_policy(args.checkpoint, push_zone=over.get("env.push_zone"))
+            base = dataclasses.replace(
+                base, env=ckpt.restore_env_config(args.checkpoint), chooser=pol.chooser
+            )
         except (FileNotFoundError, ValueError, TypeError, KeyError) as e:
-            return fail(f"checkpoint {args.checkpoint}: {e}")
-        if args.ensemble:
-            try:
-                members = [pol] + [
-                    ckpt.restore_policy(d, push_zone=args.push_zone) for d in args.ensemble
-                ]
-                ensemble = ckpt.ensemble_select(members, args.symmetries or "none")
-            except (FileNotFoundError, ValueError, TypeError, KeyError) as e:
-                return fail(f"--ensemble: {e}")
+            return cli.fail(f"--checkpoint {args.checkpoint}: {e}")
+    if policy_name != "checkpoint":
+        base = dataclasses.replace(base, chooser=ChooserConfig())
     objects = None
-    scenario = args.scenario
     try:
+        cfg = cl.build(base, over)
+        env_cfg = cfg.env
+        scenario = args.scenario
         if args.arrangement:
             objects = scene.load_arrangement(args.arrangement, env_cfg.scene)
             scenario = "random"  # the fixed layout travels in the state
-        elif args.grasp_trials is not None:
+        elif args.grasp_trials:
             k = 1 if args.scenario == "single" else env_cfg.scene.n_blocks
-            env_cfg = dataclasses.replace(
-                env_cfg,
-                min_blocks=k,
-                max_blocks=k,
-                grasp=dataclasses.replace(env_cfg.grasp, mode=args.grasp_mode),
-            )
+            env_cfg = dataclasses.replace(env_cfg, min_blocks=k, max_blocks=k)
             scenario = "random"
-        elif args.scenario not in ("random", "test1", "test2"):
-            return fail(f"--scenario must be random, test1 or test2, got {args.scenario!r}")
-        else:
-            env_cfg = dataclasses.replace(
-                env_cfg, grasp=dataclasses.replace(env_cfg.grasp, mode=args.grasp_mode)
-            )
-        overrides = {
-            k: v
-            for k, v in (
-                ("decision_steps", args.decision_steps),
-                ("settle_decisions", args.settle_decisions),
-                ("push_edge_guard", args.push_edge_guard),
-                ("push_zone_guard", args.push_zone_guard),
-                ("push_edge_margin", args.push_edge_margin),
-                ("push_zone", args.push_zone),
-            )
-            if v is not None
-        }
-        env_cfg = evaluate.protocol_config(
-            dataclasses.replace(env_cfg, scenario=scenario, **overrides), args.drop_region_min
-        )
+        env_cfg = evaluate.protocol_config(dataclasses.replace(env_cfg, scenario=scenario))
         env = ClutterEnv(env_cfg)
     except ValueError as e:
-        return fail(str(e))
+        return cli.fail(str(e))
     if pol is not None and tuple(pol.obs_shape) != tuple(env.observation_size):
-        return fail(
-            f"checkpoint observations {tuple(pol.obs_shape)} do not match the "
-            f"environment's {env.observation_size}"
+        return cli.fail(
+            f"--checkpoint {args.checkpoint}: observations {tuple(pol.obs_shape)} do not match "
+            f"the environment's {env.observation_size}"
         )
-    assert isinstance(env_cfg.grasp, GraspConfig)
+    chooser = cfg.chooser
+    policy = None
+    if policy_name == "checkpoint":
+        try:
+            policy = ckpt.push_policy(pol, chooser)
+        except ValueError as e:
+            return cli.fail(f"{e} ({args.checkpoint})")
 
     on_cpu = jax.devices()[0].platform == "cpu"
-    episodes = args.episodes
-    grasp_trials = args.grasp_trials
-    if grasp_trials is not None:
-        episodes = grasp_trials  # at least one attempt per episode, so this bounds them
+    episodes = args.grasp_trials or args.episodes  # a grasp trial is at least one attempt
+    grasp_trials = args.grasp_trials or None
     num_envs = args.num_envs or (min(episodes, 16) if on_cpu else episodes)
-    if policy_name in ("random-push", "grasp-only"):
-        policy = None
-    else:
-        try:
-            policy = ckpt.push_policy(pol, args.select, args.symmetries, ensemble)
-        except ValueError as e:
-            return fail(f"{e} ({args.checkpoint})")
-        hint = ckpt.chooser_hint(pol, args.select, args.symmetries, ensemble)
-        if hint:
-            print(hint, file=sys.stderr)
-
     from tqdm import tqdm
 
-    bar = tqdm(total=episodes, desc="episodes", unit="ep", dynamic_ncols=True)
+    print(
+        "compiling the evaluation programs: the first run of these settings takes about "
+        "1-2 minutes on a CPU; later runs load them from the compile cache",
+        file=sys.stderr,
+        flush=True,
+    )
+    bar = None
 
     def progress(done, total):
+        nonlocal bar
+        if bar is None:  # created after the first compiled step, so its rate excludes compiles
+            bar = tqdm(total=total, desc="episodes", unit="ep", dynamic_ncols=True)
         bar.n = min(done, total)
         bar.refresh()
 
@@ -330,74 +211,67 @@ def main(argv=None) -> int:
         progress=progress,
         track=grasp_trials is None,
     )
-    bar.close()
+    if bar is not None:
+        bar.close()
 
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     label = {
-        "checkpoint": "TD3 push + rule grasp",
+        "checkpoint": f"TD3 push ({chooser.describe()}) + rule grasp",
         "random-push": "random push + rule grasp",
         "grasp-only": "grasp only",
     }[policy_name]
-    if args.select:
-        label = f"TD3 push (critic-scored, {args.select} candidates) + rule grasp"
-        if args.symmetries:
-            label = (
-                f"TD3 push (critic-scored: {args.select} candidates and the actor's "
-                f"{args.symmetries}-turned pushes) + rule grasp"
-            )
-    elif args.symmetries:
-        label = f"TD3 push (critic-picked orientation, {args.symmetries}) + rule grasp"
-    if args.ensemble:
-        turned = f" on each {args.symmetries}-turned image" if args.symmetries else ""
-        label = (
-            f"TD3 push (ensemble of {1 + len(args.ensemble)} runs: every actor's pushes{turned} "
-            f"and {args.select} random ones, scored by every critic) + rule grasp"
-        )
     where = args.arrangement or args.scenario
-    metrics = dict(res.metrics)
+    out_metrics = dict(res.metrics)
+    mode = env_cfg.grasp.mode
     if grasp_trials is not None:
         attempts = sum(r["grasp_attempts"] for r in res.rows)
-        metrics["grasp_attempts"] = attempts
-        title = f"Table I: grasp check alone, {args.scenario}, {args.grasp_mode} mode"
-        paper_rate = PAPER_TABLE1.get((args.scenario, args.grasp_mode))
+        out_metrics["grasp_attempts"] = attempts
+        title = f"Table I: grasp check alone, {args.scenario}, {mode} mode"
+        paper_rate = PAPER_TABLE1.get((args.scenario, mode))
         report = (
             f"# {title}\n\n| grasp attempts | grasp rate | paper |\n| --- | --- | --- |\n"
-            f"| {attempts} | {metrics['grasp_rate']:.3f} | "
+            f"| {attempts} | {out_metrics['grasp_rate']:.3f} | "
             f"{paper_rate if paper_rate is not None else 'n/a'} |\n"
         )
     else:
         report = evaluate.format_report(
-            f"{label} on {where} ({metrics['episodes']} episodes, seed {args.seed})",
-            [(label, metrics)],
+            f"{label} on {where} ({out_metrics['episodes']} episodes, seed {args.seed})",
+            [(label, out_metrics)],
             {where: PAPER[where]} if where in PAPER and policy_name == "checkpoint" else None,
         )
+        report += f"\nPush chooser: {chooser.describe() if pol else policy_name}.\n"
     fails = None
     if grasp_trials is None:
         from mjx_clutter import failures
 
         fails = failures.episode_failures(res.rows, res.tracks, num_envs, None, env_cfg, env.layout)
-        metrics["failures"] = failures.summary(fails)
+        out_metrics["failures"] = failures.summary(fails)
         report += "\n" + failures.report(fails)
-    metrics.update(
+    out_metrics.update(
         policy=policy_name,
-        select=args.select,
-        symmetries=args.symmetries,
-        ensemble=args.ensemble,
+        chooser=dataclasses.asdict(chooser) if pol else None,
         scenario=where,
         seed=args.seed,
         seconds=res.seconds,
         rows=res.rows,
     )
     if args.timing:
-        metrics["timing"] = evaluate.timing(pol.act if pol else None, env)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    (out / "report.md").write_text(report)
+        out_metrics["timing"] = evaluate.timing(pol.act if pol else None, env)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    metrics.write_json(out / "metrics.json", out_metrics)
+    metrics.write_text(out / "report.md", report)
     if fails is not None:
-        (out / "failures.json").write_text(json.dumps(fails, indent=1))
+        metrics.write_json(out / "failures.json", fails, indent=1)
         viz.save_png(failures.picture(fails, env_cfg), out / "failures.png")
-    (out / "config.json").write_text(
-        json.dumps({"args": vars(args), "env": dataclasses.asdict(env_cfg)}, indent=2, default=str)
+    metrics.write_json(
+        out / "config.json",
+        {
+            "args": dataclasses.asdict(args),
+            "flags": over,
+            "env": dataclasses.asdict(env_cfg),
+            "chooser": dataclasses.asdict(chooser),
+            "versions": versions(),
+        },
     )
     for w in range(min(args.pictures, num_envs)):
         frames = viz.frames_from_trajectory(res.trajectories, w)
@@ -406,6 +280,21 @@ def main(argv=None) -> int:
     print(report)
     print(f"wrote {out / 'metrics.json'}")
     return 0
+
+
+def versions() -> dict:
+    """Versions of what produced a result, and the device it ran on."""
+    import importlib.metadata as md
+
+    import jax
+
+    out = {"device": jax.devices()[0].device_kind, "platform": jax.devices()[0].platform}
+    for name in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "flax", "mjx_clutter"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = None
+    return out
 
 
 if __name__ == "__main__":

@@ -1,49 +1,42 @@
 """Train the TD3 push policy in parallel MJX clutter worlds.
 
-    python train.py                                   # CPU default: 4 worlds, 400 pushes
-    python train.py --num-envs 2048 --pushes 200000 --workdir runs/gpu   # on a GPU
-    python train.py --workdir runs/cpu --resume --pushes 800              # continue a run
-    python train.py --num-envs 8192 --pushes 2000000 --devices 8 --workdir runs/gpu8  # 8 GPUs
+    python train.py --workdir runs/cpu                        # the recommended recipe, CPU-small
+    python train.py --preset paper --workdir runs/paper       # the paper's method
+    python train.py --num-envs 1024 --total-pushes 22000 --workdir runs/gpu     # on a GPU
+    python train.py --workdir runs/cpu --resume --total-pushes 800   # continue a run, longer
+
+Every config field is a flag (`--help` lists them by dataclass): its dotted path in the config
+tree (`--td3.hidden 64`, `--env.scene.timestep 0.005`) or its bare name where that is unique
+(`--hidden 64`). A preset (default: recommended) sets its fields first; flags override it.
 
 Writes into --workdir: orbax checkpoints (train state, replay buffer and world states, so a
-resumed run continues exactly), config.json and env_config.json beside them, metrics.csv and
-TensorBoard scalars (tb/). Bad input prints one line on stderr, exits with code 2, and
-overwrites nothing. Compiled programs are kept in JAX's persistent compilation cache
-(--compile-cache), so a resumed or repeated run skips their compile.
+resumed run continues exactly; each step with a SHA-256 manifest and the metrics rows up to it),
+config.json, env_config.json and chooser.json beside them (written atomically), metrics.csv and
+TensorBoard scalars (tb/, flushed at every checkpoint). A kill at any point loses at most the
+intervals since the last checkpoint, which a resumed run computes again: rows, scalars and the
+running completion come back from the checkpoint itself. Bad input prints one line on stderr,
+exits with code 2 and writes nothing.
 
 Several devices (--devices N, default all visible): the worlds, the replay buffer and every
-minibatch are split over N devices and gradients are averaged over them: the training is that
-of one device up to float rounding (td3.make_train's "Several devices"; the physics of fewer
-worlds a device rounds differently, so the trajectories are equivalent, not equal).
---num-envs, --buffer-size and --batch-size must divide by N. Several hosts: start one process per
-host with JAX_COORDINATOR_ADDRESS (host:port of process 0), JAX_NUM_PROCESSES and JAX_PROCESS_ID
-set (or under srun / mpirun); jax.distributed is then initialised and --devices counts every
-host's devices. Process 0 writes the logs; every process takes part in the checkpoints.
+minibatch are split over N devices and gradients are averaged over them (td3.make_train's
+"Several devices"). --num-envs, --buffer-size and --batch-size must divide by N. Several hosts:
+one process per host with JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID set.
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
-import json
+import os
 import pathlib
+import shutil
 import sys
 import time
-from collections import deque
 
 # Pure Python (no jax yet), so imported here.
-from mjx_clutter import COMPILE_CACHE_HELP, use_compile_cache  # noqa: E402
-from mjx_clutter.config import (  # noqa: E402
-    EnvConfig,
-    TD3Config,
-    dumps,
-    expand_preset,
-    field_docs,
-    from_dict,
-)
+from mjx_clutter import COMPILE_CACHE_HELP, cli, metrics, use_compile_cache
+from mjx_clutter.config import PRESETS, Config
 
-INT_FIELDS = ("interval", "pushes", "decisions")
 CSV_FIELDS = [
     "interval",
     "pushes",
@@ -51,6 +44,7 @@ CSV_FIELDS = [
     "episodes",
     "cleared",
     "completion",
+    "completion_running",
     "grasp_rate",
     "reward_per_push",
     "critic_loss",
@@ -61,175 +55,102 @@ CSV_FIELDS = [
     "invalid_resets",
     "seconds",
 ]
+INT_FIELDS = ("interval", "pushes", "decisions")
+RUN_FILES = ("config.json", "env_config.json", "chooser.json", "metrics.csv", "tb")
+RESUMABLE = ("td3.total_pushes",)  # the only config a resumed run may change: its length
+RUNNING_EPISODES = 50
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class Args:
-    """Command-line arguments of train.py."""
+    """Run arguments of train.py (the config tree's flags follow them in --help)."""
 
-    num_envs: int = 4
-    """Parallel worlds (thousands on a GPU)."""
-    pushes: int = 400
-    """Training length: stored push transitions, summed over worlds."""
-    seed: int = 0
-    """Seed of networks, noise and arrangements."""
-    gamma: float = 0.5
-    """Discount (the paper: 0.5 best)."""
-    input: str = "depth"
-    """Policy input: depth, rgb or rgbd."""
-    scenario: str = "random"
-    """Training arrangements: random, test1, test2 or an arrangement JSON file."""
-    drop_region_min: float = 0.24
-    """Smallest side (m) of the random drop squares: each drop spreads its blocks over a square
-    of side uniform in [this, 0.24 m]; smaller trains on tighter clutter too."""
-    pack_fraction: float = 0.0
-    """Fraction of training resets that place random tight packs of touching blocks instead of a
-    random drop (the kind of clutter of Test 1 and Test 2); 0 is the paper's protocol."""
-    lost_push_reward: float = EnvConfig.lost_push_reward
-    """Reward of a push that knocks a block off the table: 0 by default, the reward of a push
-    that moves nothing; below 0 it is worse, as a lost block fails the episode."""
-    strand_push_reward: float = EnvConfig.strand_push_reward
-    """Reward of a push that freed no grasp and left more blocks beyond the push zone (where no
-    push start lies behind them) than it found there, in place of the 0.5 of a push that
-    changed the image: 0.5 by default (the paper's rule); lower teaches that it strands them."""
-    decision_steps: int = EnvConfig.decision_steps
-    """Physics steps of one decision, a push or a grasp (5 ms each); the primitives keep their
-    waypoints at the same fractions of it. Fewer is faster; a fresh drop still needs
-    about 160 steps to settle (see --settle-decisions)."""
-    settle_decisions: int = EnvConfig.settle_decisions
-    """Decisions' worth of physics a fresh drop settles for before its first image (the reset
-    step and settle steps after it, no decision of the episode): 2 with --decision-steps 80
-    settles as long as 1 with 160 (blocks end within 6 um of it)."""
-    push_edge_guard: bool = False
-    """Cut a push's stroke where the objects it can move (on its path or touching one, each
-    moving at most the finger's travel after first contact) could leave the table. Off: the
-    paper's full 10 cm stroke."""
-    push_edge_margin: float = EnvConfig.push_edge_margin
-    """With --push-edge-guard, how far (m) inside the table's edge the guard stops a moved
-    block's far side: room for what slides on after the finger stops. 0: at the edge."""
-    push_zone: float = EnvConfig.push_zone
-    """Side of the square that push starts cover, as a fraction of the table's side, in (0, 1]:
-    0.6 by default (the paper's, which keeps pushes from knocking blocks off the table); with
-    --push-edge-guard keeping them on it, a wider zone reaches blocks near the edges."""
     workdir: str = "runs/default"
-    """Directory for checkpoints, configs and logs."""
+    """Folder for checkpoints, configs and logs; one that holds another run is refused (see
+    --resume and --overwrite)."""
+    resume: bool = False
+    """Continue the run in --workdir from its newest intact checkpoint, with its saved config;
+    only --total-pushes may be given beside it (a longer or shorter run)."""
+    overwrite: bool = False
+    """Delete what --workdir holds (another run's checkpoints, configs and logs) and start anew."""
     checkpoint_every: int = 200
     """Save a checkpoint every this many stored pushes (and at the end)."""
-    resume: bool = False
-    """Continue the run in --workdir from its latest checkpoint (its saved configs are used)."""
     devices: int = 0
-    """Devices for data-parallel training; 0 = every visible device, 1 = one device."""
+    """Devices for data-parallel training; 0: every visible device."""
     compile_cache: str = "auto"
-    """JAX's persistent compilation cache: a directory, 'auto' or 'off' (COMPILE_CACHE_HELP)."""
+    """JAX's persistent compilation cache: a folder, 'auto' or 'off'."""
 
 
-# TD3 hyperparameters come straight from TD3Config (its defaults and field docs), as flags.
-TD3_FLAGS = (
-    "actor_lr",
-    "critic_lr",
-    "batch_size",
-    "tau",
-    "expl_noise",
-    "target_noise",
-    "target_noise_clip",
-    "policy_delay",
-    "buffer_size",
-    "warmup_pushes",
-    "updates_per_step",
-    "steps_per_interval",
-    "trunk_channels",
-    "hidden",
-    "action_octaves",
-    "candidates",
-    "candidate_pull",
-    "augment",
-    "augment_shift",
-    "direction_head",
-    "critic_patch",
-    "critic_zone_channel",
-)
-CPU_DEFAULTS = {"buffer_size": 20_000}  # 20k depth transitions: about 0.56 GB
-
-
-def parse(argv=None) -> tuple[Args, dict]:
-    """(run arguments, TD3 hyperparameters given as flags) from the command line."""
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=__doc__.split("\n", 2)[2],
+def command_line() -> cli.CommandLine:
+    """train.py's parser: Args, then the whole config tree."""
+    doc = __doc__.split("\n")
+    return cli.CommandLine(
+        Args,
+        Config,
+        description=doc[0],
+        epilog="\n".join(doc[2:]) + f"\n--compile-cache: {COMPILE_CACHE_HELP}",
+        presets=PRESETS,
+        preset_default="recommended",
     )
-    argv = expand_preset(p, argv)
-    td3 = TD3Config(**CPU_DEFAULTS)
-    # The cache's help is shared with eval.py and bench/reproduce.py.
-    arg_docs = {**field_docs(Args), "compile_cache": COMPILE_CACHE_HELP}
-    fields = [(f, getattr(Args(), f.name), arg_docs) for f in dataclasses.fields(Args)]
-    fields += [
-        (f, getattr(td3, f.name), field_docs(TD3Config))
-        for f in dataclasses.fields(TD3Config)
-        if f.name in TD3_FLAGS
-    ]
-    for f, default, docs in fields:
-        flag = "--" + f.name.replace("_", "-")
-        if f.type == "bool":
-            p.add_argument(flag, action="store_true", help=docs[f.name])
-            continue
-        kind = {"int": int, "float": float, "str": str, "tuple[int, ...]": _int_tuple}[f.type]
-        if f.type == "tuple[int, ...]":
-            default = ",".join(str(v) for v in default)
-        p.add_argument(flag, type=kind, default=default, help=f"{docs[f.name]} (default {default})")
-    ns = vars(p.parse_args(argv))
-    hyper = {k: ns.pop(k) for k in TD3_FLAGS}
-    return Args(**ns), hyper
 
 
-def _int_tuple(text: str) -> tuple[int, ...]:
-    """ "32,64,64" -> (32, 64, 64), for tuple flags."""
+def build_config(cl: cli.CommandLine, over: dict, preset: str) -> Config:
+    """The run's config: preset, then flags; the patch critics' push zone follows the env's."""
+    cfg = cl.build(Config(), over, preset)
+    return dataclasses.replace(
+        cfg, td3=dataclasses.replace(cfg.td3, critic_patch_zone=cfg.env.push_zone)
+    )
+
+
+def _flag(cl: cli.CommandLine, path: str) -> str:
+    return cl.flag_of.get(path, "--" + path.replace("_", "-"))
+
+
+def check_run_folder(workdir: pathlib.Path, args: Args) -> str | None:
+    """Why `workdir` cannot take this run (None when it can)."""
+    if workdir.exists() and not workdir.is_dir():
+        return f"--workdir {workdir}: exists and is not a folder"
+    if args.resume and args.overwrite:
+        return "--resume and --overwrite exclude each other"
+    if args.resume or args.overwrite or not workdir.is_dir():
+        return None
+    held = sorted(n for n in os.listdir(workdir) if n in RUN_FILES or n.isdigit())
+    if held:
+        return (
+            f"--workdir {workdir} holds another run ({', '.join(held)}): pass --resume to "
+            "continue it, --overwrite to replace it, or another --workdir"
+        )
+    return None
+
+
+def _free_bytes(device) -> tuple[int | None, str]:
+    """(free bytes, where) of `device`: its allocator's limit less what is in use, or the
+    host's available memory for a CPU."""
+    stats = device.memory_stats() if device.platform != "cpu" else None
+    if stats and "bytes_limit" in stats:
+        return stats["bytes_limit"] - stats.get("bytes_in_use", 0), f"{device.device_kind} memory"
     try:
-        return tuple(int(v) for v in text.split(","))
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from e
-
-
-def fail(msg: str) -> int:
-    print(f"error: {msg}", file=sys.stderr)
-    return 2
-
-
-def configs(args: Args, hyper: dict):
-    """EnvConfig and TD3Config for fresh arguments (ValueError on bad values)."""
-    env_cfg = EnvConfig(
-        scenario=args.scenario,
-        input=args.input,
-        drop_region_min=args.drop_region_min,
-        pack_fraction=args.pack_fraction,
-        lost_push_reward=args.lost_push_reward,
-        strand_push_reward=args.strand_push_reward,
-        decision_steps=args.decision_steps,
-        settle_decisions=args.settle_decisions,
-        push_edge_guard=args.push_edge_guard,
-        push_edge_margin=args.push_edge_margin,
-        push_zone=args.push_zone,
-    )
-    td3_cfg = TD3Config(
-        num_envs=args.num_envs, total_pushes=args.pushes, seed=args.seed, gamma=args.gamma,
-        critic_patch_zone=env_cfg.push_zone, **hyper,
-    )  # fmt: skip
-    return env_cfg, td3_cfg
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024, "the host's available memory"
+    except OSError:
+        pass
+    return None, "memory"
 
 
 def main(argv=None) -> int:
-    args, hyper = parse(argv)
-    if args.num_envs < 1:
-        return fail("--num-envs must be >= 1")
-    if args.pushes < 1:
-        return fail("--pushes must be >= 1")
+    cl = command_line()
+    args, over, preset = cl.parse(argv)
+    given = sys.argv[1:] if argv is None else argv
     if args.checkpoint_every < 1:
-        return fail("--checkpoint-every must be >= 1")
-    if args.input not in ("depth", "rgb", "rgbd"):
-        return fail(f"--input must be depth, rgb or rgbd, got {args.input!r}")
+        return cli.fail("--checkpoint-every must be >= 1")
     if args.devices < 0:
-        return fail("--devices must be >= 0 (0: every visible device)")
+        return cli.fail("--devices must be >= 0 (0: every visible device)")
     workdir = pathlib.Path(args.workdir)
+    why = check_run_folder(workdir, args)
+    if why:
+        return cli.fail(why)
 
     from mjx_clutter import sharding
 
@@ -238,37 +159,50 @@ def main(argv=None) -> int:
 
     from mjx_clutter import checkpoint as ckpt
 
-    # Configs: fresh from flags, or the run's own when resuming. Nothing is written until every
-    # check has passed.
+    # The config: the run's own when resuming (its newest intact step's), else preset + flags.
+    # Nothing is written until every check has passed.
+    steps: list[int] = []
     try:
         if args.resume:
-            step0 = ckpt.latest_step(str(workdir))
-            if step0 is None:
-                return fail(f"--resume: no checkpoint in {workdir}")
-            td3_cfg = from_dict(TD3Config, json.loads((workdir / ckpt.CONFIG_FILE).read_text()))
-            env_cfg = from_dict(EnvConfig, json.loads((workdir / ckpt.ENV_CONFIG_FILE).read_text()))
-            td3_cfg = dataclasses.replace(
-                td3_cfg, total_pushes=max(args.pushes, td3_cfg.total_pushes)
+            steps = ckpt.intact_steps(str(workdir))
+            if not steps:
+                return cli.fail(f"--resume: no intact checkpoint in {workdir}")
+            if any(a == "--preset" or a.startswith("--preset=") for a in given):
+                return cli.fail("--resume continues the saved run: --preset cannot be given")
+            refused = [p for p in over if p not in RESUMABLE]
+            if refused:
+                return cli.fail(
+                    f"--resume continues the saved run: {_flag(cl, refused[0])} cannot change "
+                    "(only --total-pushes can); start a new --workdir to change it"
+                )
+            meta = ckpt.step_meta(str(workdir), steps[0])
+            cfg = Config(
+                env=meta["env_cfg"] or Config().env,
+                td3=meta["cfg"],
+                chooser=meta["chooser"] or ckpt.restore_chooser(str(workdir), steps[0]),
             )
+            cfg = cl.build(cfg, over)
         else:
-            if ckpt.latest_step(str(workdir)) is not None:
-                return fail(f"{workdir} already holds a run: pass --resume or another --workdir")
-            env_cfg, td3_cfg = configs(args, hyper)
-    except (OSError, ValueError, TypeError, KeyError, json.JSONDecodeError) as e:
-        return fail(f"{workdir}: {e}")
+            cfg = build_config(cl, over, preset)
+    except ValueError as e:
+        return cli.fail(str(e))
+    td3_cfg, env_cfg = cfg.td3, cfg.env
+    if td3_cfg.buffer_size < td3_cfg.num_envs:
+        return cli.fail(
+            f"{_flag(cl, 'td3.buffer_size')} {td3_cfg.buffer_size} must be >= "
+            f"{_flag(cl, 'td3.num_envs')} {td3_cfg.num_envs} (one push of every world fits)"
+        )
 
     import jax
 
     use_compile_cache(args.compile_cache)
     n_dev = args.devices or jax.device_count()
-    for flag in ("num_envs", "buffer_size", "batch_size"):
-        if getattr(td3_cfg, flag) % n_dev:
-            return fail(
-                f"--{flag.replace('_', '-')} {getattr(td3_cfg, flag)} does not divide by "
-                f"--devices {n_dev}"
-            )
     if n_dev > jax.device_count():
-        return fail(f"--devices {n_dev}: only {jax.device_count()} devices visible")
+        return cli.fail(f"--devices {n_dev}: only {jax.device_count()} devices visible")
+    for path in ("td3.num_envs", "td3.buffer_size", "td3.batch_size"):
+        value = getattr(td3_cfg, path.split(".")[1])
+        if value % n_dev:
+            return cli.fail(f"{_flag(cl, path)} {value} does not divide by --devices {n_dev}")
     mesh = None if n_dev == 1 else sharding.make_mesh(n_dev)
     main_process = jax.process_index() == 0  # writes the logs (every process checkpoints)
 
@@ -281,25 +215,67 @@ def main(argv=None) -> int:
     try:
         env = ClutterEnv(env_cfg)
     except ValueError as e:
-        return fail(str(e))
+        return cli.fail(str(e))
     benv = BatchedEnv(env, td3_cfg.num_envs)
-    init, train_interval = td3.make_train(benv, td3_cfg, mesh=mesh)
-    carry = init(jax.random.PRNGKey(td3_cfg.seed))
-    interval = 0
-    if args.resume:
-        try:
-            carry, interval = ckpt.restore_carry(str(workdir), carry)
-        except (FileNotFoundError, ValueError) as e:
-            return fail(f"--resume: {e}")
+    try:
+        init, train_interval = td3.make_train(benv, td3_cfg, mesh=mesh)
+    except ValueError as e:
+        return cli.fail(str(e))
 
-    rows = _csv_rows(workdir / "metrics.csv", interval)
+    # What the run holds on the device, before anything is allocated.
+    need = sum(
+        x.size * x.dtype.itemsize
+        for x in jax.tree.leaves(jax.eval_shape(init, jax.random.PRNGKey(0)))
+    )
+    free, where = _free_bytes(jax.local_devices()[0])
+    if free is not None and need * 1.2 / n_dev > free:
+        return cli.fail(
+            f"the replay buffer and {td3_cfg.num_envs} worlds need about {need / 2**30:.1f} GiB "
+            f"({need / n_dev / 2**30:.1f} GiB a device) and {where} has {free / 2**30:.1f} GiB "
+            f"free: lower {_flag(cl, 'td3.buffer_size')} or {_flag(cl, 'td3.num_envs')}"
+        )
+
+    # Every check has passed: from here the folder is this run's.
+    if main_process:
+        if args.overwrite and workdir.is_dir():
+            shutil.rmtree(workdir)
+        workdir.mkdir(parents=True, exist_ok=True)
+        gone = ckpt.clean_partial(str(workdir))
+        if gone:
+            print(f"note: removed an interrupted save ({', '.join(gone)})", file=sys.stderr)
+
+    t_launch = time.perf_counter()
+    print(
+        f"compiling the training program ({jax.devices()[0].platform}, {td3_cfg.num_envs} worlds):"
+        " the first run of these settings takes about 1-4 minutes; later runs load it from the "
+        "compile cache",
+        file=sys.stderr,
+        flush=True,
+    )
+    carry = init(jax.random.PRNGKey(td3_cfg.seed))
+    interval, rows = 0, []
+    for i, step in enumerate(steps):
+        try:
+            carry, interval = ckpt.restore_carry(str(workdir), carry, step)
+        except (FileNotFoundError, ValueError) as e:
+            if i + 1 == len(steps):
+                return cli.fail(f"--resume: {e}")
+            print(f"warning: skipping checkpoint step {step}: {e}", file=sys.stderr)
+            continue
+        rows = [_typed(r) for r in ckpt.step_meta(str(workdir), step)["extra"].get("rows", [])]
+        break
+    compiled = train_interval.lower(carry).compile()
+    print(f"compiled in {time.perf_counter() - t_launch:.0f} s", file=sys.stderr, flush=True)
+
     tb = None
     if main_process:
-        workdir.mkdir(parents=True, exist_ok=True)
-        (workdir / ckpt.CONFIG_FILE).write_text(dumps(td3_cfg))
-        (workdir / ckpt.ENV_CONFIG_FILE).write_text(dumps(env_cfg))
+        metrics.write_text(workdir / "config.json", cfg_text(td3_cfg))
+        metrics.write_text(workdir / "env_config.json", cfg_text(env_cfg))
+        metrics.write_text(workdir / "chooser.json", cfg_text(cfg.chooser))
+        _write_csv(workdir / "metrics.csv", rows)
         from tensorboardX import SummaryWriter
 
+        # Events after the restored step belong to intervals this run computes again.
         tb = SummaryWriter(str(workdir / "tb"), purge_step=interval + 1 if args.resume else None)
 
     total = td3_cfg.total_pushes
@@ -312,33 +288,33 @@ def main(argv=None) -> int:
         desc="train",
         disable=not main_process,
     )
-    recent = deque(maxlen=50)  # (cleared) of the last 50 episodes, for the running completion
-    for r in rows:  # a resumed run picks the window up where it was
-        recent.extend([1.0] * round(r["cleared"]) + [0.0] * round(r["episodes"] - r["cleared"]))
+    running = metrics.RunningCompletion(RUNNING_EPISODES)
+    for r in rows:  # a resumed run picks the window up where its checkpoint left it
+        running.add(r["episodes"], r["cleared"])
     last_ckpt = pushes
+    seconds0 = rows[-1]["seconds"] if rows else 0.0
     t_start = time.perf_counter()
     decisions_per_interval = td3_cfg.num_envs * td3_cfg.steps_per_interval
     while pushes < total:
         t0 = time.perf_counter()
-        carry, m = train_interval(carry)
+        carry, m = compiled(carry)
         m = jax.device_get(m)
         dt = time.perf_counter() - t0
         interval += 1
         pushes = int(m["total_pushes"])
-        n_ep = float(m.get("episodes", 0.0))
+        ended = float(m.get("episodes", 0.0))
         cleared = float(m.get("episode/cleared", 0.0))
-        recent.extend([1.0] * int(round(cleared)) + [0.0] * int(round(n_ep - cleared)))
+        running.add(ended, cleared)
         att = float(m.get("episode/grasp_attempts", 0.0))
         row = {
             "interval": interval,
             "pushes": pushes,
             "decisions": interval * decisions_per_interval,
-            "episodes": n_ep,
+            "episodes": ended,
             "cleared": cleared,
-            "completion": float(np.mean(recent)) if recent else float("nan"),
-            "grasp_rate": float(m.get("episode/grasp_successes", 0.0)) / att
-            if att
-            else float("nan"),
+            "completion": metrics.interval_completion(ended, cleared),
+            "completion_running": running.value,
+            "grasp_rate": float(m.get("episode/grasp_successes", 0.0)) / att if att else np.nan,
             "reward_per_push": float(m["push_reward_mean"]),
             "critic_loss": float(m["critic_loss"]),
             "actor_loss": float(m["actor_loss"]),
@@ -346,21 +322,33 @@ def main(argv=None) -> int:
             "pushes_per_s": float(m["pushes"]) / dt,
             "decisions_per_s": decisions_per_interval / dt,
             "invalid_resets": float(m.get("episode/invalid_resets", 0.0)),
-            "seconds": time.perf_counter() - t_start,
+            "seconds": seconds0 + time.perf_counter() - t_start,
         }
         rows.append(row)
-        for k, v in row.items():
-            if tb is not None and k != "interval" and np.isfinite(v):
-                tb.add_scalar(k, v, interval)
+        if tb is not None:
+            for k, v in row.items():
+                if k != "interval" and np.isfinite(v):
+                    tb.add_scalar(k, v, interval)
         bar.update(min(pushes, total) - bar.n)
         bar.set_postfix(
             push_s=f"{row['pushes_per_s']:.1f}",
             ep=int(sum(r["episodes"] for r in rows)),
-            completion=f"{row['completion']:.2f}",
+            completion=f"{row['completion_running']:.2f}",
         )
         if pushes - last_ckpt >= args.checkpoint_every or pushes >= total:
+            # Scalars first, then the checkpoint that holds the rows, then the CSV: a kill
+            # between any two loses nothing that the resumed run does not write again.
+            if tb is not None:
+                tb.flush()
             ckpt.save_carry(
-                str(workdir), interval, carry, td3_cfg, env_cfg, obs_shape=env.observation_size
+                str(workdir),
+                interval,
+                carry,
+                td3_cfg,
+                env_cfg,
+                obs_shape=env.observation_size,
+                chooser=cfg.chooser,
+                extra={"rows": rows},
             )
             if main_process:
                 _write_csv(workdir / "metrics.csv", rows)
@@ -373,24 +361,30 @@ def main(argv=None) -> int:
     return 0
 
 
-def _csv_rows(path: pathlib.Path, upto: int) -> list[dict]:
-    """Rows of an existing metrics.csv up to interval `upto` (a resumed run drops the rest)."""
-    if upto == 0 or not path.exists():
-        return []
-    with path.open() as f:
-        return [
-            {k: int(float(v)) if k in INT_FIELDS else float(v) for k, v in r.items()}
-            for r in csv.DictReader(f)
-            if int(float(r["interval"])) <= upto
-        ]
+def cfg_text(cfg) -> str:
+    """A config's JSON text (config.dumps)."""
+    from mjx_clutter.config import dumps
+
+    return dumps(cfg)
+
+
+def _typed(r: dict) -> dict:
+    """A row from a checkpoint's JSON (None for NaN) as train.py logs it."""
+    return {
+        k: (int(v) if k in INT_FIELDS else float("nan") if v is None else float(v))
+        for k, v in r.items()
+        if k in CSV_FIELDS
+    }
 
 
 def _write_csv(path: pathlib.Path, rows: list[dict]) -> None:
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_name(f".{path.name}.tmp")
     with tmp.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
         w.writeheader()
         w.writerows(rows)
+        f.flush()
+        os.fsync(f.fileno())
     tmp.replace(path)
 
 

@@ -2,10 +2,13 @@
 
 Layout of a workdir:
 
-    WORKDIR/config.json        TD3Config (`config.dumps`), written at every save
+    WORKDIR/config.json        TD3Config (`config.dumps`), written atomically at every save
     WORKDIR/env_config.json    EnvConfig, when `save(..., env_cfg=...)` got one
+    WORKDIR/chooser.json       ChooserConfig: how the policy picks its pushes in evaluation
     WORKDIR/<step>/state       the whole `td3.TrainState` (orbax StandardSave)
-    WORKDIR/<step>/meta        JSON: obs_shape, action_dim, td3 config dict, env config dict
+    WORKDIR/<step>/meta        JSON: obs_shape, action_dim, the td3, env and chooser configs,
+                               and the training rows logged up to this step (`extra`)
+    WORKDIR/<step>/sha256.json the SHA-256 of every other file of the step, checked on load
     WORKDIR/<step>/buffer      the replay buffer, only with `save(..., buffer=...)`
     WORKDIR/<step>/actor       the actor's parameters alone, in a policy checkpoint
                                (`save_policy`: what is shipped and evaluated)
@@ -18,14 +21,19 @@ buffer). Save it to resume training exactly; leave it out for evaluation checkpo
 `step` is any increasing integer (e.g. the stored pushes or the interval count).
 
 `restore_policy(workdir)` needs nothing but the directory: the networks are rebuilt from the
-saved config and observation shape.
+saved config and observation shape. A step whose files do not match its manifest is refused
+with one line naming the file; `intact_steps` lists the steps that pass, newest first, so a
+resume skips a corrupt newest step for the one before it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
+import shutil
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -35,20 +43,101 @@ import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
 from mjx_clutter import config as config_lib
-from mjx_clutter import replay
+from mjx_clutter import metrics, replay
 from mjx_clutter.config import TD3Config
 from mjx_clutter.networks import make_networks
 from mjx_clutter.td3 import (
     TrainState,
     create_train_state,
     make_act,
-    make_ensemble_select,
     make_select,
     make_turned_select,
 )
 
 CONFIG_FILE = "config.json"
 ENV_CONFIG_FILE = "env_config.json"
+CHOOSER_FILE = "chooser.json"
+MANIFEST_FILE = "sha256.json"
+_TMP = ".orbax-checkpoint-tmp"
+
+
+def _warn(msg: str) -> None:
+    print(f"warning: {msg}", file=sys.stderr)
+
+
+def _step_dir(workdir: str, step: int) -> str:
+    return os.path.join(os.path.abspath(workdir), str(int(step)))
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _files(step_dir: str) -> list[str]:
+    """Every file of a step folder but its manifest, as sorted relative paths."""
+    out = []
+    for root, _, names in os.walk(step_dir):
+        out += [os.path.relpath(os.path.join(root, n), step_dir) for n in names]
+    return sorted(f for f in out if f != MANIFEST_FILE)
+
+
+def write_manifest(step_dir: str) -> None:
+    """Write `MANIFEST_FILE` into a finished step folder: {relative path: SHA-256}."""
+    sums = {f: _sha256(os.path.join(step_dir, f)) for f in _files(step_dir)}
+    metrics.write_json(os.path.join(step_dir, MANIFEST_FILE), sums)
+
+
+def verify(step_dir: str) -> None:
+    """Check a step folder against its manifest. ValueError naming the first file that is
+    missing, extra or changed; a step without a manifest (written before manifests) passes."""
+    path = os.path.join(step_dir, MANIFEST_FILE)
+    if not os.path.exists(path):
+        try:  # a step of this format without its manifest is a save that a kill cut short
+            with open(os.path.join(step_dir, "meta", "metadata")) as f:
+                fmt = json.load(f).get("format", 1)
+        except (OSError, json.JSONDecodeError, AttributeError):
+            fmt = 1
+        if fmt >= 2:
+            raise ValueError(f"{step_dir}: incomplete save (no {MANIFEST_FILE})")
+        return
+    try:
+        with open(path) as f:
+            sums = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: unreadable manifest ({e})") from None
+    have = _files(step_dir)
+    for f in sorted(set(sums) | set(have)):
+        full = os.path.join(step_dir, f)
+        if f not in have:
+            raise ValueError(f"{full}: missing (listed in {MANIFEST_FILE})")
+        if f not in sums:
+            raise ValueError(f"{full}: not in {MANIFEST_FILE}")
+        if _sha256(full) != sums[f]:
+            raise ValueError(f"{full}: checksum mismatch (the file changed since it was saved)")
+
+
+def clean_partial(workdir: str) -> list[str]:
+    """Delete the temporary folders of saves that a kill interrupted; returns their names."""
+    if not os.path.isdir(workdir):
+        return []
+    gone = [n for n in os.listdir(workdir) if _TMP in n]
+    for n in gone:
+        shutil.rmtree(os.path.join(workdir, n), ignore_errors=True)
+    return gone
+
+
+def _prune(workdir: str, keep: int | None) -> None:
+    """Keep the newest `keep` steps (orbax's own limit forgets steps a resumed run found)."""
+    if keep is None:
+        return
+    with _manager(workdir, create=False) as mngr:
+        steps = sorted(mngr.all_steps())
+    for s in steps[:-keep] if keep > 0 else steps:
+        shutil.rmtree(_step_dir(workdir, s), ignore_errors=True)
 
 
 def _manager(workdir: str, create: bool, max_to_keep: int | None = None) -> ocp.CheckpointManager:
@@ -69,6 +158,7 @@ def save(
     buffer: replay.ReplayBuffer | None = None,
     env_cfg: Any = None,
     max_to_keep: int | None = 3,
+    chooser: config_lib.ChooserConfig | None = None,
 ) -> str:
     """Save `train_state` (and optionally `buffer`) as checkpoint `step` of `workdir`.
 
@@ -83,40 +173,50 @@ def save(
     items = {"state": ocp.args.StandardSave(train_state)}
     if buffer is not None:
         items["buffer"] = ocp.args.StandardSave(buffer)
-    return _save(workdir, step, items, cfg, env_cfg, obs_shape, action_dim, max_to_keep)
+    return _save(workdir, step, items, cfg, env_cfg, obs_shape, action_dim, max_to_keep, chooser)
 
 
-def _save(workdir, step, items, cfg, env_cfg, obs_shape, action_dim, max_to_keep) -> str:
-    """Write the configs beside the checkpoint, then `items` plus the metadata as `step`."""
+def _save(
+    workdir, step, items, cfg, env_cfg, obs_shape, action_dim, max_to_keep, chooser, extra=None
+) -> str:
+    """Write `items` plus the metadata as `step`, its manifest, then the configs beside it
+    (each atomically), and drop steps beyond `max_to_keep`."""
     os.makedirs(workdir, exist_ok=True)
-    with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
-        f.write(config_lib.dumps(cfg))
-    if env_cfg is not None:
-        with open(os.path.join(workdir, ENV_CONFIG_FILE), "w") as f:
-            f.write(config_lib.dumps(env_cfg))
     meta = {
+        "format": 2,  # steps of this format carry a manifest (`verify`)
         "obs_shape": [int(s) for s in obs_shape],
         "action_dim": int(action_dim),
         "td3": config_lib.to_dict(cfg),
         "env": None if env_cfg is None else config_lib.to_dict(env_cfg),
+        "chooser": None if chooser is None else config_lib.to_dict(chooser),
+        "extra": metrics.finite(extra or {}),
     }
     items = {**items, "meta": ocp.args.JsonSave(meta)}
-    with _manager(workdir, create=True, max_to_keep=max_to_keep) as mngr:
+    with _manager(workdir, create=True) as mngr:
         mngr.save(int(step), args=ocp.args.Composite(**items), force=True)
         mngr.wait_until_finished()
-    return os.path.join(os.path.abspath(workdir), str(int(step)))
+    write_manifest(_step_dir(workdir, step))
+    metrics.write_text(os.path.join(workdir, CONFIG_FILE), config_lib.dumps(cfg))
+    if env_cfg is not None:
+        metrics.write_text(os.path.join(workdir, ENV_CONFIG_FILE), config_lib.dumps(env_cfg))
+    if chooser is not None:
+        metrics.write_text(os.path.join(workdir, CHOOSER_FILE), config_lib.dumps(chooser))
+    _prune(workdir, max_to_keep)
+    return _step_dir(workdir, step)
 
 
 def _restore(workdir: str, step: int, items: dict, what: str) -> dict:
-    """Restore `items` of `step`; every orbax failure becomes one ValueError."""
+    """Restore `items` of `step` after checking its manifest; every orbax failure becomes one
+    ValueError."""
+    verify(_step_dir(workdir, step))
     try:
         with _manager(workdir, create=False) as mngr:
             return mngr.restore(step, args=ocp.args.Composite(**items))
     except Exception as e:  # orbax raises assorted types for truncated or mismatched files
         raise ValueError(
-            f"checkpoint {workdir!r} step {step}: cannot restore {what} ({e!r}); the files are "
-            "corrupt or were written with another configuration"
-        ) from e
+            f"checkpoint {workdir} step {step}: cannot restore {what} ({type(e).__name__}); "
+            "the files are corrupt or were written with another configuration"
+        ) from None
 
 
 def _here(abstract: Any) -> Any:
@@ -149,18 +249,57 @@ def latest_step(workdir: str) -> int | None:
         return None
 
 
+def intact_steps(workdir: str, warn: Callable[[str], None] | None = _warn) -> list[int]:
+    """The steps of `workdir` whose files match their manifest and whose metadata reads,
+    newest first; each step skipped is named in one line to `warn`."""
+    if not os.path.isdir(workdir):
+        return []
+    with _manager(workdir, create=False) as mngr:
+        steps = sorted(mngr.all_steps(), reverse=True)
+    good = []
+    for s in steps:
+        try:
+            verify(_step_dir(workdir, s))
+            _read_meta(workdir, s)
+        except ValueError as e:
+            if warn:
+                warn(f"skipping checkpoint step {s}: {e}")
+            continue
+        good.append(s)
+    return good
+
+
 def _read_meta(workdir: str, step: int) -> dict:
+    path = os.path.join(_step_dir(workdir, step), "meta", "metadata")
     try:
         with _manager(workdir, create=False) as mngr:
             meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
         cfg = config_lib.from_dict(TD3Config, meta["td3"])
+        env = meta.get("env")
+        env_cfg = None if env is None else config_lib.from_dict(config_lib.EnvConfig, env)
+        chooser = meta.get("chooser")
+        chooser = (
+            None if chooser is None else config_lib.from_dict(config_lib.ChooserConfig, chooser)
+        )
         obs_shape = tuple(int(s) for s in meta["obs_shape"])
         action_dim = int(meta["action_dim"])
     except (FileNotFoundError, ValueError, KeyError, TypeError, json.JSONDecodeError) as e:
-        raise ValueError(
-            f"checkpoint {workdir!r} step {step}: metadata (config) missing or corrupt: {e!r}"
-        ) from e
-    return {"cfg": cfg, "obs_shape": obs_shape, "action_dim": action_dim, "env": meta.get("env")}
+        raise ValueError(f"{path}: metadata (config) missing or corrupt: {e}") from None
+    return {
+        "cfg": cfg,
+        "obs_shape": obs_shape,
+        "action_dim": action_dim,
+        "env": env,
+        "env_cfg": env_cfg,
+        "chooser": chooser,
+        "extra": meta.get("extra") or {},
+    }
+
+
+def step_meta(workdir: str, step: int) -> dict:
+    """A step's own metadata: cfg (TD3Config), env_cfg (EnvConfig or None), chooser
+    (ChooserConfig or None), obs_shape, action_dim, extra (e.g. train.py's rows)."""
+    return _read_meta(workdir, step)
 
 
 def restore(
@@ -219,6 +358,8 @@ class Policy:
     critic_vars: Any = None
     """The online critics' {"params", "batch_stats"} where the checkpoint holds them."""
     turned: Callable | None = None
+    chooser: config_lib.ChooserConfig = config_lib.ChooserConfig()
+    """How the policy picks pushes as trained (`restore_chooser`)."""
 
 
 def save_policy(
@@ -231,6 +372,7 @@ def save_policy(
     action_dim: int = 4,
     env_cfg: Any = None,
     critic_vars: Any = None,
+    chooser: config_lib.ChooserConfig | None = None,
 ) -> str:
     """Save only the actor's parameters (a policy to ship or evaluate: a few MB, where a full
     train state with critics, targets and optimiser moments is about 12 times larger), and
@@ -242,7 +384,7 @@ def save_policy(
     items = {"actor": ocp.args.StandardSave(actor_params)}
     if critic_vars is not None:
         items["critic"] = ocp.args.StandardSave(critic_vars)
-    return _save(workdir, step, items, cfg, env_cfg, obs_shape, action_dim, max_to_keep=1)
+    return _save(workdir, step, items, cfg, env_cfg, obs_shape, action_dim, 1, chooser)
 
 
 def export_policy(workdir: str, out: str, step: int | None = None) -> str:
@@ -251,15 +393,17 @@ def export_policy(workdir: str, out: str, step: int | None = None) -> str:
     directory. Raises FileNotFoundError / ValueError as `restore` does."""
     step = _existing_step(workdir, step)
     meta = _read_meta(workdir, step)
-    env = meta["env"]
+    actor, critic = _policy_vars(workdir, step, meta)
     return save_policy(
         out,
         step,
-        _policy_vars(workdir, step, meta, critics=False)[0],
+        actor,
         meta["cfg"],
         obs_shape=meta["obs_shape"],
         action_dim=meta["action_dim"],
-        env_cfg=None if env is None else config_lib.from_dict(config_lib.EnvConfig, env),
+        env_cfg=meta["env_cfg"],
+        critic_vars=critic,
+        chooser=restore_chooser(workdir, step),
     )
 
 
@@ -294,8 +438,39 @@ def restore_env_config(workdir: str) -> config_lib.EnvConfig:
     path = os.path.join(workdir, ENV_CONFIG_FILE)
     if not os.path.exists(path):
         return config_lib.EnvConfig()
-    with open(path) as f:
-        return config_lib.from_dict(config_lib.EnvConfig, json.load(f))
+    return config_lib.from_dict(config_lib.EnvConfig, _read_json(path))
+
+
+def _read_json(path: str) -> dict:
+    """A JSON object from `path`; ValueError naming the file when it is not one."""
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not a JSON file ({e})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object")
+    return data
+
+
+def restore_chooser(workdir: str, step: int | None = None) -> config_lib.ChooserConfig:
+    """The push chooser a policy was trained for: `CHOOSER_FILE`, else the step's metadata,
+    else (policies saved before choosers were) the critic-scored chooser with the training's
+    `candidates` where the checkpoint holds critics and trained with them, else the actor."""
+    path = os.path.join(workdir, CHOOSER_FILE)
+    if os.path.exists(path):
+        try:
+            return config_lib.from_dict(config_lib.ChooserConfig, _read_json(path))
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{path}: {e}") from None
+    step = _existing_step(workdir, step)
+    meta = _read_meta(workdir, step)
+    if meta["chooser"] is not None:
+        return meta["chooser"]
+    has_critics = _has_item(workdir, step, "critic") or not _has_item(workdir, step, "actor")
+    if meta["cfg"].candidates and has_critics:
+        return config_lib.ChooserConfig(select=meta["cfg"].candidates)
+    return config_lib.ChooserConfig()
 
 
 def restore_policy(workdir: str, step: int | None = None, push_zone: float | None = None) -> Policy:
@@ -361,80 +536,27 @@ def restore_policy(workdir: str, step: int | None = None, push_zone: float | Non
         select=select,
         critic_vars=critic_vars,
         turned=turned,
+        chooser=restore_chooser(workdir, step),
     )
 
 
-def ensemble_select(policies: list[Policy], group: str = "none") -> Callable:
-    """The critic-scored policy of an ensemble of restored policies (`td3.make_ensemble_select`):
-    every actor proposes, every critic scores, the minimum over all of them ranks.
+def push_policy(pol: Policy, chooser: config_lib.ChooserConfig | None = None) -> Callable:
+    """The push policy `policy(obs f32[B, H, W, C], rng) -> f32[B, A]` that `chooser` (the
+    policy's own, `pol.chooser`, when None) describes: the critic-scored `pol.select` with its
+    `select` random candidates (and the `symmetries` group's turned pushes); `pol.turned` for
+    `symmetries` alone; else the actor.
 
-    Returns `select(obs f32[B, H, W, C], rng, n, noise_std=None) -> f32[B, A]`, jitted per n;
-    the noise defaults to the first policy's `eval_noise`.
-    Raises ValueError where a policy holds no critics or their observations or actions differ.
-    """
-    if not policies:
-        raise ValueError("ensemble_select: no policies")
-    first = policies[0]
-    for p in policies:
-        if p.critic_vars is None:
-            raise ValueError("ensemble_select: every policy needs its critics")
-        if tuple(p.obs_shape) != tuple(first.obs_shape) or p.action_dim != first.action_dim:
-            raise ValueError(
-                f"ensemble_select: observations {tuple(p.obs_shape)} / actions {p.action_dim} "
-                f"differ from {tuple(first.obs_shape)} / {first.action_dim}"
-            )
-    fn = jax.jit(
-        make_ensemble_select([p.cfg for p in policies], first.action_dim, group),
-        static_argnums=4,
-    )
-    actors = [p.params for p in policies]
-    critics = [p.critic_vars for p in policies]
-
-    def select(obs: jnp.ndarray, rng: jax.Array, n: int, noise_std: float | None = None):
-        std = first.cfg.eval_noise if noise_std is None else noise_std
-        return fn(actors, critics, obs, rng, int(n), jnp.float32(std))
-
-    return select
-
-
-def push_policy(
-    pol: Policy, select: int = 0, symmetries: str | None = None, ensemble: Callable | None = None
-) -> Callable:
-    """The push policy `policy(obs f32[B, H, W, C], rng) -> f32[B, A]` that eval.py runs for a
-    restored policy: `ensemble` (an `ensemble_select`) with `select` random candidates where
-    given; else the critic-scored `pol.select` with `select` candidates (and the `symmetries`
-    group's turned pushes); else `pol.turned` for `symmetries` alone; else the actor.
-
-    Raises ValueError (one line naming the flag) when `select` or `symmetries` asks for
-    critics that `pol` does not hold, before anything is traced."""
-    if ensemble is None and (select or symmetries) and pol.critic_vars is None:
-        flag = "--select" if select else "--symmetries"
+    Raises ValueError (one line naming the flag) when the chooser asks for critics that `pol`
+    does not hold, before anything is traced."""
+    c = pol.chooser if chooser is None else chooser
+    if c.critic_scored and pol.critic_vars is None:
+        flag = "--select" if c.select else "--symmetries"
         raise ValueError(f"{flag}: the checkpoint holds no critics")
-    if ensemble is not None:
-        return lambda obs, r: ensemble(obs, r, select)
-    if select:
-        return lambda obs, r: pol.select(obs, r, select, group=symmetries or "none")
-    if symmetries:
-        return lambda obs, r: pol.turned(obs, r, symmetries)
+    if c.select:
+        return lambda obs, r: pol.select(obs, r, c.select, group=c.symmetries)
+    if c.symmetries != "none":
+        return lambda obs, r: pol.turned(obs, r, c.symmetries)
     return lambda obs, r: pol.act(obs, r)
-
-
-def chooser_hint(
-    pol: Policy, select: int = 0, symmetries: str | None = None, ensemble: Callable | None = None
-) -> str | None:
-    """A one-line note for eval.py when a policy trained with critic-scored candidates is about
-    to act by its actor alone (`push_policy`'s last case, for the same arguments): such actors
-    learned to propose and their critics to choose, so the actor alone clears far less
-    (docs/RESULTS.md: 0.05 / 0.00 of Test 1 / Test 2 against 0.95 / 1.00 scored). None
-    otherwise."""
-    critic_scored = ensemble is not None or select or symmetries
-    if critic_scored or pol.critic_vars is None or not pol.cfg.candidates:
-        return None
-    return (
-        f"note: this policy trained with {pol.cfg.candidates} critic-scored candidates and "
-        f"acts here by its actor alone; --select {pol.cfg.candidates} scores pushes by its "
-        "critics as in training"
-    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -451,8 +573,11 @@ def save_carry(
     obs_shape: tuple[int, ...],
     action_dim: int = 4,
     max_to_keep: int | None = 2,
+    chooser: config_lib.ChooserConfig | None = None,
+    extra: dict | None = None,
 ) -> str:
-    """Save a `td3.Carry` (train state, replay buffer and the worlds' states) as step `interval`.
+    """Save a `td3.Carry` (train state, replay buffer and the worlds' states) as step `interval`,
+    with `extra` (JSON-able: train.py's logged rows up to this step) in its metadata.
 
     With all three a resumed run continues exactly as an uninterrupted one would (on the same
     machine and software); `restore_policy` reads the same checkpoint for evaluation. A sharded
@@ -466,7 +591,9 @@ def save_carry(
         "buffer": ocp.args.StandardSave(carry.buffer),
         "env": ocp.args.StandardSave(_sized_leaves(carry.env_state)),
     }
-    return _save(workdir, interval, items, cfg, env_cfg, obs_shape, action_dim, max_to_keep)
+    return _save(
+        workdir, interval, items, cfg, env_cfg, obs_shape, action_dim, max_to_keep, chooser, extra
+    )
 
 
 def restore_carry(workdir: str, like: Any, step: int | None = None) -> tuple[Any, int]:

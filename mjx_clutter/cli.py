@@ -174,8 +174,7 @@ class CommandLine:
                 self._add(g, leaf, flags, dest="tree:" + leaf.path, suppress=True)
 
     def _preset_text(self, name: str) -> str:
-        items = self.presets[name].items()
-        return " ".join(f"{_flag(k)} {_default_text(v)}" for k, v in items) or "the defaults"
+        return " ".join(to_argv(self.presets[name])) or "the defaults"
 
     @staticmethod
     def _add(g, leaf: _Leaf, flags: list[str], dest: str, suppress: bool) -> None:
