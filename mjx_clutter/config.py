@@ -489,6 +489,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "td3.critic_patch": 40,
         "td3.augment": "d4",
         "td3.candidates": 64,
+        "td3.updates_per_step": 0.5,
+        "td3.warmup_pushes": 2048,
+        "td3.steps_per_interval": 4,
         "chooser.select": 64,
     },
 }
@@ -497,7 +500,9 @@ PRESETS: dict[str, dict[str, Any]] = {
 `depth_p40_zone1_h100` (0.95 / 0.965 of Test 1 / Test 2 over 200 episodes a layout,
 docs/RESULTS.md): random packs in half of training's resets, 80-step decisions, the edge guard,
 push starts over the whole table with no stranding reward, patch critics, the table's
-symmetries in the replay, 64 critic-scored candidates in training and in evaluation."""
+symmetries in the replay, 64 critic-scored candidates in training and in evaluation, 0.5
+updates a stored push, 2,048 warm-up pushes and 4 decisions an interval (its replay held
+200,000 pushes: `--buffer-size 200000` on a GPU)."""
 
 RETIRED: dict[str, dict[str, Any]] = {
     "EnvConfig": {

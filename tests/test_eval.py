@@ -1,8 +1,8 @@
-"""Evaluation: metric definitions by hand, baselines, eval.py on a train.py checkpoint (the
-shipped packs policy), and eval.py's handling of bad input. Every episode here runs on the config
-eval.py gives that policy, in 2 worlds: the baselines, eval.py's random-push run and its
-checkpoint run share one compiled step (asserted). That policy trained at 80-step decisions, so
-each episode here costs half the physics that the default 160 steps would."""
+"""Evaluation: metric definitions by hand, baselines, eval.py on the shipped recommended policy
+(acting with its saved chooser), and eval.py's handling of bad input. Every episode here runs on
+the config eval.py gives that policy, in 2 worlds: the baselines, eval.py's random-push run and
+its checkpoint runs share one compiled step (asserted). That policy trained at 80-step
+decisions, so each episode here costs half the physics that the default 160 steps would."""
 
 import dataclasses
 import json
@@ -102,13 +102,14 @@ def test_bad_arrangement_exits_2_and_writes_nothing(tmp_path, capsys, content, w
 @pytest.mark.parametrize(
     "flag, value, why",
     [
-        ("--drop-region-min", "0.3", "drop_region_min"),
-        ("--decision-steps", "0", "decision_steps"),
-        ("--settle-decisions", "0", "settle_decisions"),
+        ("--decision-steps", "0", "--decision-steps: must be >= 1"),
+        ("--settle-decisions", "0", "--settle-decisions"),
         ("--push-zone", "1.2", "--push-zone"),
         ("--push-zone", "0", "--push-zone"),
-        ("--push-edge-margin", "-0.01", "push_edge_margin"),
-        ("--push-edge-margin", "0.2", "push_edge_margin"),
+        ("--env.grasp.mode", "best", "--env.grasp.mode"),
+        ("--select", "-1", "--select"),
+        ("--symmetries", "c3", "--symmetries"),
+        ("--episodes", "0", "--episodes"),
     ],
 )
 def test_bad_env_flag_exits_2_and_writes_nothing(tmp_path, capsys, flag, value, why):
@@ -119,19 +120,12 @@ def test_bad_env_flag_exits_2_and_writes_nothing(tmp_path, capsys, flag, value, 
 
 
 def test_protocol_config_restores_the_papers_drops():
-    """A policy trained on tight drops, random packs and lost- and strand-push penalties is
-    evaluated on the protocol's drops and rewards."""
+    """A policy trained on random packs and lost- and strand-push penalties is evaluated on the
+    protocol's drops and rewards."""
     trained = EnvConfig(
-        drop_region_min=0.06,
-        pack_fraction=0.5,
-        lost_push_reward=-1.0,
-        strand_push_reward=0.0,
-        scenario="test1",
+        pack_fraction=0.5, lost_push_reward=-1.0, strand_push_reward=0.0, scenario="test1"
     )
     assert evaluate.protocol_config(trained) == EnvConfig(scenario="test1")
-    assert evaluate.protocol_config(trained, 0.1) == EnvConfig(
-        scenario="test1", drop_region_min=0.1
-    )
 
 
 def test_missing_and_corrupt_checkpoint_exit_2(tmp_path, capsys):
@@ -146,15 +140,34 @@ def test_missing_and_corrupt_checkpoint_exit_2(tmp_path, capsys):
     assert len(err) == 3 and all(e.startswith("error: ") for e in err) and not out.exists()
 
 
-def test_bad_ensemble_exits_2_and_writes_nothing(tmp_path, capsys):
-    """--ensemble needs --checkpoint, and every member its critics (the packs policy ships its
-    actor alone)."""
-    out = tmp_path / "out"
-    assert eval_cli.main(["--ensemble", POLICY, "--out", str(out)]) == 2
-    zone1 = str(Path(POLICY).parent / "depth_p40_zone1")
-    assert eval_cli.main(["--checkpoint", zone1, "--ensemble", POLICY, "--out", str(out)]) == 2
+def test_out_that_is_a_file_or_holds_results_exits_2_before_any_episode(tmp_path, capsys):
+    f = tmp_path / "afile"
+    f.write_text("keep")
+    assert eval_cli.main(["--policy", "grasp-only", "--out", str(f)]) == 2
+    held = tmp_path / "held"
+    held.mkdir()
+    (held / "metrics.json").write_text("{}")
+    assert eval_cli.main(["--policy", "grasp-only", "--out", str(held)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 2 and "--ensemble needs --checkpoint" in err[0] and "critics" in err[1]
+    assert len(err) == 2 and "not a folder" in err[0] and "--overwrite" in err[1]
+    assert f.read_text() == "keep" and (held / "metrics.json").read_text() == "{}"
+
+
+def test_flipped_bytes_in_a_policy_exit_2_naming_the_file(tmp_path, capsys):
+    """64 bytes XORed in the largest array file of a shipped policy: its manifest refuses it
+    in one line naming the file, before any episode."""
+    import shutil
+
+    bad = tmp_path / "flipped"
+    shutil.copytree(PAPER, bad)
+    big = max((f for f in bad.rglob("*") if f.is_file()), key=lambda f: f.stat().st_size)
+    data = bytearray(big.read_bytes())
+    data[100:164] = bytes(b ^ 0x5A for b in data[100:164])
+    big.write_bytes(bytes(data))
+    out = tmp_path / "out"
+    assert eval_cli.main(["--checkpoint", str(bad), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "checksum mismatch" in err[0] and big.name in err[0], err
     assert not out.exists()
 
 
@@ -163,13 +176,15 @@ def test_critic_choosers_need_critics_exit_2(tmp_path, capsys, flag):
     """--select and --symmetries score pushes by the checkpoint's critics: on a policy that
     ships its actor alone they stop with one line naming the flag, and write nothing."""
     out = tmp_path / "out"
-    assert eval_cli.main(["--checkpoint", POLICY, *flag, "--out", str(out)]) == 2
+    assert eval_cli.main(["--checkpoint", PAPER, *flag, "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: {flag[0]}: ") and "no critics" in err[0]
     assert not out.exists()
 
 
-POLICY = str(Path(__file__).resolve().parent.parent / "mjx_clutter" / "policies" / "depth_packs80")
+POLICIES = Path(__file__).resolve().parent.parent / "mjx_clutter" / "policies"
+POLICY = str(POLICIES / "recommended")  # critic-scored (chooser.json: 64 candidates)
+PAPER = str(POLICIES / "paper")  # the paper's actor alone, no critics
 assert ckpt.restore_env_config(POLICY).decision_steps == 80
 # A lone cube (grasped at once) and a pair of long blocks side by side (no grasp until a push
 # splits it): short episodes that consult the policy.
@@ -320,18 +335,27 @@ def test_recorded_frames_make_a_strip(baseline_runs):
     assert img.ndim == 3 and img.shape[2] == 3 and img.shape[0] >= 288
 
 
+def _no_constant(name):
+    raise AssertionError(f"non-JSON constant {name}")
+
+
 def _eval(args):
     assert eval_cli.main(args) == 0
     return json.loads((Path(args[args.index("--out") + 1]) / "metrics.json").read_text())
 
 
 def test_eval_on_a_trained_checkpoint(baseline_runs, tmp_path, layout_file):
-    """eval.py on a train.py workdir (the shipped policy): metrics, report and config written,
-    and the same seed gives the same episodes."""
+    """eval.py on the shipped recommended policy with no chooser flag acts as trained: episode
+    for episode what `--select 64 --push-edge-guard` gives; metrics (strict JSON), report
+    (naming the chooser) and config written."""
     args = ["--checkpoint", POLICY, "--episodes", "2", "--num-envs", "2", "--seed", "1"]
     args += ["--arrangement", layout_file]
-    outs = [_eval([*args, "--out", str(tmp_path / f"eval{k}")]) for k in range(2)]
+    explicit = ["--select", "64", "--push-edge-guard"]
+    outs = [_eval([*args, *flags, "--out", str(tmp_path / f"eval{k}")])
+            for k, flags in enumerate(([], explicit))]  # fmt: skip
     m = outs[0]
+    assert m["chooser"] == {"select": 64, "symmetries": "none"}
+    assert "64 random candidates" in (tmp_path / "eval0" / "report.md").read_text()
     for k in ("completion", "grasp_rate", "reward_per_step", "action_efficiency", "episodes"):
         assert k in m
     assert m["episodes"] == 2 and len(m["rows"]) == 2 and 0 <= m["completion"] <= 1
@@ -340,6 +364,8 @@ def test_eval_on_a_trained_checkpoint(baseline_runs, tmp_path, layout_file):
     assert json.dumps(outs[0]["rows"]) == json.dumps(outs[1]["rows"])  # same seed, same numbers
     assert (tmp_path / "eval0" / "report.md").read_text().startswith("# ")
     assert json.loads((tmp_path / "eval0" / "config.json").read_text())["args"]["seed"] == 1
+    for f in ("metrics.json", "failures.json", "config.json"):  # strict JSON: no NaN
+        json.loads((tmp_path / "eval0" / f).read_text(), parse_constant=_no_constant)
     # Every episode's outcome, counted in the report and drawn.
     fails = json.loads((tmp_path / "eval0" / "failures.json").read_text())
     assert [f["episode"] for f in fails] == [r["episode"] for r in m["rows"]]
@@ -420,20 +446,20 @@ def test_select_scores_candidates_with_saved_critics(
     (`Policy.select`, the group passed on), never the bare actor; a checkpoint without
     critics, or no checkpoint, exits 2 writing nothing, for --select and --symmetries alike."""
     out = tmp_path / "none"
-    assert eval_cli.main(["--checkpoint", POLICY, "--select", "4", "--out", str(out)]) == 2
+    assert eval_cli.main(["--checkpoint", PAPER, "--select", "4", "--out", str(out)]) == 2
     assert eval_cli.main(["--policy", "random-push", "--select", "4", "--out", str(out)]) == 2
-    rp = ["--checkpoint", POLICY, "--policy", "random-push", "--select", "4", "--out", str(out)]
+    rp = ["--checkpoint", PAPER, "--policy", "random-push", "--select", "4", "--out", str(out)]
     assert eval_cli.main(rp) == 2  # random pushes have nothing to score
     for bad in (  # --symmetries needs critics too, beside --select or alone
-        ["--checkpoint", POLICY, "--symmetries", "d4"],
+        ["--checkpoint", PAPER, "--symmetries", "d4"],
         ["--policy", "grasp-only", "--symmetries", "mirror"],
-        ["--checkpoint", POLICY, "--symmetries", "d4", "--select", "4"],
+        ["--checkpoint", PAPER, "--symmetries", "d4", "--select", "4"],
     ):
         assert eval_cli.main([*bad, "--out", str(out)]) == 2
     assert not out.exists()
 
     # The shipped actor with freshly initialised critics beside it.
-    pol = ckpt.restore_policy(POLICY)
+    pol = ckpt.restore_policy(PAPER)
     fresh = npi.train_state(pol.cfg, 0, pol.obs_shape, pol.action_dim)
     pc = str(tmp_path / "with_critics")
     ckpt.save_policy(
@@ -460,7 +486,7 @@ def test_select_scores_candidates_with_saved_critics(
     args = ["--checkpoint", pc, "--select", "4", "--symmetries", "mirror", "--episodes", "2"]
     args += ["--num-envs", "2", "--arrangement", layout_file, "--out", str(tmp_path / "sel")]
     m = _eval(args)
-    assert m["select"] == 4 and m["symmetries"] == "mirror" and set(calls) == {(4, "mirror")}
+    assert m["chooser"] == {"select": 4, "symmetries": "mirror"} and set(calls) == {(4, "mirror")}
     assert sum(r["pushes"] for r in m["rows"]) > 0
 
 

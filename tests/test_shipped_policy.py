@@ -1,12 +1,9 @@
-"""The trained depth policies shipped in the package (`depth`, trained on random drops at
-160-step decisions; `depth_packs80`, on half random packs at 80-step decisions;
-`depth_p40_zone1`, with patch critics and the edge guard, push starts over the whole table,
-its critics kept beside the actor; `depth_p40_zone1_seed1`, its second seed, which `eval.py
---ensemble` scores pushes with beside it; `depth_p40_zone1_h100`, the same recipe trained for
-150 s on an H100):
-each loads from its directory alone, is small, and acts on a rendered image on the CPU, and the
-critics, where shipped, pick pushes (docs/RESULTS.md says how each was trained and how well it
-clears tables; eval.py reads them through the same checkpoint.restore_policy)."""
+"""The two policies shipped in the package: `paper` (the paper's method, trained on random
+drops at 160-step decisions, its actor alone) and `recommended` (the recommended recipe: patch
+critics kept beside the actor, the edge guard, push starts over the whole table, 80-step
+decisions, 64 critic-scored candidates): each loads from its directory alone, passes its
+manifest, is small, acts on a rendered image on the CPU, and says how it picks its pushes
+(chooser.json), as eval.py reads them through checkpoint.restore_policy."""
 
 import json
 import os
@@ -41,13 +38,14 @@ def _image(env: ClutterEnv, layout: str, render) -> jnp.ndarray:
 
 
 # Each shipped policy, whether its patch critics ship beside the actor, and its push zone.
-SHIPPED = [
-    ("depth", False, 0.6),
-    ("depth_packs80", False, 0.6),
-    ("depth_p40_zone1", True, 1.0),
-    ("depth_p40_zone1_seed1", True, 1.0),
-    ("depth_p40_zone1_h100", True, 1.0),
-]
+SHIPPED = [("paper", False, 0.6), ("recommended", True, 1.0)]
+
+
+def test_at_most_two_policies_and_15_mb():
+    names = sorted(p.name for p in POLICIES.iterdir() if p.is_dir())
+    assert names == ["paper", "recommended"]
+    size = sum(f.stat().st_size for f in POLICIES.rglob("*") if f.is_file())
+    assert size < 15e6
 
 
 @pytest.mark.parametrize("name,critics,zone", SHIPPED)
@@ -87,49 +85,37 @@ def test_shipped_policy_loads_and_acts(name, critics, zone):
         np.testing.assert_array_equal(s, pol.select(obs, key, 8, 0.0))
 
 
-def test_shipped_seeds_score_pushes_as_one_ensemble():
-    """The two whole-table seeds as `eval.py --ensemble` uses them (`checkpoint.ensemble_select`):
-    on Test 1 and Test 2 images each pick, noise-free, is one of the 16 d4 proposals of the two
-    actors (no random candidates), the same on a second call; with the default noise a3 stays."""
-    pols = [
-        ckpt.restore_policy(str(POLICIES / n)) for n in ("depth_p40_zone1", "depth_p40_zone1_seed1")
-    ]
-    env = ClutterEnv(
-        from_dict(
-            EnvConfig, json.loads((POLICIES / "depth_p40_zone1" / ckpt.ENV_CONFIG_FILE).read_text())
-        )
+def test_each_policy_says_how_it_acts():
+    """The recommended policy picks with its critics among 64 random candidates, as it trained;
+    the paper's acts by its actor alone. `push_policy` with no chooser acts as the saved one:
+    the same pushes as the explicit chooser, and a critic-scored chooser on an actor-only
+    policy is refused naming the flag."""
+    from mjx_clutter.config import ChooserConfig
+
+    rec = ckpt.restore_policy(str(POLICIES / "recommended"))
+    paper = ckpt.restore_policy(str(POLICIES / "paper"))
+    assert rec.chooser == ChooserConfig(select=64) and rec.cfg.candidates == 64
+    assert paper.chooser == ChooserConfig()
+    obs = jax.random.uniform(jax.random.PRNGKey(0), (3, 84, 84, 1), maxval=0.05)
+    key = jax.random.PRNGKey(2)
+    np.testing.assert_array_equal(
+        ckpt.push_policy(rec)(obs, key), ckpt.push_policy(rec, ChooserConfig(select=64))(obs, key)
     )
-    render = jax.jit(env.renderer.height_map, static_argnums=1)
-    obs = jnp.stack([_image(env, "test1", render), _image(env, "test2", render)])
-    sel = ckpt.ensemble_select(pols, "d4")
-    key = jax.random.PRNGKey(3)
-    a = np.asarray(sel(obs, key, 0, 0.0))
-    np.testing.assert_array_equal(a, sel(obs, key, 0, 0.0))
-    from mjx_clutter import symmetry
-
-    props = []
-    for p in pols:
-        turned = jnp.stack(
-            [p.act(t, key, noise_std=0.0) for t in symmetry.turned_images(obs, "d4")]
-        )
-        props.append(np.swapaxes(np.asarray(symmetry.untransform_actions(turned, "d4")), 0, 1))
-    props = np.concatenate(props, axis=1)  # [2, 16, 4]
-    for b in range(2):
-        assert np.abs(props[b] - a[b]).max(axis=1).min() < 1e-5, b
-    noisy = np.asarray(sel(obs, key, 0))
-    np.testing.assert_array_equal(noisy[:, 2], a[:, 2])
-    with pytest.raises(ValueError, match="critics"):
-        ckpt.ensemble_select([ckpt.restore_policy(str(POLICIES / "depth"))])
+    np.testing.assert_array_equal(ckpt.push_policy(paper)(obs, key), paper.act(obs, key))
+    with pytest.raises(ValueError, match="--select: the checkpoint holds no critics"):
+        ckpt.push_policy(paper, ChooserConfig(select=8))
 
 
-def test_chooser_hint_names_the_trained_candidates():
-    """eval.py's note for an actor trained to propose for its critics: given where such a
-    policy would act alone, with the candidate count it trained with; not otherwise."""
-    pol = ckpt.restore_policy(str(POLICIES / "depth_p40_zone1_h100"))
-    hint = ckpt.chooser_hint(pol, 0, None)
-    assert hint is not None and "--select 64" in hint and pol.cfg.candidates == 64
-    assert ckpt.chooser_hint(pol, 64, None) is None
-    assert ckpt.chooser_hint(pol, 0, "d4") is None
-    assert ckpt.chooser_hint(pol, 0, None, ensemble=lambda obs, r, n: obs) is None
-    # The paper's actor, trained without candidates or critics kept: no note.
-    assert ckpt.chooser_hint(ckpt.restore_policy(str(POLICIES / "depth")), 0, None) is None
+def test_old_configs_load_past_retired_keys(capsys):
+    """The shipped configs hold retired fields at their neutral values: dropped with a one-line
+    notice; a config that set one otherwise is refused."""
+    raw = json.loads((POLICIES / "recommended" / ckpt.CONFIG_FILE).read_text())
+    assert raw["direction_head"] is False
+    cfg = from_dict(TD3Config, raw)
+    assert cfg.critic_patch == 40
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "direction_head" in err[0] and err[0].startswith("note: ")
+    with pytest.raises(ValueError, match="retired"):
+        from_dict(TD3Config, {**raw, "direction_head": True})
+    with pytest.raises(ValueError, match="unknown field"):
+        from_dict(TD3Config, {**raw, "no_such_field": 1})

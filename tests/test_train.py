@@ -1,12 +1,13 @@
-"""train.py end to end: bad input, checkpoints, exact resume after kill -9. The training runs
-are train.py subprocesses, as users start them; the runs that must stop at a check (exit 2) call
-its main() in this process, which spares them a process's imports. (eval.py on a train.py
-checkpoint, the shipped policy, is in test_eval.py, where it shares the evaluation's compiled
-step.)"""
+"""train.py end to end: bad input, the generated command line, checkpoints, and kills at
+several points (inside a save, between a save and the CSV write, during an interval) that lose
+nothing. The training runs are train.py subprocesses, as users start them; the runs that must
+stop at a check (exit 2) call its main() in this process. (eval.py on a train.py checkpoint is
+in test_eval.py.)"""
 
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -21,48 +22,28 @@ from mjx_clutter import checkpoint as ckpt
 
 ROOT = Path(__file__).resolve().parent.parent
 PUSHES = "16"
-# test1 (tight packs) makes most decisions pushes: two intervals of 16 decisions (2 of them
-# reset steps), the first checkpointed (11 pushes here, at least 4 needed), the second ending the
-# run (20). td3.make_train's init commits its carry to the device as a restored one is, so the
-# run resumed below finds the fresh run's compiled interval in the compile cache.
+# The paper's method (its programs compile fastest) on test1's tight packs, where most decisions
+# are pushes: 2 worlds, 4 decisions an interval, a checkpoint after every interval (about 5
+# pushes each), 4 intervals. The replay turned by the table's symmetries: a resumed run must
+# draw the same turns.
 TINY = [
-    "--scenario",
-    "test1",
-    "--num-envs",
-    "2",
-    "--pushes",
-    PUSHES,
-    "--warmup-pushes",
-    "8",
-    "--batch-size",
-    "8",
-    "--buffer-size",
-    "64",
-    "--checkpoint-every",
-    "4",
-    "--steps-per-interval",
-    "8",
-    "--seed",
-    "3",
-    "--trunk-channels",
-    "8,16",
-    "--hidden",
-    "32",
-    # Replay moved by up to 2 pixels (symmetry.shift): a resumed run must draw the same shifts.
-    "--augment-shift",
-    "2",
-]
+    "--preset", "paper", "--scenario", "test1", "--num-envs", "2", "--total-pushes", PUSHES,
+    "--warmup-pushes", "8", "--batch-size", "8", "--buffer-size", "64",
+    "--checkpoint-every", "4", "--steps-per-interval", "4", "--seed", "3",
+    "--trunk-channels", "8,16", "--hidden", "32", "--augment", "d4",
+]  # fmt: skip
 TIMING = {"pushes_per_s", "decisions_per_s", "seconds"}
 
 
-def train(*args):
+def train(*args, env=None, check=True):
     return subprocess.run(
-        [sys.executable, str(ROOT / "train.py"), *args],
+        [sys.executable, str(ROOT / "tests" / "kill_train.py"), *args],
         cwd=ROOT,
         capture_output=True,
         text=True,
-        check=True,
+        check=check,
         timeout=900,
+        env={**os.environ, **(env or {})},
     )
 
 
@@ -71,19 +52,38 @@ def rows(workdir):
         return [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(f)]
 
 
+def tb_scalars(workdir) -> dict[str, set[int]]:
+    """{tag: steps} of every scalar in a run's TensorBoard event files."""
+    from tensorboardX.proto import event_pb2
+
+    out: dict[str, set[int]] = {}
+    for path in (Path(workdir) / "tb").glob("events.*"):
+        data = path.read_bytes()
+        i = 0
+        while i + 12 <= len(data):
+            n = int.from_bytes(data[i : i + 8], "little")
+            ev = event_pb2.Event.FromString(data[i + 12 : i + 12 + n])
+            for v in ev.summary.value:
+                out.setdefault(v.tag, set()).add(ev.step)
+            i += 12 + n + 4
+    return out
+
+
 @pytest.mark.parametrize(
     "args,why",
     [
-        (["--num-envs", "0"], "--num-envs"),
-        (["--pushes", "-5"], "--pushes"),
+        (["--num-envs", "0"], "--num-envs: must be >= 1"),
+        (["--total-pushes", "-5"], "--total-pushes"),
         (["--input", "lidar"], "--input"),
-        (["--drop-region-min", "0.3"], "drop_region_min"),
-        (["--pack-fraction", "-0.1"], "pack_fraction"),
-        (["--lost-push-reward", "-2"], "lost_push_reward"),
-        (["--decision-steps", "0"], "decision_steps"),
-        (["--settle-decisions", "0"], "settle_decisions"),
-        (["--push-zone", "0"], "push_zone"),
-        (["--resume"], "no checkpoint"),
+        (["--pack-fraction", "-0.1"], "--pack-fraction"),
+        (["--env.scene.n-blocks", "9"], "--env.scene.n-blocks"),
+        (["--td3.tau", "0"], "--td3.tau"),
+        (["--decision-steps", "0"], "--decision-steps"),
+        (["--push-zone", "0"], "--push-zone"),
+        (["--num-envs", "100", "--buffer-size", "64"], "--buffer-size 64 must be >= --num-envs"),
+        (["--resume"], "no intact checkpoint"),
+        (["--resume", "--overwrite"], "exclude each other"),
+        (["--checkpoint-every", "0"], "--checkpoint-every"),
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, why):
@@ -92,67 +92,136 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, why):
     wd = tmp_path / "run"
     assert train_cli.main(["--workdir", str(wd), *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and why in err[0] and err[0].startswith("error: ")
+    assert len(err) == 1 and why in err[0] and err[0].startswith("error: "), err
     assert not wd.exists()
 
 
-def test_preset_sets_its_fields_and_other_flags_win(capsys):
-    """--preset recommended gives train.py's configs the bundle's values (each field named in
-    config.PRESETS, env and TD3 alike), a flag beside it overrides its value wherever it
-    stands, and an unknown preset exits 2."""
+def test_workdir_that_is_a_file_exits_2(tmp_path, capsys):
     import train as train_cli
-    from mjx_clutter.config import PRESETS
 
-    want = PRESETS["recommended"]
-    env_cfg, td3_cfg = train_cli.configs(*train_cli.parse(["--preset", "recommended"]))
-    for key, value in want.items():
-        assert getattr(env_cfg if hasattr(env_cfg, key) else td3_cfg, key) == value, key
-    assert td3_cfg.critic_patch_zone == 1.0  # the patch critics follow the preset's zone
+    f = tmp_path / "afile"
+    f.write_text("keep")
+    assert train_cli.main(["--workdir", str(f)]) == 2
+    assert "not a folder" in capsys.readouterr().err and f.read_text() == "keep"
+
+
+def test_worlds_beyond_memory_exit_2_before_allocating(tmp_path, capsys):
+    """A billion worlds: the estimate refuses them in one line, in seconds (eval_shape)."""
+    import train as train_cli
+
+    t0 = time.perf_counter()
+    argv = ["--workdir", str(tmp_path / "big"), "--num-envs", "1000000000",
+            "--buffer-size", "1000000000"]  # fmt: skip
+    assert train_cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "GiB" in err[0] and "--buffer-size" in err[0], err
+    assert time.perf_counter() - t0 < 120 and not (tmp_path / "big").exists()
+
+
+def test_folder_of_another_run_is_refused_unless_overwrite(tmp_path):
+    import train as train_cli
+
+    wd = tmp_path / "other"
+    wd.mkdir()
+    (wd / "config.json").write_text("{}")
+    (wd / "metrics.csv").write_text("interval\n")
+    why = train_cli.check_run_folder(wd, train_cli.Args(workdir=str(wd)))
+    assert "--resume" in why and "--overwrite" in why and "config.json" in why
+    assert train_cli.check_run_folder(wd, train_cli.Args(workdir=str(wd), overwrite=True)) is None
+    (tmp_path / "empty").mkdir()
+    assert train_cli.check_run_folder(tmp_path / "empty", train_cli.Args()) is None
+
+
+def test_default_is_the_recommended_recipe_and_flags_override(capsys):
+    """No flag: config.PRESETS["recommended"] field by field; --preset paper: the dataclass
+    defaults; a flag overrides its preset value wherever it stands; an unknown preset exits 2."""
+    import train as train_cli
+    from mjx_clutter import cli
+    from mjx_clutter.config import PRESETS, Config
+
+    cl = train_cli.command_line()
+    cfg = train_cli.build_config(cl, *cl.parse([])[1:])
+    for path, value in PRESETS["recommended"].items():
+        part, name = path.split(".")
+        assert getattr(getattr(cfg, part), name) == value, path
+    assert cfg.td3.critic_patch_zone == cfg.env.push_zone == 1.0
+    assert cfg.chooser.select == 64
+    paper = train_cli.build_config(cl, *cl.parse(["--preset", "paper"])[1:])
+    assert paper == cli.apply(Config(), {"td3.critic_patch_zone": Config().env.push_zone})
     for argv in (["--push-zone", "0.8", "--preset", "recommended"],
-                 ["--preset", "recommended", "--push-zone", "0.8"]):  # fmt: skip
-        env_cfg, _ = train_cli.configs(*train_cli.parse(argv))
-        assert env_cfg.push_zone == 0.8 and env_cfg.pack_fraction == 0.5
-    # Without it, the paper's defaults.
-    env_cfg, td3_cfg = train_cli.configs(*train_cli.parse([]))
-    assert env_cfg.pack_fraction == 0.0 and td3_cfg.critic_patch == 0
+                 ["--preset", "recommended", "--env.push-zone", "0.8"]):  # fmt: skip
+        cfg = train_cli.build_config(cl, *cl.parse(argv)[1:])
+        assert cfg.env.push_zone == 0.8 and cfg.env.pack_fraction == 0.5
     with pytest.raises(SystemExit) as e:
-        train_cli.parse(["--preset", "fastest"])
+        cl.parse(["--preset", "fastest"])
     assert e.value.code == 2 and "--preset" in capsys.readouterr().err
+
+
+def test_help_comes_from_the_dataclasses():
+    """Every config field is a flag with its field doc as help, none written by hand; at most
+    30 flags outside the config groups."""
+    import dataclasses
+
+    import train as train_cli
+    from mjx_clutter import cli
+    from mjx_clutter.config import EnvConfig, TD3Config
+
+    text = train_cli.command_line().p.format_help()
+    top = text.split("\nenv (EnvConfig)")[0]
+    assert top.count("\n  --") <= 30
+    for cls, prefix in ((TD3Config, "td3"), (EnvConfig, "env")):
+        docs = cli.field_docs(cls)
+        for f in dataclasses.fields(cls):
+            if f.name in ("scene", "render", "grasp"):
+                continue
+            assert f"--{prefix}.{f.name.replace('_', '-')}" in text, f.name
+            assert docs[f.name].split()[0] in text
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
+    """An uninterrupted run, and the same run killed three times and resumed: inside its second
+    save (before the manifest), beside a save a kill left half-written, between a save and its
+    CSV write, and during an interval."""
     base = tmp_path_factory.mktemp("train")
-    # A compile cache of these runs alone (through the flag, which overrides the suite's cache
-    # in the environment): what they compiled is what it holds.
+    # A compile cache of these runs alone (the flag overrides the suite's cache).
     cache = ("--compile-cache", str(base / "cache"))
     ref = base / "ref"
     train("--workdir", str(ref), *TINY, *cache)
-    # The same run, killed with SIGKILL once its first checkpoint exists, then resumed.
     killed = base / "killed"
-    p = subprocess.Popen(
-        [sys.executable, str(ROOT / "train.py"), "--workdir", str(killed), *TINY, *cache],
+    out = {}
+    p = train("--workdir", str(killed), *TINY, *cache, env={"KILL_AT": "manifest:2"}, check=False)
+    out["manifest"] = (p.returncode, sorted(os.listdir(killed)))
+    (killed / "7.orbax-checkpoint-tmp-1").mkdir()  # what a kill inside orbax's write leaves
+    p = train("--workdir", str(killed), "--resume", *cache, env={"KILL_AT": "csv:2"}, check=False)
+    out["csv"] = (p.returncode, p.stderr)
+    out["csv_rows"] = rows(killed)
+    # During an interval: killed as soon as the resumed run saved a step beyond the restored one.
+    newest = ckpt.latest_step(str(killed))
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "train.py"), "--workdir", str(killed), "--resume", *cache],
         cwd=ROOT,
         stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
     )
     t0 = time.time()
-    while ckpt.latest_step(str(killed)) is None and p.poll() is None and time.time() - t0 < 800:
-        time.sleep(0.2)
-    was_running = p.poll() is None
-    if was_running:
-        os.kill(p.pid, signal.SIGKILL)
-    p.wait()
-    first = ckpt.latest_step(str(killed))
-    resumed = train("--workdir", str(killed), "--resume", "--pushes", PUSHES, *cache)
-    return ref, killed, was_running, first, resumed, base / "cache"
+    while (
+        ckpt.latest_step(str(killed)) == newest and proc.poll() is None and time.time() - t0 < 800
+    ):
+        time.sleep(0.05)
+    out["interval_running"] = proc.poll() is None
+    proc.kill()
+    proc.wait()
+    resumed = train("--workdir", str(killed), "--resume", *cache)
+    return ref, killed, out, resumed, base / "cache"
 
 
 def test_checkpoint_holds_config_and_restores(runs):
     ref = runs[0]
     cfg = json.loads((ref / "config.json").read_text())
-    assert cfg["num_envs"] == 2 and cfg["gamma"] == 0.5 and cfg["augment_shift"] == 2
+    assert cfg["num_envs"] == 2 and cfg["gamma"] == 0.5 and cfg["augment"] == "d4"
     assert json.loads((ref / "env_config.json").read_text())["input"] == "depth"
+    assert json.loads((ref / "chooser.json").read_text()) == {"select": 0, "symmetries": "none"}
     pol = ckpt.restore_policy(str(ref))
     obs = np.zeros((3, 84, 84, 1), np.float32)
     a = np.asarray(pol.act(obs, jax.random.PRNGKey(0), 0.0))
@@ -160,25 +229,59 @@ def test_checkpoint_holds_config_and_restores(runs):
     ts, _, _, _ = ckpt.restore(str(ref))
     jax.tree.map(np.testing.assert_array_equal, ts.actor_params, pol.params)
     r = rows(ref)
-    assert int(float(r[-1]["pushes"])) >= int(PUSHES)
+    assert int(float(r[-1]["pushes"])) >= int(PUSHES) and len(r) >= 3
+    # Per interval: cleared / ended of that interval alone.
+    for row in r:
+        ended, cleared = float(row["episodes"]), float(row["cleared"])
+        if ended:
+            assert float(row["completion"]) == pytest.approx(cleared / ended)
 
 
-def test_resume_after_kill_matches_uninterrupted(runs):
-    ref, killed, was_running, first, resumed, _ = runs
-    assert was_running and first is not None, "the run ended before it could be killed"
-    assert first < ckpt.latest_step(str(killed))
+def test_kills_lose_nothing(runs):
+    """After the three kills the resumed run's rows, parameters and scalars are the
+    uninterrupted run's; the half-written save was skipped (one warning line) and cleaned."""
+    ref, killed, out, _, _ = runs
+    assert out["manifest"][0] == -signal.SIGKILL
+    assert out["csv"][0] == -signal.SIGKILL
+    warn = [ln for ln in out["csv"][1].splitlines() if ln.startswith("warning: skipping")]
+    assert len(warn) == 1 and "incomplete save" in warn[0]
+    assert out["interval_running"], "the run ended before it could be killed"
     a, _, _, _ = ckpt.restore(str(ref))
     b, _, _, _ = ckpt.restore(str(killed))
     jax.tree.map(np.testing.assert_array_equal, a, b)  # every parameter, bit for bit
     assert rows(ref) == rows(killed)  # same metrics, timing columns aside
+    want = {int(r["interval"]) for r in rows(ref)}
+    for tag in ("completion_running", "critic_loss"):
+        assert want <= tb_scalars(killed)[tag], tag
+
+
+def test_retention_and_no_partial_saves_after_resumes(runs):
+    killed = runs[1]
+    names = os.listdir(killed)
+    assert not [n for n in names if "tmp" in n], names
+    assert len([n for n in names if n.isdigit()]) <= 2  # save_carry's max_to_keep
+    for s in ckpt.intact_steps(str(killed)):
+        ckpt.verify(str(killed / str(s)))
 
 
 def test_resumed_run_compiles_no_program_of_its_own(runs):
-    """The fresh, killed and resumed runs all trained with one compiled interval: a restored
-    carry that reached the interval committed otherwise than a fresh one would compile anew
-    (tens of seconds on a CPU, minutes on a GPU) and miss the compile cache."""
     cache = runs[-1]
     assert len(list(cache.glob("jit_train_interval-*"))) == 1
+
+
+def test_resume_refuses_config_flags_and_keeps_the_saved_length(runs, capsys):
+    import train as train_cli
+
+    killed = runs[1]
+    before = (killed / "metrics.csv").read_text()
+    for flag in (["--hidden", "64"], ["--num-envs", "8"], ["--preset", "paper"]):
+        assert train_cli.main(["--workdir", str(killed), "--resume", *flag]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and flag[0] in err[0], err
+    # Without --total-pushes the saved length stands: nothing more to train.
+    cache = ["--compile-cache", str(runs[-1])]
+    assert train_cli.main(["--workdir", str(killed), "--resume", *cache]) == 0
+    assert (killed / "metrics.csv").read_text() == before
 
 
 def test_existing_run_is_not_overwritten(runs, capsys):
@@ -191,20 +294,29 @@ def test_existing_run_is_not_overwritten(runs, capsys):
     assert (ref / "metrics.csv").read_text() == before
 
 
-# A failed read of the garbled files can leave a tensorstore callback to an asyncio loop that
-# orbax has closed; Python reports it as "unraisable" (harmless, intermittent).
+def test_empty_config_json_does_not_block_resume(tmp_path, runs):
+    """Resume reads the step's own metadata; the configs beside it are copies."""
+    wd = tmp_path / "empty_cfg"
+    shutil.copytree(runs[0], wd)
+    (wd / "config.json").write_text("")
+    step = ckpt.intact_steps(str(wd))[0]
+    meta = ckpt.step_meta(str(wd), step)
+    assert meta["cfg"].num_envs == 2 and meta["extra"]["rows"]
+
+
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
-def test_corrupt_checkpoint_on_resume(tmp_path, runs, capsys):
-    import shutil
-
-    import train as train_cli
-
+def test_corrupt_newest_step_is_skipped_for_the_one_before(tmp_path, runs, capsys):
     wd = tmp_path / "corrupt"
     shutil.copytree(runs[0], wd)
-    step = ckpt.latest_step(str(wd))
-    for f in (wd / str(step) / "state").rglob("*"):
-        if f.is_file() and f.stat().st_size > 64:
-            f.write_bytes(b"\0" * 16)
-    assert train_cli.main(["--workdir", str(wd), "--resume", "--pushes", "40"]) == 2
+    steps = ckpt.intact_steps(str(wd))
+    assert len(steps) == 2
+    big = max((f for f in (wd / str(steps[0])).rglob("*") if f.is_file()),
+              key=lambda f: f.stat().st_size)  # fmt: skip
+    data = bytearray(big.read_bytes())
+    data[:64] = bytes(b ^ 0xFF for b in data[:64])
+    big.write_bytes(bytes(data))
+    assert ckpt.intact_steps(str(wd)) == steps[1:]
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].startswith("error: ")
+    assert len(err) == 1 and "checksum mismatch" in err[0] and big.name in err[0], err
+    with pytest.raises(ValueError, match="checksum mismatch"):
+        ckpt.restore(str(wd), steps[0])
