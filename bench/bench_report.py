@@ -21,6 +21,8 @@ import json
 import math
 import pathlib
 
+from mjx_clutter import metrics
+
 FORMAT = 1
 BEGIN = "<!-- bench:begin -->"
 END = "<!-- bench:end -->"
@@ -96,9 +98,7 @@ def save(res: dict, path: pathlib.Path) -> None:
     used = used_runs(res)
     res["runs"] = {k: v for k, v in res["runs"].items() if k in used}
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(res, indent=1))
-    tmp.replace(path)  # a cut call never leaves half a file
+    metrics.write_json(path, res, indent=1)  # atomic: a cut call never leaves half a file
 
 
 # ---------------------------------------------------------------------------------------------
@@ -448,6 +448,8 @@ def render(res: dict, plot_name: str | None = None) -> str:
                 f"{cell('render')} | {cell('detect')} | {cell('other')} | "
                 f"{cell('learning')} |"
             )
+    L += _safe(_levers, res, [])
+    L += _safe(_runs, res, [])
     L += _memory(res)
     L += _compiles(res)
     if plot_name:
@@ -517,6 +519,67 @@ def _details(res: dict) -> list[str]:
             f"per-step set-points (float64, `mujoco.rollout`).{agree}"
         )
     return ["", *L] if L else []
+
+
+def _levers(res: dict) -> list[str]:
+    """The levers stage's table: each physics variant's speed and outcome beside the default."""
+    st = res["stages"].get("levers")
+    if not st or not st.get("variants"):
+        return []
+    v = st["variants"]
+    base = v["default"]["median_s"]
+    out = [
+        "",
+        f"### Physics levers ({st['batch']} worlds, {res['runs'][st['run']]['device']})",
+        "",
+        "One push decision (0.8 s of physics) on the same 8-block scenes, each settled under the "
+        "variant's own physics; block end: how far the farthest block of a world ends from where "
+        "the default settings leave it (median / p90 over worlds), beside the float32 noise "
+        "floor (`noise`: the defaults, the settled blocks moved by 1e-6 m).",
+        "",
+        "| variant | decision | steps/s | speed vs default | deepest contact | block end "
+        "vs default (mm) |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, r in v.items():
+        d = r.get("block_diff_mm")
+        if not r.get("finite", True):
+            end = "diverged: positions not finite"
+        else:
+            end = "-" if d is None else f"{d['median']:.2f} / {d['p90']:.2f}"
+        # Strict JSON holds a diverged run's NaN depth as null.
+        deep = "-" if r.get("deepest_m") is None else f"{-r['deepest_m'] * 1e3:.2f} mm"
+        out.append(
+            f"| {name} | {_t(r['median_s'])} | {_num(r['steps_per_s'])} | "
+            f"{base / r['median_s']:.2f}x | {deep} | {end} |"
+        )
+    return out
+
+
+def _runs(res: dict) -> list[str]:
+    """The runs stage's table: R runs' updates and acting, vmapped, mapped and one at a time."""
+    st = res["stages"].get("runs")
+    if not st or "update_vmap" not in st:
+        return []
+    r, device = st["runs"], res["runs"][st["run"]]["device"]
+    out = [
+        "",
+        f"### Several training runs in one program ({r} runs, {device})",
+        "",
+        f"One TD3 update of each run on a minibatch of {st['batch']} 84x84 images, and acting "
+        f"on {st['images']} images a run: vmapped over the runs (`td3.make_train_runs`), "
+        "`lax.map` over them, and one run's time times R; largest difference between the "
+        "vmapped and mapped results (critics' parameters, actions).",
+        "",
+        "| what | vmap over runs | lax.map over runs | one run x R | largest difference |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for what in ("update", "act"):
+        out.append(
+            f"| {what} | {_t(_med(st[f'{what}_vmap']))} | {_t(_med(st[f'{what}_map']))} | "
+            f"{_t(_med(st[f'{what}_one']) * r)} | {st[f'{what}_max_diff']:.1e} |"
+        )
+    return out
 
 
 def _memory(res: dict) -> list[str]:

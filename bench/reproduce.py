@@ -3,32 +3,36 @@
     python bench/reproduce.py --out results/repro                  # every part (GPU)
     python bench/reproduce.py --parts main,gamma --out results/a   # some parts
     python bench/reproduce.py --quick --out /tmp/repro             # tiny sizes, any machine
-    python bench/reproduce.py --report results/a results/b         # tables + plots from runs
+    python bench/reproduce.py --report results/a,results/b         # tables + plots from runs
 
 Parts (each one compiled program for training, one for evaluation per input type):
   main   depth input, gamma 0.5, seed --main-seed on --worlds worlds for --seconds: the learning
          curve, the time from launch to --target completion (compile included) and the policy
-         that is shipped (OUT/policy_depth, a policy-only checkpoint).
+         that is shipped (OUT/policies/main, a policy-only checkpoint).
   gamma  gamma 0.5, 0.9, 0.99 x --seeds seeds, vmapped into one program of --sweep-worlds
          worlds per run (Table II).
   input  each of --inputs (rgb, rgbd by default) x --seeds seeds, one vmapped program each
          (Table III; depth's row comes from the gamma part's gamma-0.5 runs unless --inputs
          names depth, which trains it here for --sweep-seconds like the others).
-Every trained run is then evaluated with the paper's protocol (evaluation noise 0.1, none on
-a3): 50 random-clutter episodes, 20 of Test 1 and 20 of Test 2, all runs of one input type in one
-batch with one compiled step. The training curve's completion is the share of cleared episodes
-among the last --window episodes that ended in training (exploration noise 0.2 included), of
-random drops only: with --train-pack-fraction the episodes that began with a pack are left out.
+The config tree's flags set what every run trains with (`--preset`, default paper: the paper's
+method, over this script's run sizes `BASE`); each part sets the input, the discount, the seed
+and the worlds. Every trained run is then evaluated with the paper's protocol (evaluation noise
+0.1, none on a3): 50 random-clutter episodes, 20 of Test 1 and 20 of Test 2, all runs of one
+input type in one batch with one compiled step; where the chooser is critic-scored
+(`--chooser.select`, `--chooser.symmetries`) and the runs kept their critics, a second pass
+evaluates that chooser on the same episodes. The training curve's completion is the share of
+cleared episodes over the most recent whole intervals holding --window ended episodes
+(`metrics.RunningCompletion`; exploration noise 0.2 included), of random drops only: with
+--env.pack-fraction the episodes that began with a pack are left out.
 
-Writes OUT/results.json (every number, the configs, the card, wall-clocks), OUT/curves.csv,
-OUT/strip_test1.png, OUT/strip_test2.png, OUT/policy_depth/. `--report DIR...` merges the
-results.json of several runs into docs/RESULTS.md and docs/learning_curves.png.
+Writes OUT/results.json (every number, the config, the card, wall-clocks), OUT/config.json,
+OUT/curves.csv, OUT/strip_test1.png, OUT/strip_test2.png, OUT/policies/<run>/. `--report
+DIR,...` merges the results.json of several runs (and eval.py output directories) into
+--report-to and learning_curves.png beside it.
 """
 
 from __future__ import annotations
 
-import argparse
-import collections
 import csv
 import dataclasses
 import datetime
@@ -41,21 +45,13 @@ import time
 
 T_LAUNCH = time.perf_counter()  # "from launch": jax is imported later, inside main
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from eval import PAPER, PAPER_TABLE1  # noqa: E402  (the paper's numbers: one copy, eval.py)
-
 # Pure Python (no jax yet), so imported here.
-from mjx_clutter import use_compile_cache  # noqa: E402
-from mjx_clutter.config import (  # noqa: E402
-    EnvConfig,
-    TD3Config,
-    expand_preset,
-    field_docs,
-    from_dict,
-    to_dict,
-)
+from mjx_clutter import cli, metrics, use_compile_cache  # noqa: E402
+from mjx_clutter import config as config_lib  # noqa: E402
+from mjx_clutter.config import ChooserConfig, Config, EnvConfig, TD3Config  # noqa: E402
+from mjx_clutter.metrics import PAPER, PAPER_TABLE1  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 PAPER_TABLE3 = {"rgb": (0.32, 0.76), "depth": (0.57, 0.94), "rgbd": (0.58, 0.92)}
 """The paper's Table III: (reward per step, completion) per input type."""
@@ -64,12 +60,12 @@ EVAL_LAYOUT = (("test1", 20), ("test2", 20), ("random", 50))
 """Episodes per run and scenario in evaluation (the paper's protocol)."""
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class Args:
-    """Command-line arguments of bench/reproduce.py."""
+    """Run arguments of bench/reproduce.py (the config tree's flags come after them)."""
 
     out: str = "results/repro"
-    """Output directory (results.json, curves.csv, pictures, the policy checkpoint)."""
+    """Output directory (results.json, curves.csv, pictures, the policy checkpoints)."""
     parts: str = "main,gamma,input"
     """Comma-separated parts to run: main, gamma, input."""
     worlds: int = 1024
@@ -93,66 +89,7 @@ class Args:
     """Training completion whose first crossing is timed from launch (running, over random-drop
     episodes begun after the warm-up)."""
     window: int = 200
-    """Training episodes in the running completion."""
-    updates_per_step: float = 0.5
-    """Gradient updates per stored push (all runs). 0.5 and 2048 warm-up pushes, with the env's
-    lost-block rules, took random clutter from 0.82 (0.25 and 4096 before them) to 0.94
-    (README, "Choices")."""
-    warmup_pushes: int = 2048
-    """Uniform random pushes (per run) before the policy acts."""
-    buffer_size: int = 200_000
-    """Replay capacity of the main run (the sweeps' runs hold a quarter of it each)."""
-    train_drop_region_min: float = 0.24
-    """Smallest side (m) of training's random drop squares (each drawn up to 0.24 m); smaller
-    also trains on tight clutter. Evaluation always uses the protocol's 0.24 m drops."""
-    train_pack_fraction: float = 0.0
-    """Fraction of training resets that place random tight packs of touching blocks instead of a
-    random drop; evaluation never does (the paper's protocol)."""
-    train_lost_push_reward: float = EnvConfig.lost_push_reward
-    """Training reward of a push that knocks a block off the table (below 0: worse than a push
-    that moves nothing); evaluation's reward per step always uses EnvConfig's."""
-    train_strand_push_reward: float = EnvConfig.strand_push_reward
-    """Training reward of a push that freed no grasp and left more blocks beyond the push zone
-    than it found there, in place of 0.5 for a changed image (0.5: the paper's rule);
-    evaluation's always uses EnvConfig's."""
-    decision_steps: int = EnvConfig.decision_steps
-    """Physics steps of one decision in training and in the runs' evaluation (5 ms each); the
-    baselines and Table I keep EnvConfig's. Fewer is faster; a fresh drop still needs
-    about 160 steps to settle (see --settle-decisions)."""
-    settle_decisions: int = EnvConfig.settle_decisions
-    """Decisions' worth of physics a fresh drop settles for before its first image (the reset
-    step and settle steps after it, no decision of the episode): 2 with --decision-steps 80
-    settles as long as 1 with 160 (blocks end within 6 um of it)."""
-    push_edge_guard: bool = False
-    """Cut a push's stroke where the objects it can move (on its path or touching one, each
-    moving at most the finger's travel after first contact) could leave the table. Off: the
-    paper's full 10 cm stroke."""
-    push_zone: float = EnvConfig.push_zone
-    """Side of the square that push starts cover, as a fraction of the table's side, in (0, 1]:
-    0.6 by default (the paper's, which keeps pushes from knocking blocks off the table); with
-    --push-edge-guard keeping them on it, a wider zone reaches blocks near the edges."""
-    steps_per_interval: int = 4
-    """Decisions of every world per jitted training interval (one host read per interval)."""
-    action_octaves: int = 0
-    """Sine/cosine octaves of the action in the critics' input (all runs; 0: the paper's)."""
-    candidates: int = 0
-    """Random actions the critics score beside the actor's in training (all runs; 0: the
-    paper's TD3)."""
-    augment: str = "none"
-    """Replay minibatches turned by the table's symmetries (all runs): none (the paper's),
-    mirror or d4 (TD3Config.augment)."""
-    augment_shift: int = 0
-    """Replay minibatches moved by up to this many pixels along each axis, push start alike
-    (all runs; TD3Config.augment_shift; 0: the paper's)."""
-    direction_head: bool = False
-    """The actor gives the push direction as an angle and the critics read its cosine and sine
-    (all runs; TD3Config.direction_head; off: the paper's tanh of four numbers)."""
-    critic_patch: int = 0
-    """Critics that read only a square of this many pixels around the push, turned into its
-    frame (all runs; TD3Config.critic_patch; 0: the paper's critics)."""
-    critic_zone_channel: bool = False
-    """The critics' patch also shows where the push zone ends (all runs;
-    TD3Config.critic_zone_channel; needs --critic-patch)."""
+    """Ended training episodes the running completion spans (whole intervals)."""
     eval_seed: int = 1000
     """Seed of the evaluation episodes (arrangements and noise)."""
     deadline: float = 1e9
@@ -160,77 +97,86 @@ class Args:
     and training is shortened (for machines lent by the minute)."""
     compile_allowance: float = 180.0
     """Seconds reserved for a part's compile when fitting it before --deadline."""
-    no_eval: bool = False
-    """Train and save the policies only (evaluate later with --eval-only, e.g. on a CPU)."""
+    eval: bool = True
+    """Evaluate the trained policies (--no-eval: train and save them only, and evaluate later
+    with --eval-only, e.g. on a CPU)."""
     eval_only: bool = False
-    """Evaluate the saved policies of an earlier run in --out and add the metrics."""
+    """Evaluate the saved policies of an earlier run in --out and add the metrics (its saved
+    config, with the chooser flags given here)."""
     quick: bool = False
-    """Tiny sizes and a small network: checks the script end to end on a CPU."""
+    """Tiny sizes and a small network (`QUICK_RUN`, `QUICK_TREE`): checks the script end to end
+    on a CPU."""
     compile_cache: str = "off"
     """JAX's persistent compilation cache (train.py --help); off by default, so that the time
     to --target from launch includes every compile."""
+    report: tuple[str, ...] = ()
+    """Only write --report-to and learning_curves.png beside it from these comma-separated
+    output directories (reproduce runs and eval.py runs)."""
+    report_to: str = str(ROOT / "docs" / "RESULTS.md")
+    """Markdown file that --report writes."""
 
 
-QUICK = dict(
-    worlds=2,
-    sweep_worlds=2,
-    seeds=1,
-    seconds=1.0,
-    sweep_seconds=1.0,
-    warmup_pushes=4,
-    buffer_size=256,
-    window=1,
-    steps_per_interval=2,
-)
-"""What --quick sets (with a small network and 1 + 1 + 2 evaluation episodes per run)."""
-
-
-PRESET_RENAME = {
-    "pack_fraction": "train_pack_fraction",
-    "strand_push_reward": "train_strand_push_reward",
+BASE = {
+    "td3.updates_per_step": 0.5,
+    "td3.warmup_pushes": 2048,
+    "td3.buffer_size": 200_000,
+    "td3.steps_per_interval": 4,
 }
-"""The preset fields this script names for training's env (the rest keep their names)."""
+"""This script's run sizes over `Config()`, under --preset and the tree flags: 0.5 updates per
+push and 2048 warm-up pushes, with the env's lost-block rules, took random clutter from 0.82
+(0.25 and 4096 before them) to 0.94 (README, "Choices"); the main run's replay (the sweeps'
+runs hold a quarter of it each); 4 decisions per interval (one host read each)."""
+
+EXCLUDE = (
+    "env.input",
+    "env.scenario",
+    "td3.num_envs",
+    "td3.seed",
+    "td3.gamma",
+    "td3.total_pushes",
+    "td3.critic_patch_zone",
+)
+"""Tree fields the parts set (input, discount, seed, worlds), that --seconds and --pushes
+replace (the training length), or that follow another (the patch critics' zone is
+`env.push_zone`); training is on random drops (and packs), evaluation on the protocol's."""
+
+QUICK_RUN = dict(worlds=2, sweep_worlds=2, seeds=1, seconds=1.0, sweep_seconds=1.0, window=1)
+"""What --quick sets of the run arguments (and 1 + 1 + 2 evaluation episodes per run)."""
+QUICK_TREE = {
+    "td3.warmup_pushes": 4,
+    "td3.buffer_size": 256,
+    "td3.steps_per_interval": 2,
+    "td3.trunk_channels": (8, 16),
+    "td3.hidden": 32,
+    "td3.batch_size": 16,
+}
+"""What --quick sets of the config tree, under --preset and the tree flags."""
+
+COMMAND_LINE = cli.CommandLine(
+    Args,
+    Config,
+    description=__doc__.split("\n")[0],
+    epilog=__doc__.split("\n", 2)[2]
+    + "\nThis script's base under --preset and the tree flags (BASE): "
+    + " ".join(cli.to_argv(BASE)),
+    exclude=EXCLUDE,
+    presets=config_lib.PRESETS,
+    preset_default="paper",
+    tree_note="Over --preset and this script's run sizes (BASE, at the end of this help).",
+)
 
 
-def parse(argv=None) -> tuple[Args, tuple[list[str] | None, pathlib.Path]]:
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=__doc__.split("\n", 2)[2],
-    )
-    argv = expand_preset(p, argv, PRESET_RENAME)
-    docs = field_docs(Args)
-    for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type == "bool":
-            p.add_argument(flag, action="store_true", help=docs[f.name])
-        else:
-            kind = {"int": int, "float": float, "str": str}[f.type]
-            p.add_argument(
-                flag, type=kind, default=f.default, help=f"{docs[f.name]} (default {f.default})"
-            )
-    p.add_argument(
-        "--report",
-        nargs="+",
-        metavar="DIR",
-        help="only write --report-to and learning_curves.png beside it from these output "
-        "directories (reproduce runs and eval.py --grasp-trials runs)",
-    )
-    p.add_argument(
-        "--report-to",
-        default=str(ROOT / "docs" / "RESULTS.md"),
-        help="Markdown file that --report writes (default docs/RESULTS.md)",
-    )
-    ns = vars(p.parse_args(argv))
-    report = ns.pop("report"), pathlib.Path(ns.pop("report_to"))
-    if ns["quick"]:
-        ns.update(QUICK)
-    return Args(**ns), report
-
-
-def fail(msg: str) -> int:
-    print(f"error: {msg}", file=sys.stderr)
-    return 2
+def parse(argv=None) -> tuple[Args, Config]:
+    """(run arguments, the config every run trains with) of a command line; ValueError (one
+    line naming the flag) on a value the config refuses, SystemExit(2) on a malformed flag."""
+    args, over, preset = COMMAND_LINE.parse(argv)
+    if args.quick:
+        args = dataclasses.replace(args, **QUICK_RUN)
+    base = cli.apply(Config(), {**BASE, **(QUICK_TREE if args.quick else {})})
+    cfg = COMMAND_LINE.build(base, over, preset)
+    # The patch critics place a push's start on the map in the zone the env draws it from.
+    td3 = dataclasses.replace(cfg.td3, critic_patch_zone=cfg.env.push_zone)
+    return args, dataclasses.replace(cfg, td3=td3)
 
 
 def log(msg: str) -> None:
@@ -269,14 +215,16 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
     jax.block_until_ready(carry)
     log(f"{name}: {n_runs} run(s) x {td3_cfg.num_envs} worlds initialised")
 
-    windows = [collections.deque() for _ in range(n_runs)]
+    window = args.window
+    every = [metrics.RunningCompletion(window) for _ in range(n_runs)]
     # The target crossing counts only episodes that began once the warm-up was over (the
     # `policy_episodes` metrics, counted per world in the loop): warm-up episodes are random
     # pushes, and the first intervals end the short (mostly cleared) episodes of the start.
-    policy_windows = [collections.deque() for _ in range(n_runs)]
+    policy = [metrics.RunningCompletion(window) for _ in range(n_runs)]
+    policy_ended = [0.0] * n_runs  # the window spans `window` episodes once this many ended
     summary = [
         {"gamma": float(g), "crossed_target_s": None, "target": args.target,
-         "target_window": args.window}
+         "target_window": window}
         for g in gammas
     ]  # fmt: skip
     t_train = None
@@ -295,15 +243,16 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
         ms = [m] if single else [jax.tree.map(lambda x, r=r: x[r], m) for r in range(n_runs)]
         for r, mr in enumerate(ms):
             # Random drops only: the target is random clutter's, and the episodes that began
-            # with a pack (--train-pack-fraction) are harder.
+            # with a pack (--env.pack-fraction) are harder.
             eps = float(mr.get("episodes", 0)) - float(mr.get("episode/packed", 0))
             clr = float(mr.get("episode/cleared", 0)) - float(mr.get("episode/packed_cleared", 0))
-            comp, _ = _running(windows[r], eps, clr, args.window)
+            every[r].add(eps, clr)
             eps_p = float(mr["policy_episodes"]) - float(mr.get("policy_episode/packed", 0))
             clr_p = float(mr.get("policy_episode/cleared", 0)) - float(
                 mr.get("policy_episode/packed_cleared", 0)
             )
-            comp_pol, e_w = _running(policy_windows[r], eps_p, clr_p, args.window)
+            policy[r].add(eps_p, clr_p)
+            policy_ended[r] += eps_p
             row = {
                 "part": name,
                 "run": r,
@@ -313,8 +262,8 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
                 "seconds_from_launch": round(now, 2),
                 "episodes": int(eps),
                 "cleared": int(round(clr)),
-                "completion": comp,
-                "completion_policy": comp_pol,
+                "completion": every[r].value,
+                "completion_policy": policy[r].value,
                 "reward_per_push": float(mr["push_reward_mean"]),
                 "critic_loss": float(mr["critic_loss"]),
                 "q_mean": float(mr["q_mean"]),
@@ -324,8 +273,8 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
             curves.append(row)
             if (
                 summary[r]["crossed_target_s"] is None
-                and e_w >= args.window
-                and comp_pol >= args.target
+                and policy_ended[r] >= window
+                and policy[r].value >= args.target
             ):
                 summary[r]["crossed_target_s"] = now
                 summary[r]["crossed_target_pushes"] = row["pushes"]
@@ -358,24 +307,15 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
     return actor, critic, summary, env
 
 
-def _running(window: collections.deque, episodes: float, cleared: float, size: int):
-    """Append one interval's (episodes, cleared) to `window`, drop the oldest intervals while
-    the rest still hold `size` episodes; returns (completion of the window, its episodes)."""
-    window.append((episodes, cleared))
-    while len(window) > 1 and sum(e for e, _ in list(window)[1:]) >= size:
-        window.popleft()
-    e_w = sum(e for e, _ in window)
-    return (sum(c for _, c in window) / e_w if e_w else float("nan")), e_w
-
-
 # ---------------------------------------------------------------------------------------------
 # Evaluation
 
 
-def evaluate_runs(env, td3_cfg, actor_r, args, record: bool, critic_r=None):
+def evaluate_runs(env, td3_cfg, actor_r, args, record: bool, critic_r=None, chooser=None):
     """The paper's protocol for every run of one input type, in one batch. With `critic_r`
-    (the runs' critics, stacked like `actor_r`), the critic-scored policy (`td3.make_select`
-    over `td3_cfg.candidates` random actions) instead of the actor alone.
+    (the runs' critics, stacked like `actor_r`), the critic-scored policy of `chooser`
+    (`td3.make_select` over `chooser.select` random actions and, with `chooser.symmetries`,
+    the actor's pushes on the turned images) instead of the actor alone.
 
     Returns (per run: {scenario: metrics}, trajectories of the first run's first Test 1 and
     Test 2 worlds when `record`, seconds).
@@ -406,7 +346,7 @@ def evaluate_runs(env, td3_cfg, actor_r, args, record: bool, critic_r=None):
     if critic_r is None:
         policy = evaluate.stacked_policy(td3.make_act(td3_cfg), actor_r, td3_cfg.eval_noise)
     else:
-        sel, n = td3.make_select(td3_cfg), td3_cfg.candidates
+        sel, n = td3.make_select(td3_cfg, group=chooser.symmetries), chooser.select
         policy = evaluate.stacked_policy(
             lambda p, x, r, std: sel(p[0], p[1], x, r, n, std), (actor_r, critic_r),
             td3_cfg.eval_noise,
@@ -457,79 +397,52 @@ def jax_leading(tree) -> int:
 
 
 def main(argv=None) -> int:
-    args, (report, report_to) = parse(argv)
-    if report:
-        return write_report(report, report_to)
+    try:
+        args, cfg = parse(argv)
+    except ValueError as e:
+        return cli.fail(str(e))
+    except SystemExit as e:  # argparse: a malformed flag (one line printed) or --help
+        return int(e.code or 0)
+    if args.report:
+        return write_report(list(args.report), pathlib.Path(args.report_to))
     parts = [p for p in args.parts.split(",") if p]
     bad = [p for p in parts if p not in ("main", "gamma", "input")]
     if bad or not parts:
-        return fail(f"--parts: unknown part(s) {bad or parts}; choose from main, gamma, input")
+        return cli.fail(f"--parts: unknown part(s) {bad or parts}; choose from main, gamma, input")
     inputs = [i for i in args.inputs.split(",") if i]
     bad = [i for i in inputs if i not in PAPER_TABLE3]
     if bad or not inputs:
-        return fail(f"--inputs: unknown input(s) {bad or inputs}; choose from rgb, rgbd, depth")
+        return cli.fail(f"--inputs: unknown input(s) {bad or inputs}; choose from rgb, rgbd, depth")
     if min(args.worlds, args.sweep_worlds, args.seeds, args.window) < 1:
-        return fail("--worlds, --sweep-worlds, --seeds and --window must be >= 1")
+        return cli.fail("--worlds, --sweep-worlds, --seeds and --window must be >= 1")
     if args.seconds <= 0 or args.sweep_seconds <= 0 or args.deadline <= 0:
-        return fail("--seconds, --sweep-seconds and --deadline must be > 0")
-
-    try:  # the training env's and TD3 settings (each part sets its input), before any write
-        train_env = EnvConfig(
-            drop_region_min=args.train_drop_region_min,
-            pack_fraction=args.train_pack_fraction,
-            lost_push_reward=args.train_lost_push_reward,
-            strand_push_reward=args.train_strand_push_reward,
-            decision_steps=args.decision_steps,
-            settle_decisions=args.settle_decisions,
-            push_edge_guard=args.push_edge_guard,
-            push_zone=args.push_zone,
-        )
-        TD3Config(
-            action_octaves=args.action_octaves, candidates=args.candidates, augment=args.augment,
-            augment_shift=args.augment_shift, direction_head=args.direction_head,
-            critic_patch=args.critic_patch, critic_patch_zone=train_env.push_zone,
-            critic_zone_channel=args.critic_zone_channel,
-        )  # fmt: skip
-    except ValueError as e:
-        return fail(str(e))
+        return cli.fail("--seconds, --sweep-seconds and --deadline must be > 0")
+    if "gamma" in parts or "input" in parts:
+        try:  # the sweeps' runs hold a quarter of the main run's replay each
+            dataclasses.replace(cfg.td3, buffer_size=cfg.td3.buffer_size // 4)
+        except ValueError as e:
+            return cli.fail(f"--td3.buffer-size: a quarter of it (each sweep run's replay): {e}")
     out = pathlib.Path(args.out)
     if args.eval_only:
         if not (out / "results.json").exists():
-            return fail(f"--eval-only: no results.json in {out}")
+            return cli.fail(f"--eval-only: no results.json in {out}")
+        results = json.loads((out / "results.json").read_text())
+        try:
+            chooser = _eval_only_chooser(results, argv)
+        except ValueError as e:
+            return cli.fail(str(e))
     elif (out / "results.json").exists():
-        return fail(f"{out} already holds results: choose another --out (or --eval-only)")
+        return cli.fail(f"{out} already holds results: choose another --out (or --eval-only)")
 
     import jax
     import mujoco
 
     use_compile_cache(args.compile_cache)
     if args.eval_only:
-        results = json.loads((out / "results.json").read_text())
-        evaluate_saved(out, results, args)
+        evaluate_saved(out, results, args, chooser)
         return 0
 
     from mjx_clutter import checkpoint as ckpt
-
-    small = dict(trunk_channels=(8, 16), hidden=32, batch_size=16) if args.quick else {}
-
-    def td3_cfg(n, buffer, **kw):
-        return TD3Config(
-            num_envs=n,
-            buffer_size=buffer,
-            warmup_pushes=args.warmup_pushes,
-            updates_per_step=args.updates_per_step,
-            steps_per_interval=args.steps_per_interval,
-            action_octaves=args.action_octaves,
-            candidates=args.candidates,
-            augment=args.augment,
-            augment_shift=args.augment_shift,
-            direction_head=args.direction_head,
-            critic_patch=args.critic_patch,
-            critic_patch_zone=train_env.push_zone,
-            critic_zone_channel=args.critic_zone_channel,
-            **small,
-            **kw,
-        )
 
     out.mkdir(parents=True, exist_ok=True)
     results = {
@@ -538,16 +451,18 @@ def main(argv=None) -> int:
         "platform": jax.devices()[0].platform,
         "jax": jax.__version__,
         "mujoco": mujoco.__version__,
-        "args": dataclasses.asdict(args),
+        # The report-mode arguments say nothing of this run.
+        "args": {k: v for k, v in dataclasses.asdict(args).items() if not k.startswith("report")},
+        "config": config_lib.to_dict(cfg),
         "command": "python bench/reproduce.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "runs": {},
         "skipped": [],
     }
-    (out / "config.json").write_text(json.dumps(results["args"], indent=2))
+    metrics.write_json(out / "config.json", {"args": results["args"], "config": results["config"]})
     curves: list[dict] = []
 
     def save():
-        _save_results(out, results)
+        metrics.write_json(out / "results.json", results)
         if curves:
             with (out / "curves.csv").open("w", newline="") as f:
                 w = csv.DictWriter(f, fieldnames=list(curves[0]))
@@ -560,91 +475,109 @@ def main(argv=None) -> int:
         left = args.deadline - (time.perf_counter() - T_LAUNCH) - args.compile_allowance
         return None if left < 0.5 * seconds else min(seconds, left)
 
-    def train_part(name, inp, cfg, labels, keys, gammas, seconds, seeds):
+    def td3_cfg(n: int, buffer: int, **kw) -> TD3Config:
+        return dataclasses.replace(cfg.td3, num_envs=n, buffer_size=buffer, **kw)
+
+    def train_part(name, inp, tcfg, labels, keys, gammas, seconds, seeds):
         secs = budget(seconds)
         if secs is None:
             log(f"{name}: skipped, not enough time before --deadline")
             results["skipped"].append(name)
             return
-        env_cfg = dataclasses.replace(train_env, input=inp)
+        env_cfg = dataclasses.replace(cfg.env, input=inp)
         actor, critic, summ, env = train_runs(
-            name, env_cfg, cfg, keys, gammas, secs, args.pushes, args, curves
+            name, env_cfg, tcfg, keys, gammas, secs, args.pushes, args, curves
         )
         for r, lab in enumerate(labels):
             results["runs"][lab] = {
                 "input": inp,
                 "seed": seeds[r],
-                "worlds": cfg.num_envs,
-                "td3": to_dict(cfg),
+                "worlds": tcfg.num_envs,
+                "td3": config_lib.to_dict(tcfg),
                 **summ[r],
             }
             ckpt.save_policy(
                 str(out / "policies" / lab),
                 summ[r]["pushes"],
                 jax.tree.map(lambda x, r=r: x[r], actor),
-                cfg,
+                tcfg,
                 obs_shape=env.observation_size,
                 env_cfg=env_cfg,
                 # The critics too (about twice the actor's size), so that any run's policy can
-                # be evaluated critic-scored (`eval.py --select N`, `Policy.select`).
+                # be evaluated critic-scored (`Policy.select`), whatever this run's chooser.
                 critic_vars=jax.tree.map(lambda x, r=r: x[r], critic),
             )
         save()
 
     key = jax.random.PRNGKey
+    buffer = cfg.td3.buffer_size
     if "main" in parts:
         s = args.main_seed
-        cfg = td3_cfg(args.worlds, args.buffer_size, seed=s, gamma=0.5)
-        train_part("main", "depth", cfg, ["main"], [key(s)], [0.5], args.seconds, [s])
+        tcfg = td3_cfg(args.worlds, buffer, seed=s, gamma=0.5)
+        train_part("main", "depth", tcfg, ["main"], [key(s)], [0.5], args.seconds, [s])
     if "gamma" in parts:
-        cfg = td3_cfg(args.sweep_worlds, args.buffer_size // 4, seed=1)
+        tcfg = td3_cfg(args.sweep_worlds, buffer // 4, seed=1)
         pairs = [(g, s) for g in GAMMAS for s in range(1, args.seeds + 1)]
         train_part(
-            "gamma", "depth", cfg, [f"gamma{g}_seed{s}" for g, s in pairs],
+            "gamma", "depth", tcfg, [f"gamma{g}_seed{s}" for g, s in pairs],
             [jax.random.fold_in(key(s), int(g * 100)) for g, s in pairs],
             [g for g, _ in pairs], args.sweep_seconds, [s for _, s in pairs],
         )  # fmt: skip
     if "input" in parts:
         for inp in inputs:
-            cfg = td3_cfg(args.sweep_worlds, args.buffer_size // 4, seed=1)
+            tcfg = td3_cfg(args.sweep_worlds, buffer // 4, seed=1)
             seeds = list(range(1, args.seeds + 1))
             train_part(
-                inp, inp, cfg, [f"{inp}_seed{s}" for s in seeds],
+                inp, inp, tcfg, [f"{inp}_seed{s}" for s in seeds],
                 [jax.random.fold_in(key(s), 7) for s in seeds], [0.5] * len(seeds),
                 args.sweep_seconds, seeds,
             )  # fmt: skip
     results["train_seconds_total"] = time.perf_counter() - T_LAUNCH
     save()
-    if not args.no_eval:
-        evaluate_saved(out, results, args)
+    if args.eval:
+        evaluate_saved(out, results, args, cfg.chooser)
     log(f"done: {out / 'results.json'}")
     return 0
 
 
-def _save_results(out: pathlib.Path, results: dict) -> None:
-    tmp = out / "results.json.tmp"
-    tmp.write_text(json.dumps(results, indent=2, default=float))
-    tmp.replace(out / "results.json")
+def saved_chooser(results: dict) -> ChooserConfig:
+    """The chooser a results.json's runs trained for: its config's, or for results written
+    before the file held one, the critic-scored choice over the candidates they trained with
+    (how they were evaluated then)."""
+    if "config" in results:
+        return config_lib.from_dict(ChooserConfig, results["config"]["chooser"])
+    return ChooserConfig(select=int(results.get("args", {}).get("candidates", 0)))
 
 
-def evaluate_saved(out: pathlib.Path, results: dict, args: Args) -> None:
+def _eval_only_chooser(results: dict, argv) -> ChooserConfig:
+    """--eval-only's chooser: the saved one with the command's chooser flags applied (other
+    tree flags change nothing of a trained policy's evaluation)."""
+    _, over, _ = COMMAND_LINE.parse(argv)
+    mine = {k[len("chooser.") :]: v for k, v in over.items() if k.startswith("chooser.")}
+    flags = {
+        p[len("chooser.") :]: f for p, f in COMMAND_LINE.flag_of.items() if p.startswith("chooser.")
+    }
+    return cli.apply(saved_chooser(results), mine, flags)
+
+
+def evaluate_saved(out: pathlib.Path, results: dict, args: Args, chooser: ChooserConfig) -> None:
     """Evaluate every trained run's saved policy (OUT/policies/<run>), one batch per input
-    type, and write the metrics and the main run's Test 1 / Test 2 strips."""
+    type, by the actor and, where `chooser` is critic-scored and the runs kept their critics,
+    by `chooser`; write the metrics and the main run's Test 1 / Test 2 strips."""
     import jax
 
     from mjx_clutter import checkpoint as ckpt
-    from mjx_clutter import evaluate, viz
-    from mjx_clutter.env import ClutterEnv
+    from mjx_clutter import viz
 
     t0 = time.perf_counter()
     by_input: dict[str, list[str]] = {}
     for lab, run in results["runs"].items():
         by_input.setdefault(run["input"], []).append(lab)
+    results["chooser"] = config_lib.to_dict(chooser)
     for inp, labels in by_input.items():
         labels = sorted(labels, key=lambda n: n != "main")  # the main run first: it is recorded
         pols = [ckpt.restore_policy(str(out / "policies" / lab)) for lab in labels]
-        # Evaluated on the protocol's random drops, whatever training drew.
-        env = ClutterEnv(evaluate.protocol_config(_env_cfg_of(out / "policies" / labels[0])))
+        env = eval_env(out / "policies" / labels[0])
         actor_r = jax.tree.map(lambda *x: jax.numpy.stack(x), *[p.params for p in pols])
         record = labels[0] == "main"
         log(f"evaluating {len(labels)} {inp} run(s) on {jax.devices()[0].platform}")
@@ -656,20 +589,17 @@ def evaluate_saved(out: pathlib.Path, results: dict, args: Args) -> None:
         log(f"evaluated {inp} in {secs:.1f} s")
         # Saved before the critic-scored pass: a failure there (out of memory on a shared card,
         # 2026-12-21) keeps the actor's metrics.
-        _save_results(out, results)
-        if pols[0].cfg.candidates and all(p.critic_vars is not None for p in pols):
-            # Runs trained with candidates: also the critic-scored policy over as many, on the
-            # same episodes (other runs: `eval.py --select N`).
+        metrics.write_json(out / "results.json", results)
+        if chooser.critic_scored and all(p.critic_vars is not None for p in pols):
             critic_r = jax.tree.map(lambda *x: jax.numpy.stack(x), *[p.critic_vars for p in pols])
-            per_run, _, secs = evaluate_runs(env, pols[0].cfg, actor_r, args, False, critic_r)
+            per_run, _, secs = evaluate_runs(
+                env, pols[0].cfg, actor_r, args, False, critic_r, chooser
+            )
             for lab, m in zip(labels, per_run, strict=True):
                 results["runs"][lab]["eval_select"] = m
             results["eval_seconds"][f"{inp}_select"] = secs
-            log(
-                f"evaluated {inp}, critic-scored ({pols[0].cfg.candidates} candidates), "
-                f"in {secs:.1f} s"
-            )
-        _save_results(out, results)
+            log(f"evaluated {inp}, {chooser.describe()}, in {secs:.1f} s")
+        metrics.write_json(out / "results.json", results)
         if record and traj is not None:
             for w, name in ((0, "test1"), (1, "test2")):
                 frames = viz.frames_from_trajectory(traj, w)
@@ -678,10 +608,14 @@ def evaluate_saved(out: pathlib.Path, results: dict, args: Args) -> None:
     log(f"evaluation done in {time.perf_counter() - t0:.0f} s")
 
 
-def _env_cfg_of(policy_dir: pathlib.Path):
+def eval_env(policy_dir: pathlib.Path):
+    """The env that a saved run is evaluated in: the protocol's arrangements and rewards
+    (`evaluate.protocol_config`) on the env config it trained with (its decisions, input)."""
     from mjx_clutter import checkpoint as ckpt
+    from mjx_clutter import evaluate
+    from mjx_clutter.env import ClutterEnv
 
-    return from_dict(EnvConfig, json.loads((policy_dir / ckpt.ENV_CONFIG_FILE).read_text()))
+    return ClutterEnv(evaluate.protocol_config(ckpt.restore_env_config(str(policy_dir))))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -705,6 +639,8 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dic
             )
             info["eval_seconds"] = sum(r.get("eval_seconds", {}).values()) or None
             info["args"] = r.get("args", {})
+            info["settings"] = _settings(r)
+            info["chooser_label"] = _chooser_label(r)
             # A run or curve part named like one of an earlier directory (another "main", say)
             # is a variant: it is kept as "<name> (<directory>)".
             # A part is named by its runs' prefix ("main", "rgb" of "rgb_seed1") or was logged
@@ -734,17 +670,114 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dic
     return runs, curves, meta, table1, baselines
 
 
+OLD_FLAGS = {
+    "train_pack_fraction": "env.pack_fraction",
+    "train_lost_push_reward": "env.lost_push_reward",
+    "train_strand_push_reward": "env.strand_push_reward",
+    "train_drop_region_min": "env.drop_region_min",
+    "decision_steps": "env.decision_steps",
+    "settle_decisions": "env.settle_decisions",
+    "push_edge_guard": "env.push_edge_guard",
+    "push_zone": "env.push_zone",
+    "candidates": "td3.candidates",
+    "augment": "td3.augment",
+    "critic_patch": "td3.critic_patch",
+    "action_octaves": "td3.action_octaves",
+    "augment_shift": "td3.augment_shift",
+    "direction_head": "td3.direction_head",
+    "critic_zone_channel": "td3.critic_zone_channel",
+}
+"""The "args" of a results.json written before it held the config tree: each flag's key, by
+the tree path it set (some are retired fields, `config.RETIRED`)."""
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+    """A nested config dict by dotted path: {"env.scene.timestep": 0.005, ...}."""
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _settings(results: dict) -> dict:
+    """What a results.json's runs trained with, by dotted config path: its config tree, or the
+    defaults under the flags of one written before it held the tree (`OLD_FLAGS`)."""
+    if results.get("config"):
+        return _flat(results["config"])
+    args = results.get("args") or {}
+    old = {path: args[k] for k, path in OLD_FLAGS.items() if args.get(k) is not None}
+    return {**_flat(config_lib.to_dict(Config())), **old}
+
+
+def _retired(settings: dict) -> list[str]:
+    """Each retired field (`config.RETIRED`) that `settings` set otherwise than its neutral
+    value, as "path value": what an old run trained with that this version cannot rebuild."""
+    classes = {"env": "EnvConfig", "td3": "TD3Config"}
+    out = []
+    for path, v in settings.items():
+        head, _, name = path.partition(".")
+        retired = config_lib.RETIRED.get(classes.get(head, ""), {})
+        if name not in retired or retired[name] is None or v in (None, retired[name]):
+            continue
+        if not isinstance(v, bool) and isinstance(v, (int, float)):
+            if float(v) == float(retired[name]):
+                continue
+        out.append(f"{path} {v}")
+    return out
+
+
+def _chooser_label(results: dict) -> str:
+    """The critic-scored policy a results.json's "eval_select" metrics were evaluated as: the
+    chooser of its evaluation, of its config, or (written before either) the candidates its
+    runs trained with."""
+    c = results.get("chooser") or (results.get("config") or {}).get("chooser")
+    if c is None:
+        return f"critic-scored, {(results.get('args') or {}).get('candidates', '?')} candidates"
+    parts = [f"{c['select']} candidates"] if c.get("select") else []
+    if c.get("symmetries", "none") != "none":
+        parts.append(f"{c['symmetries']}-turned pushes")
+    return "critic-scored, " + " and ".join(parts)
+
+
 FORMER_DECISION = (160, 1)
 """(steps a decision, settle decisions) of configs saved before either field existed."""
 
 
 def _decision_length(d: dict) -> tuple[int, int]:
-    """(decision_steps, settle_decisions) of a saved env config or reproduce.py arguments (the
-    same keys), `FORMER_DECISION` where they are missing."""
+    """(decision_steps, settle_decisions) of a saved env config, `FORMER_DECISION` where they
+    are missing."""
     return (
         d.get("decision_steps") or FORMER_DECISION[0],
         d.get("settle_decisions") or FORMER_DECISION[1],
     )
+
+
+def _arrangements(s: dict) -> str:
+    """What a seed group trained with beyond the paper's method, in words, from its settings
+    (`_settings`): packs always, the rest where it differs from the defaults."""
+    env = EnvConfig()
+    arr = f"packs {s['env.pack_fraction']:g}"
+    if s["env.lost_push_reward"] != env.lost_push_reward:
+        arr += f", lost-block push reward {s['env.lost_push_reward']:g}"
+    if s["env.strand_push_reward"] != env.strand_push_reward:
+        arr += f", stranding push reward {s['env.strand_push_reward']:g}"
+    if s["env.decision_steps"] != env.decision_steps:
+        arr += f", {s['env.decision_steps']}-step decisions (settle {s['env.settle_decisions']})"
+    if s["td3.candidates"]:
+        arr += f", {s['td3.candidates']} candidates"
+    if s["td3.augment"] != "none":
+        arr += f", replay turned by symmetries ({s['td3.augment']})"
+    if s["env.push_edge_guard"]:
+        arr += ", edge guard on the stroke"
+    if s["env.push_zone"] != env.push_zone:
+        arr += f", push zone {s['env.push_zone']} of the table"
+    if s["td3.critic_patch"]:
+        arr += f", critics on a {s['td3.critic_patch']}-px push-frame patch"
+    retired = _retired(s)
+    return arr + (f", retired: {', '.join(retired)}" if retired else "")
 
 
 def _test1_failures(evals: list[dict]) -> str:
@@ -762,6 +795,8 @@ def _test1_failures(evals: list[dict]) -> str:
 def _eval_flags(args: dict) -> str:
     """The eval.py flags of a saved run that change its episodes beyond the table's columns
     (" --select 64 --decision-steps 80", say; "" for none)."""
+    # Flags of eval.py as saved by its runs, retired ones (ensemble, push_edge_margin) too: an
+    # old run's command reads as it ran.
     flags = (
         ("select", "--select"),
         ("symmetries", "--symmetries"),
@@ -814,7 +849,8 @@ def _cells(m: dict, blank: str = "-") -> str:
     """Table cells of the four metrics of one evaluation; `blank` where a metric is NaN (no
     grasp or no push to count)."""
     keys = ("completion", "grasp_rate", "reward_per_step", "action_efficiency")
-    return " | ".join(_ms([m[k]]) if m[k] == m[k] else blank for k in keys)
+    # Strict JSON holds NaN as null; older files hold NaN.
+    return " | ".join(blank if m[k] is None or m[k] != m[k] else _ms([m[k]]) for k in keys)
 
 
 def _floor(names: list[str], ev) -> str:
@@ -841,7 +877,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
     try:
         runs, curves, meta, table1, baselines = _load(dirs)
     except (FileNotFoundError, KeyError, json.JSONDecodeError) as e:
-        return fail(str(e))
+        return cli.fail(str(e))
     out_md = out_md or ROOT / "docs" / "RESULTS.md"
     # The main run's episode strips, copied beside the report.
     strips: dict[str, list[str]] = {}
@@ -981,11 +1017,9 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
     def choosers(name):
         """(metrics key, label) of each policy a run was evaluated as: the actor, and the
         critic-scored choice where the run trained with candidates."""
-        r = runs[name]
         out = [("eval", "actor")]
-        if "eval_select" in r:
-            n_cand = meta[name]["args"].get("candidates", "?")
-            out.append(("eval_select", f"critic-scored, {n_cand} candidates"))
+        if "eval_select" in runs[name]:
+            out.append(("eval_select", meta[name]["chooser_label"]))
         return out
 
     def shared_choosers(names):
@@ -1066,8 +1100,8 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             "on episodes 0-49 of the seed for evaluations since 2026-12-17 and on other episodes "
             "before (see the grasp-only bars under Table III); in brackets the share cleared "
             "without a push, the grasp-only bar of the row's own episodes. A critic-scored row "
-            "is the same runs' `eval.py --select N` "
-            "policy (the best by min(Q1, Q2) of the actor's action and N uniform random ones).",
+            "is the same runs evaluated by their chooser (`--chooser.select N`: the best by "
+            "min(Q1, Q2) of the actor's action and N uniform random ones).",
             "",
             "| runs | seeds | training arrangements | worlds | pushes a run | policy | "
             "random: completion (without a push) | test1: completion / grasp rate | "
@@ -1076,38 +1110,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
         for label, names in groups.items():
-            r, a = runs[names[0]], meta[names[0]]["args"]
-            arr = (
-                f"packs {a.get('train_pack_fraction', 0.0):g}, drop squares from "
-                f"{a.get('train_drop_region_min', 0.24):g} m"
-            )
-            if a.get("train_lost_push_reward"):
-                arr += f", lost-block push reward {a['train_lost_push_reward']:g}"
-            strand = a.get("train_strand_push_reward", EnvConfig.strand_push_reward)
-            if strand != EnvConfig.strand_push_reward:
-                arr += f", stranding push reward {strand:g}"
-            n_steps, n_settle = _decision_length(a)
-            if n_steps != FORMER_DECISION[0]:
-                arr += f", {n_steps}-step decisions (settle {n_settle})"
-            if a.get("action_octaves") or a.get("candidates"):
-                arr += (
-                    f", action octaves {a.get('action_octaves', 0)}, "
-                    f"{a.get('candidates', 0)} candidates"
-                )
-            if a.get("augment", "none") != "none":
-                arr += f", replay turned by symmetries ({a['augment']})"
-            if a.get("augment_shift"):
-                arr += f", replay moved by up to {a['augment_shift']} px"
-            if a.get("direction_head"):
-                arr += ", push direction as an angle"
-            if a.get("push_edge_guard"):
-                arr += ", edge guard on the stroke"
-            if a.get("push_zone", EnvConfig.push_zone) != EnvConfig.push_zone:
-                arr += f", push zone {a['push_zone']} of the table"
-            if a.get("critic_patch"):
-                arr += f", critics on a {a['critic_patch']}-px push-frame patch"
-                if a.get("critic_zone_channel"):
-                    arr += " with the push zone"
+            r, arr = runs[names[0]], _arrangements(meta[names[0]]["settings"])
             head = (
                 f"| {label} | {len(names)} | {arr} | {r['worlds']} | "
                 f"{_span([runs[n]['pushes'] for n in names])} | "

@@ -4,6 +4,7 @@
     python bench/run.py --stages train,cleanrl     # some stages, merged into the same JSON
     python bench/run.py --report-only              # Markdown + plot from the JSON alone
     python bench/run.py --quick                    # tiny sizes, any machine (runs/bench-quick/)
+    python bench/run.py --stages levers,runs       # the two stages a plain call leaves out
 
 Stages, run in this order whatever order --stages lists them (baselines in the same call):
   physics  MJX `primitives.rollout` of one push decision (160 steps; 8 blocks dropped and
@@ -20,6 +21,14 @@ Stages, run in this order whatever order --stages lists them (baselines in the s
   cleanrl  the training loop in CleanRL's structure at --cleanrl-worlds (a Python loop per
            decision around the jitted env step, actor and TD3 update; host numpy replay).
   train    `td3.make_train` intervals at each --train-worlds.
+  levers   (only when named) one push decision of the physics stage under variants of the
+           solver and contact settings (`LEVERS`), each on scenes settled under its own
+           physics, against the default settings: speed, deepest contact, and how far the
+           blocks end from where the defaults leave them beside the float32 noise floor (the
+           defaults again with the settled blocks moved by 1e-6 m).
+  runs     (only when named) --runs training runs' TD3 updates and acting in one program:
+           vmapped over the runs (`td3.make_train_runs`, bench/reproduce.py's sweeps) against
+           `lax.map` over them and one run's cost times R, at min(--train-worlds) images a run.
 
 Every distinct (function, batch) is one XLA compile, done ahead of time (`lower().compile()`) so
 that its time and memory footprint are measured apart; compiled functions are shared between
@@ -45,8 +54,10 @@ import time
 import traceback
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
+# bench/ is no package: its sibling modules are found this way also when this file is loaded
+# by path (the tests) rather than run as a script.
+if str(ROOT / "bench") not in sys.path:
+    sys.path.insert(0, str(ROOT / "bench"))
 
 import bench_cpu  # noqa: E402
 import bench_report  # noqa: E402
@@ -56,9 +67,27 @@ import numpy as np  # noqa: E402
 
 import mjx_clutter  # noqa: E402, F401  (before jax starts: sets XLA's CPU scheduler flag)
 
-STAGES = ("physics", "env", "detect", "policy", "depth", "cleanrl", "train")
+STAGES = ("physics", "env", "detect", "policy", "depth", "cleanrl", "train", "levers", "runs")
 """All stages, in the order they run: the env stage right after physics so that the process's
 peak memory after it is the env step's (mjx.ray in depth needs far more)."""
+DEFAULT_STAGES = STAGES[:7]
+"""What a call without --stages runs: levers and runs compile a program per variant or way of
+running and answer questions about settings, not about a target of the report."""
+
+LEVERS = {
+    # ls_iterations was 8 until the 2026-12-16 levers run measured 4 (now the default).
+    "ls_iterations 8": {"ls_iterations": 8},
+    "iterations 6": {"iterations": 6},
+    "contacts 48 + pairs 8": {"max_contact_points": 48, "max_geom_pairs": 8},
+    "elliptic cone": {"cone": "elliptic"},
+    "CG solver": {"solver": "CG"},
+    # The same 0.8 s decision in half the steps.
+    "timestep 10 ms": {"timestep": 0.01, "decision_steps": 80},
+}
+"""Physics variants of the levers stage: name -> SceneConfig fields (and EnvConfig's
+`decision_steps`) that differ from the defaults. The stage also runs "default" and "noise"."""
+LEVER_ENV_FIELDS = ("decision_steps",)
+"""Variant fields that are EnvConfig's; every other one is SceneConfig's."""
 
 CACHE_DIR = ROOT / ".jax_cache"
 """Persistent compilation cache (git-ignored; shared with the tests)."""
@@ -113,9 +142,21 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     p.add_argument(
         "--stages",
-        default=",".join(STAGES),
-        help=f"comma-separated stages to run, from {', '.join(STAGES)} (default: all); they run "
-        "in that order and replace only their own entries in the JSON",
+        default=",".join(DEFAULT_STAGES),
+        help=f"comma-separated stages to run, from {', '.join(STAGES)} (default: all but "
+        "levers and runs); they run in that order and replace only their own entries in the JSON",
+    )
+    p.add_argument(
+        "--levers",
+        default=",".join(LEVERS),
+        help="comma-separated variants of the levers stage (default: all): " + "; ".join(LEVERS),
+    )
+    p.add_argument(
+        "--runs",
+        type=int,
+        default=None,
+        help="training runs R in one program of the runs stage (default 9, as the gamma sweep of "
+        "bench/reproduce.py; --quick 2)",
     )
     p.add_argument(
         "--worlds",
@@ -202,6 +243,10 @@ def parse_args(argv=None) -> argparse.Namespace:
         what = f"unknown stage {bad[0]!r}" if bad else "no stage given"
         p.error(f"--stages: {what} (choose from {', '.join(STAGES)})")
     a.stage_list = [s for s in STAGES if s in names]
+    a.lever_list = [v.strip() for v in a.levers.split(",") if v.strip()]
+    bad = [v for v in a.lever_list if v not in LEVERS]
+    if bad:
+        p.error(f"--levers: unknown variant {bad[0]!r} (choose from {'; '.join(LEVERS)})")
     q = a.quick
     try:
         a.worlds = _ints("--worlds", a.worlds or ("4" if q else "1024,4096"))
@@ -212,7 +257,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     a.cpu_worlds = a.cpu_worlds if a.cpu_worlds is not None else (4 if q else 256)
     a.reps = a.reps if a.reps is not None else (2 if q else 5)
     a.train_reps = a.train_reps if a.train_reps is not None else (2 if q else 3)
-    for flag in ("cpu_worlds", "c_worlds", "threads", "reps", "train_reps"):
+    a.runs = a.runs if a.runs is not None else (2 if q else 9)
+    for flag in ("cpu_worlds", "c_worlds", "threads", "reps", "train_reps", "runs"):
         if getattr(a, flag) <= 0:
             p.error(f"--{flag.replace('_', '-')}: must be positive, got {getattr(a, flag)}")
     base = ROOT / "runs" / "bench-quick" if q else ROOT / "docs"
@@ -843,6 +889,129 @@ def stage_train(b: Bench) -> None:
         b.flush()
 
 
+def lever_configs(overrides: dict):
+    """A levers variant's (SceneConfig, EnvConfig): the defaults with `overrides` set."""
+    import dataclasses
+
+    from mjx_clutter.config import EnvConfig
+
+    base = EnvConfig()
+    scene = dataclasses.replace(
+        base.scene, **{k: v for k, v in overrides.items() if k not in LEVER_ENV_FIELDS}
+    )
+    env = {k: v for k, v in overrides.items() if k in LEVER_ENV_FIELDS}
+    return scene, dataclasses.replace(base, scene=scene, **env)
+
+
+def stage_levers(b: Bench) -> None:
+    """One push decision at the largest --worlds under each --levers variant, on the scenes of
+    `Bench.scenes` dropped from the same keys and settled under the variant's own physics, with
+    the same random actions. "default" is the physics stage's program on its scenes; "noise" the
+    same with the settled blocks moved by 1e-6 m along x: float32 physics of stacked blocks is
+    chaotic, so that is the floor of how far a variant's blocks end from the default's."""
+    from mjx_clutter.env import ClutterEnv
+
+    a = b.args
+    n = max(a.worlds)
+    out = b.partial
+    out.update(batch=n, variants={})
+    ref = None
+    for name in ("default", "noise", *a.lever_list):
+        ov = LEVERS.get(name, {})
+        vb = b if not ov else Bench(a, {}, b.run_id, env=ClutterEnv(lever_configs(ov)[1]))
+        sc = vb.scenes()
+        physics = vb.physics_fn(n, sc["data"], sc["sched"], sc["parked"])
+        data = sc["data"]
+        if name == "noise":
+            qx = jnp.asarray(b.env.layout.block_qadr)  # each block's x coordinate in qpos
+            data = data.replace(qpos=data.qpos.at[:, qx].add(1e-6))
+        t = timed(physics, data, sc["sched"], sc["parked"], reps=a.reps)
+        end, deepest = physics(data, sc["sched"], sc["parked"])
+        pos = np.asarray(end.qpos)[:, vb.env.layout.block_qadr[:, None] + np.arange(3)]
+        steps = vb.env.cfg.decision_steps
+        row = {
+            "overrides": ov,
+            **t,
+            "steps": steps,
+            "steps_per_s": n * steps / t["median_s"],
+            "deepest_m": float(np.min(np.asarray(deepest))),
+            "finite": bool(np.isfinite(pos).all()),
+        }
+        if ref is None:
+            ref = pos
+        else:
+            diff = np.linalg.norm(pos - ref, axis=-1).max(-1) * 1e3
+            row["block_diff_mm"] = {
+                "median": float(np.median(diff)),
+                "p90": float(np.quantile(diff, 0.9)),
+            }
+        if vb is not b:
+            for key, info in vb.compiles.items():
+                fn, _, batch = key.rpartition("@")
+                b.compiles[f"{fn}[{name}]@{batch}"] = info
+        out["variants"][name] = row
+        log(f"  levers [{name}]: {row['steps_per_s']:,.0f} steps/s")
+        del vb, sc, data, end
+        b.flush()
+
+
+def stage_runs(b: Bench) -> None:
+    """--runs runs' TD3 updates (one `td3.make_update` on a random minibatch of 84x84 depth
+    images each) and acting (`td3.make_act` on min(--train-worlds) images a run): vmapped over
+    the runs, as `td3.make_train_runs` does (each run's networks are data, so every convolution
+    is a grouped one over the runs), against `lax.map` over them and one run's time times R;
+    with the largest difference between the vmapped and mapped results."""
+    from mjx_clutter import replay, td3
+    from mjx_clutter.config import TD3Config
+
+    a = b.args
+    r, w = a.runs, min(a.train_worlds)
+    cfg = TD3Config(batch_size=2 if a.quick else TD3Config.batch_size)
+    upd, act = td3.make_update(cfg), td3.make_act(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(0), r)
+    ts = jax.jit(jax.vmap(lambda k: td3.create_train_state(cfg, k, (84, 84, 1))))(keys)
+    k = jax.random.split(jax.random.PRNGKey(1), 5)
+    bs = cfg.batch_size
+    # Heights of 0-8 cm, like the env's depth observations.
+    batch = replay.Transition(
+        obs=jax.random.uniform(k[0], (r, bs, 84, 84, 1)) * 0.08,
+        action=jax.random.uniform(k[1], (r, bs, 4), minval=-1, maxval=1),
+        reward=jax.random.uniform(k[2], (r, bs)),
+        next_obs=jax.random.uniform(k[3], (r, bs, 84, 84, 1)) * 0.08,
+        done=jnp.zeros((r, bs), bool),
+    )
+    obs = jax.random.uniform(k[4], (r, w, 84, 84, 1)) * 0.08
+    rngs = jax.random.split(jax.random.PRNGKey(2), r)
+
+    def act_one(p, o, key):
+        return act(p, o, key, cfg.expl_noise)
+
+    def mapped(f):
+        return lambda *xs: jax.lax.map(lambda y: f(*y), xs)
+
+    first = jax.tree.map(lambda x: x[0], (ts, batch))
+    out = b.partial
+    out.update(runs=r, images=w, batch=bs)
+    results = {}
+    for what, f, args, n in (
+        ("update_vmap", jax.vmap(upd), (ts, batch), r),
+        ("update_map", mapped(upd), (ts, batch), r),
+        ("update_one", upd, first, 1),
+        ("act_vmap", jax.vmap(act_one), (ts.actor_params, obs, rngs), r),
+        ("act_map", mapped(act_one), (ts.actor_params, obs, rngs), r),
+        ("act_one", act_one, (first[0].actor_params, obs[0], rngs[0]), 1),
+    ):
+        c = b.compile(what, n, f, *args)
+        out[what] = timed(c, *args, reps=a.reps)
+        results[what] = c(*args)
+        log(f"  runs [{what}]: {out[what]['median_s'] * 1e3:.2f} ms")
+        b.flush()
+    tv, tm = results["update_vmap"][0], results["update_map"][0]
+    pairs = zip(jax.tree.leaves(tv.critic_params), jax.tree.leaves(tm.critic_params), strict=True)
+    out["update_max_diff"] = max(float(jnp.max(jnp.abs(x - y))) for x, y in pairs)
+    out["act_max_diff"] = float(jnp.max(jnp.abs(results["act_vmap"] - results["act_map"])))
+
+
 STAGE_FNS = {
     "physics": stage_physics,
     "env": stage_env,
@@ -851,6 +1020,8 @@ STAGE_FNS = {
     "depth": stage_depth,
     "cleanrl": stage_cleanrl,
     "train": stage_train,
+    "levers": stage_levers,
+    "runs": stage_runs,
 }
 
 

@@ -18,16 +18,17 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import pathlib
 import sys
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+sys.path.insert(0, str(ROOT / "tests"))  # --probe's env lives beside the tests (probe_envs)
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+
+from mjx_clutter import metrics  # noqa: E402
 
 
 def run(devices: int, args) -> dict:
@@ -110,7 +111,7 @@ def main(argv=None) -> int:
         r = run(d, args)
         base = base or r["pushes_per_s"] / d
         r["efficiency"] = r["pushes_per_s"] / (d * base)
-        print(json.dumps(r), flush=True)
+        print(metrics.dumps(r, indent=None), flush=True)
     return 0
 
 

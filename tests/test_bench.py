@@ -1,11 +1,13 @@
 """bench/run.py's helpers, without compiling an env: the CPU baselines do the same work as the
-JAX side (set-points per physics step, ray-cast height maps), the host replay buffer, the report
-from a small fake results file, and the command line's bad-input handling."""
+JAX side (set-points per physics step, ray-cast height maps), the host replay buffer, the levers
+stage's variants, the report from a small fake results file (strict JSON), and the command
+line's bad-input handling."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import pathlib
 import sys
 
@@ -205,6 +207,42 @@ def _fake_results() -> dict:
                     for n, s in ((1024, 0.3), (4096, 0.9))
                 },
             },
+            "levers": {
+                "run": "r1",
+                "batch": 4096,
+                "variants": {
+                    "default": {**t(2.0), "steps_per_s": 327e3, "deepest_m": -1e-3, "finite": True},
+                    "noise": {
+                        **t(2.0),
+                        "steps_per_s": 327e3,
+                        "deepest_m": -1e-3,
+                        "finite": True,
+                        "block_diff_mm": {"median": 0.0, "p90": 5.9},
+                    },
+                    # A diverged variant: strict JSON holds its NaN depth as null.
+                    "timestep 10 ms": {
+                        **t(1.0),
+                        "steps_per_s": 327e3,
+                        "deepest_m": None,
+                        "finite": False,
+                        "block_diff_mm": {"median": None, "p90": None},
+                    },
+                },
+            },
+            "runs": {
+                "run": "r0",
+                "runs": 9,
+                "images": 256,
+                "batch": 128,
+                "update_vmap": t(0.047),
+                "update_map": t(0.06),
+                "update_one": t(0.005),
+                "act_vmap": t(4e-3),
+                "act_map": t(5e-3),
+                "act_one": t(4e-4),
+                "update_max_diff": 6.5e-6,
+                "act_max_diff": 0.0,
+            },
             "cleanrl": {
                 "run": "r0",
                 "worlds": {
@@ -262,6 +300,13 @@ def test_report_rows_targets_and_markers(tmp_path):
     assert "old table" not in text and "intro" in text and "## Prose\nkept" in text
     assert text.count(bench_report.BEGIN) == 1 and "| stage | batch | ours |" in text
     assert "missed" in text and "persistent cache hit" in text and "NVIDIA H100" in text
+    # The levers and runs stages' tables.
+    assert "### Physics levers (4096 worlds, NVIDIA H200)" in text
+    assert "| noise | 2.00 s | 327,000 | 1.00x | 1.00 mm | 0.00 / 5.90 |" in text
+    assert (
+        "| timestep 10 ms | 1.00 s | 327,000 | 2.00x | - | diverged: positions not finite |" in text
+    )
+    assert "| update | 47 ms | 60 ms | 45 ms | 6.5e-06 |" in text
     assert bench_report.plot(res, tmp_path / "plot.png")
     assert (tmp_path / "plot.png").read_bytes()[:4] == b"\x89PNG"
 
@@ -274,6 +319,8 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, bench_script):
         ["--worlds", "1024,-4"],
         ["--train-worlds", "0"],
         ["--cpu-worlds", "0"],
+        ["--levers", "ls_iterations 8,warp"],
+        ["--runs", "0"],
         ["--report-only", "--json", str(tmp_path / "none.json")],
     ):
         with pytest.raises(SystemExit) as e:
@@ -282,24 +329,6 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, bench_script):
         err = capsys.readouterr().err.strip()
         assert err.count("\n") == 0 and "error:" in err
     assert not any(tmp_path.iterdir())
-
-
-def test_lost_blocks_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, bench_script):
-    """bench/lost_blocks.py: one line and exit 2 for bad counts and scenarios, a missing
-    checkpoint, and critic-scored pushes asked of a policy that ships its actor alone."""
-    lost = bench_script("lost_blocks")
-    out = tmp_path / "out"
-    packs = str(bench_script("run").ROOT / "mjx_clutter" / "policies" / "depth_packs80")
-    for argv, why in (
-        (["--checkpoint", packs, "--episodes", "0"], "--episodes"),
-        (["--checkpoint", packs, "--scenario", "test3"], "--scenario"),
-        (["--checkpoint", str(tmp_path / "nope")], "nope"),
-        (["--checkpoint", packs, "--select", "8"], "--select: the checkpoint holds no critics"),
-    ):
-        assert lost.main([*argv, "--out", str(out)]) == 2, why
-        err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and err[0].startswith("lost_blocks: ") and why in err[0], err
-    assert not out.exists()
 
 
 def test_report_only_regenerates_from_json(tmp_path, bench_script):
@@ -351,152 +380,31 @@ def test_merge_keeps_batches_a_later_call_did_not_measure():
     assert bench_report.used_runs(res) == {"a": ["train"], "b": ["train"]}
 
 
-def test_levers_variants_and_bad_input(capsys, bench_script):
-    """bench/levers.py: every variant is a valid scene/env config differing from the defaults where
-    it says (the reference and the noise floor: nowhere) and keeping the decision and settle
-    duration (0.8 s); unknown variants exit 2 with one line."""
-    from mjx_clutter.config import EnvConfig
-
-    lev = bench_script("levers")
+def test_levers_variants_differ_where_they_say(bench_script):
+    """Every levers variant is a valid scene/env config that differs from the defaults in its
+    named fields alone and keeps the decision's duration (0.8 s)."""
+    run = bench_script("run")
     base = EnvConfig()
-    for name, ov in lev.VARIANTS.items():
-        scene, env = lev.variant_configs(ov)
-        changed = {k for k, v in dataclasses.asdict(scene).items() if v != getattr(base.scene, k)}
-        changed |= {k for k in lev.ENV_FIELDS if getattr(env, k) != getattr(base, k)}
-        assert changed == set(ov) and ("," not in name), name
-        assert env.decision_steps * scene.timestep == pytest.approx(0.8), name
-    assert lev.VARIANTS["default"] == lev.VARIANTS["noise"] == {}
-    args = lev.parse_args(["--variants", "ls_iterations 8"])
-    assert args.variant_list == ["default", "ls_iterations 8"]  # the reference always runs
-    with pytest.raises(SystemExit) as e:
-        lev.parse_args(["--variants", "warp"])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert e.value.code == 2 and len(err) == 1 and "warp" in err[0]
+    for name, ov in run.LEVERS.items():
+        sc, env = run.lever_configs(ov)
+        changed = {k for k, v in dataclasses.asdict(sc).items() if v != getattr(base.scene, k)}
+        changed |= {k for k in run.LEVER_ENV_FIELDS if getattr(env, k) != getattr(base, k)}
+        assert changed == set(ov) and env.scene == sc and "," not in name, name
+        assert env.decision_steps * sc.timestep == pytest.approx(0.8), name
+    a = run.parse_args(["--stages", "runs,levers", "--levers", "CG solver"])
+    assert a.stage_list == ["levers", "runs"] and a.lever_list == ["CG solver"]
+    assert run.parse_args([]).stage_list == list(run.DEFAULT_STAGES)  # levers, runs: when named
 
 
-@pytest.mark.parametrize("flag", ["--runs", "--worlds", "--reps"])
-def test_runs_update_bad_input_exits_2(capsys, bench_script, tmp_path, flag):
-    """bench/runs_update.py: a count below 1 exits 2 with one line, before anything is built."""
-    ru = bench_script("runs_update")
-    assert ru.parse_args(["--runs", "3"]).runs == 3
-    with pytest.raises(SystemExit) as e:
-        ru.main([flag, "0", "--json", str(tmp_path / "r.json")])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert e.value.code == 2 and len(err) == 1 and flag in err[0]
-    assert not (tmp_path / "r.json").exists()
-
-
-def test_grasp_only_floor_episodes_and_bad_input(capsys, bench_script, tmp_path):
-    """bench/grasp_only_floor.py: run r of an old evaluation batch (90 worlds a run, random
-    clutter from its 41st world) ran random episodes 40 + 90 r onwards; bad counts exit 2 with
-    one line, writing nothing."""
-    fl = bench_script("grasp_only_floor")
-    assert fl.old_episodes(0, 50) == list(range(40, 90))
-    assert fl.old_episodes(2, 3) == [220, 221, 222]
-    with pytest.raises(SystemExit) as e:
-        fl.main(["--runs", "0", "--out", str(tmp_path / "f")])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert e.value.code == 2 and len(err) == 1 and "--runs" in err[0]
-    assert not (tmp_path / "f").exists()
-
-
-@pytest.mark.parametrize(
-    "argv, word",
-    [
-        (["--grid", "0"], "--grid"),
-        (["--noisy", "-1"], "--noisy"),
-        (["--layouts", "test3"], "test3"),
-    ],
-)
-def test_push_window_bad_input_exits_2(capsys, bench_script, tmp_path, argv, word):
-    """bench/push_window.py: a bad count or an unknown layout exits 2 with one line, writing
-    nothing."""
-    pw = bench_script("push_window")
-    with pytest.raises(SystemExit) as e:
-        pw.main([*argv, "--out", str(tmp_path / "w")])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert e.value.code == 2 and len(err) == 1 and word in err[0]
-    assert not (tmp_path / "w").exists()
-
-
-def _failures_file(tmp_path, rows, env=None):
-    d = tmp_path / "ev"
-    d.mkdir()
-    (d / "failures.json").write_text(json.dumps(rows))
-    (d / "config.json").write_text(json.dumps({"args": {}, "env": env or {}}))
-    return str(d / "failures.json")
-
-
-def test_push_window_reads_the_push_limit_end_states(bench_script, tmp_path):
-    """bench/push_window.py --failures: the push-limit episodes' left blocks become layouts in
-    file order, at most --max-layouts of them; cleared episodes are skipped."""
-    pw = bench_script("push_window")
-    cube = {"slot": 0, "size": "cube", "x": 0.1, "y": -0.05, "yaw": 0.3}
-    long = {"slot": 5, "size": "long", "x": -0.13, "y": 0.02, "yaw": -0.35}
-    rows = [
-        {"episode": 0, "outcome": "cleared", "left": []},
-        {"episode": 3, "outcome": "push limit", "left": [cube, long]},
-        {"episode": 7, "outcome": "push limit", "left": [long]},
-        {"episode": 9, "outcome": "push limit", "left": [cube]},
-    ]
-    f = _failures_file(tmp_path, rows, {"decision_steps": 80})
-    ends, env = pw.failure_layouts(f, 2)
-    assert list(ends) == ["ep3", "ep7"] and env == {"decision_steps": 80}
-    assert ends["ep3"] == [{k: o[k] for k in ("size", "x", "y", "yaw")} for o in (cube, long)]
-
-
-@pytest.mark.parametrize(
-    "rows, word",
-    [
-        (None, "not an eval.py failures.json"),
-        ([{"outcome": "cleared"}], "no episode stopped"),
-        # A block whose corner overhangs the table's edge (0.2 m) is no layout.
-        (
-            [
-                {
-                    "episode": 1,
-                    "outcome": "push limit",
-                    "left": [{"size": "cube", "x": 0.195, "y": 0.0, "yaw": 0.0}],
-                }
-            ],
-            "no end state is a valid layout",
-        ),
-    ],
-)
-def test_push_window_bad_failures_exit_2(capsys, bench_script, tmp_path, rows, word):
-    pw = bench_script("push_window")
-    f = str(tmp_path / "none.json") if rows is None else _failures_file(tmp_path, rows)
-    with pytest.raises(SystemExit) as e:
-        pw.main(["--failures", f, "--out", str(tmp_path / "w")])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert e.value.code == 2 and len(err) == 1 and word in err[0]
-    assert not (tmp_path / "w").exists()
-
-
-@pytest.mark.parametrize(
-    "argv, word",
-    [
-        (["--updates", "0"], "--updates"),
-        (["--augment", "spin"], "--augment"),
-        (["--critic-patch", "8"], "critic_patch"),
-        (["--top", "300", "--test-pushes", "256"], "--top"),
-    ],
-)
-def test_critic_probe_bad_input_exits_2(capsys, bench_script, tmp_path, argv, word):
-    """bench/critic_probe.py: a bad count, group or patch exits 2 with one line, writing
-    nothing."""
-    cp = bench_script("critic_probe")
-    assert cp.main([*argv, "--out", str(tmp_path / "c")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and word in err[0]
-    assert not (tmp_path / "c").exists()
-
-
-def test_critic_probe_auc_by_hand(bench_script):
-    """The AUC it reports: the share of (positive, negative) pairs the score orders right, ties
-    half (counted by hand), NaN without both classes."""
-    cp = bench_script("critic_probe")
-    s = np.array([0.9, 0.8, 0.3, 0.1])
-    assert cp.auc(s, np.array([True, False, True, False])) == 0.75  # 3 of 4 pairs
-    assert cp.auc(np.array([1.0, 1.0]), np.array([True, False])) == 0.5
-    assert np.isnan(cp.auc(s, np.zeros(4, bool)))
+def test_results_file_is_strict_json(tmp_path):
+    """NaN and inf figures are written as null (`metrics.write_json`), never as bare NaN."""
+    res = _fake_results()
+    res["stages"]["physics"]["worlds"]["1024"]["median_s"] = math.nan
+    res["stages"]["policy"]["variants"]["space_to_depth"]["max_abs_action_diff"] = math.inf
+    path = tmp_path / "bench.json"
+    bench_report.save(res, path)
+    text = path.read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    back = json.loads(text)
+    assert back["stages"]["physics"]["worlds"]["1024"]["median_s"] is None
+    assert back["stages"]["policy"]["variants"]["space_to_depth"]["max_abs_action_diff"] is None

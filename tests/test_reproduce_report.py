@@ -1,14 +1,17 @@
-"""bench/reproduce.py's report, from small hand-written result files (no JAX work but one policy
-restore): every table shows the numbers of its runs beside the paper's, bad input fails with
-one line, and evaluation results are saved as they come."""
+"""bench/reproduce.py's report, from small hand-written result files in tmp_path (no JAX work
+but one policy restore): every table shows the numbers of its runs beside the paper's, bad input
+fails with one line, and evaluation results are saved as they come, as strict JSON."""
 
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 import shutil
 
 import pytest
+
+from mjx_clutter.config import ChooserConfig, Config, EnvConfig, to_dict
 
 
 @pytest.fixture(scope="module")
@@ -112,14 +115,14 @@ def test_report_tables(tmp_path, repro):
     shipped = _eval_dir(
         tmp_path,
         "shipped",
-        {"grasp_trials": None, "policy": None, "checkpoint": "mjx_clutter/policies/depth",
+        {"grasp_trials": None, "policy": None, "checkpoint": "mjx_clutter/policies/paper",
          "scenario": "random", "episodes": 50, "seed": 1000},
         {**_metrics(0.9, 1.0, 0.4, 0.8, 50), "policy": "checkpoint"},
     )  # fmt: skip
     shipped80 = _eval_dir(
         tmp_path,
         "shipped80",
-        {"grasp_trials": None, "policy": None, "checkpoint": "mjx_clutter/policies/depth",
+        {"grasp_trials": None, "policy": None, "checkpoint": "mjx_clutter/policies/paper",
          "scenario": "random", "episodes": 50, "seed": 1000, "decision_steps": 80,
          "settle_decisions": 2},
         {**_metrics(0.98, 1.0, 0.6, 0.9, 50), "policy": "checkpoint"},
@@ -143,11 +146,11 @@ def test_report_tables(tmp_path, repro):
     # A trained checkpoint's eval.py run has its own table, not the baselines'.
     # Its decision length is a column (a config without one: EnvConfig's former 160 steps) and
     # part of the command; the longer decisions come first.
-    c = row("| `mjx_clutter/policies/depth` | random | 160 (1) |")
+    c = row("| `mjx_clutter/policies/paper` | random | 160 (1) |")
     assert c[3:5] == ["50", "0.900"]
-    assert "--checkpoint mjx_clutter/policies/depth --scenario random --episodes 50" in c[8]
+    assert "--checkpoint mjx_clutter/policies/paper --scenario random --episodes 50" in c[8]
     assert "--decision-steps" not in c[8]
-    c80 = row("| `mjx_clutter/policies/depth` | random | 80 (2) |")
+    c80 = row("| `mjx_clutter/policies/paper` | random | 80 (2) |")
     assert c80[3:5] == ["50", "0.980"]
     assert c80[8].endswith("--seed 1000 --decision-steps 80 --settle-decisions 2`")
     assert lines.index(next(x for x in lines if "| 160 (1) |" in x)) < lines.index(
@@ -193,8 +196,9 @@ def test_report_variants_and_table3(tmp_path, repro):
                       "eval": {**ev, "random": {**_metrics(0.6, 1.0, 0.1, 0.8, 50),
                                                 "push_limit": 7}}},
     }  # fmt: skip
-    args = {"train_pack_fraction": 0.5, "train_drop_region_min": 0.24}
-    (second / "results.json").write_text(json.dumps({**data, "runs": runs, "args": args}))
+    # Written with the config tree (the current format).
+    cfg = to_dict(Config(env=EnvConfig(pack_fraction=0.5)))
+    (second / "results.json").write_text(json.dumps({**data, "runs": runs, "config": cfg}))
     head = "part,run,gamma,interval,pushes,seconds_from_launch,completion,completion_policy,"
     (second / "curves.csv").write_text(head + "reward_per_push\nmain,0,0.5,1,100,80,0.5,0.5,0.1\n")
     go = _eval_dir(
@@ -214,7 +218,7 @@ def test_report_variants_and_table3(tmp_path, repro):
     # The first directory's main run stays the main run (its 123,456 pushes in Table IV).
     assert row("| test1 | main |")[2] == "123,456"
     v = row("| main (packs) |")
-    assert v[1:3] == ["1", "packs 0.5, drop squares from 0.24 m"]
+    assert v[1:3] == ["1", "packs 0.5"]
     assert v[4:7] == ["999", "actor", "0.500 (n/a)"] and v[9] == "0.250 / 0.700 / 0.650"
     # Table III: depth from depth_seed1 (not the gamma-0.5 run's 0.900), pushes and push limits.
     d = row("| depth | 1 |")
@@ -231,7 +235,8 @@ def test_report_variants_and_table3(tmp_path, repro):
 def test_report_seed_groups_and_critic_scored_rows(tmp_path, repro):
     """Seed runs kept with their critics and a later directory's seed runs ("depth_seed1
     (ctlB)", ...) are one group row per policy, mean +- std over the seeds, with a critic-scored
-    row from `eval_select`; a later directory's runs stay out of Table III."""
+    row from `eval_select`; a later directory's runs stay out of Table III. The directories are
+    of the format before the config tree (flat flags, a retired one among them)."""
     first = _results(tmp_path)
     data = json.loads((first / "results.json").read_text())
     base = data["runs"]["main"]
@@ -264,8 +269,8 @@ def test_report_seed_groups_and_critic_scored_rows(tmp_path, repro):
     a = rows("| depth | 2 | packs")
     assert [r[5] for r in a] == ["actor", "critic-scored, 64 candidates"]
     assert a[0][2] == (
-        "packs 0.5, drop squares from 0.24 m, lost-block push reward -1, 80-step decisions "
-        "(settle 2), action octaves 4, 64 candidates"
+        "packs 0.5, lost-block push reward -1, 80-step decisions (settle 2), 64 candidates, "
+        "retired: td3.action_octaves 4"
     )
     # Test 1's failure counts, summed over the seeds (12 of 30 pushes on a block each).
     assert a[0][10] == "0 / 24 of 60"
@@ -273,9 +278,7 @@ def test_report_seed_groups_and_critic_scored_rows(tmp_path, repro):
     assert a[1][7] == "0.900 +- 0.141 (n=2) / 0.900 +- 0.000 (n=2)"
     # The control trained without candidates (no eval_select): an actor row alone.
     b = rows("| depth (ctlB) |")
-    assert [(r[1], r[2], r[4], r[5]) for r in b] == [
-        ("2", "packs 0, drop squares from 0.24 m", "900", "actor")
-    ]
+    assert [(r[1], r[2], r[4], r[5]) for r in b] == [("2", "packs 0", "900", "actor")]
     # Table III's depth rows are optA's two runs, not the four depth runs of optA and ctlB:
     # the actor's and the critic-scored policy's (no random-clutter metrics in `sel`); rgb
     # evaluated by its actor alone keeps one plain row.
@@ -288,9 +291,9 @@ def test_report_seed_groups_and_critic_scored_rows(tmp_path, repro):
 
 
 def test_report_main_run_critic_scored_rows(tmp_path, repro):
-    """A main run trained with candidates and evaluated both ways has an actor row and a
-    critic-scored row per scenario in its table and in Table IV; the gamma runs (actor only)
-    keep one row."""
+    """A main run evaluated by its actor and by a critic-scored chooser has an actor row and a
+    critic-scored row (named by the chooser it was evaluated with) per scenario in its table and
+    in Table IV; the gamma runs (actor only) keep one row."""
     d = _results(tmp_path)
     data = json.loads((d / "results.json").read_text())
     main = data["runs"]["main"]
@@ -299,11 +302,12 @@ def test_report_main_run_critic_scored_rows(tmp_path, repro):
         "test1": _metrics(0.95, 0.98, 0.6, 0.6, 20),
         "test2": _metrics(1.0, 0.97, 0.62, 0.6, 20),
     }
-    (d / "results.json").write_text(json.dumps({**data, "args": {"candidates": 64}}))
+    chooser = to_dict(ChooserConfig(select=64, symmetries="d4"))
+    (d / "results.json").write_text(json.dumps({**data, "chooser": chooser}))
     md = tmp_path / "RESULTS.md"
     assert repro.write_report([str(d)], md) == 0
     lines = md.read_text().splitlines()
-    actor, scored = "(actor)", "(critic-scored, 64 candidates)"
+    actor, scored = "(actor)", "(critic-scored, 64 candidates and d4-turned pushes)"
     assert _row(lines, f"| test1 {actor} | 20 |")[2] == "0.950"  # the actor's eval
     assert _row(lines, f"| test2 {scored} | 20 |")[2:5] == ["1.000", "0.970", "0.620"]
     assert _row(lines, f"| random {scored} | 50 |")[2] == "1.000"
@@ -368,13 +372,16 @@ def test_report_says_when_the_crossing_was_not_measured(tmp_path, repro):
     [
         (["--parts", "main,tables"], "--parts"),
         (["--seconds", "0"], "--seconds"),
-        (["--train-pack-fraction", "2"], "pack_fraction"),
-        (["--train-lost-push-reward", "1.5"], "lost_push_reward"),
-        (["--train-drop-region-min", "0.5"], "drop_region_min"),
-        (["--decision-steps", "0"], "decision_steps"),
-        (["--settle-decisions", "0"], "settle_decisions"),
-        (["--push-zone", "1.5"], "push_zone"),
+        (["--worlds", "many"], "--worlds"),
+        (["--env.pack-fraction", "2"], "--pack-fraction"),
+        (["--lost-push-reward", "1.5"], "--lost-push-reward"),
+        (["--decision-steps", "0"], "--decision-steps"),
+        (["--settle-decisions", "0"], "--settle-decisions"),
+        (["--push-zone", "1.5"], "--push-zone"),
+        (["--td3.critic-patch", "8"], "--critic-patch"),
+        (["--td3.batch-size", "128", "--td3.buffer-size", "256"], "--td3.buffer-size"),
         (["--inputs", "rgb,lidar"], "--inputs"),
+        (["--td3.gamma", "0.9"], "--td3.gamma"),  # the parts set it
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, repro, capsys, args, why):
@@ -384,15 +391,35 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, repro, capsys, args, why
     assert len(err) == 1 and why in err[0] and not out.exists()
 
 
-def test_preset_names_training_fields_as_this_script_does(repro):
-    """--preset recommended sets bench/reproduce.py's own flags (training's env fields under
-    their train_ names), and a flag beside it wins."""
-    args, _ = repro.parse(["--preset", "recommended", "--candidates", "32"])
-    assert (args.train_pack_fraction, args.train_strand_push_reward) == (0.5, 0.0)
-    assert (args.decision_steps, args.settle_decisions, args.push_edge_guard) == (80, 2, True)
-    assert (args.push_zone, args.critic_patch, args.augment) == (1.0, 40, "d4")
-    assert args.candidates == 32
-    assert repro.parse([])[0].train_pack_fraction == 0.0
+def test_config_is_the_tree_under_preset_and_flags(repro):
+    """The config every run trains with: this script's run sizes (BASE), then --preset, then
+    the tree flags given; the patch critics' zone follows the env's push zone; --quick adds its
+    tiny sizes under the flags."""
+    args, cfg = repro.parse(["--preset", "recommended", "--candidates", "32"])
+    env, td3 = cfg.env, cfg.td3
+    assert (env.pack_fraction, env.strand_push_reward) == (0.5, 0.0)
+    assert (env.decision_steps, env.settle_decisions, env.push_edge_guard) == (80, 2, True)
+    assert (env.push_zone, td3.critic_patch, td3.augment) == (1.0, 40, "d4")
+    assert (td3.candidates, cfg.chooser.select, td3.critic_patch_zone) == (32, 64, 1.0)
+    assert (td3.updates_per_step, td3.warmup_pushes, td3.buffer_size) == (0.5, 2048, 200_000)
+    args, cfg = repro.parse([])  # the paper's method by default
+    assert cfg.env == EnvConfig() and cfg.chooser == ChooserConfig()
+    assert (cfg.td3.candidates, cfg.td3.steps_per_interval, args.worlds) == (0, 4, 1024)
+    args, cfg = repro.parse(["--quick", "--td3.hidden", "8"])
+    assert (args.worlds, args.seeds, cfg.td3.trunk_channels, cfg.td3.hidden) == (2, 1, (8, 16), 8)
+
+
+def test_eval_only_chooser_is_the_saved_one_under_its_flags(repro):
+    """--eval-only evaluates by the chooser saved with the runs (for results written before the
+    config tree: the candidates they trained with), with the chooser flags given applied."""
+    new = {"config": to_dict(Config(chooser=ChooserConfig(select=64)))}
+    assert repro._eval_only_chooser(new, ["--eval-only"]) == ChooserConfig(select=64)
+    got = repro._eval_only_chooser(new, ["--eval-only", "--symmetries", "d4", "--candidates", "8"])
+    assert got == ChooserConfig(select=64, symmetries="d4")
+    old = {"args": {"candidates": 32}}
+    assert repro._eval_only_chooser(old, ["--eval-only"]) == ChooserConfig(select=32)
+    with pytest.raises(ValueError, match="--select"):
+        repro._eval_only_chooser(old, ["--eval-only", "--select", "-1"])
 
 
 def test_eval_flags_name_what_changes_the_episodes(repro):
@@ -410,23 +437,83 @@ def test_eval_flags_name_what_changes_the_episodes(repro):
 
 
 def test_actor_metrics_are_saved_before_the_critic_scored_pass(tmp_path, repro, monkeypatch):
-    """evaluate_saved writes the actor's metrics before the critic-scored evaluation of runs
-    trained with candidates, so a failure there (out of memory on a shared card) keeps them."""
-    shipped = pathlib.Path(repro.ROOT) / "mjx_clutter" / "policies" / "depth_p40_zone1_h100"
+    """evaluate_saved writes the actor's metrics before the critic-scored evaluation by the
+    chooser, so a failure there (out of memory on a shared card) keeps them; as strict JSON
+    (a NaN metric, no grasp to count, is null), which the report reads as a blank cell."""
+    shipped = pathlib.Path(repro.ROOT) / "mjx_clutter" / "policies" / "recommended"
     out = tmp_path / "run"
     shutil.copytree(shipped, out / "policies" / "main")
     results = {"runs": {"main": {"input": "depth"}}}
     calls = []
 
-    def fake_runs(env, cfg, actor_r, args, record, critic_r=None):
-        calls.append(critic_r is not None)
+    def fake_runs(env, cfg, actor_r, args, record, critic_r=None, chooser=None):
+        calls.append(None if critic_r is None else chooser)
         if critic_r is not None:
             raise RuntimeError("RESOURCE_EXHAUSTED")
-        return [{"random": _metrics(0.9, 1.0, 0.1, 0.5, 50)}], None, 1.0
+        return [{"random": _metrics(0.9, math.nan, 0.1, 0.5, 50)}], None, 1.0
 
     monkeypatch.setattr(repro, "evaluate_runs", fake_runs)
+    monkeypatch.setattr(repro, "eval_env", lambda policy_dir: None)  # fake_runs needs none
+    chooser = ChooserConfig(select=64)
     with pytest.raises(RuntimeError):
-        repro.evaluate_saved(out, results, repro.Args())
-    assert calls == [False, True]
-    saved = json.loads((out / "results.json").read_text())["runs"]["main"]
+        repro.evaluate_saved(out, results, repro.Args(), chooser)
+    assert calls == [None, chooser]
+    text = (out / "results.json").read_text()
+    saved = json.loads(text)["runs"]["main"]
     assert saved["eval"]["random"]["completion"] == 0.9 and "eval_select" not in saved
+    assert saved["eval"]["random"]["grasp_rate"] is None and "NaN" not in text
+    assert repro._cells(saved["eval"]["random"]).split(" | ")[1] == "-"
+
+
+def test_training_curve_and_target_use_the_running_completion(repro, monkeypatch):
+    """train_runs' curve and time to target come from `metrics.RunningCompletion` over whole
+    intervals of random-drop episodes (pack episodes left out); the target counts once the
+    window spans --window episodes begun after the warm-up. Faked program: no JAX work."""
+    from typing import NamedTuple
+
+    import numpy as np
+
+    from mjx_clutter import env as env_lib
+    from mjx_clutter import td3
+
+    class TS(NamedTuple):
+        actor_params: dict
+        critic_params: dict
+        critic_batch_stats: dict
+        pushes: np.ndarray
+        critic_steps: np.ndarray
+
+    class Carry(NamedTuple):
+        train_state: TS
+        k: int
+
+    # Per interval: episodes begun after the warm-up that ended and were cleared, and of them
+    # those that began with a pack.
+    policy = [(0, 0, 0, 0), (3, 3, 0, 0), (3, 1, 1, 0), (5, 5, 1, 1)]
+
+    def interval(c):
+        ended, cleared, packed, packed_cleared = policy[c.k]
+        ts = c.train_state._replace(pushes=np.asarray(10 * (c.k + 1)))
+        m = {"episodes": 4, "episode/cleared": 2, "policy_episodes": ended,
+             "policy_episode/cleared": cleared, "policy_episode/packed": packed,
+             "policy_episode/packed_cleared": packed_cleared, "total_pushes": 10 * (c.k + 1),
+             "push_reward_mean": 0.5, "critic_loss": 0.1, "q_mean": 0.2, "updates": 3}  # fmt: skip
+        return Carry(ts, c.k + 1), m
+
+    def make_train(benv, cfg):
+        z = {"w": np.zeros(2)}
+        return (lambda key: Carry(TS(z, z, z, np.asarray(0), np.asarray(0)), 0)), interval
+
+    monkeypatch.setattr(td3, "make_train", make_train)
+    monkeypatch.setattr(env_lib, "ClutterEnv", lambda cfg: None)
+    monkeypatch.setattr(env_lib, "BatchedEnv", lambda env, n: None)
+    args, cfg = repro.parse(["--window", "4", "--target", "0.9"])
+    curves = []
+    *_, summary, _ = repro.train_runs(
+        "main", cfg.env, cfg.td3, [None], [0.5], 1e9, 40, args, curves
+    )
+    got = [c["completion_policy"] for c in curves]
+    # 3/3 spans 3 < 4 episodes; then (3, 3) + (2, 1) = 4/5; then (4, 4) alone spans 4: 1.0.
+    assert math.isnan(got[0]) and got[1:] == [1.0, 0.8, 1.0]
+    assert [c["completion"] for c in curves] == [0.5] * 4  # 2 of 4 every interval
+    assert summary[0]["crossed_target_pushes"] == 40 and summary[0]["pushes"] == 40
