@@ -506,6 +506,7 @@ def main(argv=None) -> int:
                 # The critics too (about twice the actor's size), so that any run's policy can
                 # be evaluated critic-scored (`Policy.select`), whatever this run's chooser.
                 critic_vars=jax.tree.map(lambda x, r=r: x[r], critic),
+                chooser=cfg.chooser,
             )
         save()
 
@@ -662,9 +663,10 @@ def _load(dirs: list[str]) -> tuple[dict, list[dict], dict, list[dict], list[dic
         elif (d / "metrics.json").exists():
             m = json.loads((d / "metrics.json").read_text())
             cfg = json.loads((d / "config.json").read_text())
+            args = eval_args(cfg)
             # eval.py writes Table I grasp trials and episode runs (baseline policies) alike.
-            dest = table1 if cfg["args"].get("grasp_trials") else baselines
-            dest.append({"metrics": m, "args": cfg["args"], "env": cfg.get("env", {})})
+            dest = table1 if args.get("grasp_trials") else baselines
+            dest.append({"metrics": m, "args": args, "env": cfg.get("env", {})})
         else:
             raise FileNotFoundError(f"{d}: neither results.json nor metrics.json")
     return runs, curves, meta, table1, baselines
@@ -790,6 +792,24 @@ def _test1_failures(evals: list[dict]) -> str:
     else:
         on = "-"
     return f"{lost} / {on}"
+
+
+def eval_args(cfg: dict) -> dict:
+    """An eval.py folder's config.json as the flat run arguments the tables read: eval.py's
+    own (its run arguments, the config flags it was given by dotted path, the chooser and grasp
+    mode that ran), or an older eval.py's flat `args` as they are."""
+    if "flags" not in cfg:
+        return cfg["args"]
+    a = dict(cfg["args"])
+    a["grasp_trials"] = a.get("grasp_trials") or None
+    a["policy"] = a.get("policy") or ("checkpoint" if a.get("checkpoint") else None)
+    a["grasp_mode"] = cfg["env"]["grasp"]["mode"]
+    if a["policy"] == "checkpoint":
+        a.update(select=cfg["chooser"]["select"], symmetries=cfg["chooser"]["symmetries"])
+    for path, v in cfg["flags"].items():
+        if path.startswith("env.") and path.count(".") == 1:
+            a[path[4:]] = v
+    return a
 
 
 def _eval_flags(args: dict) -> str:
