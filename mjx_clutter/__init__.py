@@ -1,6 +1,10 @@
 """mjx_clutter: clutter clearing with TD3 pushes and rule-based grasps in JAX and MuJoCo MJX."""
 
+import contextlib as _contextlib
+import importlib.machinery as _machinery
+import io as _io
 import os as _os
+import sys as _sys
 
 __version__ = "0.1.0"
 
@@ -11,6 +15,62 @@ __version__ = "0.1.0"
 _FLAG = "xla_cpu_enable_concurrency_optimized_scheduler"
 if _FLAG not in _os.environ.get("XLA_FLAGS", ""):
     _os.environ["XLA_FLAGS"] = f"{_os.environ.get('XLA_FLAGS', '')} --{_FLAG}=false".strip()
+
+# mujoco.mjx.warp prints (on stdout, not through logging) two lines when the optional warp-lang
+# package is absent, which MJX on CPU and CUDA does not need: they came before the one-line error
+# a script promises. Only those two exact lines are dropped, and only from that module's import,
+# so a warp that is installed but broken is still reported, as is any other output. The filter is
+# a finder on sys.meta_path (pure Python: nothing of mujoco is imported here), so it acts when
+# mujoco.mjx is imported after this package, as every import of an mjx_clutter module does.
+WARP_ABSENT_LINES = frozenset(
+    f"Failed to import {name}: No module named 'warp'" for name in ("warp", "mujoco_warp")
+)
+
+
+def drop_warp_absent_lines(text: str) -> str:
+    """`text` without the lines of WARP_ABSENT_LINES (the rest, line ends included, as it was)."""
+    keep = [ln for ln in text.splitlines(True) if ln.rstrip("\r\n") not in WARP_ABSENT_LINES]
+    return "".join(keep)
+
+
+class _QuietWarpLoader:
+    """The loader of mujoco.mjx.warp, run with its printed output filtered."""
+
+    def __init__(self, loader):
+        self._loader = loader
+
+    def __getattr__(self, name):
+        return getattr(self._loader, name)
+
+    def create_module(self, spec):
+        return self._loader.create_module(spec)
+
+    def exec_module(self, module):
+        buf = _io.StringIO()
+        try:
+            with _contextlib.redirect_stdout(buf):
+                self._loader.exec_module(module)
+        finally:
+            _sys.stdout.write(drop_warp_absent_lines(buf.getvalue()))
+
+
+class _QuietWarpFinder:
+    """Finds mujoco.mjx.warp as the path finder does, with a `_QuietWarpLoader`."""
+
+    NAME = "mujoco.mjx.warp"
+
+    @classmethod
+    def find_spec(cls, fullname, path=None, target=None):
+        if fullname != cls.NAME:
+            return None
+        spec = _machinery.PathFinder.find_spec(fullname, path, target)
+        if spec is not None and spec.loader is not None:
+            spec.loader = _QuietWarpLoader(spec.loader)
+        return spec
+
+
+if not any(isinstance(f, type) and f.__name__ == "_QuietWarpFinder" for f in _sys.meta_path):
+    _sys.meta_path.insert(0, _QuietWarpFinder)
 
 COMPILE_CACHE_HELP = (
     "Directory of JAX's persistent compilation cache: a later run of the same program loads "

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
 import pathlib
 
 import jax
@@ -227,12 +228,43 @@ def _overlap(a: np.ndarray, b: np.ndarray, tol: float = 1e-4) -> bool:
     return True
 
 
+def _shown(v) -> str:
+    """`v` as JSON writes it (true, "0.1", null), for messages; repr where JSON cannot."""
+    try:
+        return json.dumps(v, allow_nan=True)
+    except (TypeError, ValueError):
+        return repr(v)
+
+
+def _coordinate(o: dict, k: int, key: str, unit: str, default=None) -> float:
+    """objects[k][key] as a finite float; ValueError naming the object and the key.
+
+    Only real numbers are taken: a JSON true/false (Python bool, a subclass of int) or a
+    string such as "0.1" is an error rather than the 1.0 or 0.1 that float() would make of it.
+    """
+    if key not in o:
+        if default is not None:
+            return default
+        raise ValueError(f"objects[{k}].{key}: missing (a number, {unit})")
+    v = o[key]
+    if isinstance(v, bool | np.bool_) or not isinstance(v, numbers.Real):
+        raise ValueError(f"objects[{k}].{key}: must be a number ({unit}), got {_shown(v)}")
+    try:
+        f = float(v)
+    except OverflowError:  # an integer beyond float's range
+        f = math.inf
+    if not math.isfinite(f):
+        raise ValueError(f"objects[{k}].{key}: must be finite ({unit}), got {_shown(v)}")
+    return f
+
+
 def validate_arrangement(objects: list, cfg: SceneConfig) -> list[dict]:
     """Check an arrangement and return it normalised; raise ValueError naming the problem.
 
     Each object needs "size" ("cube" | "long"), "x", "y" (m, table-centred) and "yaw" (rad,
-    default 0). Objects must lie wholly on the table, must not overlap, and must fit the scene's
-    block slots (at most `n_blocks - n_long` cubes and `n_long` long blocks).
+    default 0), each a finite real number (not a bool, not a string); other keys are ignored.
+    Objects must lie wholly on the table, must not overlap, and must fit the scene's block slots
+    (at most `n_blocks - n_long` cubes and `n_long` long blocks).
     """
     if not isinstance(objects, list) or not objects:
         raise ValueError("objects: must be a non-empty list")
@@ -241,15 +273,12 @@ def validate_arrangement(objects: list, cfg: SceneConfig) -> list[dict]:
         if not isinstance(o, dict):
             raise ValueError(f"objects[{k}]: must be an object with size, x, y, yaw")
         size = o.get("size")
-        if size not in BLOCK_KINDS:
-            raise ValueError(f"objects[{k}].size: must be one of {BLOCK_KINDS}, got {size!r}")
-        try:
-            norm = {"size": size, "x": float(o["x"]), "y": float(o["y"])}
-            norm["yaw"] = float(o.get("yaw", 0.0))
-        except (KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"objects[{k}]: x, y must be numbers (m), yaw a number (rad)") from e
-        if not all(math.isfinite(norm[f]) for f in ("x", "y", "yaw")):
-            raise ValueError(f"objects[{k}]: x, y, yaw must be finite")
+        if not isinstance(size, str) or size not in BLOCK_KINDS:
+            raise ValueError(f"objects[{k}].size: must be one of {BLOCK_KINDS}, got {_shown(size)}")
+        norm = {"size": size}
+        norm["x"] = _coordinate(o, k, "x", "m")
+        norm["y"] = _coordinate(o, k, "y", "m")
+        norm["yaw"] = _coordinate(o, k, "yaw", "rad", default=0.0)
         half = cfg.table_size / 2
         if np.abs(_corners(norm, cfg)).max() > half + 1e-9:
             raise ValueError(f"objects[{k}]: off the table (|x|, |y| of a corner > {half} m)")
@@ -269,16 +298,22 @@ def validate_arrangement(objects: list, cfg: SceneConfig) -> list[dict]:
 
 
 def load_arrangement(path: str | pathlib.Path, cfg: SceneConfig) -> list[dict]:
-    """Read and validate an arrangement JSON file `{"objects": [...]}`; ValueError if bad."""
+    """Read and validate an arrangement JSON file `{"objects": [...]}`; ValueError if bad.
+
+    Every message starts "arrangement PATH: " and names the object (objects[K]) and the key.
+    """
     try:
         data = json.loads(pathlib.Path(path).read_text())
     except FileNotFoundError as e:
         raise ValueError(f"arrangement {path}: no such file") from e
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"arrangement {path}: not valid JSON ({e})") from e
     if not isinstance(data, dict) or "objects" not in data:
         raise ValueError(f'arrangement {path}: needs a top-level {{"objects": [...]}}')
-    return validate_arrangement(data["objects"], cfg)
+    try:
+        return validate_arrangement(data["objects"], cfg)
+    except ValueError as e:
+        raise ValueError(f"arrangement {path}: {e}") from e
 
 
 def _row(kind: str, n: int, x0: float, y: float, yaw: float, cfg: SceneConfig) -> list[dict]:
