@@ -6,9 +6,11 @@ import os
 import re
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
+from packaging.requirements import Requirement
 
 import mjx_clutter
 from mjx_clutter import scene
@@ -20,27 +22,38 @@ ROOT = Path(__file__).resolve().parent.parent
 # 1. The "Failed to import warp" lines of mujoco.mjx.
 
 IMPORT_CODE = """
-import sys
+import importlib, pkgutil, sys
 import mjx_clutter
 heavy = sorted({m.split(".")[0] for m in sys.modules} & {"jax", "mujoco", "numpy", "cv2"})
 print("HEAVY", heavy, file=sys.stderr)
 import mujoco.mjx
+for m in pkgutil.walk_packages(mjx_clutter.__path__, "mjx_clutter."):
+    importlib.import_module(m.name)
+print("MATPLOTLIB", "matplotlib" in sys.modules, file=sys.stderr)
 print("DONE")
 """
 
 
-def test_importing_mjx_prints_no_warp_lines():
-    """`import mjx_clutter` then `import mujoco.mjx`, warp-lang absent: neither stream holds a
-    "Failed to import" line, and the package's import itself imports no jax, mujoco, numpy or
-    OpenCV (the filter is pure Python)."""
+@pytest.fixture(scope="module")
+def imported():
+    """stdout and stderr of a child process that imports mjx_clutter, then mujoco.mjx, then
+    every module of the package."""
     env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}
     out = subprocess.run(
         [sys.executable, "-c", IMPORT_CODE], capture_output=True, text=True, cwd=ROOT, env=env
     )
     assert out.returncode == 0, out.stderr
-    assert "Failed to import" not in out.stdout + out.stderr, out.stdout + out.stderr
-    assert out.stdout.splitlines() == ["DONE"]
-    assert "HEAVY []" in out.stderr.splitlines()
+    return out
+
+
+def test_importing_mjx_prints_no_warp_lines(imported):
+    """`import mjx_clutter` then `import mujoco.mjx`, warp-lang absent: neither stream holds a
+    "Failed to import" line, and the package's import itself imports no jax, mujoco, numpy or
+    OpenCV (the filter is pure Python)."""
+    both = imported.stdout + imported.stderr
+    assert "Failed to import" not in both, both
+    assert imported.stdout.splitlines() == ["DONE"]
+    assert "HEAVY []" in imported.stderr.splitlines()
 
 
 def test_warp_filter_drops_only_the_warp_absent_lines(tmp_path, monkeypatch, capsys):
@@ -127,3 +140,61 @@ def test_arrangement_still_takes_what_it_took(tmp_path):
     off = _write(tmp_path, '{"objects": [{"size": "cube", "x": 0.5, "y": 0}]}')
     with pytest.raises(ValueError, match=re.escape(f"arrangement {off}: objects[0]: off the")):
         scene.load_arrangement(off, SceneConfig())
+
+
+# ---------------------------------------------------------------------------------------------
+# 5. Dependencies: matplotlib only for bench/, pinned versions.
+
+PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+KEY_PACKAGES = (
+    "jax jaxlib mujoco mujoco-mjx brax flax optax orbax-checkpoint numpy "
+    "opencv-python-headless tensorboardX tqdm"
+).split()
+
+
+def _norm(name: str) -> str:
+    return name.lower().replace("_", "-")
+
+
+def _constraints() -> dict[str, str]:
+    pins = {}
+    for line in (ROOT / "constraints.txt").read_text().splitlines():
+        line = line.split("#")[0].strip()
+        if line:
+            name, sep, version = line.partition("==")
+            assert sep and version and " " not in line, f"not an exact pin: {line!r}"
+            assert _norm(name) not in pins, f"pinned twice: {name}"
+            pins[_norm(name)] = version
+    return pins
+
+
+def test_matplotlib_is_bench_only(imported):
+    """matplotlib is no core dependency but the bench extra's (which the test extra takes, as
+    the tests draw bench/'s plots), and importing every module of the package leaves it out."""
+    core = {_norm(Requirement(r).name) for r in PYPROJECT["dependencies"]}
+    assert "matplotlib" not in core
+    extras = PYPROJECT["optional-dependencies"]
+    assert [Requirement(r).name for r in extras["bench"]] == ["matplotlib"]
+    assert "mjx_clutter[bench]" in extras["test"]
+    assert {"tensorboardx", "tqdm", "brax", "opencv-python-headless"} <= core  # train.py, eval.py
+    assert "MATPLOTLIB False" in imported.stderr.splitlines()
+
+
+def test_versions_are_pinned():
+    """mujoco and mujoco-mjx at 4.2.x, brax 0.14.x with jax 0.10.x; constraints.txt pins every
+    key package exactly, at a version inside pyproject's range."""
+    reqs = {_norm(Requirement(r).name): Requirement(r) for r in PYPROJECT["dependencies"]}
+    for name in ("mujoco", "mujoco-mjx"):
+        spec = reqs[name].specifier
+        assert "4.2.0" in spec and "4.2.7" in spec and "4.3.0" not in spec and "3.3" not in spec
+    assert "0.14.2" in reqs["brax"].specifier and "0.15.0" not in reqs["brax"].specifier
+    assert "0.10.2" in reqs["jax"].specifier and "0.9.2" not in reqs["jax"].specifier
+    pins = _constraints()
+    assert {_norm(k) for k in KEY_PACKAGES} <= set(pins)
+    for name, req in reqs.items():
+        assert name in pins, f"{name} is not in constraints.txt"
+        assert pins[name] in req.specifier, f"{name}=={pins[name]} outside {req.specifier}"
+    for extra in PYPROJECT["optional-dependencies"].values():
+        for r in map(Requirement, extra):
+            if _norm(r.name) in pins:
+                assert pins[_norm(r.name)] in r.specifier, r
