@@ -221,42 +221,89 @@ def report(fails: list[dict]) -> str:
     return "\n".join(L) + "\n"
 
 
+START_COLOUR = (200, 200, 200)
+"""BGR of the outlines of the first episode's starting blocks in `picture`."""
+LOST_COLOUR = (60, 60, 230)
+"""BGR of the lost blocks' crosses and the pushes that lost them."""
+LEFT_COLOUR = (40, 160, 240)
+"""BGR of the dots of the blocks left at a push or decision limit."""
+
+
 def picture(fails: list[dict], env_cfg: EnvConfig, px: int = 360):
-    """Top view (BGR uint8 [px, px, 3]) over all episodes: the first episode's starting blocks
-    (outlined), each lost block's
-    position before the push that lost it (red cross) with that push (red arrow, start and
-    stroke), and the blocks left at a limit (orange dots). The push zone is outlined."""
+    """failures.png: a top view of the table over all episodes (BGR uint8 [H, px, 3]).
+
+    Under a title, the table with axes in cm, its edge and the push zone labelled: the first
+    episode's starting blocks (grey outlines), each lost block's position before the push that
+    lost it (red cross) with that push (red arrow, from its start, its stroke long), and the
+    blocks left at a push or decision limit (orange dots); below, a legend of these marks and
+    the outcome counts.
+    """
     import cv2
 
     from mjx_clutter import viz
 
-    size = env_cfg.scene.table_size
-    to_px = lambda x, y: (int(round((x / size + 0.5) * px)), int(round((0.5 - y / size) * px)))  # noqa: E731
-    img = viz.arrangement_picture([], env_cfg, px)
+    def _arrow(img, p, q, colour):
+        cv2.arrowedLine(img, p, q, colour, 1, cv2.LINE_AA, tipLength=0.15)
+
+    view = viz.TableView(env_cfg, px)
+    img, to_px = view.img, view.to_px
     if fails:
         for b in fails[0]["start"]:
             poly = np.array([to_px(*c) for c in scene._corners(b, env_cfg.scene)], np.int32)
-            cv2.polylines(img, [poly], True, (200, 200, 200), 1, cv2.LINE_AA)
+            cv2.polylines(img, [poly], True, START_COLOUR, 1, cv2.LINE_AA)
+    n_left = n_lost = 0
     for f in fails:
         for b in f["left"] if f["outcome"] in ("push limit", "decision limit") else []:
-            cv2.circle(img, to_px(b["x"], b["y"]), 4, (40, 160, 240), -1, cv2.LINE_AA)
+            cv2.circle(img, to_px(b["x"], b["y"]), 4, LEFT_COLOUR, -1, cv2.LINE_AA)
+            n_left += 1
         for b in f["lost"]:
             if b["by"] != "push":
                 continue
             x0, y0 = b["push_start"]
             th = b["push_theta"]
             d = b["push_stroke"]
-            cv2.arrowedLine(
-                img,
-                to_px(x0, y0),
-                to_px(x0 + d * math.cos(th), y0 + d * math.sin(th)),
-                (60, 60, 230),
-                1,
-                cv2.LINE_AA,
-                tipLength=0.15,
-            )
+            end = to_px(x0 + d * math.cos(th), y0 + d * math.sin(th))
+            _arrow(img, to_px(x0, y0), end, LOST_COLOUR)
             c = to_px(b["x"], b["y"])
-            cv2.drawMarker(img, c, (60, 60, 230), cv2.MARKER_TILTED_CROSS, 9, 2, cv2.LINE_AA)
+            cv2.drawMarker(img, c, LOST_COLOUR, cv2.MARKER_TILTED_CROSS, 9, 2, cv2.LINE_AA)
+            n_lost += 1
+    first = f" of episode {fails[0]['episode']}" if fails else ""
+    z = env_cfg.push_zone_half * 100
+
+    def outline(sw):
+        cv2.rectangle(sw, (9, 4), (25, 13), START_COLOUR, 1, cv2.LINE_AA)
+
+    def cross(sw):
+        cv2.drawMarker(sw, (17, 9), LOST_COLOUR, cv2.MARKER_TILTED_CROSS, 9, 2, cv2.LINE_AA)
+
+    def arrow(sw):
+        _arrow(sw, (3, 9), (31, 9), LOST_COLOUR)
+
+    def dot(sw):
+        cv2.circle(sw, (17, 9), 4, LEFT_COLOUR, -1, cv2.LINE_AA)
+
+    def zone(sw):
+        viz._dashed_rect(sw, (3, 3), (30, 14), (120, 120, 120), dash=4)
+
+    key = viz.legend(
+        [
+            (outline, f"blocks at the start{first}"),
+            (cross, f"lost block, where it was before the push that lost it ({n_lost})"),
+            (arrow, "that push: from its start, along its stroke"),
+            (dot, f"block left when a push or decision limit ended the episode ({n_left})"),
+            (zone, f"push zone: pushes start within {z:.0f} cm of the centre in x and y"),
+        ],
+        px,
+    )
     s = summary(fails)
-    caption = ", ".join(f"{k} {v}" for k, v in s["outcomes"].items())
-    return viz._caption(img, caption)
+    counts = ", ".join(f"{k} {v}" for k, v in s["outcomes"].items()) or "none"
+    n = len(fails)
+    return np.concatenate(
+        [
+            viz.title_bar(f"Failures over {n} episode{'s' * (n != 1)} (top view)", px),
+            img,
+            key,
+            viz.text_block(f"Outcomes: {counts}.", px),
+        ],
+        axis=0,
+    )
