@@ -76,18 +76,6 @@ def preprocess(obs: jnp.ndarray) -> jnp.ndarray:
     return obs
 
 
-def fourier_features(action: jnp.ndarray, octaves: int) -> jnp.ndarray:
-    """f32[..., A] -> f32[..., A (1 + 2 octaves)]: the action, then sin and cos of
-    2^k pi a for k = 0 .. octaves - 1 (so a feature of period 2 / 2^k action units), which lets
-    a Dense layer express a Q that changes over a short distance in the action (a push start
-    a centimetre off a block's edge against one on its top); octaves 0: the action alone."""
-    if octaves == 0:
-        return action
-    w = jnp.pi * 2.0 ** jnp.arange(octaves, dtype=jnp.float32)
-    x = (action[..., None] * w).reshape(action.shape[:-1] + (-1,))
-    return jnp.concatenate([action, jnp.sin(x), jnp.cos(x)], axis=-1)
-
-
 class _SquareConv(nn.Module):
     """`nn.Conv`'s fields and parameters for a VALID, square, strided convolution, shared by the
     modules that compute one otherwise, so each reads the others' checkpoints."""
@@ -196,33 +184,20 @@ class Trunk(nn.Module):
 
 
 class Actor(nn.Module):
-    """Deterministic policy: f32[B, H, W, C] -> f32[B, action_dim] in (-1, 1)
-    (`patch_conv`, `space_to_depth`: as `Trunk`'s; the same parameters).
-
-    `direction_head` (4-number pushes only): the last layer's (a1, a2) pass tanh as the paper's
-    do, and its other two numbers are a vector whose angle is the push direction, encoded into
-    the paper's (a3, a4) with |a3| = 1 (`primitives.direction_to_action`). The paper's tanh
-    head picks the side by a3's sign, which the policy gradient cannot move across 0; the angle
-    turns through all 360 degrees. The same parameters either way.
-    """
+    """Deterministic policy: f32[B, H, W, C] -> f32[B, action_dim] in (-1, 1), the tanh of a
+    Dense layer on the trunk (`patch_conv`, `space_to_depth`: as `Trunk`'s; the same
+    parameters)."""
 
     channels: Sequence[int] = (32, 64, 64)
     hidden: int = 256
     action_dim: int = 4
     patch_conv: bool = False
     space_to_depth: bool = False
-    direction_head: bool = False
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
         x = Trunk(self.channels, self.hidden, self.patch_conv, self.space_to_depth)(obs)
-        out = nn.Dense(self.action_dim)(x)
-        if not self.direction_head:
-            return jnp.tanh(out)
-        theta = jnp.arctan2(out[..., 3], out[..., 2])
-        return jnp.concatenate(
-            [jnp.tanh(out[..., :2]), prim.direction_to_action(theta, 1.0)], axis=-1
-        )
+        return jnp.tanh(nn.Dense(self.action_dim)(x))
 
 
 def _batch_norm(train: bool, momentum: float, axis_name: str | None) -> nn.BatchNorm:
@@ -246,8 +221,6 @@ class Critic(nn.Module):
     State features (trunk output) and action features (Dense(hidden) of the action) each pass
     BatchNorm before concatenation; `train` (static) selects batch statistics (True) or running
     averages (False); `axis_name` takes the batch statistics over that mesh axis too.
-    `direction_features`: the action enters as (a1, a2, cos theta, sin theta) of its push
-    direction (`primitives.direction_features`), so that Q is smooth across a3's side boundary.
     """
 
     channels: Sequence[int] = (32, 64, 64)
@@ -256,28 +229,22 @@ class Critic(nn.Module):
     train: bool = False
     head_layers: int = 2
     axis_name: str | None = None
-    octaves: int = 0
     patch_conv: bool = False
-    direction_features: bool = False
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
         train = self.train
         action = action.astype(jnp.float32)
-        if self.direction_features:
-            action = prim.direction_features(action)
         s = Trunk(self.channels, self.hidden, self.patch_conv)(obs)
         s = _batch_norm(train, self.bn_momentum, self.axis_name)(s)
-        a = nn.Dense(self.hidden)(fourier_features(action, self.octaves))
+        a = nn.Dense(self.hidden)(action)
         a = _batch_norm(train, self.bn_momentum, self.axis_name)(a)
         if a.ndim > s.ndim:  # N candidate actions per observation: one trunk pass for all N
             s = jnp.broadcast_to(s[:, None, :], a.shape[:-1] + s.shape[-1:])
         return _q_head(jnp.concatenate([s, a], axis=-1), self.hidden, self.head_layers)
 
 
-def push_patch(
-    x: jnp.ndarray, action: jnp.ndarray, size: int, zone: float, zone_channel: bool = False
-) -> jnp.ndarray:
+def push_patch(x: jnp.ndarray, action: jnp.ndarray, size: int, zone: float) -> jnp.ndarray:
     """The map around one push, in the push's own frame.
 
     The map is resampled (bilinear) on a `size` x `size` grid of its own pixel spacing, turned
@@ -286,18 +253,15 @@ def push_patch(
     patch lies behind the start and three quarters ahead (84 pixels over the 0.4 m table, size
     40: 4.8 cm behind, 14.3 cm ahead, 9.5 cm to each side). Points off the map read
     `PATCH_FILL`. A push at 0 degrees from a pixel centre gives a plain crop of the map.
-    `zone_channel` appends where the push zone lies: 1 at points inside it, 0 beyond (computed
-    exactly at each point, not interpolated), so that a patch shows where blocks would strand.
 
     Args:
       x: f32[H, W, C], H == W, the `preprocess`ed map (square pixels over the whole table).
       action: f32[4] in [-1, 1] (`primitives.action_to_push`).
       size: the patch side (pixels).
       zone: the push zone's side as a fraction of the table's (`EnvConfig.push_zone`).
-      zone_channel: append the push zone's mask as channel C.
 
     Returns:
-      f32[size, size, C] (C + 1 with `zone_channel`).
+      f32[size, size, C].
     """
     h, w, c = x.shape
     if h != w:
@@ -317,12 +281,7 @@ def push_patch(
     sample = lambda ch: jax.scipy.ndimage.map_coordinates(  # noqa: E731
         ch, [ii, jj], order=1, mode="constant", cval=PATCH_FILL
     )
-    chans = [sample(x[..., k]) for k in range(c)]
-    if zone_channel:
-        # The point's table coordinates in table sides, as the start's above.
-        tx, ty = (jj + 0.5) / w - 0.5, 0.5 - (ii + 0.5) / h
-        chans.append((jnp.maximum(jnp.abs(tx), jnp.abs(ty)) <= zone / 2).astype(jnp.float32))
-    return jnp.stack(chans, axis=-1)
+    return jnp.stack([sample(x[..., k]) for k in range(c)], axis=-1)
 
 
 class PatchCritic(nn.Module):
@@ -334,8 +293,7 @@ class PatchCritic(nn.Module):
     table and in any direction, which the paper's critic (the whole image, the action as four
     numbers) has to learn separately for each place and direction. The patch's trunk
     (`PATCH_KERNELS`, `PATCH_CHANNELS`), BatchNorm of its features (as `Critic`'s state
-    features), then `head_layers` Dense(hidden)-SeLU and Dense(1). `zone_channel`: the patch
-    also shows where the push zone ends (`push_patch`).
+    features), then `head_layers` Dense(hidden)-SeLU and Dense(1).
     """
 
     size: int = 40
@@ -347,12 +305,11 @@ class PatchCritic(nn.Module):
     head_layers: int = 2
     axis_name: str | None = None
     patch_conv: bool = False
-    zone_channel: bool = False
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
         x = preprocess(obs)
-        one = lambda o, a: push_patch(o, a, self.size, self.zone, self.zone_channel)  # noqa: E731
+        one = lambda o, a: push_patch(o, a, self.size, self.zone)  # noqa: E731
         if action.ndim == x.ndim - 1:  # N actions per observation
             one = jax.vmap(one, in_axes=(None, 0))
         p = jax.vmap(one)(x, action)
@@ -366,8 +323,8 @@ class PatchCritic(nn.Module):
 class TwinCritic(nn.Module):
     """Two independent critics "q1", "q2": (f32[B, H, W, C], f32[B, A]) -> f32[2, B] (Q1, Q2);
     with actions f32[B, N, A], f32[2, B, N]. `patch` > 0: each is a `PatchCritic` on a patch of
-    that side (`patch_zone`: the push zone's fraction of the table; `zone_channel`: the patch
-    shows it), else the paper's `Critic`.
+    that side (`patch_zone`: the push zone's fraction of the table), else the paper's
+    `Critic`.
 
     Two explicit submodules rather than `nn.vmap`: a vmapped convolution becomes a grouped
     convolution, which XLA on CPU ran 4.5x slower (46 vs 10 ms for a gradient, batch 64).
@@ -377,12 +334,9 @@ class TwinCritic(nn.Module):
     hidden: int = 256
     bn_momentum: float = 0.99
     axis_name: str | None = None
-    octaves: int = 0
     patch_conv: bool = False
-    direction_features: bool = False
     patch: int = 0
     patch_zone: float = 0.6
-    zone_channel: bool = False
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray, train: bool = False) -> jnp.ndarray:
@@ -391,15 +345,14 @@ class TwinCritic(nn.Module):
                 PatchCritic(
                     self.patch, self.patch_zone, hidden=self.hidden, bn_momentum=self.bn_momentum,
                     train=train, axis_name=self.axis_name, patch_conv=self.patch_conv,
-                    zone_channel=self.zone_channel, name=f"q{i + 1}",
+                    name=f"q{i + 1}",
                 )(obs, action)
                 for i in range(2)
             ])  # fmt: skip
         qs = [
             Critic(
                 self.channels, self.hidden, self.bn_momentum, train,
-                axis_name=self.axis_name, octaves=self.octaves, patch_conv=self.patch_conv,
-                direction_features=self.direction_features, name=f"q{i + 1}",
+                axis_name=self.axis_name, patch_conv=self.patch_conv, name=f"q{i + 1}",
             )(obs, action)
             for i in range(2)
         ]  # fmt: skip
@@ -427,15 +380,11 @@ def make_networks(
     if space_to_depth is None:
         space_to_depth = use_space_to_depth()
     channels = tuple(cfg.trunk_channels)
-    head = cfg.direction_head
-    if head and action_dim != 4:
-        raise ValueError(f"direction_head needs the 4-number push action, not {action_dim}")
     if cfg.critic_patch and action_dim != 4:
         raise ValueError(f"critic_patch needs the 4-number push action, not {action_dim}")
-    actor = Actor(channels, cfg.hidden, action_dim, patch_conv, space_to_depth, head)
+    actor = Actor(channels, cfg.hidden, action_dim, patch_conv, space_to_depth)
     critic = TwinCritic(
-        channels, cfg.hidden, cfg.bn_momentum, axis_name, cfg.action_octaves, patch_conv,
-        direction_features=head, patch=cfg.critic_patch, patch_zone=cfg.critic_patch_zone,
-        zone_channel=cfg.critic_zone_channel,
+        channels, cfg.hidden, cfg.bn_momentum, axis_name, patch_conv,
+        patch=cfg.critic_patch, patch_zone=cfg.critic_patch_zone,
     )  # fmt: skip
     return actor, critic

@@ -82,16 +82,6 @@ def direction_to_action(theta: jax.Array, a3_mag: jax.Array | float = 1.0) -> ja
     return jnp.stack([a3, jnp.clip(a4, -1.0, 1.0)], axis=-1)
 
 
-def direction_features(action: jax.Array) -> jax.Array:
-    """f32[..., 4] of actions f32[..., 4] in [-1, 1]: (a1, a2, cos theta, sin theta) of the push
-    direction theta (`action_direction`). Smooth across a3's side boundary, where the two
-    encodings (a3 > 0, a4 = 1) and (a3 < 0, a4 = -1) are the same push."""
-    theta = action_direction(action)
-    return jnp.concatenate(
-        [action[..., :2], jnp.cos(theta)[..., None], jnp.sin(theta)[..., None]], axis=-1
-    )
-
-
 def push_to_action(x: float, y: float, theta: float, cfg: EnvConfig) -> list[float]:
     """The action whose push starts at table point (x, y) (m) along theta (rad): the inverse of
     `action_to_push` (host-side, for hand-placed pushes). The right side (a3 = 0.5) takes theta
@@ -115,24 +105,20 @@ blocks closer than a pooled pixel count as touching, as a push would move them t
 def push_stroke(start: jax.Array, theta: jax.Array, height: jax.Array, cfg: EnvConfig) -> jax.Array:
     """Length (f32[], m) of the push stroke from table point `start` (f32[2], m) along `theta`
     (f32[], rad) over the height map (f32[H, W], m): `push_distance`, or with
-    `EnvConfig.push_edge_guard` less where what it pushes could leave the table (with
-    `EnvConfig.push_zone_guard`, pass a line just beyond the push zone's edge).
+    `EnvConfig.push_edge_guard` less where what it pushes could leave the table.
 
     The guard finds the objects the push can move: every object on its path ahead of the
     leading finger's face (a block's width wide, up to the table's edge) and every object
     touching one (connected regions of the map). None of them moves further than the finger
     travels after its first contact, so the stroke is cut where that travel would take one of
-    their pixels past the table's edge along theta (`EnvConfig.push_edge_margin` inside it; the
-    zone guard's line where it is nearer).
-    A path with no object keeps the full stroke.
+    their pixels past the table's edge along theta. A path with no object keeps the full
+    stroke.
     """
-    if not (cfg.push_edge_guard or cfg.push_zone_guard):  # static: the paper's full stroke
+    if not cfg.push_edge_guard:  # static: the paper's full stroke
         return jnp.float32(cfg.push_distance)
     sc = cfg.scene
-    # The line no moved pixel may pass, at this distance from the table's centre along x or y.
-    half = sc.table_size / 2 - cfg.push_edge_margin if cfg.push_edge_guard else float("inf")
-    if cfg.push_zone_guard:
-        half = min(half, cfg.push_zone_half + cfg.push_zone_margin)
+    # The line no moved pixel may pass: the table's edge, this far from its centre along x or y.
+    half = sc.table_size / 2
     k = GUARD_POOL if height.shape[0] % GUARD_POOL == 0 else 1
     res = height.shape[0] // k
     pooled = height.reshape(res, k, res, k).max(axis=(1, 3))
@@ -150,7 +136,7 @@ def push_stroke(start: jax.Array, theta: jax.Array, height: jax.Array, cfg: EnvC
     on_path = binary & (along + pix / 2 > face) & (jnp.abs(across) <= w + pix / 2)
     hit = jnp.zeros(res * res + 1, bool).at[labels.ravel()].max(on_path.ravel())
     moved = binary & hit[labels]
-    # Each moved pixel's distance to that line along u (its far side's, half a pixel on).
+    # Each moved pixel's distance to the edge along u (its far side's, half a pixel on).
     ahead = jnp.where(u >= 0, half - p, half + p) - pix / 2
     to_edge = jnp.min(jnp.where(jnp.abs(u) > 1e-6, ahead / jnp.maximum(jnp.abs(u), 1e-6), 1e9), -1)
     room = jnp.min(jnp.where(moved, to_edge, jnp.inf))

@@ -470,9 +470,9 @@ def random_drop(rng: jax.Array, lay: Layout, cfg: EnvConfig) -> tuple[jax.Array,
     """A random drop of k blocks, k uniform in [min_blocks, max_blocks] (jittable).
 
     Returns:
-      qpos f32[n_blocks, 7]: dropped blocks spread over a central square (side uniform in
-        [drop_region_min, drop_region], m) with random yaw, one above another (0.045 m apart) so
-        none starts interpenetrating; the others parked. They fall and settle under physics
+      qpos f32[n_blocks, 7]: dropped blocks spread over the central square of side
+        `drop_region` (m) with random yaw, one above another (0.045 m apart) so none starts
+        interpenetrating; the others parked. They fall and settle under physics
         afterwards.
       active bool[n_blocks]: which slots are in play.
     """
@@ -482,12 +482,7 @@ def random_drop(rng: jax.Array, lay: Layout, cfg: EnvConfig) -> tuple[jax.Array,
     order = jax.random.permutation(perm_rng, n)  # order[r] = slot dropped r-th
     rank = jnp.zeros(n, jnp.int32).at[order].set(jnp.arange(n))
     active = rank < k
-    # The square's side from its own stream (fold_in), so the default range of one side leaves
-    # every other draw, and the arrangements of a seed, as they were.
-    side = jax.random.uniform(
-        jax.random.fold_in(rng, 1), (), minval=cfg.drop_region_min, maxval=cfg.drop_region
-    )
-    xy = jax.random.uniform(xy_rng, (n, 2), minval=-0.5, maxval=0.5) * side
+    xy = jax.random.uniform(xy_rng, (n, 2), minval=-0.5, maxval=0.5) * cfg.drop_region
     yaw = jax.random.uniform(yaw_rng, (n,), minval=-jnp.pi, maxval=jnp.pi)
     z = cfg.drop_height + 0.045 * rank
     pose = jnp.concatenate([xy, z[:, None], yaw_quat(yaw)], axis=-1)

@@ -1,5 +1,5 @@
-"""The table's symmetries, for replay augmentation: rotate, mirror or move a push and its images
-together.
+"""The table's symmetries, for replay augmentation and the push chooser: turn or mirror a push
+and its images together.
 
 The square table, its centred push zone, the top-down orthographic camera and the blocks are
 unchanged by the 8 symmetries of a square (4 quarter turns about the table's centre, each with or
@@ -15,9 +15,6 @@ counter-clockwise (x, y) -> (-y, x). On an action (a1, a2, a3, a4) (`primitives.
 points do), the direction theta turns to pi - theta (mirror) and + k pi / 2, and is encoded back
 into a side (the sign of a3, |a3| kept) and a4. On an image f32[H, W, C] with rows along -y and
 columns along +x (`render`): the same map of pixel centres.
-
-Moving the clutter across the table (`shift`) is a symmetry up to the table's edge: whole-pixel
-moves of the images, the push start moved alike.
 """
 
 from __future__ import annotations
@@ -34,7 +31,7 @@ GROUPS = {
     "d4": tuple((k, m) for m in (False, True) for k in range(4)),
 }
 """The groups named in `config.SYMMETRY_GROUPS` (replay augmentation, `TD3Config.augment`;
-`eval.py --symmetries`) and their elements as (quarter turns, mirror):
+the push chooser, `ChooserConfig.symmetries`) and their elements as (quarter turns, mirror):
 none; the mirror x -> -x alone (which swaps the two sides of a3); all 8 symmetries of the
 square."""
 
@@ -134,46 +131,4 @@ def augment(batch, rng: jax.Array, group: str):
         obs=jax.vmap(image)(batch.obs, p),
         next_obs=jax.vmap(image)(batch.next_obs, p),
         action=jax.vmap(transform_action)(batch.action, ks[g], ms[g]),
-    )
-
-
-def shift(batch, rng: jax.Array, max_px: int, zone_px: float):
-    """A replay minibatch with each row moved across the table by its own whole-pixel shift.
-
-    Moving the clutter by (dx, dy) pixels and the push start with it gives the same push on
-    moved clutter (the table is uniform, the camera orthographic), so the same reward and end,
-    except where the push or a block nears the table's edge, which the image does not show.
-    A row's shift (dx columns along +x, dy rows along -y) is uniform in [-max_px, max_px]
-    each; a row whose moved start would leave the push zone stays where it is. The images'
-    uncovered strips read 0 (the bare table).
-
-    Args:
-      batch: `replay.Transition` with obs / next_obs f32[B, H, W, C] and action f32[B, 4]
-        (`primitives.action_to_push`).
-      rng: key of the draw.
-      max_px: largest shift (pixels) along each axis; 0 returns the batch as is.
-      zone_px: half the push zone's side in image pixels: one pixel moves the start by
-        1 / zone_px in action units (`push_zone * policy_res / 2`, 25.2 by default).
-    Returns:
-      The Transition with obs, next_obs and action moved alike; reward and done as they were.
-    """
-    if max_px == 0:
-        return batch
-    b, h, w, c = batch.obs.shape
-    d = jax.random.randint(rng, (b, 2), -max_px, max_px + 1)
-
-    # Image columns run along +x and rows along -y: dx columns right is +x, dy rows down is -y.
-    def moved_start(d):
-        return batch.action[:, :2] + jnp.stack([d[:, 0], -d[:, 1]], axis=1) / zone_px
-
-    d = jnp.where(jnp.any(jnp.abs(moved_start(d)) > 1.0, axis=1, keepdims=True), 0, d)
-
-    def image(o, dxy):
-        p = jnp.pad(o, ((max_px, max_px), (max_px, max_px), (0, 0)))
-        return jax.lax.dynamic_slice(p, (max_px - dxy[1], max_px - dxy[0], 0), (h, w, c))
-
-    return batch.replace(
-        obs=jax.vmap(image)(batch.obs, d),
-        next_obs=jax.vmap(image)(batch.next_obs, d),
-        action=batch.action.at[:, :2].set(moved_start(d).astype(batch.action.dtype)),
     )

@@ -116,57 +116,6 @@ def test_push_stroke_by_hand():
     assert -0.15 <= float(sch.values[3, 0]) <= -0.1415
 
 
-def test_push_zone_guard_stroke_by_hand():
-    """push_stroke with the zone guard, by hand: as the edge guard's, against the line
-    push_zone_half + push_zone_margin = 0.12 + 0.02 = 0.14 m from the centre in place of the
-    table's edge (0.2 m); with both guards on the nearer line counts, and a block already past
-    the line stops the push at first contact (less the finger face, none at all here)."""
-    zone = EnvConfig(push_zone_guard=True)
-    both = EnvConfig(push_edge_guard=True, push_zone_guard=True)
-    assert zone.push_zone_half + zone.push_zone_margin == pytest.approx(0.14)
-    cases = [  # blocks, start (m), theta, hand-computed stroke (m): edge guard, zone guard
-        # East cube at 0.08: far side 0.10; contact after 0.06 - 0.04 = 0.02.
-        ([_cube(0.08)], (0.04, 0.0), 0.0, 0.1, 0.14 - 0.10 + 0.02 - 0.01),
-        # North cube at y = 0.06 from the centre: far side 0.08, contact after 0.04.
-        ([_cube(0.0, 0.06)], (0.0, 0.0), np.pi / 2, 0.1, 0.14 - 0.08 + 0.04 - 0.01),
-        # Already beyond: far side 0.17, contact after 0.03; 0.14 - 0.17 + 0.03 - 0.01 < 0.
-        ([_cube(0.15)], (0.1, 0.0), 0.0, 0.2 - 0.17 + 0.03 - 0.01, 0.0),
-        # West from the zone's east edge: far side 0.05, 0.19 to the line: the full stroke.
-        ([_cube(0.07)], (0.12, 0.0), np.pi, 0.1, 0.1),
-        ([], (0.1, 0.0), 0.0, 0.1, 0.1),  # nothing on the path
-    ]
-    fns = {
-        c: jax.jit(lambda s, th, h, c=c: prim.push_stroke(s, th, h, c)) for c in (GUARD, zone, both)
-    }
-    for objs, start, th, edge_want, zone_want in cases:
-        args = (jnp.asarray(start, jnp.float32), jnp.float32(th), _flat_map(objs))
-        for c, want in ((GUARD, edge_want), (zone, zone_want), (both, min(edge_want, zone_want))):
-            got = float(fns[c](*args))
-            # Pooled 4.2 mm pixels round blocks out: up to two such pixels short, never long.
-            assert max(want - 0.0085, 0.0) <= got <= want + 0.001, (objs, start, c, got)
-
-
-def test_push_edge_margin_stroke_by_hand():
-    """push_edge_margin moves the edge guard's line inside the table by the margin: a binding
-    stroke is that much shorter, one with room to spare keeps the full stroke, and a block
-    already past the line stops the push at first contact."""
-    m3 = EnvConfig(push_edge_guard=True, push_edge_margin=0.03)
-    f = jax.jit(lambda s, th, h: prim.push_stroke(s, th, h, m3))
-    cases = [  # blocks, start (m), theta, hand-computed stroke (m)
-        # West cube at -0.155: far side -0.175, line at -0.17; contact after 0.08 - 0.04.
-        ([_cube(-0.155)], (-0.12, 0.0), np.pi, 0.0),
-        # Cube at -0.10: far side -0.12, 0.05 to the line; contact after 0.03: 0.05 + 0.03 - 0.01.
-        ([_cube(-0.10)], (-0.05, 0.0), np.pi, 0.07),
-        # North cube at 0.08: far side 0.10, 0.07 to the line; contact after 0.04: full 0.1.
-        ([_cube(0.0, 0.08)], (0.0, 0.02), np.pi / 2, 0.1),
-    ]
-    for objs, start, th, want in cases:
-        got = float(f(jnp.asarray(start, jnp.float32), jnp.float32(th), _flat_map(objs)))
-        assert max(want - 0.0085, 0.0) <= got <= want + 0.001, (objs, start, got)
-    with pytest.raises(ValueError, match="push_edge_margin"):
-        EnvConfig(push_edge_margin=-0.01)
-
-
 @pytest.fixture(scope="module")
 def sim(rollout4):
     lay = rollout4["layout"]
@@ -260,18 +209,6 @@ def test_direction_to_action_by_hand(theta_deg, want):
     np.testing.assert_allclose(got, want, atol=1e-6)
     back = float(prim.action_direction(jnp.asarray([0.0, 0.0, *got], jnp.float32)))
     assert math.remainder(back - th, 2 * math.pi) == pytest.approx(0.0, abs=1e-6)
-
-
-def test_direction_features_join_the_two_sides():
-    """(a3 > 0, a4 = 1) and (a3 < 0, a4 = -1) are the same push (90 deg): the same features;
-    a west push is (cos, sin) = (-1, 0); (a1, a2) pass through."""
-    a = jnp.asarray(
-        [[0.2, -0.3, 0.7, 1.0], [0.2, -0.3, -0.1, -1.0], [0.5, 0.5, -1.0, 0.0]], jnp.float32
-    )
-    f = np.asarray(prim.direction_features(a))
-    np.testing.assert_allclose(f[0], [0.2, -0.3, 0.0, 1.0], atol=1e-6)
-    np.testing.assert_allclose(f[1], f[0], atol=1e-6)
-    np.testing.assert_allclose(f[2], [0.5, 0.5, -1.0, 0.0], atol=1e-6)
 
 
 def test_edge_guard_keeps_pushed_blocks_on_the_table(sim):

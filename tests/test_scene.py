@@ -75,7 +75,6 @@ def test_block_mix(model):
         (RenderConfig, {"policy_res": -84}, "policy_res"),
         (EnvConfig, {"max_blocks": 12}, "max_blocks"),
         (EnvConfig, {"input": "lidar"}, "input"),
-        (EnvConfig, {"drop_region_min": 0.3}, "drop_region_min"),
         (EnvConfig, {"pack_fraction": 1.5}, "pack_fraction"),
         (EnvConfig, {"pack_bank": 0}, "pack_bank"),
     ],
@@ -155,13 +154,13 @@ def test_random_drop_counts():
     inplay = np.asarray(active)
     assert np.all(np.abs(q[inplay][:, :2]) <= cfg.drop_region / 2)
     assert np.all(q[~inplay][:, 2] == cfg.scene.park_height)
-    # A range of drop squares: each drop keeps to its own square, some tight, some wide.
-    dense = EnvConfig(min_blocks=8, max_blocks=8, drop_region_min=0.04)
-    q, _ = jax.jit(jax.vmap(lambda r: scene.random_drop(r, lay, dense)))(
+    # Every drop spreads over the whole square: 8 blocks reach near its edges.
+    full = EnvConfig(min_blocks=8, max_blocks=8)
+    q, _ = jax.jit(jax.vmap(lambda r: scene.random_drop(r, lay, full)))(
         jax.random.split(jax.random.PRNGKey(2), 64)
     )
     spread = np.abs(np.asarray(q)[:, :, :2]).max(axis=(1, 2))  # half the side, at most
-    assert spread.max() <= 0.12 and spread.min() < 0.03 and spread.max() > 0.1
+    assert spread.max() <= cfg.drop_region / 2 and spread.min() > 0.06
 
 
 def test_caps_keep_settled_scene_stable(rollout4):
