@@ -1,4 +1,21 @@
-"""mjx_clutter: clutter clearing with TD3 pushes and rule-based grasps in JAX and MuJoCo MJX."""
+"""mjx_clutter: clutter clearing with TD3 pushes and rule-based grasps in JAX and MuJoCo MJX.
+
+The modules in layers; each imports from its own layer or those before it (tests/test_layout.py
+checks it, and that no import cycle and no import of the top-level scripts or bench/ exists):
+
+- simulation: scene (the MJCF model, arrangements), render (height maps and colour images),
+  primitives (push and grasp set-point schedules, the rollout), env (`ClutterEnv`, one decision
+  a step). env and primitives also call perception: the env detects grasps on the images it
+  renders, and the push's edge guard labels the map's regions as the detector does;
+- perception: grasp (the morphology grasp detector, on render's pixel frame);
+- learning: networks (actor, critics), replay (the buffer), losses (the TD3 learner's state
+  and update), choosers (how a push is chosen from a policy), td3 (the jitted training loop),
+  symmetry (the table's symmetries), sharding (data parallelism);
+- run-time: config, cli and metrics, which every layer may import, and checkpoint (orbax
+  checkpoints of the learner);
+- analysis: evaluate (the paper's metrics over episodes, episode strips), failures (why
+  episodes failed), viz (pictures).
+"""
 
 import os as _os
 

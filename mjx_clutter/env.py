@@ -2,14 +2,15 @@
 
 One `step` is one decision. If the detector found a grasp on the current image and fewer than
 `max_failed_grasps` grasps have failed in a row, the world grasps (the action is unused);
-otherwise it pushes with the action. `info["is_push"]` tells which, so a learner stores only push
-transitions. The step after an episode ends is a reset step: a fresh arrangement is dropped and
-settles for one decision's physics while the gripper is parked (`is_push` False, reward 0); so
-resets cost one rollout like any decision and need no second branch. With `settle_decisions` > 1
-the reset step is followed by that many - 1 settle steps of the same kind (the drop goes on
-settling; nothing is dropped again), so short decisions can keep a drop's full settle.
-(brax's AutoResetWrapper would replay the episode's first state instead of drawing a new one; it
-is not needed.)
+otherwise it pushes with the action. The world's typed info (`WorldInfo`, under
+`State.info[INFO_KEY]`, beside whatever brax's wrappers keep there) tells which (`is_push`), so
+a learner stores only push transitions. The step after an episode ends is a reset step: a fresh
+arrangement is dropped and settles for one decision's physics while the gripper is parked
+(`is_push` False, reward 0); so resets cost one rollout like any decision and need no second
+branch. With `settle_decisions` > 1 the reset step is followed by that many - 1 settle steps of
+the same kind (the drop goes on settling; nothing is dropped again), so short decisions can keep
+a drop's full settle. (brax's AutoResetWrapper would replay the episode's first state instead of
+drawing a new one; it is not needed.)
 
 Push reward (the paper): 1 if a grasp is detected on the image after the push; else 0.5 if more
 than `change_fraction` of the 84x84 pixels changed height by more than `change_threshold` (m);
@@ -29,10 +30,14 @@ by the usual reset.
 
 from __future__ import annotations
 
+import dataclasses
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import mujoco
 from brax.envs.base import Env, State
+from flax import struct
 from mujoco import mjx
 
 from mjx_clutter import grasp as grasp_lib
@@ -40,27 +45,160 @@ from mjx_clutter import primitives as prim
 from mjx_clutter import render, scene
 from mjx_clutter.config import EnvConfig
 
-EPISODE_KEYS = (
-    "cleared",
-    "pushes",
-    "grasp_attempts",
-    "grasp_successes",
-    "removed",
-    "lost",
-    "pushes_on_objects",
-    "total_reward",
-    "decisions",
-    "invalid_resets",
-    "n_blocks",
-    "packed",
-    "packed_cleared",
-)
-"""Per-episode metrics, reported in `info["episode"]` on the step an episode ends.
-`pushes_on_objects` counts pushes whose start point lay on an object (the height map above the
-grasp threshold under the fingers): their descent stops on its top, and they may skim over it.
-`packed` is 1 for an episode that began with a random pack (`EnvConfig.pack_fraction`) and
-`packed_cleared` 1 for one of those that was cleared, so that sums over episodes give the
-completion of the random drops alone."""
+INFO_KEY = "world"
+"""The key of a state's `WorldInfo` in `State.info` (a dict, which brax's wrappers write into)."""
+
+
+@struct.dataclass
+class Episode:
+    """Per-episode figures of one world, set on the step its episode ends (zero on others).
+
+    Sums over episodes give the completion of the random drops alone: `packed` and
+    `packed_cleared` count the episodes that began with a random pack."""
+
+    cleared: jax.Array
+    """f32[]: 1 when every block was grasped off the table, none lost and no state invalid."""
+    pushes: jax.Array
+    """i32[]: pushes of the episode."""
+    grasp_attempts: jax.Array
+    """i32[]: grasps tried."""
+    grasp_successes: jax.Array
+    """i32[]: grasps that lifted a block."""
+    removed: jax.Array
+    """i32[]: blocks grasped off the table."""
+    lost: jax.Array
+    """i32[]: blocks that left the table in a decision."""
+    pushes_on_objects: jax.Array
+    """i32[]: pushes whose start lay on an object (the height map above the grasp threshold
+    under the fingers): their descent stops on its top, and they may skim over it."""
+    total_reward: jax.Array
+    """f32[]: the sum of the episode's push rewards."""
+    decisions: jax.Array
+    """i32[]: pushes and grasps of the episode."""
+    invalid_resets: jax.Array
+    """i32[]: 1 when the episode ended on an invalid state."""
+    n_blocks: jax.Array
+    """i32[]: blocks on the table once the drop had settled."""
+    packed: jax.Array
+    """i32[]: 1 for an episode that began with a random pack (`EnvConfig.pack_fraction`)."""
+    packed_cleared: jax.Array
+    """i32[]: 1 for such an episode that was cleared."""
+
+
+EPISODE_KEYS = tuple(f.name for f in dataclasses.fields(Episode))
+"""Names of the per-episode figures (`Episode`), in order."""
+
+_EPISODE_FLOATS = ("cleared", "total_reward")
+
+
+@struct.dataclass
+class WorldInfo:
+    """What one world carries between decisions beside its physics, and what its last step did
+    (`State.info[INFO_KEY]`; leading batch axes under vmap). Counters are the running
+    episode's; `episode` holds them at its end."""
+
+    rng: jax.Array
+    """The world's key: episode k's arrangement is drawn from fold_in(rng, k) alone."""
+    episode_index: jax.Array
+    """i32[]: the episode (k) that the next reset draws."""
+    episode_stride: jax.Array
+    """i32[]: added to episode_index at each reset (evaluation: the number of worlds)."""
+    layout_q: jax.Array
+    """f32[n_blocks, 7]: block qpos (m, quaternion) that a reset places when fixed_layout."""
+    layout_active: jax.Array
+    """bool[n_blocks]: the slots of layout_q in play."""
+    fixed_layout: jax.Array
+    """bool[]: resets place layout_q; else a random drop or pack."""
+    grasp_only: jax.Array
+    """bool[]: never push; where a push is needed the episode ends (the grasp-only baseline)."""
+    height: jax.Array
+    """f32[grasp_res, grasp_res]: the current height map (m) that grasps and pushes read."""
+    policy_height: jax.Array
+    """f32[policy_res, policy_res]: the current height map (m) of the policy's resolution."""
+    grasp: grasp_lib.Grasp
+    """The detector's grasp on `height`."""
+    active: jax.Array
+    """bool[n_blocks]: blocks in play on the table."""
+    needs_reset: jax.Array
+    """bool[]: the next step is a reset step."""
+    settle_left: jax.Array
+    """i32[]: settle steps left after the reset step."""
+    failed_in_row: jax.Array
+    """i32[]: grasps failed in a row."""
+    pushes: jax.Array
+    """i32[]: pushes so far."""
+    decisions: jax.Array
+    """i32[]: pushes and grasps so far."""
+    grasp_attempts: jax.Array
+    """i32[]: grasps tried so far."""
+    grasp_successes: jax.Array
+    """i32[]: grasps that lifted a block so far."""
+    removed: jax.Array
+    """i32[]: blocks grasped off the table so far."""
+    lost: jax.Array
+    """i32[]: blocks that left the table in a decision so far."""
+    pushes_on_objects: jax.Array
+    """i32[]: pushes so far whose start lay on an object (`Episode.pushes_on_objects`)."""
+    total_reward: jax.Array
+    """f32[]: push rewards so far."""
+    n_blocks: jax.Array
+    """i32[]: blocks on the table once the drop had settled."""
+    packed: jax.Array
+    """bool[]: the episode began with a random pack."""
+    is_push: jax.Array
+    """bool[]: the last step pushed."""
+    is_grasp: jax.Array
+    """bool[]: the last step grasped."""
+    grasp_success: jax.Array
+    """bool[]: the last step's grasp lifted a block."""
+    push_start: jax.Array
+    """f32[2]: table point (m) where the last step's action starts its push."""
+    push_theta: jax.Array
+    """f32[]: that push's direction (rad, from +x, counter-clockwise)."""
+    push_stroke: jax.Array
+    """f32[]: that push's stroke (m, `primitives.push_stroke`)."""
+    episode_end: jax.Array
+    """bool[]: the episode ended on the last step."""
+    episode: Episode
+    """The ended episode's figures (zero unless episode_end)."""
+
+
+def world_info(state: State) -> WorldInfo:
+    """The `WorldInfo` of a state (batch axes as the state's)."""
+    return state.info[INFO_KEY]
+
+
+def replace_world(state: State, **fields) -> State:
+    """`state` with these `WorldInfo` fields replaced; brax's info keys are kept."""
+    return state.replace(info={**state.info, INFO_KEY: state.info[INFO_KEY].replace(**fields)})
+
+
+class Decision(NamedTuple):
+    """What one step does (`ClutterEnv.decision_schedule`), chosen per world without a branch."""
+
+    schedule: prim.Schedule
+    """The gripper's set-points of the decision."""
+    push: jax.Array
+    """bool[]: it pushes."""
+    grasp: jax.Array
+    """bool[]: it grasps."""
+    wants_push: jax.Array
+    """bool[]: a push is needed (refused in grasp-only mode)."""
+    stroke: jax.Array
+    """f32[]: the push's stroke (m, `primitives.push_stroke`)."""
+
+
+class Outcome(NamedTuple):
+    """What a decision's physics did to the blocks."""
+
+    lifted: jax.Array
+    """bool[n_blocks]: blocks a grasp lifted above `lift_success_height` (removed)."""
+    lost: jax.Array
+    """bool[n_blocks]: blocks whose centre left the table top."""
+    active: jax.Array
+    """bool[n_blocks]: blocks still in play."""
+    invalid: jax.Array
+    """bool[]: the world's state became invalid (non-finite, far off, exploding speed)."""
 
 
 class ClutterEnv(Env):
@@ -123,30 +261,27 @@ class ClutterEnv(Env):
         this world; by default it is the env's scenario (random drops, or its fixed layout).
         `grasp_only` (default cfg.grasp_only) is carried the same way.
         """
-        res = self.cfg.render.grasp_res
-        pr = self.cfg.render.policy_res
         fixed = self._fixed
         if objects is not None:
             objs = scene.validate_arrangement(objects, self.cfg.scene)
             q = scene.arrangement_qpos(objs, self.layout, self.cfg.scene)
             fixed = (q, q[:, 2] < self.cfg.scene.park_height / 2)
-        info = self._initial_info(rng, jnp.zeros((res, res)), jnp.zeros((pr, pr)))
-        info["grasp_only"] = jnp.asarray(self.cfg.grasp_only if grasp_only is None else grasp_only)
         if fixed is None:
-            info["layout_q"] = jnp.asarray(self.layout.park_qpos)
-            info["layout_active"] = jnp.zeros(self.layout.n_blocks, bool)
-            info["fixed_layout"] = jnp.zeros((), bool)
+            layout = (
+                jnp.asarray(self.layout.park_qpos),
+                jnp.zeros(self.layout.n_blocks, bool),
+                jnp.zeros((), bool),
+            )
         else:
-            info["layout_q"] = jnp.asarray(fixed[0])
-            info["layout_active"] = jnp.asarray(fixed[1])
-            info["fixed_layout"] = jnp.ones((), bool)
+            layout = (jnp.asarray(fixed[0]), jnp.asarray(fixed[1]), jnp.ones((), bool))
+        only = jnp.asarray(self.cfg.grasp_only if grasp_only is None else grasp_only)
         return State(
             pipeline_state=self._data0,
             obs=jnp.zeros(self.observation_size),
             reward=jnp.zeros(()),
             done=jnp.ones(()),
             metrics={},
-            info=info,
+            info={INFO_KEY: self._initial_world(rng, *layout, only)},
         )
 
     def reset(self, rng: jax.Array) -> State:
@@ -158,42 +293,96 @@ class ClutterEnv(Env):
         return state
 
     def step(self, state: State, action: jax.Array) -> State:
-        """One decision (push, grasp, or the reset step after an episode ended)."""
-        cfg, lay = self.cfg, self.layout
-        info = state.info
-        needs_reset = info["needs_reset"]
-        # A reset step or one of the settle steps after it: the drop settles, nothing is decided.
-        settling = _settling(info)
+        """One decision (push, grasp, or the reset step after an episode ended) for action
+        f32[4]."""
+        w = world_info(state)
+        data, active, packed = self._arrange(w, state.pipeline_state)
+        d = self.decision_schedule(w, action)
+        # Blocks beyond the push zone before the push (a reset step pushes nothing: unused there).
+        beyond_before = jnp.sum(w.active & self._beyond_zone(state.pipeline_state))
+        data, out = self._run(data, d, active)
+        h288, h84, rgb84 = self._images(data)
+        new_g = grasp_lib.detect(h288, self.cfg.grasp)
+        stranded = jnp.sum(out.active & self._beyond_zone(data)) > beyond_before
+        reward = self._push_reward(w, d, out, new_g, h84, stranded)
+        start, theta = prim.action_to_push(action, self.cfg)
+        new = self._tally(w, action, d, out, reward, packed).replace(
+            height=h288,
+            policy_height=h84,
+            grasp=new_g,
+            is_push=d.push,
+            is_grasp=d.grasp,
+            grasp_success=jnp.any(out.lifted),
+            push_start=start,
+            push_theta=theta,
+            push_stroke=d.stroke,
+        )
+        return state.replace(
+            pipeline_state=data,
+            obs=self._obs(h84, rgb84),
+            reward=reward,
+            done=new.episode_end.astype(jnp.float32),
+            info={**state.info, INFO_KEY: new},
+        )
+
+    def decision_schedule(self, w: WorldInfo, action: jax.Array) -> Decision:
+        """The decision that `step` takes in a world with info `w`, and its set-points.
+
+        A grasp where the current image has one and fewer than `max_failed_grasps` grasps failed
+        in a row; else a push with `action` f32[4] (none in grasp-only mode); the gripper parks
+        on a reset step and the settle steps after it. Chosen per world without a branch; the
+        push's stroke is computed once, for the schedule and the step's info.
+        """
+        cfg = self.cfg
+        settling = _settling(w)
+        g = w.grasp
+        can_grasp = g.found & (w.failed_in_row < cfg.max_failed_grasps)
+        do_grasp = ~settling & can_grasp
+        wants_push = ~settling & ~can_grasp
+        # A grasp-only policy never pushes: where it would have to, the episode ends uncleared.
+        do_push = wants_push & ~w.grasp_only
+        height = w.height
+        xy, yaw, width_m = grasp_lib.grasp_to_table(g, height.shape[0], cfg.scene.table_size)
+        stroke = prim.push_stroke(*prim.action_to_push(action, cfg), height, cfg)
+        sched = prim.select(
+            do_push,
+            prim.push_schedule(action, height, cfg, stroke),
+            prim.select(
+                do_grasp,
+                prim.grasp_schedule(xy, yaw, width_m, self._grasp_depth(g, height), cfg),
+                prim.park_schedule(),
+            ),
+        )
+        return Decision(sched, do_push, do_grasp, wants_push, stroke)
+
+    # -- the stages of a step -------------------------------------------------------------------
+    def _arrange(self, w: WorldInfo, data: mjx.Data) -> tuple[mjx.Data, jax.Array, jax.Array]:
+        """On a reset step, a fresh arrangement from clean solver state; else `data` as it is.
+
+        Returns the physics to run from, the blocks in play bool[n_blocks], and bool[]: the
+        episode began with a random pack.
+        """
+        cfg, lay, needs_reset = self.cfg, self.layout, w.needs_reset
         # Arrangement k of a world comes from its own key and k alone, so the same seed gives
         # the same arrangements whatever the actions (and policies compare on equal ground).
-        # A world's episodes are episode_index, + episode_stride, ...: evaluation numbers the
-        # episodes of all its worlds in one sequence, so they do not depend on the world count.
-        drop_rng = jax.random.fold_in(info["rng"], info["episode_index"])
-        episode_index = info["episode_index"] + needs_reset * info["episode_stride"]
-
-        sched, do_push, do_grasp, wants_push, stroke = self.decision_schedule(info, action)
-
-        # Arrangement for a reset step; a reset also starts from clean solver state.
+        drop_rng = jax.random.fold_in(w.rng, w.episode_index)
         drop_q, drop_active, drop_pack = scene.reset_arrangement(drop_rng, lay, cfg, self._packs)
-        fixed = info["fixed_layout"]
-        packed = jnp.where(needs_reset, drop_pack & ~fixed, info["packed"])
-        drop_q = jnp.where(fixed, info["layout_q"], drop_q)
-        drop_active = jnp.where(fixed, info["layout_active"], drop_active)
-        data = jax.tree.map(
-            lambda a, b: jnp.where(needs_reset, a, b), self._data0, state.pipeline_state
-        )
+        fixed = w.fixed_layout
+        packed = jnp.where(needs_reset, drop_pack & ~fixed, w.packed)
+        drop_q = jnp.where(fixed, w.layout_q, drop_q)
+        drop_active = jnp.where(fixed, w.layout_active, drop_active)
+        data = jax.tree.map(lambda a, b: jnp.where(needs_reset, a, b), self._data0, data)
         qadr = jnp.asarray(lay.block_qadr)[:, None] + jnp.arange(scene.BLOCK_NQ)
         data = data.replace(qpos=jnp.where(needs_reset, data.qpos.at[qadr].set(drop_q), data.qpos))
-        active = jnp.where(needs_reset, drop_active, info["active"])
+        return data, jnp.where(needs_reset, drop_active, w.active), packed
 
-        # Blocks beyond the push zone before the push (a reset step pushes nothing: unused there).
-        beyond_before = jnp.sum(info["active"] & self._beyond_zone(state.pipeline_state))
-        data, _ = prim.rollout(self.mjx_model, data, sched, ~active, lay, cfg.decision_steps)
-
-        # Outcomes: lifted blocks are removed, blocks off the table lost; both are parked.
+    def _run(self, data: mjx.Data, d: Decision, active: jax.Array) -> tuple[mjx.Data, Outcome]:
+        """The decision's physics; lifted blocks are removed, blocks off the table lost, and
+        both parked."""
+        cfg, lay = self.cfg, self.layout
+        data, _ = prim.rollout(self.mjx_model, data, d.schedule, ~active, lay, cfg.decision_steps)
         pos = prim.block_positions(data, lay)
-        lifted = active & (pos[:, 2] > cfg.lift_success_height) & do_grasp
-        success = jnp.any(lifted)
+        lifted = active & (pos[:, 2] > cfg.lift_success_height) & d.grasp
         half = cfg.scene.table_size / 2
         off = (jnp.abs(pos[:, 0]) > half) | (jnp.abs(pos[:, 1]) > half) | (pos[:, 2] < -0.05)
         lost = active & ~lifted & off
@@ -206,160 +395,109 @@ class ClutterEnv(Env):
             | (jnp.max(jnp.abs(vel)) > 50.0)
         )
         data = mjx.kinematics(self.mjx_model, prim.hold_parked(data, ~active, lay))
+        return data, Outcome(lifted, lost, active, invalid)
 
-        # The new images and the grasp on them.
-        h288, h84, rgb84 = self._images(data)
-        new_g = grasp_lib.detect(h288, cfg.grasp)
-        changed = jnp.mean(jnp.abs(h84 - info["h84"]) > cfg.change_threshold)
+    def _push_reward(
+        self, w: WorldInfo, d: Decision, out: Outcome, g: grasp_lib.Grasp, h84, stranded
+    ) -> jax.Array:
+        """f32[]: the push's reward from the new grasp `g` and policy-resolution map `h84`
+        (f32[policy_res, policy_res], m), 0 for other decisions; `stranded` bool[]: the push
+        left more blocks beyond the push zone than it found there."""
+        cfg = self.cfg
+        changed = jnp.mean(jnp.abs(h84 - w.policy_height) > cfg.change_threshold)
         # Strongly typed f32 (Python-float branches alone give a weak type): the state a step
         # returns must have the avals of the one it got, or the next call traces it again.
-        stranded = jnp.sum(active & self._beyond_zone(data)) > beyond_before
         change_reward = jnp.where(stranded, cfg.strand_push_reward, 0.5)
         reward = jnp.where(
-            do_push,
-            jnp.where(
-                new_g.found, 1.0, jnp.where(changed > cfg.change_fraction, change_reward, 0.0)
-            ),
+            d.push,
+            jnp.where(g.found, 1.0, jnp.where(changed > cfg.change_fraction, change_reward, 0.0)),
             0.0,
         ).astype(jnp.float32)
         # A push that knocks a block off the table has changed the image, but it has lost the
         # episode (a lost block is never cleared): it earns cfg.lost_push_reward instead.
-        reward = jnp.where(do_push & jnp.any(lost), cfg.lost_push_reward, reward)
+        return jnp.where(d.push & jnp.any(out.lost), cfg.lost_push_reward, reward)
 
-        # Counters and episode end.
+    def _tally(
+        self, w: WorldInfo, action: jax.Array, d: Decision, out: Outcome, reward, packed
+    ) -> WorldInfo:
+        """`w` with the episode's counters after this step (its push reward f32[], `packed`
+        bool[] from `_arrange`), whether the episode ended, and if so its figures; a reset step
+        starts the counters from zero."""
+        cfg, needs_reset, settling = self.cfg, w.needs_reset, _settling(w)
         z = jnp.zeros((), jnp.int32)
-        keep = lambda k: jnp.where(needs_reset, z, info[k])  # noqa: E731
-        pushes = keep("pushes") + do_push
-        on_top = prim.push_start_height(action, info["height"], cfg) > cfg.grasp.height_threshold
-        pushes_on = keep("pushes_on_objects") + (do_push & on_top)
-        decisions = keep("decisions") + (do_push | do_grasp)
-        attempts = keep("grasp_attempts") + do_grasp
-        successes = keep("grasp_successes") + success
-        removed = keep("removed") + jnp.sum(lifted)
-        # A block that falls off while a fresh drop settles was never in play: the episode is
-        # the blocks left on the table after the settle (n_blocks), and nothing is lost.
-        n_lost = keep("lost") + jnp.where(settling, 0, jnp.sum(lost))
-        total_reward = jnp.where(needs_reset, 0.0, info["total_reward"]) + reward
+        keep = lambda x: jnp.where(needs_reset, z, x)  # noqa: E731
+        success = jnp.any(out.lifted)
+        on_top = prim.push_start_height(action, w.height, cfg) > cfg.grasp.height_threshold
+        c = {
+            "pushes": keep(w.pushes) + d.push,
+            "pushes_on_objects": keep(w.pushes_on_objects) + (d.push & on_top),
+            "decisions": keep(w.decisions) + (d.push | d.grasp),
+            "grasp_attempts": keep(w.grasp_attempts) + d.grasp,
+            "grasp_successes": keep(w.grasp_successes) + success,
+            "removed": keep(w.removed) + jnp.sum(out.lifted),
+            # A block that falls off while a fresh drop settles was never in play: the episode
+            # is the blocks left on the table after the settle (n_blocks), and nothing is lost.
+            "lost": keep(w.lost) + jnp.where(settling, 0, jnp.sum(out.lost)),
+            "n_blocks": jnp.where(settling, jnp.sum(out.active), w.n_blocks),
+        }
+        c = {k: v.astype(jnp.int32) for k, v in c.items()}
+        total_reward = jnp.where(needs_reset, 0.0, w.total_reward) + reward
         failed = jnp.where(
-            do_grasp,
-            jnp.where(success, 0, info["failed_in_row"] + 1),
-            jnp.where(do_push, 0, keep("failed_in_row")),
+            d.grasp,
+            jnp.where(success, 0, w.failed_in_row + 1),
+            jnp.where(d.push, 0, keep(w.failed_in_row)),
         )
-        n_blocks = jnp.where(settling, jnp.sum(active), info["n_blocks"])
-        clear = ~jnp.any(active)
+        clear = ~jnp.any(out.active)
         # A drop whose every block fell off while settling ends at its reset step, uncleared
         # (the next step draws again), so no decision is taken on an empty table.
         done = (settling & clear) | (
             ~settling
             & (
                 clear
-                | (pushes >= cfg.max_pushes)
-                | (decisions >= cfg.max_decisions)
-                | invalid
-                | (wants_push & info["grasp_only"])
+                | (c["pushes"] >= cfg.max_pushes)
+                | (c["decisions"] >= cfg.max_decisions)
+                | out.invalid
+                | (d.wants_push & w.grasp_only)
             )
         )
-        cleared = clear & (n_lost == 0) & ~invalid & ~settling
+        cleared = clear & (c["lost"] == 0) & ~out.invalid & ~settling
         settle_left = jnp.where(
-            done,
-            0,
-            jnp.where(needs_reset, cfg.settle_decisions - 1, info["settle_left"] - settling),
+            done, 0, jnp.where(needs_reset, cfg.settle_decisions - 1, w.settle_left - settling)
         )
-        episode = {
-            "cleared": cleared.astype(jnp.float32),
-            "pushes": pushes,
-            "grasp_attempts": attempts,
-            "grasp_successes": successes,
-            "removed": removed,
-            "lost": n_lost,
-            "pushes_on_objects": pushes_on,
+        figures = {
+            **c,
+            "cleared": cleared,
             "total_reward": total_reward,
-            "decisions": decisions,
-            "invalid_resets": invalid.astype(jnp.int32),
-            "n_blocks": n_blocks,
+            "invalid_resets": out.invalid,
             "packed": packed,
             "packed_cleared": packed & cleared,
         }
-        episode = {
-            k: jnp.where(done, v, 0).astype(
-                jnp.float32 if k in ("cleared", "total_reward") else jnp.int32
+        episode = Episode(**{
+            k: jnp.where(done, figures[k], 0).astype(
+                jnp.float32 if k in _EPISODE_FLOATS else jnp.int32
             )
-            for k, v in episode.items()
-        }
-        start, theta = prim.action_to_push(action, cfg)
-        new_info = {
-            "episode_index": episode_index.astype(jnp.int32),
-            "height": h288,
-            "h84": h84,
-            "grasp": new_g,
-            "active": active,
-            "needs_reset": done,
-            "settle_left": settle_left.astype(jnp.int32),
-            "failed_in_row": failed.astype(jnp.int32),
-            "pushes": pushes.astype(jnp.int32),
-            "decisions": decisions.astype(jnp.int32),
-            "grasp_attempts": attempts.astype(jnp.int32),
-            "grasp_successes": successes.astype(jnp.int32),
-            "removed": removed.astype(jnp.int32),
-            "lost": n_lost.astype(jnp.int32),
-            "pushes_on_objects": pushes_on.astype(jnp.int32),
-            "total_reward": total_reward,
-            "n_blocks": n_blocks.astype(jnp.int32),
-            "packed": packed,
-            "is_push": do_push,
-            "is_grasp": do_grasp,
-            "grasp_success": success,
-            "push_start": start,
-            "push_theta": theta,
-            "push_stroke": stroke,
-            "episode_end": done,
-            "episode": episode,
-        }
-        return state.replace(
-            pipeline_state=data,
-            obs=self._obs(h84, rgb84),
-            reward=reward,
-            done=done.astype(jnp.float32),
-            info={**info, **new_info},
+            for k in EPISODE_KEYS
+        })  # fmt: skip
+        return w.replace(
+            **c,
+            episode_index=(w.episode_index + needs_reset * w.episode_stride).astype(jnp.int32),
+            active=out.active,
+            needs_reset=done,
+            settle_left=settle_left.astype(jnp.int32),
+            failed_in_row=failed.astype(jnp.int32),
+            total_reward=total_reward,
+            packed=packed,
+            episode_end=done,
+            episode=episode,
         )
-
-    def decision_schedule(self, info: dict, action: jax.Array):
-        """The decision that `step` takes in a state with this `info`, and its set-points.
-
-        A grasp where the current image has one and fewer than `max_failed_grasps` grasps failed
-        in a row; else a push with `action` f32[4] (none in grasp-only mode); the gripper parks
-        on a reset step and the settle steps after it. Chosen per world without a branch.
-
-        Returns:
-          (primitives.Schedule, do_push bool[], do_grasp bool[], wants_push bool[], stroke f32[]);
-          wants_push is a push that grasp-only mode refused, stroke the push's stroke (m,
-          `primitives.push_stroke`), computed once for the schedule and the step's info.
-        """
-        cfg = self.cfg
-        settling = _settling(info)
-        g = info["grasp"]
-        can_grasp = g.found & (info["failed_in_row"] < cfg.max_failed_grasps)
-        do_grasp = ~settling & can_grasp
-        wants_push = ~settling & ~can_grasp
-        # A grasp-only policy never pushes: where it would have to, the episode ends uncleared.
-        do_push = wants_push & ~info["grasp_only"]
-        height = info["height"]
-        xy, yaw, width_m = grasp_lib.grasp_to_table(g, height.shape[0], cfg.scene.table_size)
-        stroke = prim.push_stroke(*prim.action_to_push(action, cfg), height, cfg)
-        sched = prim.select(
-            do_push,
-            prim.push_schedule(action, height, cfg, stroke),
-            prim.select(
-                do_grasp,
-                prim.grasp_schedule(xy, yaw, width_m, self._grasp_depth(g, height), cfg),
-                prim.park_schedule(),
-            ),
-        )
-        return sched, do_push, do_grasp, wants_push, stroke
 
     # -- helpers --------------------------------------------------------------------------------
-    def _initial_info(self, rng: jax.Array, h288: jax.Array, h84: jax.Array) -> dict:
+    def _initial_world(self, rng, layout_q, layout_active, fixed_layout, grasp_only) -> WorldInfo:
+        """The info of a world before its first reset step: empty images, no grasp, zeros."""
+        res, pr = self.cfg.render.grasp_res, self.cfg.render.policy_res
+        h288 = jnp.zeros((res, res))
         z = jnp.zeros((), jnp.int32)
+        no = jnp.zeros((), bool)
         # No grasp before the first image: zeros of detect's output structure (traced, never
         # compiled: a program that only initialises worlds need not contain the detector).
         shapes = jax.eval_shape(lambda h: grasp_lib.detect(h, self.cfg.grasp), h288)
@@ -369,39 +507,44 @@ class ClutterEnv(Env):
             converged=jnp.ones((), bool),
             regions=g.regions.replace(root=jnp.full_like(g.regions.root, -1)),
         )
-        return {
-            "rng": rng,
-            "episode_index": z,
-            "episode_stride": z + 1,
-            "height": h288,
-            "h84": h84,
-            "grasp": g,
-            "active": jnp.zeros(self.layout.n_blocks, bool),
-            "needs_reset": jnp.ones((), bool),
-            "settle_left": z,
-            "failed_in_row": z,
-            "pushes": z,
-            "decisions": z,
-            "grasp_attempts": z,
-            "grasp_successes": z,
-            "removed": z,
-            "lost": z,
-            "pushes_on_objects": z,
-            "total_reward": jnp.zeros(()),
-            "n_blocks": z,
-            "packed": jnp.zeros((), bool),
-            "is_push": jnp.zeros((), bool),
-            "is_grasp": jnp.zeros((), bool),
-            "grasp_success": jnp.zeros((), bool),
-            "push_start": jnp.zeros(2),
-            "push_theta": jnp.zeros(()),
-            "push_stroke": jnp.zeros(()),
-            "episode_end": jnp.zeros((), bool),
-            "episode": {
-                k: jnp.zeros((), jnp.float32 if k in ("cleared", "total_reward") else jnp.int32)
-                for k in EPISODE_KEYS
-            },
-        }
+        episode = Episode(**{
+            k: jnp.zeros((), jnp.float32 if k in _EPISODE_FLOATS else jnp.int32)
+            for k in EPISODE_KEYS
+        })  # fmt: skip
+        return WorldInfo(
+            rng=rng,
+            episode_index=z,
+            episode_stride=z + 1,
+            layout_q=layout_q,
+            layout_active=layout_active,
+            fixed_layout=fixed_layout,
+            grasp_only=grasp_only,
+            height=h288,
+            policy_height=jnp.zeros((pr, pr)),
+            grasp=g,
+            active=jnp.zeros(self.layout.n_blocks, bool),
+            needs_reset=jnp.ones((), bool),
+            settle_left=z,
+            failed_in_row=z,
+            pushes=z,
+            decisions=z,
+            grasp_attempts=z,
+            grasp_successes=z,
+            removed=z,
+            lost=z,
+            pushes_on_objects=z,
+            total_reward=jnp.zeros(()),
+            n_blocks=z,
+            packed=no,
+            is_push=no,
+            is_grasp=no,
+            grasp_success=no,
+            push_start=jnp.zeros(2),
+            push_theta=jnp.zeros(()),
+            push_stroke=jnp.zeros(()),
+            episode_end=no,
+            episode=episode,
+        )
 
     def _grasp_depth(self, g, height: jax.Array) -> jax.Array:
         """Fingertip height (m) for grasp g: `grasp_depth` below the top at the grasp centre,
@@ -445,9 +588,9 @@ class ClutterEnv(Env):
         return jnp.concatenate([rgb84, h84[..., None]], axis=-1)
 
 
-def _settling(info: dict) -> jax.Array:
+def _settling(w: WorldInfo) -> jax.Array:
     """bool[]: the next step is a reset step or a settle step after one (no decision)."""
-    return info["needs_reset"] | (info["settle_left"] > 0)
+    return w.needs_reset | (w.settle_left > 0)
 
 
 class BatchedEnv(Env):

@@ -16,6 +16,8 @@ Episodes run in `num_envs` parallel worlds; world w runs its episodes one after 
 k-th episode of world w is episode number k * num_envs + w; the first `episodes` of them count.
 The same seed gives the same episodes for every policy (arrangements are drawn from the world's
 own key, independent of the actions).
+
+    python -m mjx_clutter.evaluate --scenario test2 --out strip.png   # an episode strip
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import numpy as np
 
 from mjx_clutter import scene
 from mjx_clutter.config import EnvConfig
-from mjx_clutter.env import EPISODE_KEYS, ClutterEnv
+from mjx_clutter.env import EPISODE_KEYS, ClutterEnv, replace_world, world_info
 
 
 def metrics_from_episodes(rows: list[dict]) -> dict:
@@ -171,7 +173,7 @@ def run_episodes(
             tracks.setdefault(k, []).append(v)
 
     def poses(st):  # the poses before a step are those after the step before it
-        return {"qpos": st.pipeline_state.qpos[:, qadr], "active": st.info["active"]}
+        return {"qpos": st.pipeline_state.qpos[:, qadr], "active": world_info(st).active}
 
     if track:
         keep(poses(state))
@@ -183,11 +185,11 @@ def run_episodes(
         state = step(state, action)
         if observe is not None:
             observe(prev, action, state)
-        info = state.info
-        end, episode = jax.device_get((info["episode_end"], info["episode"]))
+        info = world_info(state)
+        end, episode = jax.device_get((info.episode_end, info.episode))
         for w in np.nonzero(end)[0]:
             if ep_done[w] < rounds:
-                row = {k: episode[k][w].item() for k in EPISODE_KEYS}
+                row = {k: getattr(episode, k)[w].item() for k in EPISODE_KEYS}
                 row.update(episode=int(ep_done[w] * num_envs + world_episodes[w]), world=int(w))
                 # The last round's worlds past `episodes` run on but do not count (their
                 # grasp attempts still do, for `grasp_attempts`).
@@ -196,9 +198,9 @@ def run_episodes(
                 attempts += row["grasp_attempts"]
             ep_done[w] += 1
         if k_rec:
-            g = prev.info["grasp"]
+            g = world_info(prev).grasp
             rec = {
-                "height": prev.info["height"],
+                "height": world_info(prev).height,
                 "center": g.center,
                 "angle": g.angle,
                 "width": g.width,
@@ -206,7 +208,7 @@ def run_episodes(
             }
             rec.update(
                 {
-                    k: info[k]
+                    k: getattr(info, k)
                     for k in (
                         "is_push",
                         "is_grasp",
@@ -224,7 +226,9 @@ def run_episodes(
             tracked = (
                 "is_push", "is_grasp", "episode_end", "push_start", "push_theta", "push_stroke"
             )  # fmt: skip
-            keep({**poses(state), "lost_after": info["lost"], **{k: info[k] for k in tracked}})
+            keep(
+                {**poses(state), "lost_after": info.lost, **{k: getattr(info, k) for k in tracked}}
+            )
         if progress is not None:
             progress(len(rows), episodes)
         if grasp_attempts is not None and attempts >= grasp_attempts:
@@ -267,10 +271,11 @@ def _number_episodes(state, world_episodes) -> object:
     """`state` with the episode numbering `env.step` reads at a reset: world i runs episode
     world_episodes[i] first, then every N-th after it (N worlds)."""
     n = len(world_episodes)
-    info = dict(state.info)
-    info["episode_index"] = jnp.asarray(list(world_episodes), dtype=jnp.int32)
-    info["episode_stride"] = jnp.full(n, n, jnp.int32)
-    return state.replace(info=info)
+    return replace_world(
+        state,
+        episode_index=jnp.asarray(list(world_episodes), dtype=jnp.int32),
+        episode_stride=jnp.full(n, n, jnp.int32),
+    )
 
 
 def settled_worlds(env: ClutterEnv, keys: jax.Array, world_objects: list):
@@ -289,7 +294,8 @@ def settled_worlds(env: ClutterEnv, keys: jax.Array, world_objects: list):
     step = _step_fn(env)
     for _ in range(env.cfg.settle_decisions):
         state = step(state, jnp.zeros((len(world_objects), 4), jnp.float32))
-    need = ~np.asarray(state.info["grasp"].found) & np.asarray(state.info["active"]).any(axis=1)
+    w = world_info(state)
+    need = ~np.asarray(w.grasp.found) & np.asarray(w.active).any(axis=1)
     return state, need
 
 
@@ -298,7 +304,7 @@ def stacked_policy(act: Callable, params_r, noise_std: float) -> Callable:
     run r (`params_r`: a pytree with a leading axis R), in one jitted call.
 
     Args:
-      act: `td3.make_act(cfg)`'s function; noise_std: its evaluation noise (none on a3).
+      act: `choosers.make_act(cfg)`'s function; noise_std: its evaluation noise (none on a3).
     Returns:
       `policy(obs f32[R * W, H, W, C], rng) -> f32[R * W, 4]`.
     """
@@ -318,17 +324,15 @@ def stacked_policy(act: Callable, params_r, noise_std: float) -> Callable:
 _STEPS: dict = {}
 
 
-def protocol_config(cfg: EnvConfig, drop_region_min: float | None = None) -> EnvConfig:
+def protocol_config(cfg: EnvConfig) -> EnvConfig:
     """`cfg` with the evaluation protocol's random drops (EnvConfig's drop square, no random
-    packs) unless `drop_region_min` (m) is given, and its lost- and strand-push rewards: a
-    policy trained on other drops, on packs or with other penalties is scored on the same
-    arrangements and rewards as every other policy."""
+    packs) and its lost- and strand-push rewards: a policy trained on other drops, on packs or
+    with other penalties is scored on the same arrangements and rewards as every other
+    policy."""
     base = EnvConfig()
-    if drop_region_min is None:
-        drop_region_min = base.drop_region_min
     return dataclasses.replace(
         cfg,
-        drop_region_min=drop_region_min,
+        drop_region=base.drop_region,
         pack_fraction=0.0,
         lost_push_reward=base.lost_push_reward,
         strand_push_reward=base.strand_push_reward,
@@ -357,8 +361,8 @@ def _step_fn(env: ClutterEnv):
 
 
 def strip_for(scenario: str, checkpoint: str | None, seed: int, decisions: int):
-    """An episode strip (BGR uint8 image) of one episode on `scenario` (for `python -m
-    mjx_clutter.viz`): random pushes, or the policy of a training workdir."""
+    """An episode strip (BGR uint8 image) of one episode on `scenario`, at most `decisions`
+    decisions: random pushes, or the policy of a training workdir."""
     from mjx_clutter import viz
 
     policy = None
@@ -371,6 +375,46 @@ def strip_for(scenario: str, checkpoint: str | None, seed: int, decisions: int):
     env = ClutterEnv(dataclasses.replace(env_cfg, max_decisions=decisions))
     res = run_episodes(env, policy, episodes=1, num_envs=1, seed=seed, record=1)
     return viz.episode_strip(viz.frames_from_trajectory(res.trajectories, 0), env.cfg)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m mjx_clutter.evaluate`: write an episode strip of random pushes (or a
+    checkpoint's policy) on a scenario as PNG."""
+    import argparse
+    import sys
+
+    from mjx_clutter import viz
+
+    p = argparse.ArgumentParser(
+        prog="python -m mjx_clutter.evaluate", description="Write an episode strip as PNG."
+    )
+    p.add_argument(
+        "--scenario",
+        default="test1",
+        help="random, test1, test2 or an arrangement JSON file (default test1)",
+    )
+    p.add_argument(
+        "--checkpoint",
+        default=None,
+        help="training workdir whose policy pushes (default: uniform random pushes)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument(
+        "--decisions", type=int, default=24, help="decisions to simulate at most (default 24)"
+    )
+    p.add_argument("--out", required=True, help="PNG file to write")
+    args = p.parse_args(argv)
+    if args.decisions < 1:
+        print("error: --decisions must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        img = strip_for(args.scenario, args.checkpoint, args.seed, args.decisions)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    viz.save_png(img, args.out)
+    print(f"wrote {args.out}")
+    return 0
 
 
 def format_report(title: str, results: list[tuple[str, dict]], paper: dict | None = None) -> str:
@@ -416,7 +460,7 @@ def timing(policy_act: Callable | None, env: ClutterEnv, batch: int = 1024, repe
 
     rng = jax.random.PRNGKey(0)
     state = jax.vmap(env.reset)(jax.random.split(rng, 2))
-    h = state.info["height"]
+    h = world_info(state).height
     obs = state.obs
     det = jax.jit(jax.vmap(lambda m: grasp_lib.detect(m, env.cfg.grasp)))
 
@@ -435,3 +479,7 @@ def timing(policy_act: Callable | None, env: ClutterEnv, batch: int = 1024, repe
     out["batch"] = batch
     out["device"] = str(jax.devices()[0])
     return out
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -2,7 +2,7 @@
 
 `ReplayBuffer` is a `flax.struct.dataclass` of fixed-capacity arrays plus an insert position and
 a fill count. `insert(buf, batch, mask)` writes only the rows of a batch whose mask is True
-(the env's `info["is_push"]`: grasp decisions are not TD3 transitions), in order, at consecutive
+(the env's `WorldInfo.is_push`: grasp decisions are not TD3 transitions), in order, at consecutive
 slots from the insert position with wraparound (FIFO: the oldest rows are overwritten once full).
 Shapes never depend on the mask: each row's slot is the exclusive cumulative sum of the mask,
 masked-out rows are sent to an out-of-range slot and dropped by the scatter (`mode="drop"`).
@@ -168,7 +168,7 @@ def insert(
     Args:
       buf: the buffer (capacity N).
       batch: `Transition` with leading axis B (B <= N), observations f32[B, H, W, C].
-      mask: bool[B], rows to store (the env's `info["is_push"]`).
+      mask: bool[B], rows to store (the env's `WorldInfo.is_push`).
       axis_name: inside `shard_map` over D devices: `buf` is this device's block of rows
         [d n, (d + 1) n) of one global buffer of N = D n rows (its `pos` and `size` are the
         global ones, equal on every device) and `batch`, `mask` are this device's rows of a

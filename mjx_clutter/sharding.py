@@ -8,10 +8,11 @@ Inside `shard_map` the helpers here turn "the whole batch" into "this device's r
 
 - `axis_size(axis)`: k, a Python int;
 - `local_rows(x, axis)`: this device's block of an array that every device holds whole;
+- `draw(sampler, rng, shape, axis)`: this device's rows of a random draw for the whole batch;
 - `shard_map(f, mesh, in_specs, out_specs)`: `jax.shard_map` (or the older
   `jax.experimental.shard_map`) with replication checks off: collectives are plain per-device
   SPMD (`psum` transposes to `psum`, as under `pmap`), which is what the gradient averaging in
-  `td3.make_update` is written for.
+  `losses.make_update` is written for.
 
 Several hosts: `maybe_initialize_distributed()` calls `jax.distributed.initialize` when the
 environment names a multi-process job (see its docstring); `jax.devices()` then lists every
@@ -24,6 +25,7 @@ import os
 from collections.abc import Callable, Mapping, Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
@@ -88,6 +90,19 @@ def local_rows(x: jax.Array, axis_name: str | None) -> jax.Array:
         raise ValueError(f"local_rows: {x.shape[0]} rows do not split over {k} devices")
     n = x.shape[0] // k
     return jax.lax.dynamic_slice_in_dim(x, jax.lax.axis_index(axis_name) * n, n, axis=0)
+
+
+def draw(sampler: Callable, rng: jax.Array, shape, axis_name: str | None, **kw) -> jax.Array:
+    """This device's rows f32[shape] of `sampler(rng, shape, f32, **kw)` (a jax.random sampler).
+
+    With `axis_name` (k devices, `shape[0]` rows each), the draw is made for all k * shape[0]
+    rows of the global batch and this device's block kept: k devices draw, row for row, what one
+    device draws. The redundant draw costs k x rows x A random numbers, nothing beside a step.
+    """
+    if axis_name is None:
+        return sampler(rng, shape, jnp.float32, **kw)
+    full = sampler(rng, (shape[0] * axis_size(axis_name), *shape[1:]), jnp.float32, **kw)
+    return local_rows(full, axis_name)
 
 
 def named(mesh: Mesh, specs):

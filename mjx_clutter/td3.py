@@ -1,94 +1,47 @@
-"""TD3 for pushes: train state, losses, updates, and the jitted training loop.
-
-TD3 (Fujimoto et al. 2018) as the paper uses it: one actor, twin critics and target copies of
-all three; clipped double-Q targets with target-policy smoothing noise (std `target_noise`,
-clipped at `target_noise_clip`) on every action component except a3 (index 2, the sign that
-picks the push's side); actor and Polyak target updates (rate `tau`) once every `policy_delay`
-critic updates; Adam. Critics carry BatchNorm (see `networks`): training mode when fitting the
-critics, running averages for targets, the actor loss and acting.
-
-Beyond the paper, off by default: `TD3Config.candidates` (`make_explore`, `best_candidate`:
-critic-scored random actions in training's acting and a pull of the actor toward the best of
-them) and `TD3Config.action_octaves` (Fourier features of the action in the critics).
+"""The jitted TD3 training loop (purejaxrl style), on one device or data-parallel over several.
 
 `make_train(env, cfg)` returns `init(rng) -> Carry` and a jitted `train_interval(carry) ->
-(carry, metrics)` (purejaxrl style): `cfg.steps_per_interval` decisions of all `cfg.num_envs`
-worlds under `lax.scan`, each one act -> env.step -> masked replay insert of the pushes ->
-gradient updates, with no host transfer inside.
-
+(carry, metrics)`: `cfg.steps_per_interval` decisions of all `cfg.num_envs` worlds under
+`lax.scan`, each one act (`choosers.make_explore`) -> env.step -> masked replay insert of the
+pushes -> gradient updates (`losses.make_update`), with no host transfer inside.
 `make_train(env, cfg, mesh=...)` runs the same loop data-parallel over the devices of a mesh
 (`shard_map`; worlds, replay rows and minibatch rows split, gradients averaged), the one-device
-run up to float rounding: see its docstring.
+run up to float rounding: see its docstring. `make_train_runs` vmaps independent runs.
 
 Env contract (a brax `Env` already batched over `num_envs`, e.g. `VmapWrapper(env, num_envs)`):
 - `reset(key)` (or `reset(keys[num_envs])` when the wrapper has no `batch_size`) and
   `step(state, action f32[num_envs, A])` return a `brax.envs.base.State` with
   `obs` f32[num_envs, H, W, C] (layout `networks.OBS_LAYOUT`), `reward` f32[num_envs],
   `done` bool/f32[num_envs];
-- `state.info["is_push"]` bool[num_envs]: the decision that produced this state was a push (only
-  these transitions are stored; the action is ignored by the env for grasp decisions);
+- `state.info[env.INFO_KEY]` a pytree (`env.WorldInfo` for the clutter env) whose `is_push`
+  bool[num_envs] says that the decision that produced this state was a push (only these
+  transitions are stored; the action is ignored by the env for grasp decisions);
 - the env resets a world itself on the step after `done` (that step is not a push); the stored
   transition is (obs before, action, reward, obs after, done after);
-- optional `state.info["episode_done"]` (or `"episode_end"`, as `ClutterEnv` names it)
-  bool[num_envs] and `state.info["episode"]`, a dict of [num_envs] per-episode figures valid
-  where the episode ended; their sums over finished episodes are reported per interval.
+- optionally that pytree's `episode_end` bool[num_envs], the worlds whose episode ended on
+  this step, and `episode`, a dataclass or dict of [num_envs] per-episode figures valid where
+  the episode ended; their sums over finished episodes are reported per interval.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import jax
 import jax.numpy as jnp
-import optax
 from flax import struct
 from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from mjx_clutter import replay, sharding, symmetry
+from mjx_clutter.choosers import make_explore
 from mjx_clutter.config import TD3Config
-from mjx_clutter.networks import make_networks, use_patch_conv
-
-EPISODE_DONE_KEYS = ("episode_done", "episode_end")
-"""info keys (first found) flagging worlds whose episode ended on this step."""
-
-A3 = 2
-"""Index of a3, the push-side sign: no target-policy noise and no evaluation noise on it."""
-
-
-@struct.dataclass
-class TrainState:
-    """Everything TD3 learns or counts; one pytree (checkpointed whole).
-
-    Parameters are flax variable dicts; the critic's hold the twins "q1" and "q2". `rng` is a
-    raw uint32[2] key.
-    """
-
-    actor_params: Any
-    critic_params: Any
-    target_actor_params: Any
-    target_critic_params: Any
-    critic_batch_stats: Any
-    target_critic_batch_stats: Any
-    actor_opt_state: Any
-    critic_opt_state: Any
-    critic_steps: jnp.ndarray
-    """i32[]: critic updates done."""
-    actor_steps: jnp.ndarray
-    """i32[]: actor (and target) updates done."""
-    decisions: jnp.ndarray
-    """i32[]: env decisions summed over worlds."""
-    pushes: jnp.ndarray
-    """i32[]: push transitions stored, summed over worlds (drives warm-up)."""
-    update_credit: jnp.ndarray
-    """f32[]: gradient updates owed (updates_per_step per stored push), spent in whole units."""
-    rng: jnp.ndarray
-    gamma: jnp.ndarray
-    """f32[]: discount of the targets (cfg.gamma at creation). Data, not a compile-time
-    constant, so that runs of different discounts share one program (`make_train_runs`)."""
+from mjx_clutter.env import INFO_KEY
+from mjx_clutter.losses import TrainState, create_train_state, make_update
 
 
 @struct.dataclass
@@ -103,462 +56,6 @@ class Carry:
     every push of it (the `policy_episodes` metrics). Not checkpointed: a restored carry starts
     with init's (False while warm-up pushes are owed), which only leaves its running episodes
     out of those metrics."""
-
-
-def _optimizers(cfg: TD3Config):
-    return optax.adam(cfg.actor_lr), optax.adam(cfg.critic_lr)
-
-
-def create_train_state(
-    cfg: TD3Config, rng: jax.Array, obs_shape: tuple[int, ...], action_dim: int = 4
-) -> TrainState:
-    """Fresh networks (targets equal to them), optimiser states and zero counters.
-
-    Args:
-      cfg: the TD3 configuration (networks, learning rates).
-      rng: a PRNG key.
-      obs_shape: (H, W, C) of one observation.
-      action_dim: A.
-    """
-    actor, critic = make_networks(cfg, action_dim)
-    k_a, k_c, k_state = jax.random.split(rng, 3)
-    obs = jnp.zeros((1, *obs_shape), jnp.float32)
-    act = jnp.zeros((1, action_dim), jnp.float32)
-    actor_params = actor.init(k_a, obs)["params"]
-    cvars = critic.init(k_c, obs, act)
-    return train_state_from(cfg, actor_params, cvars, k_state)
-
-
-def train_state_from(
-    cfg: TD3Config, actor_params: Any, critic_vars: Any, rng: jax.Array
-) -> TrainState:
-    """A fresh TrainState around given networks: targets equal to them, fresh optimiser states,
-    zero counters, gamma from cfg.
-
-    Args:
-      cfg: the TD3 configuration (learning rates, gamma).
-      actor_params: the actor's flax "params".
-      critic_vars: the critics' flax variables ("params" and "batch_stats").
-      rng: the state's PRNG key (typed, or raw uint32[2]).
-    """
-    actor_opt, critic_opt = _optimizers(cfg)
-    return TrainState(
-        actor_params=actor_params,
-        critic_params=critic_vars["params"],
-        target_actor_params=actor_params,
-        target_critic_params=critic_vars["params"],
-        critic_batch_stats=critic_vars["batch_stats"],
-        target_critic_batch_stats=critic_vars["batch_stats"],
-        actor_opt_state=actor_opt.init(actor_params),
-        critic_opt_state=critic_opt.init(critic_vars["params"]),
-        critic_steps=jnp.zeros((), jnp.int32),
-        actor_steps=jnp.zeros((), jnp.int32),
-        decisions=jnp.zeros((), jnp.int32),
-        pushes=jnp.zeros((), jnp.int32),
-        update_credit=jnp.zeros((), jnp.float32),
-        rng=jax.random.key_data(rng) if _is_typed(rng) else rng,
-        gamma=jnp.asarray(cfg.gamma, jnp.float32),
-    )
-
-
-def _is_typed(key) -> bool:
-    return jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key)
-
-
-def a3_mask(action_dim: int) -> jnp.ndarray:
-    """f32[A]: 1 on every action component except a3 (0)."""
-    return jnp.ones((action_dim,), jnp.float32).at[A3].set(0.0)
-
-
-def _noise(sampler, rng: jax.Array, shape, axis_name: str | None, **kw) -> jnp.ndarray:
-    """`sampler(rng, shape, f32, **kw)` (a jax.random sampler) for this device's rows.
-
-    With `axis_name` (k devices, `shape[0]` rows each), the draw is made for all k * shape[0]
-    rows of the global batch and this device's block kept: k devices draw, row for row, what one
-    device draws. The redundant draw costs k x rows x A random numbers, nothing beside a step.
-    """
-    if axis_name is None:
-        return sampler(rng, shape, jnp.float32, **kw)
-    k = sharding.axis_size(axis_name)
-    full = sampler(rng, (shape[0] * k, *shape[1:]), jnp.float32, **kw)
-    return sharding.local_rows(full, axis_name)
-
-
-def target_policy_action(
-    action: jnp.ndarray,
-    rng: jax.Array,
-    noise_std: float,
-    noise_clip: float,
-    *,
-    axis_name: str | None = None,
-) -> jnp.ndarray:
-    """Target-policy smoothing: clip(a + clip(eps, -c, c) * m, -1, 1), eps ~ N(0, std^2), m zero
-    at a3.
-
-    Args:
-      action: f32[B, A] target actor output pi'(s').
-      rng: key of the noise (`noise_std * jax.random.normal(rng, action.shape)`).
-      axis_name: inside `shard_map`, `action` is this device's block of a global batch and eps
-        its rows of the global draw (see `_noise`).
-    """
-    eps = noise_std * _noise(jax.random.normal, rng, action.shape, axis_name)
-    eps = jnp.clip(eps, -noise_clip, noise_clip) * a3_mask(action.shape[-1])
-    return jnp.clip(action + eps, -1.0, 1.0)
-
-
-def td3_target(
-    reward: jnp.ndarray,
-    done: jnp.ndarray,
-    next_obs: jnp.ndarray,
-    rng: jax.Array,
-    policy_fn: Callable[[jnp.ndarray], jnp.ndarray],
-    q_fn: Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray],
-    *,
-    gamma: float,
-    noise_std: float,
-    noise_clip: float,
-    axis_name: str | None = None,
-) -> jnp.ndarray:
-    """Clipped double-Q target y = r + gamma (1 - done) min(Q1', Q2')(s', a~'), a pure function.
-
-    a~' = `target_policy_action(policy_fn(next_obs), rng, noise_std, noise_clip, axis_name=...)`
-    (no noise on a3).
-
-    Args:
-      reward: f32[B]; done: bool/f32[B] (1 = no bootstrap); next_obs: [B, ...].
-      policy_fn: next_obs -> f32[B, A], the target actor.
-      q_fn: (next_obs, action) -> f32[2, B], the target twin critic.
-
-    Returns:
-      f32[B], gradient-stopped.
-    """
-    a = target_policy_action(policy_fn(next_obs), rng, noise_std, noise_clip, axis_name=axis_name)
-    q = q_fn(next_obs, a)
-    y = reward + gamma * (1.0 - done.astype(jnp.float32)) * jnp.minimum(q[0], q[1])
-    return jax.lax.stop_gradient(y)
-
-
-PULL_CLIP = 0.95
-"""Candidates are clipped to [-PULL_CLIP, PULL_CLIP] as the actor's pull targets: a tanh output
-pulled toward +-1 would saturate, and a saturated unit's gradient vanishes."""
-
-
-def best_candidate(
-    obs: jnp.ndarray,
-    fixed: jnp.ndarray,
-    rng: jax.Array,
-    n_random: int,
-    q_fn: Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray],
-    *,
-    axis_name: str | None = None,
-) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
-    """The best of F given and `n_random` uniform random actions per observation, scored by the
-    critics' minimum: the twin critic's min(Q1, Q2), or over every critic of an ensemble (ties
-    go to the first, so to fixed[:, 0]).
-
-    Args:
-      obs: [B, H, W, C] observations.
-      fixed: f32[B, F, A] actions to score in any case (fixed[:, 0]: the actor's).
-      rng: key of the random actions (uniform in [-1, 1]^A).
-      n_random: static count of random actions (>= 0).
-      q_fn: (obs, actions f32[B, K, A]) -> f32[C, B, K], the values of C critics (2: a twin).
-      axis_name: inside `shard_map`, obs is this device's block and the draws its rows of the
-        global draw (see `_noise`).
-
-    Returns:
-      best f32[B, A]; its score f32[B]; the score of fixed[:, 0] f32[B].
-    """
-    b, _, a_dim = fixed.shape
-    rand = _noise(jax.random.uniform, rng, (b, n_random, a_dim), axis_name, minval=-1.0, maxval=1.0)
-    cands = jnp.concatenate([fixed, rand], axis=1)
-    q = jnp.min(jnp.stack(q_fn(obs, cands)), axis=0)
-    k = jnp.argmax(q, axis=1)
-    best = jnp.take_along_axis(cands, k[:, None, None], axis=1)[:, 0]
-    return best, jnp.max(q, axis=1), q[:, 0]
-
-
-def make_act(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = None) -> Callable:
-    """The acting function of the actor that `cfg` describes.
-
-    Returns `act(actor_params, obs, rng, noise_std, noise_a3=False) -> f32[B, A]`:
-    clip(pi(obs) + noise, -1, 1), Gaussian noise of std `noise_std` on every component, a3 only
-    when `noise_a3` (training: `expl_noise`, a3 included; evaluation: `eval_noise`, a3 exact).
-    obs is f32[B, H, W, C]. Pure; jit it or call it inside a jitted function. With `axis_name`
-    (inside `shard_map`), obs is this device's block of the worlds and the noise its rows of the
-    draw one device would make for all of them.
-    """
-    actor, _ = make_networks(cfg, action_dim)
-
-    def act(actor_params, obs, rng, noise_std, noise_a3: bool = False):
-        a = actor.apply({"params": actor_params}, obs)
-        eps = noise_std * _noise(jax.random.normal, rng, a.shape, axis_name)
-        if not noise_a3:
-            eps = eps * a3_mask(action_dim)
-        return jnp.clip(a + eps, -1.0, 1.0)
-
-    return act
-
-
-def make_select(
-    cfg: TD3Config,
-    action_dim: int = 4,
-    axis_name: str | None = None,
-    group: str = "none",
-) -> Callable:
-    """The critic-scored policy: training's acting with `cfg.candidates` (`make_explore`) and
-    evaluation's with `eval.py --select` (and `--select --symmetries`).
-
-    Returns `select(actor_params, critic_vars, obs, rng, n, noise_std, noise_a3=False) ->
-    f32[B, A]`: the best by min(Q1, Q2) (`best_candidate` with the key fold_in(rng, 1);
-    critic_vars {"params", "batch_stats"} in inference mode) of the actor's noise-free action
-    and `n` (static) uniform random ones, plus Gaussian noise of std `noise_std` (key rng) on
-    every component, a3 only when `noise_a3`, clipped to [-1, 1]. obs is f32[B, H, W, C]. Pure;
-    jit it or call it inside a jitted function. With `axis_name` (inside `shard_map`), obs is
-    this device's block and the draws its rows of the global draw (see `_noise`).
-
-    `group` (`symmetry.GROUPS`, static): the actor's action on the image turned by each of its
-    elements, turned back (as `make_turned_select` proposes them), in place of the actor's one
-    action; all candidates are scored on the image itself, the random ones' frame. "none":
-    the actor's action alone.
-    """
-    symmetry.check_group(group, "make_select")
-    actor, critic = make_networks(cfg, action_dim, axis_name)
-
-    def select(actor_params, critic_vars, obs, rng, n: int, noise_std, noise_a3: bool = False):
-        fixed = _proposals(actor, actor_params, obs, group, action_dim)
-        q_fn = lambda o, c: critic.apply(critic_vars, o, c, train=False)  # noqa: E731
-        return _choose(obs, fixed, q_fn, rng, n, noise_std, noise_a3, action_dim, axis_name)
-
-    return select
-
-
-def _choose(obs, fixed, q_fn, rng, n: int, noise_std, noise_a3: bool, action_dim: int, axis_name):
-    """`make_select`'s rule: the best by `q_fn` (`best_candidate`, key fold_in(rng, 1)) of the
-    actions `fixed` f32[B, F, A] and `n` random ones, plus Gaussian noise of std `noise_std`
-    (key rng; on a3 only when `noise_a3`), clipped to [-1, 1]."""
-    k = jax.random.fold_in(rng, 1)
-    best, _, _ = best_candidate(obs, fixed, k, n, q_fn, axis_name=axis_name)
-    eps = noise_std * _noise(jax.random.normal, rng, best.shape, axis_name)
-    if not noise_a3:
-        eps = eps * a3_mask(action_dim)
-    return jnp.clip(best + eps, -1.0, 1.0)
-
-
-def make_ensemble_select(cfgs: Sequence[TD3Config], action_dim: int = 4, group: str = "none"):
-    """`make_select` over an ensemble of M trained runs (evaluation's `eval.py --ensemble`).
-
-    Every run's actor proposes its push (with `group`, its pushes on the turned images, turned
-    back), `n` uniform random pushes join them, and each candidate scores the minimum over all
-    2M critics: a candidate wins only where every critic values it, so one critic's error no
-    longer wins the argmax on its own.
-
-    Returns `select(actor_params, critic_vars, obs, rng, n, noise_std) -> f32[B, A]`, where
-    actor_params and critic_vars are sequences of the M runs' (in the order of `cfgs`), obs is
-    f32[B, H, W, C], `n` static; the best candidate plus Gaussian noise of std `noise_std` on
-    every component but a3, clipped to [-1, 1]. Pure; jit it.
-    """
-    symmetry.check_group(group, "make_ensemble_select")
-    nets = [make_networks(c, action_dim) for c in cfgs]
-
-    def select(actor_params, critic_vars, obs, rng, n: int, noise_std):
-        members = list(zip(nets, actor_params, critic_vars, strict=True))
-        fixed = jnp.concatenate(
-            [_proposals(a, p, obs, group, action_dim) for (a, _), p, _ in members], axis=1
-        )
-
-        def q_fn(o, c):
-            qs = [cr.apply(v, o, c, train=False) for (_, cr), _, v in members]
-            return jnp.concatenate([jnp.stack(q) for q in qs], axis=0)  # [2M, B, K]
-
-        return _choose(obs, fixed, q_fn, rng, n, noise_std, False, action_dim, None)
-
-    return select
-
-
-def _proposals(actor, actor_params, obs: jnp.ndarray, group: str, action_dim: int):
-    """f32[B, G, A]: the actor's pushes on obs f32[B, H, W, C] (with `group`, on each turned
-    image, turned back), the untouched image's first."""
-    if group == "none":  # static: the actor's one push, as training acts
-        return actor.apply({"params": actor_params}, obs)[:, None]
-    _, _, back = _turned_pushes(actor, actor_params, obs, group, action_dim)
-    return jnp.swapaxes(back, 0, 1)
-
-
-def _turned_pushes(actor, actor_params, obs: jnp.ndarray, group: str, action_dim: int):
-    """The actor's pushes on obs f32[B, H, W, C] turned by each of the G elements of `group`:
-    (the turned images f32[G * B, H, W, C], the pushes on them f32[G * B, A] in their frames,
-    those pushes turned back into the table's frame f32[G, B, A])."""
-    turned = symmetry.turned_images(obs, group)  # [G, B, H, W, C]
-    g, b = turned.shape[:2]
-    flat = turned.reshape(g * b, *turned.shape[2:])
-    a = actor.apply({"params": actor_params}, flat)
-    return flat, a, symmetry.untransform_actions(a.reshape(g, b, action_dim), group)
-
-
-def make_turned_select(cfg: TD3Config, group: str, action_dim: int = 4) -> Callable:
-    """The policy that picks the orientation: the actor's push on the image turned by each
-    element g of `group` (`symmetry.GROUPS`), scored by min(Q1, Q2) in that turned frame, the
-    best turned back into the table's frame (`eval.py --symmetries`).
-
-    The table is unchanged by these symmetries, so each g gives the actor's own proposal for
-    the same clutter and the critics' value of it, both on inputs like those they trained on.
-    An actor whose pushes all go to one side (its a3 never crosses 0) then pushes to any side.
-
-    Returns `select(actor_params, critic_vars, obs, rng, noise_std) -> f32[B, A]`: that action
-    plus Gaussian noise of std `noise_std` on every component but a3, clipped to [-1, 1]; obs is
-    f32[B, H, W, C], critic_vars {"params", "batch_stats"} (inference mode). Pure; jit it.
-    """
-    symmetry.check_group(group, "make_turned_select")
-    actor, critic = make_networks(cfg, action_dim)
-
-    def select(actor_params, critic_vars, obs, rng, noise_std):
-        flat, a, back = _turned_pushes(actor, actor_params, obs, group, action_dim)
-        q1, q2 = critic.apply(critic_vars, flat, a, train=False)
-        q = jnp.minimum(q1, q2).reshape(back.shape[:2])
-        best = jnp.take_along_axis(back, jnp.argmax(q, axis=0)[None, :, None], axis=0)[0]
-        eps = noise_std * jax.random.normal(rng, best.shape) * a3_mask(action_dim)
-        return jnp.clip(best + eps, -1.0, 1.0)
-
-    return select
-
-
-def make_explore(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = None) -> Callable:
-    """Training's acting: `explore(ts, obs, rng) -> f32[B, A]`.
-
-    With `cfg.candidates` 0, `make_act`'s action with `expl_noise` on every component (the
-    paper). Otherwise the best-scored (`best_candidate`, the online critics' running averages)
-    of the actor's action and `cfg.candidates` uniform random ones, plus the same noise, clipped
-    to [-1, 1]. Pure; call it inside a jitted function.
-    """
-    act = make_act(cfg, action_dim, axis_name)
-    if cfg.candidates == 0:
-        return lambda ts, obs, rng: act(ts.actor_params, obs, rng, cfg.expl_noise, noise_a3=True)
-    select = make_select(cfg, action_dim, axis_name)
-
-    def explore(ts: TrainState, obs, rng):
-        cv = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
-        return select(ts.actor_params, cv, obs, rng, cfg.candidates, cfg.expl_noise, noise_a3=True)
-
-    return explore
-
-
-def _polyak(target, online, tau):
-    return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
-
-
-def make_update(cfg: TD3Config, action_dim: int = 4, axis_name: str | None = None) -> Callable:
-    """One TD3 gradient step on a minibatch: `update(ts, batch) -> (ts, metrics)`.
-
-    batch is a `replay.Transition` of B = cfg.batch_size rows. Always a critic update; when the
-    new critic step count is a multiple of `policy_delay`, also an actor update and Polyak
-    updates of all targets (target batch stats included). metrics: `critic_loss` (sum of both
-    critics' MSE), `q_mean` (mean of Q1, Q2 on the batch), `actor_loss` (-mean Q1(s, pi(s)),
-    0 when no actor step), `actor_update` (0/1), all f32[].
-
-    With `axis_name` (inside `shard_map` over k devices), batch is this device's block of B / k
-    rows of the global minibatch and `ts` is replicated. Each device takes the mean loss over
-    its rows; the gradients are averaged over devices (`pmean`), which is the gradient of the
-    mean over all B rows; the critics' BatchNorm statistics span all B rows (`networks`); the
-    target noise is the global draw's rows. Every device then applies the same Adam step to the
-    same averaged gradient, so parameters stay replicated, and equal the one-device ones up to
-    float rounding (sums in another order). Metrics are global means.
-    """
-    # On a CPU, XLA's convolution gradients inside the training loop's update loop run far
-    # slower than alone (networks.PatchConv); the update convolves by patches there.
-    actor, critic = make_networks(cfg, action_dim, axis_name, patch_conv=use_patch_conv())
-    actor_opt, critic_opt = _optimizers(cfg)
-
-    def mean(x):  # over all devices' rows (equal row counts: the mean of the per-device means)
-        return x if axis_name is None else jax.lax.pmean(x, axis_name)
-
-    def update(ts: TrainState, batch: replay.Transition):
-        rng, k_noise = jax.random.split(ts.rng)
-
-        def policy_t(o):
-            return actor.apply({"params": ts.target_actor_params}, o)
-
-        def q_t(o, a):
-            tv = {"params": ts.target_critic_params, "batch_stats": ts.target_critic_batch_stats}
-            return critic.apply(tv, o, a, train=False)
-
-        y = td3_target(
-            batch.reward, batch.done, batch.next_obs, k_noise, policy_t, q_t,
-            gamma=ts.gamma, noise_std=cfg.target_noise, noise_clip=cfg.target_noise_clip,
-            axis_name=axis_name,
-        )  # fmt: skip
-
-        def critic_loss(cp):
-            q, new_vars = critic.apply(
-                {"params": cp, "batch_stats": ts.critic_batch_stats},
-                batch.obs,
-                batch.action,
-                train=True,
-                mutable=["batch_stats"],
-            )
-            loss = jnp.mean(jnp.sum((q - y[None]) ** 2, axis=0))
-            return loss, (new_vars["batch_stats"], jnp.mean(q))
-
-        (closs, (bstats, q_mean)), g = jax.value_and_grad(critic_loss, has_aux=True)(
-            ts.critic_params
-        )
-        # Each device's gradient covers its own uses of the parameters (the transpose of the
-        # BatchNorm pmean brings every device's loss into them); their mean over devices is the
-        # gradient of the mean loss over all rows.
-        closs, q_mean, g = mean(closs), mean(q_mean), mean(g)
-        upd, copt = critic_opt.update(g, ts.critic_opt_state, ts.critic_params)
-        ts = ts.replace(
-            critic_params=optax.apply_updates(ts.critic_params, upd),
-            critic_opt_state=copt,
-            critic_batch_stats=bstats,
-            critic_steps=ts.critic_steps + 1,
-            rng=rng,
-        )
-
-        def actor_step(ts: TrainState):
-            def actor_loss(ap):
-                a = actor.apply({"params": ap}, batch.obs)
-                cv = {"params": ts.critic_params, "batch_stats": ts.critic_batch_stats}
-                loss = -jnp.mean(critic.apply(cv, batch.obs, a, train=False)[0])
-                if cfg.candidates > 0:
-                    # Gradient ascent on Q1 finds only the nearest peak: also pull the actor
-                    # toward a better-scored action found by sampling (the replay's own action
-                    # among them), where there is one.
-                    fixed = jnp.stack([jax.lax.stop_gradient(a), batch.action], axis=1)
-                    q_fn = lambda o, c: critic.apply(cv, o, c, train=False)  # noqa: E731
-                    k = jax.random.fold_in(k_noise, 1)
-                    best, q_best, q_pi = best_candidate(
-                        batch.obs, fixed, k, cfg.candidates, q_fn, axis_name=axis_name
-                    )
-                    target = jax.lax.stop_gradient(jnp.clip(best, -PULL_CLIP, PULL_CLIP))
-                    pull = jnp.where(q_best > q_pi, jnp.sum((a - target) ** 2, axis=-1), 0.0)
-                    loss = loss + cfg.candidate_pull * jnp.mean(pull)
-                return loss
-
-            aloss, ga = jax.value_and_grad(actor_loss)(ts.actor_params)
-            aloss, ga = mean(aloss), mean(ga)
-            upd, aopt = actor_opt.update(ga, ts.actor_opt_state, ts.actor_params)
-            ap = optax.apply_updates(ts.actor_params, upd)
-            ts = ts.replace(
-                actor_params=ap,
-                actor_opt_state=aopt,
-                actor_steps=ts.actor_steps + 1,
-                target_actor_params=_polyak(ts.target_actor_params, ap, cfg.tau),
-                target_critic_params=_polyak(ts.target_critic_params, ts.critic_params, cfg.tau),
-                target_critic_batch_stats=_polyak(
-                    ts.target_critic_batch_stats, ts.critic_batch_stats, cfg.tau
-                ),
-            )
-            return ts, aloss, jnp.ones((), jnp.float32)
-
-        def no_actor_step(ts: TrainState):
-            return ts, jnp.zeros((), jnp.float32), jnp.zeros((), jnp.float32)
-
-        do_actor = ts.critic_steps % cfg.policy_delay == 0
-        ts, aloss, did = jax.lax.cond(do_actor, actor_step, no_actor_step, ts)
-        metrics = {"critic_loss": closs, "q_mean": q_mean, "actor_loss": aloss, "actor_update": did}
-        return ts, metrics
-
-    return update
 
 
 def _strong(tree):
@@ -614,8 +111,10 @@ def _init_parts(env, cfg: TD3Config, axis: str | None):
                 f"make_train: env observations have leading size {obs_shape[0]}, expected "
                 f"num_envs={n_env} (wrap the env with VmapWrapper(env, batch_size=num_envs))"
             )
-        if "is_push" not in env_state.info:
-            raise ValueError("make_train: env state.info must hold 'is_push' bool[num_envs]")
+        if not hasattr(env_state.info.get(INFO_KEY), "is_push"):
+            raise ValueError(
+                f"make_train: env state.info[{INFO_KEY!r}] must hold is_push bool[num_envs]"
+            )
         if axis is not None:
             bad = [x.shape for x in jax.tree.leaves(env_state) if x.shape[:1] != (n_env,)]
             if bad:
@@ -655,16 +154,16 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
         decisions of every world. Each decision: actions uniform in [-1, 1] while fewer than
         `warmup_pushes` pushes are stored, else `make_explore`'s action (the actor's, or with
         `cfg.candidates` the critic's pick among it and random ones, `expl_noise` added);
-        env.step; insert of the rows with `info["is_push"]`; then gradient updates in a
+        env.step; insert of the rows with `is_push`; then gradient updates in a
         `lax.while_loop` while the update credit (`updates_per_step` per stored push, accrued
         once the buffer holds `batch_size` rows) is >= 1, at most `updates_per_decision(cfg)`.
         metrics (dict of f32[]/i32[] arrays): critic_loss, q_mean (means over the interval's
         critic updates), actor_loss (mean over actor updates), updates, actor_updates,
         pushes (stored this interval), push_reward_sum, push_reward_mean, warmup_fraction,
-        buffer_size, total_pushes, critic_steps; with `info["episode_done"]` (or
-        `"episode_end"`): episodes and `episode/<key>`, sums over finished episodes of
-        `info["episode"][key]`, and policy_episodes and `policy_episode/<key>`, the same over
-        the finished episodes that began once the warm-up was over (`Carry.policy_episode`).
+        buffer_size, total_pushes, critic_steps; where the env reports `episode_end`:
+        episodes and `episode/<key>`, sums over finished episodes of each figure of `episode`,
+        and policy_episodes and `policy_episode/<key>`, the same over the finished episodes
+        that began once the warm-up was over (`Carry.policy_episode`).
 
     Several devices (`mesh` of k devices along one axis): the same loop, under `shard_map`, is
     the one-device run split over devices, so the same config and seed give the same run up
@@ -717,11 +216,6 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
     explore = make_explore(cfg, action_dim, axis)
     update = make_update(cfg, action_dim, axis)
     k_max = updates_per_decision(cfg)
-    # Half the push zone's side in policy pixels (`symmetry.shift`): only a clutter env has one.
-    if cfg.augment_shift > 0:
-        zone_px = env.cfg.push_zone_half / env.cfg.render.table_size * env.cfg.render.policy_res
-    else:
-        zone_px = 0.0
     env_zone = getattr(getattr(env, "cfg", None), "push_zone", None)
     if cfg.critic_patch > 0 and env_zone is not None and env_zone != cfg.critic_patch_zone:
         raise ValueError(
@@ -746,12 +240,15 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
         rng, k_act, k_rand = jax.random.split(ts.rng, 3)
         obs = env_state.obs
         a_pol = explore(ts, obs, k_act)
-        a_rand = _noise(jax.random.uniform, k_rand, a_pol.shape, axis, minval=-1.0, maxval=1.0)
+        a_rand = sharding.draw(
+            jax.random.uniform, k_rand, a_pol.shape, axis, minval=-1.0, maxval=1.0
+        )
         warm = ts.pushes < cfg.warmup_pushes
         action = jnp.where(warm, a_rand, a_pol)
 
         nstate = env.step(env_state, action)
-        is_push = nstate.info["is_push"].astype(bool)
+        world = nstate.info[INFO_KEY]
+        is_push = world.is_push.astype(bool)
         trans = replay.Transition(
             obs=obs,
             action=action,
@@ -785,7 +282,6 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
             k_s, k_next = jax.random.split(ts.rng)
             batch = replay.sample(buf, k_s, cfg.batch_size, axis_name=axis)
             batch = symmetry.augment(batch, jax.random.fold_in(k_s, 1), cfg.augment)
-            batch = symmetry.shift(batch, jax.random.fold_in(k_s, 2), cfg.augment_shift, zone_px)
             ts, m = update(ts.replace(rng=k_next), batch)
             ts = ts.replace(update_credit=ts.update_credit - 1.0)
             return i + 1, ts, jax.tree.map(jnp.add, msum, m)
@@ -806,16 +302,14 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
             "push_reward_sum": total(jnp.sum(jnp.where(is_push, trans.reward, 0.0))),
             "warmup": warm.astype(jnp.float32),
         }
-        info = nstate.info
-        done_key = next((k for k in EPISODE_DONE_KEYS if k in info), None)
         policy_ep = carry.policy_episode
-        if done_key is not None:
-            ended = info[done_key].astype(bool)
+        if getattr(world, "episode_end", None) is not None:
+            ended = world.episode_end.astype(bool)
             ep_done = ended.astype(jnp.float32)
             by_policy = ep_done * policy_ep
             m["episodes"] = total(ep_done.sum())
             m["policy_episodes"] = total(by_policy.sum())
-            for k, v in info.get("episode", {}).items():
+            for k, v in _figures(getattr(world, "episode", None)).items():
                 m[f"episode/{k}"] = total(jnp.sum(v.astype(jnp.float32) * ep_done))
                 m[f"policy_episode/{k}"] = total(jnp.sum(v.astype(jnp.float32) * by_policy))
             # The next episode's decisions come after this one's pushes: the policy's for good
@@ -880,6 +374,15 @@ def make_train(env, cfg: TD3Config, *, donate: bool = True, mesh: Mesh | None = 
             out_shardings=(shardings, sharding.named(mesh, P())),
         ),
     )
+
+
+def _figures(episode) -> dict[str, jax.Array]:
+    """An env's per-episode figures (a dataclass, a dict, or None) as a dict by name."""
+    if episode is None:
+        return {}
+    if isinstance(episode, Mapping):
+        return dict(episode)
+    return {f.name: getattr(episode, f.name) for f in dataclasses.fields(episode)}
 
 
 def _mesh_axis(mesh: Mesh) -> str:

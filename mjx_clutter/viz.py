@@ -6,7 +6,7 @@ grasp drawn as a line through its centre along the closing direction with the tw
 landing patches (as in the paper's Figures 1, 4 and 6). Green marks a successful grasp or a
 rewarded push, red a failed grasp or a push with reward 0.
 
-    python -m mjx_clutter.viz --scenario test1 --out strip.png
+    python -m mjx_clutter.evaluate --scenario test1 --out strip.png   # an episode strip
     python -m mjx_clutter.viz --packs 12 --out docs/random_packs.png   # training's random packs
 """
 
@@ -184,48 +184,23 @@ def save_png(img: np.ndarray, path: str | pathlib.Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Write an episode strip of random pushes (or a checkpoint's policy) on a scenario."""
+    """Write a picture of training's random packs (`python -m mjx_clutter.evaluate` writes
+    episode strips)."""
     p = argparse.ArgumentParser(
-        prog="python -m mjx_clutter.viz", description="Write an episode strip as PNG."
-    )
-    p.add_argument(
-        "--scenario",
-        default="test1",
-        help="random, test1, test2 or an arrangement JSON file (default test1)",
-    )
-    p.add_argument(
-        "--checkpoint",
-        default=None,
-        help="training workdir whose policy pushes (default: uniform random pushes)",
-    )
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument(
-        "--decisions", type=int, default=24, help="decisions to simulate at most (default 24)"
+        prog="python -m mjx_clutter.viz", description="Draw training's random packs as PNG."
     )
     p.add_argument(
         "--packs",
         type=int,
-        default=0,
-        help="instead of a strip, draw this many of the random packs that --pack-fraction "
-        "training mixes into its resets (default 0: a strip)",
+        required=True,
+        help="how many of the random packs that --pack-fraction training mixes into its resets",
     )
     p.add_argument("--out", required=True, help="PNG file to write")
     args = p.parse_args(argv)
-    if args.decisions < 1 or args.packs < 0:
-        print("error: --decisions must be >= 1 and --packs >= 0", file=sys.stderr)
+    if args.packs < 1:
+        print("error: --packs must be >= 1", file=sys.stderr)
         return 2
-    if args.packs:
-        save_png(packs_picture(args.packs, EnvConfig()), args.out)
-        print(f"wrote {args.out}")
-        return 0
-    from mjx_clutter import evaluate
-
-    try:
-        img = evaluate.strip_for(args.scenario, args.checkpoint, args.seed, args.decisions)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    save_png(img, args.out)
+    save_png(packs_picture(args.packs, EnvConfig()), args.out)
     print(f"wrote {args.out}")
     return 0
 

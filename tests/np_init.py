@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_clutter import networks, td3
+from mjx_clutter import losses, networks
 
 
 def uniform(seed: int, shape, lo: float = 0.0, hi: float = 1.0) -> jnp.ndarray:
@@ -34,11 +34,13 @@ def variables(module, seed: int, *args, **kwargs):
     return jax.tree_util.tree_map_with_path(draw, shapes)
 
 
-def train_state(cfg, seed: int, obs_shape: tuple[int, ...], action_dim: int = 4) -> td3.TrainState:
-    """A fresh TrainState (`td3.train_state_from`, as `td3.create_train_state` makes it) around
-    `variables`' networks."""
+def train_state(
+    cfg, seed: int, obs_shape: tuple[int, ...], action_dim: int = 4
+) -> losses.TrainState:
+    """A fresh TrainState (`losses.train_state_from`, as `losses.create_train_state` makes it)
+    around `variables`' networks."""
     actor, critic = networks.make_networks(cfg, action_dim)
     obs = jnp.zeros((1, *obs_shape), jnp.float32)
     ap = variables(actor, seed, obs)["params"]
     cv = variables(critic, seed + 1, obs, jnp.zeros((1, action_dim), jnp.float32))
-    return td3.train_state_from(cfg, ap, cv, jnp.asarray([0, seed], jnp.uint32))
+    return losses.train_state_from(cfg, ap, cv, jnp.asarray([0, seed], jnp.uint32))

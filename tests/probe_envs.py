@@ -1,8 +1,9 @@
 """Probe environment with a known value function for the TD3 tests (rejax-style probe).
 
-A single-world brax `Env`, batched with `VmapWrapper`, that follows the clutter env's contract:
-`info["is_push"]`, self-reset on the step after `done` (that step is not a push and its action
-is ignored), and `info["episode_done"]` / `info["episode"]` per-episode figures.
+A single-world brax `Env`, batched with `VmapWrapper`, that follows the clutter env's contract
+(`td3`'s module docstring): `is_push` in the pytree at `info[env.INFO_KEY]`, self-reset on the
+step after `done` (that step is not a push and its action is ignored), and `episode_end` /
+`episode` per-episode figures beside it.
 
 `ContextBandit`: every episode is one push (done after it), then a reset step.
 - The observation shows one 6 cm block: upper-left quadrant (context c = 0) or lower-right
@@ -18,6 +19,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
+from flax import struct
+
+from mjx_clutter.env import INFO_KEY
 
 A_STAR = ((0.4, -0.3, 0.5, -0.2), (-0.4, -0.3, 0.5, -0.2))
 W = 0.5
@@ -39,6 +43,22 @@ def probe_obs(rng: jax.Array, context: jnp.ndarray, side: int = 84, channels: in
     return jnp.broadcast_to(h, (side, side, channels)).astype(jnp.float32)
 
 
+@struct.dataclass
+class ProbeInfo:
+    """A probe world's info (`info[INFO_KEY]`)."""
+
+    rng: jax.Array
+    """The world's key, split at every step."""
+    context: jax.Array
+    """i32[]: the current episode's context c."""
+    is_push: jax.Array
+    """bool[]: the last step pushed."""
+    episode_end: jax.Array
+    """bool[]: the episode ended on the last step (every push ends one)."""
+    episode: dict
+    """f32[] figures of the ended episode: "return" and "pushes"."""
+
+
 class ContextBandit(Env):
     """See the module docstring. `step_traces` counts Python traces of `step`."""
 
@@ -58,31 +78,21 @@ class ContextBandit(Env):
     def reset(self, rng: jax.Array) -> State:
         rng, c, obs = self._fresh(rng)
         f0 = jnp.zeros((), jnp.float32)
-        info = {
-            "rng": rng,
-            "context": c,
-            "is_push": jnp.zeros((), bool),
-            "episode_done": jnp.zeros((), bool),
-            "episode": {"return": f0, "pushes": f0},
-        }
-        return State(None, obs, f0, jnp.zeros((), bool), {}, info)
+        no = jnp.zeros((), bool)
+        info = ProbeInfo(rng, c, no, no, {"return": f0, "pushes": f0})
+        return State(None, obs, f0, jnp.zeros((), bool), {}, {INFO_KEY: info})
 
     def step(self, state: State, action: jnp.ndarray) -> State:
         self.step_traces += 1
         was_done = state.done
-        rng, c_new, obs_new = self._fresh(state.info["rng"])
-        c = state.info["context"]
-        r = jnp.where(was_done, 0.0, self.reward(action, c)).astype(jnp.float32)
+        w = state.info[INFO_KEY]
+        rng, c_new, obs_new = self._fresh(w.rng)
+        r = jnp.where(was_done, 0.0, self.reward(action, w.context)).astype(jnp.float32)
         push = ~was_done
-        info = {
-            "rng": rng,
-            "context": jnp.where(was_done, c_new, c),
-            "is_push": push,
-            "episode_done": push,
-            "episode": {"return": r, "pushes": push.astype(jnp.float32)},
-        }
+        episode = {"return": r, "pushes": push.astype(jnp.float32)}
+        info = ProbeInfo(rng, jnp.where(was_done, c_new, w.context), push, push, episode)
         # After the push the image is taken again (a fresh draw; it is never bootstrapped from).
-        return State(None, obs_new, r, push, {}, info)
+        return State(None, obs_new, r, push, {}, {**state.info, INFO_KEY: info})
 
     @property
     def observation_size(self):
@@ -99,12 +109,12 @@ class ContextBandit(Env):
 
 BROAD = (-0.5, -0.5)
 NARROW = (0.6, 0.6)
-NARROW_RADIUS = 0.25
+NARROW_RADIUS = 0.45
 
 
 def two_peak_reward(action: jnp.ndarray) -> jnp.ndarray:
     """f32[..., 4] -> f32[...]: the larger of a broad hill of height 0.5 at (a1, a2) = BROAD and
-    a narrow cone of height 1 and radius NARROW_RADIUS at NARROW (about 5% of uniform random
+    a narrow cone of height 1 and radius NARROW_RADIUS at NARROW (about 16% of uniform random
     actions land on it); a3 and a4 do not matter."""
     xy = action[..., :2]
     broad = 0.5 - 0.25 * jnp.sum((xy - jnp.asarray(BROAD)) ** 2, axis=-1)

@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 import probe_envs as pe  # noqa: E402
 from brax.envs.wrappers.training import VmapWrapper  # noqa: E402
 
-from mjx_clutter import checkpoint, replay, sharding, td3  # noqa: E402
+from mjx_clutter import checkpoint, choosers, losses, replay, sharding, td3  # noqa: E402
 from mjx_clutter.config import TD3Config  # noqa: E402
 
 SIDE = 36
@@ -50,7 +50,7 @@ INTERVALS = 3
 CFG = TD3Config(
     num_envs=8, steps_per_interval=4, trunk_channels=(2,), hidden=8, batch_size=8,
     buffer_size=32, warmup_pushes=8, updates_per_step=1.0,
-    candidates=4, action_octaves=2, candidate_pull=0.0,
+    candidates=4, candidate_pull=0.0,
 )  # fmt: skip
 # Critic-scored acting on (it draws its random actions for the whole batch and keeps its rows);
 # the pull off (`pull_choice_diff` checks its choices apart). The paper's path, candidates 0,
@@ -95,7 +95,7 @@ def equal(a, b) -> bool:
     )
 
 
-def _moments(ts: td3.TrainState) -> dict:
+def _moments(ts: losses.TrainState) -> dict:
     return {
         "critic_mu": ts.critic_opt_state[0].mu,
         "critic_nu": ts.critic_opt_state[0].nu,
@@ -116,7 +116,7 @@ def replicated(tree) -> bool:
 
 
 def pull_choice_diff(mesh, ts, buf) -> float:
-    """Largest difference between the actor pull's candidate choices (`td3.best_candidate` on
+    """Largest difference between the actor pull's candidate choices (`choosers.best_candidate` on
     the trained critic, the replay's rows as the fixed actions) under the mesh and on one
     device, for the same parameters. The training runs are compared with the pull off: its
     argmax turns the two runs' rounding-level parameter differences into different targets."""
@@ -131,7 +131,7 @@ def pull_choice_diff(mesh, ts, buf) -> float:
     def choose(axis):
         _, critic = make_networks(CFG, 4, axis)
         q_fn = lambda o, c: critic.apply(cv, o, c, train=False)  # noqa: E731
-        return lambda o, f: td3.best_candidate(o, f, key, 8, q_fn, axis_name=axis)
+        return lambda o, f: choosers.best_candidate(o, f, key, 8, q_fn, axis_name=axis)
 
     one = jax.jit(choose(None))(obs, fixed)
     ax = mesh.axis_names[0]

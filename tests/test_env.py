@@ -13,7 +13,7 @@ from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 from mjx_clutter import grasp as grasp_lib
 from mjx_clutter import primitives as prim
 from mjx_clutter.config import EnvConfig
-from mjx_clutter.env import ClutterEnv
+from mjx_clutter.env import EPISODE_KEYS, ClutterEnv, replace_world, world_info
 
 N = 4
 LONG_GAP = 0.0405  # centre spacing of long blocks side by side, 0.5 mm apart
@@ -71,20 +71,20 @@ def test_grasps_rewards_and_clearing(sim):
     s = init([[CUBE(0.05, -0.03, 0.4)], [LONG(-0.06, 0.05, 1.0)], PAIR, PAIR])
     # World 1 also drops a cube (slot 0) past the table's edge: it falls off while settling, so
     # it was never in play (n_blocks 1, nothing lost).
-    lq, la = s.info["layout_q"], s.info["layout_active"]
+    lq, la = world_info(s).layout_q, world_info(s).layout_active
     lq = lq.at[1, 0].set(jnp.array([0.25, 0.0, 0.03, 1.0, 0.0, 0.0, 0.0]))
-    s = s.replace(info={**s.info, "layout_q": lq, "layout_active": la.at[1, 0].set(True)})
+    s = replace_world(s, layout_q=lq, layout_active=la.at[1, 0].set(True))
     s = step(s, jnp.zeros((N, 4)))  # reset step: the layouts settle
-    i = s.info
-    assert not np_(s.done).any() and np_(i["n_blocks"]).tolist() == [1, 1, 2, 2]
-    assert np_(i["lost"]).tolist() == [0, 0, 0, 0]
-    assert not np_(i["is_push"]).any() and not np_(i["is_grasp"]).any()
-    assert np_(i["active"].sum(-1)).tolist() == [1, 1, 2, 2]
+    i = world_info(s)
+    assert not np_(s.done).any() and np_(i.n_blocks).tolist() == [1, 1, 2, 2]
+    assert np_(i.lost).tolist() == [0, 0, 0, 0]
+    assert not np_(i.is_push).any() and not np_(i.is_grasp).any()
+    assert np_(i.active.sum(-1)).tolist() == [1, 1, 2, 2]
     # Lone blocks are graspable at their true width; side-by-side pairs (8 cm) are not.
-    assert np_(i["grasp"].found).tolist() == [True, True, False, False]
-    width_m = np_(i["grasp"].width) * 0.4 / 288
+    assert np_(i.grasp.found).tolist() == [True, True, False, False]
+    width_m = np_(i.grasp.width) * 0.4 / 288
     np.testing.assert_allclose(width_m[:2], 0.04, atol=0.4 / 288)
-    assert np_(i["grasp"].n_regions)[2:].tolist() == [1, 1]
+    assert np_(i.grasp.n_regions)[2:].tolist() == [1, 1]
 
     actions = jnp.array(
         [
@@ -97,11 +97,11 @@ def test_grasps_rewards_and_clearing(sim):
         ]
     )
     s = step(s, actions)
-    i = s.info
-    assert np_(i["is_grasp"]).tolist() == [True, True, False, False]
-    assert np_(i["is_push"]).tolist() == [False, False, True, True]
-    assert np_(i["grasp_success"])[:2].all()
-    ep = {k: np_(v) for k, v in i["episode"].items()}
+    i = world_info(s)
+    assert np_(i.is_grasp).tolist() == [True, True, False, False]
+    assert np_(i.is_push).tolist() == [False, False, True, True]
+    assert np_(i.grasp_success)[:2].all()
+    ep = {k: np_(getattr(i.episode, k)) for k in EPISODE_KEYS}
     # Lone blocks: grasped off, table clear, episode over and counted as cleared.
     assert np_(s.done)[:2].tolist() == [1, 1] and ep["cleared"][:2].tolist() == [1, 1]
     assert ep["removed"][:2].tolist() == [1, 1] and ep["grasp_successes"][:2].tolist() == [1, 1]
@@ -109,13 +109,13 @@ def test_grasps_rewards_and_clearing(sim):
     # Push rewards: a grasp appeared after the pair was split (1); the other pair moved but no
     # grasp exists on it (0.5).
     assert np_(s.reward)[2:].tolist() == [1.0, 0.5]
-    assert np_(i["grasp"].found)[2] and not np_(i["grasp"].found)[3]
+    assert np_(i.grasp.found)[2] and not np_(i.grasp.found)[3]
 
     # A push into empty space changes nothing and finds nothing: reward 0.
     s = step(s, jnp.array([[0.0] * 4, [0.0] * 4, [0.0] * 4, [-1.0, -1.0, -0.5, 0.0]]))
-    assert not np_(s.info["is_push"])[:2].any()  # worlds 0, 1 take their reset step
-    assert np_(s.info["is_grasp"])[2]  # the split-off block is grasped
-    assert np_(s.info["is_push"])[3] and np_(s.reward)[3] == 0.0
+    assert not np_(world_info(s).is_push)[:2].any()  # worlds 0, 1 take their reset step
+    assert np_(world_info(s).is_grasp)[2]  # the split-off block is grasped
+    assert np_(world_info(s).is_push)[3] and np_(s.reward)[3] == 0.0
 
 
 def test_a_push_that_strands_blocks_beyond_the_push_zone_earns_strand_push_reward(sim):
@@ -144,12 +144,12 @@ def test_a_push_that_strands_blocks_beyond_the_push_zone_earns_strand_push_rewar
         ]
     )
     s = step(s, actions)
-    i = s.info
+    i = world_info(s)
     pos = np_(jax.vmap(prim.block_positions, (0, None))(s.pipeline_state, env.layout))[..., :2]
-    beyond = (np.abs(pos).max(-1) > zone) & np_(i["active"])
-    assert np_(i["is_push"]).all() and np_(i["lost"]).tolist() == [0] * N, pos
+    beyond = (np.abs(pos).max(-1) > zone) & np_(i.active)
+    assert np_(i.is_push).all() and np_(i.lost).tolist() == [0] * N, pos
     assert beyond.sum(-1).tolist() == [0, 1, 1, 2], pos
-    assert np_(i["grasp"].found).tolist() == [False, False, True, False]
+    assert np_(i.grasp.found).tolist() == [False, False, True, False]
     assert np_(s.reward).tolist() == [0.5, env.cfg.strand_push_reward, 1.0, 0.5]
 
 
@@ -159,41 +159,42 @@ def test_rules_failures_push_limit_and_invalid_state(sim):
     w0 = [CUBE(0.05, 0.05), CUBE(0.165, 0.108)]
     s = init([w0, [CUBE(-0.05, -0.05)], SLAB, [CUBE(0.0, 0.08)]])
     s = step(s, jnp.zeros((N, 4)))
-    assert np_(s.info["grasp"].found).tolist() == [True, True, False, True]
-    info = dict(s.info)
+    assert np_(world_info(s).grasp.found).tolist() == [True, True, False, True]
     # World 0: two failures in a row: it must push although a grasp is found; the push knocks
     # its second cube off the table, which earns lost_push_reward (0) although a grasp is still
     # detected after it (the paper's rule alone would pay 1).
     # World 1: a grasp aimed at an empty spot of the table: it lifts nothing and fails honestly.
     # World 2: 14 pushes already: its next push ends the episode, uncleared.
     # World 3: an earlier failure does not stop a good grasp, which resets the count.
-    info["failed_in_row"] = jnp.array([2, 0, 0, 1], jnp.int32)
-    g = info["grasp"]
-    info["grasp"] = g.replace(center=g.center.at[1].set(jnp.array([250.0, 250.0])))
-    info["pushes"] = jnp.array([0, 0, 14, 0], jnp.int32)
-    s = s.replace(info=info)
+    g = world_info(s).grasp
+    s = replace_world(
+        s,
+        failed_in_row=jnp.array([2, 0, 0, 1], jnp.int32),
+        grasp=g.replace(center=g.center.at[1].set(jnp.array([250.0, 250.0]))),
+        pushes=jnp.array([0, 0, 14, 0], jnp.int32),
+    )
     # World 2's push starts at the table centre, on top of its slab: counted as on an object.
     actions = jnp.tile(jnp.array([[0.9, 0.9, 0.5, 0.0]]), (N, 1)).at[2, :2].set(0.0)
     s = step(s, actions)
-    i = s.info
-    assert np_(i["is_push"]).tolist() == [True, False, True, False]
-    assert np_(i["is_grasp"]).tolist() == [False, True, False, True]
-    assert np_(i["grasp_success"]).tolist() == [False, False, False, True]
-    assert np_(i["failed_in_row"]).tolist() == [0, 1, 0, 0]
+    i = world_info(s)
+    assert np_(i.is_push).tolist() == [True, False, True, False]
+    assert np_(i.is_grasp).tolist() == [False, True, False, True]
+    assert np_(i.grasp_success).tolist() == [False, False, False, True]
+    assert np_(i.failed_in_row).tolist() == [0, 1, 0, 0]
     assert np_(s.done).tolist() == [0, 0, 1, 1]
-    assert np_(i["episode"]["pushes"])[2] == 15 and np_(i["episode"]["cleared"])[2] == 0
-    assert np_(i["pushes_on_objects"]).tolist() == [0, 0, 1, 0]
-    assert np_(i["episode"]["pushes_on_objects"])[2] == 1
-    assert np_(i["active"].sum(-1))[1] == 1  # the failed grasp left the cube on the table
-    assert np_(i["lost"]).tolist() == [1, 0, 0, 0] and np_(i["active"].sum(-1))[0] == 1
-    assert np_(i["grasp"].found)[0] and np_(s.reward)[0] == env.cfg.lost_push_reward == 0.0
+    assert np_(i.episode.pushes)[2] == 15 and np_(i.episode.cleared)[2] == 0
+    assert np_(i.pushes_on_objects).tolist() == [0, 0, 1, 0]
+    assert np_(i.episode.pushes_on_objects)[2] == 1
+    assert np_(i.active.sum(-1))[1] == 1  # the failed grasp left the cube on the table
+    assert np_(i.lost).tolist() == [1, 0, 0, 0] and np_(i.active.sum(-1))[0] == 1
+    assert np_(i.grasp.found)[0] and np_(s.reward)[0] == env.cfg.lost_push_reward == 0.0
 
     # A world whose physics turned non-finite ends its episode, is counted, and is reset.
     ps = s.pipeline_state
     s = s.replace(pipeline_state=ps.replace(qvel=ps.qvel.at[0, 10].set(jnp.nan)))
     s = step(s, jnp.zeros((N, 4)))
-    assert np_(s.done)[0] == 1 and np_(s.info["episode"]["invalid_resets"])[0] == 1
-    assert np_(s.info["episode"]["cleared"])[0] == 0
+    assert np_(s.done)[0] == 1 and np_(world_info(s).episode.invalid_resets)[0] == 1
+    assert np_(world_info(s).episode.cleared)[0] == 0
     s = step(s, jnp.zeros((N, 4)))
     assert np.isfinite(np_(s.pipeline_state.qvel)).all() and np.isfinite(np_(s.obs)).all()
 
@@ -205,27 +206,25 @@ def test_settle_steps_take_no_decision(sim):
     env, step, init = sim
     s = init([[CUBE(0.05, -0.03)], [CUBE(-0.05, 0.05)], [CUBE(0.0, 0.06)], [CUBE(0.06, 0.0)]])
     s = step(s, jnp.zeros((N, 4)))  # reset step (settle_decisions 1: no settle step follows)
-    assert np_(s.info["settle_left"]).tolist() == [0] * N
-    assert np_(s.info["grasp"].found).all()
+    assert np_(world_info(s).settle_left).tolist() == [0] * N
+    assert np_(world_info(s).grasp.found).all()
     # Worlds 0 and 1 settle once more; world 0's cube is sent sliding off the table meanwhile.
     vadr = int(env.layout.block_vadr[0])
     ps = s.pipeline_state
-    s = s.replace(
-        pipeline_state=ps.replace(qvel=ps.qvel.at[0, vadr].set(4.0)),
-        info={**s.info, "settle_left": jnp.array([1, 1, 0, 0], jnp.int32)},
-    )
+    s = s.replace(pipeline_state=ps.replace(qvel=ps.qvel.at[0, vadr].set(4.0)))
+    s = replace_world(s, settle_left=jnp.array([1, 1, 0, 0], jnp.int32))
     s = step(s, jnp.zeros((N, 4)))
-    i = s.info
-    assert np_(i["is_grasp"]).tolist() == [False, False, True, True]
-    assert not np_(i["is_push"]).any() and np_(i["decisions"]).tolist() == [0, 0, 1, 1]
-    assert np_(i["settle_left"]).tolist() == [0] * N
+    i = world_info(s)
+    assert np_(i.is_grasp).tolist() == [False, False, True, True]
+    assert not np_(i.is_push).any() and np_(i.decisions).tolist() == [0, 0, 1, 1]
+    assert np_(i.settle_left).tolist() == [0] * N
     assert np_(s.done).tolist() == [1, 0, 1, 1]  # 0: its table emptied while settling
-    ep = {k: np_(v) for k, v in i["episode"].items()}
+    ep = {k: np_(getattr(i.episode, k)) for k in EPISODE_KEYS}
     assert ep["cleared"].tolist() == [0, 0, 1, 1] and ep["lost"][0] == 0
-    assert np_(i["lost"])[0] == 0 and np_(i["n_blocks"])[:2].tolist() == [0, 1]
+    assert np_(i.lost)[0] == 0 and np_(i.n_blocks)[:2].tolist() == [0, 1]
     s = step(s, jnp.zeros((N, 4)))  # world 1's first decision: its grasp
-    assert np_(s.info["is_grasp"])[1] and np_(s.info["grasp_success"])[1]
-    assert np_(s.done)[1] == 1 and np_(s.info["episode"]["decisions"])[1] == 1
+    assert np_(world_info(s).is_grasp)[1] and np_(world_info(s).grasp_success)[1]
+    assert np_(s.done)[1] == 1 and np_(world_info(s).episode.decisions)[1] == 1
 
 
 def test_fixed_layouts_need_pushes(sim):
@@ -237,10 +236,10 @@ def test_fixed_layouts_need_pushes(sim):
     s = init([t1, t2, t1, t2], grasp_only=True)
     s = step(s, jnp.zeros((N, 4)))
     # Tight packs offer no grasp: a grasp-only policy ends every episode at once, uncleared.
-    assert not np_(s.info["grasp"].found).any()
+    assert not np_(world_info(s).grasp.found).any()
     s = step(s, jnp.zeros((N, 4)))
-    assert np_(s.done).all() and not np_(s.info["is_push"]).any()
-    assert np_(s.info["episode"]["removed"]).sum() == 0
+    assert np_(s.done).all() and not np_(world_info(s).is_push).any()
+    assert np_(world_info(s).episode.removed).sum() == 0
     # With pushes (random ones here) blocks come apart and grasps start removing them.
     s = init([t1, t2, t1, t2])
     rng = jax.random.PRNGKey(3)
@@ -248,7 +247,7 @@ def test_fixed_layouts_need_pushes(sim):
     for _ in range(16):
         rng, r = jax.random.split(rng)
         s = step(s, jax.random.uniform(r, (N, 4), minval=-1, maxval=1))
-        removed += np_(s.info["grasp_success"]).astype(int)
+        removed += np_(world_info(s).grasp_success).astype(int)
     assert removed[0::2].sum() > 0 and removed[1::2].sum() > 0
 
 
@@ -269,10 +268,12 @@ def test_scripted_pushes_clear_test1(sim):
     ended = {}  # world -> its episode's (cleared, pushes, lost) at its first end
     for _ in range(14):
         s = step(s, jnp.asarray(acts[np.minimum(k, len(pushes))]))
-        push = np_(s.info["is_push"]).astype(bool)
+        push = np_(world_info(s).is_push).astype(bool)
         assert (np_(s.reward)[push & (k < len(pushes))] == 1.0).all()  # each freed a grasp
         k += push
-        ep = {key: np_(s.info["episode"][key]) for key in ("cleared", "pushes", "lost")}
+        ep = {
+            key: np_(getattr(world_info(s).episode, key)) for key in ("cleared", "pushes", "lost")
+        }
         for w in np.flatnonzero(np_(s.done)):
             ended.setdefault(int(w), tuple(float(ep[key][w]) for key in ep))
         if len(ended) == N:
@@ -311,7 +312,7 @@ def test_initial_grasp_equals_detect_on_empty_map(sim, detect_and_depth):
     """init_state builds the empty grasp without running the detector (so init programs hold
     none); it must be exactly what the detector says about an empty table."""
     env = sim[0]
-    got = env.init_state(jax.random.PRNGKey(0)).info["grasp"]
+    got = world_info(env.init_state(jax.random.PRNGKey(0))).grasp
     want = detect_and_depth(jnp.zeros((288, 288)))[0]
     assert jax.tree.structure(got) == jax.tree.structure(want)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
@@ -331,14 +332,14 @@ def test_episodes_that_began_with_a_pack_are_counted(sim):
     s = init([None, None, None, test1], grasp_only=True)
     a = jnp.zeros((N, 4))
     s = step(s, a)
-    assert np_(s.info["packed"]).tolist() == [True, True, True, False]
+    assert np_(world_info(s).packed).tolist() == [True, True, True, False]
     ended = np.zeros(4, bool)
     got = {k: np.zeros(4, int) for k in ("packed", "packed_cleared", "cleared")}
     for _ in range(6):  # a pack may offer a grasp or two before the first push is wanted
         s = step(s, a)
-        end = np_(s.info["episode_end"]) & ~ended
+        end = np_(world_info(s).episode_end) & ~ended
         for k in got:
-            got[k][end] = np_(s.info["episode"][k])[end]
+            got[k][end] = np_(getattr(world_info(s).episode, k))[end]
         ended |= end
         if ended.all():
             break

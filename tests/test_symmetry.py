@@ -1,5 +1,6 @@
 """The table's symmetries (`symmetry`): images against C MuJoCo's mj_ray on turned clutter,
-actions against hand-computed pushes, and the minibatch augmentation."""
+actions against hand-computed pushes, the minibatch augmentation, and the choosers that score
+the actor's pushes on turned images."""
 
 import math
 
@@ -11,8 +12,8 @@ import numpy as np
 import pytest
 from test_render import _c_image
 
+from mjx_clutter import choosers, networks, replay, scene, symmetry
 from mjx_clutter import primitives as prim
-from mjx_clutter import replay, scene, symmetry
 from mjx_clutter.config import SYMMETRY_GROUPS, EnvConfig, TD3Config
 
 CFG = EnvConfig()
@@ -161,15 +162,13 @@ def small_policy():
 
 
 def test_turned_select_is_equivariant(small_policy):
-    """The orientation-picking policy (`td3.make_turned_select`, d4) on an image turned by h
+    """The orientation-picking policy (`choosers.make_turned_select`, d4) on an image turned by h
     pushes as on the image itself, turned by h: the 8 proposals and their scores are the same
     set, reordered. Catches a wrong inverse or an image and action turned apart. With the
     identity group alone it is the actor."""
-    from mjx_clutter import td3
-
     cfg, actor_params, cv = small_policy
     obs = npi.uniform(4, (5, 36, 36, 1))
-    sel = jax.jit(td3.make_turned_select(cfg, "d4"))
+    sel = jax.jit(choosers.make_turned_select(cfg, "d4"))
     key = jax.random.PRNGKey(0)
     base = sel(actor_params, cv, obs, key, 0.0)
     turned = symmetry.turned_images(obs, "d4")
@@ -177,24 +176,22 @@ def test_turned_select_is_equivariant(small_policy):
         got = sel(actor_params, cv, turned[g], key, 0.0)
         want = jax.vmap(symmetry.transform_action, (0, None, None))(base, k, m)
         np.testing.assert_allclose(got, want, atol=1e-5, err_msg=f"element {(k, m)}")
-    actor, _ = td3.make_networks(cfg, 4)
-    ident = td3.make_turned_select(cfg, "none")(actor_params, cv, obs, key, 0.0)
+    actor, _ = networks.make_networks(cfg, 4)
+    ident = choosers.make_turned_select(cfg, "none")(actor_params, cv, obs, key, 0.0)
     np.testing.assert_allclose(ident, actor.apply({"params": actor_params}, obs), atol=1e-6)
     with pytest.raises(ValueError, match="group"):
-        td3.make_turned_select(cfg, "rot45")
+        choosers.make_turned_select(cfg, "rot45")
 
 
 def test_select_with_a_group_scores_the_turned_pushes_and_random_ones_together(small_policy):
-    """`td3.make_select(group="d4")` with no random candidates picks, of the 8 turned-back
+    """`choosers.make_select(group="d4")` with no random candidates picks, of the 8 turned-back
     pushes `make_turned_select` proposes, the one with the highest min(Q1, Q2) on the image
     itself (computed here by hand); with random candidates its pick scores at least that. The
     "none" group is the plain critic-scored policy."""
-    from mjx_clutter import td3
-
     cfg, actor_params, cv = small_policy
     obs = npi.uniform(5, (5, 36, 36, 1))
     key = jax.random.PRNGKey(1)
-    actor, critic = td3.make_networks(cfg, 4)
+    actor, critic = networks.make_networks(cfg, 4)
     turned = symmetry.turned_images(obs, "d4")
     props = jnp.stack([actor.apply({"params": actor_params}, t) for t in turned])  # [8, B, 4]
     props = jnp.swapaxes(symmetry.untransform_actions(props, "d4"), 0, 1)  # [B, 8, 4]
@@ -205,94 +202,13 @@ def test_select_with_a_group_scores_the_turned_pushes_and_random_ones_together(s
 
     q = score(props)
     want = np.asarray(props)[np.arange(5), q.argmax(1)]
-    sel = jax.jit(td3.make_select(cfg, group="d4"), static_argnums=4)
+    sel = jax.jit(choosers.make_select(cfg, group="d4"), static_argnums=4)
     np.testing.assert_allclose(sel(actor_params, cv, obs, key, 0, 0.0), want, atol=1e-5)
     with_random = sel(actor_params, cv, obs, key, 16, 0.0)
     assert (score(with_random[:, None])[:, 0] >= q.max(1) - 1e-5).all()
-    plain = td3.make_select(cfg)(actor_params, cv, obs, key, 16, 0.0)
+    plain = choosers.make_select(cfg)(actor_params, cv, obs, key, 16, 0.0)
     np.testing.assert_array_equal(
-        td3.make_select(cfg, group="none")(actor_params, cv, obs, key, 16, 0.0), plain
+        choosers.make_select(cfg, group="none")(actor_params, cv, obs, key, 16, 0.0), plain
     )
     with pytest.raises(ValueError, match="group"):
-        td3.make_select(cfg, group="rot45")
-
-
-def test_ensemble_select_scores_every_actors_pushes_by_every_critic(small_policy):
-    """`td3.make_ensemble_select` over two runs with no random candidates picks, of both actors'
-    d4 proposals (16), the one with the highest minimum over all four critics (computed here by
-    hand); an ensemble of one run is `make_select`, random candidates included."""
-    from mjx_clutter import td3
-
-    cfg, actor_a, cv_a = small_policy
-    other = npi.train_state(cfg, 7, (36, 36, 1))  # a second run: other parameters
-    actor_b = other.actor_params
-    cv_b = {"params": other.critic_params, "batch_stats": other.critic_batch_stats}
-    obs = npi.uniform(6, (5, 36, 36, 1))
-    key = jax.random.PRNGKey(2)
-    actor, critic = td3.make_networks(cfg, 4)
-    props = []
-    for p in (actor_a, actor_b):
-        turned = jnp.stack(
-            [actor.apply({"params": p}, t) for t in symmetry.turned_images(obs, "d4")]
-        )
-        props.append(jnp.swapaxes(symmetry.untransform_actions(turned, "d4"), 0, 1))
-    props = np.concatenate(props, axis=1)  # [B, 16, 4]
-    qs = [np.asarray(q) for v in (cv_a, cv_b) for q in critic.apply(v, obs, props, train=False)]
-    score = np.min(np.stack(qs), axis=0)  # [B, 16]
-    want = props[np.arange(5), score.argmax(1)]
-    sel = jax.jit(td3.make_ensemble_select([cfg, cfg], group="d4"), static_argnums=4)
-    got = sel([actor_a, actor_b], [cv_a, cv_b], obs, key, 0, 0.0)
-    np.testing.assert_allclose(got, want, atol=1e-5)
-    assert not np.allclose(score.argmax(1), 0)  # the pick is not always run A's first push
-    one = td3.make_ensemble_select([cfg])([actor_a], [cv_a], obs, key, 16, 0.0)
-    plain = td3.make_select(cfg)(actor_a, cv_a, obs, key, 16, 0.0)
-    np.testing.assert_allclose(one, plain, atol=1e-6)
-
-
-def test_shifted_rows_are_the_moved_clutter_and_push(model):
-    """symmetry.shift on an mj_ray image equals the mj_ray image of the clutter moved by hand by
-    its pixel shift (4.76 mm a pixel, up to pixels on a block's edge); the push start moves
-    the same distance (action_to_push), its direction stays; a row whose moved start would
-    leave the push zone stays put; rewards and ends are kept."""
-    pitch = CFG.scene.table_size / RES  # m a pixel
-    zone_px = CFG.push_zone * RES / 2
-    base = jnp.asarray(_mj_ray_heights(model, OBJECTS))[None, :, :, None]
-    n = 64
-    inside = prim.push_to_action(0.02, -0.03, 0.7, CFG)
-    edge = prim.push_to_action(0.119, 0.0, 0.7, CFG)  # 1 mm inside the zone's +x side
-    actions = jnp.asarray([inside] * (n - 1) + [edge], jnp.float32)
-    batch = replay.Transition(
-        obs=jnp.repeat(base, n, axis=0),
-        action=actions,
-        reward=jnp.linspace(0, 1, n),
-        next_obs=jnp.repeat(base, n, axis=0) * 0.5,
-        done=jnp.arange(n) % 2 == 0,
-    )
-    out = jax.jit(lambda bt, r: symmetry.shift(bt, r, 3, zone_px))(batch, jax.random.PRNGKey(0))
-    assert symmetry.shift(batch, jax.random.PRNGKey(0), 0, zone_px) is batch
-    np.testing.assert_array_equal(out.reward, batch.reward)
-    np.testing.assert_array_equal(out.done, batch.done)
-    np.testing.assert_allclose(out.next_obs, out.obs * 0.5, atol=1e-7)
-    s0, th0 = prim.action_to_push(actions[0], CFG)
-    moves = set()
-    for r in range(n - 1):
-        s, th = prim.action_to_push(out.action[r], CFG)
-        dx, dy = np.rint((np.asarray(s) - np.asarray(s0)) / pitch).astype(int)
-        assert np.asarray(s) == pytest.approx(np.asarray(s0) + (dx * pitch, dy * pitch), abs=1e-6)
-        assert float(th) == pytest.approx(float(th0), abs=1e-6)
-        assert max(abs(dx), abs(dy)) <= 3
-        moves.add((dx, dy))
-        if len(moves) <= 4 and (dx, dy) != (0, 0):  # a few rows against mj_ray
-            moved = [{**o, "x": o["x"] + dx * pitch, "y": o["y"] + dy * pitch} for o in OBJECTS]
-            want = _mj_ray_heights(model, moved)
-            off = np.abs(np.asarray(out.obs[r, :, :, 0]) - want) > 1e-3
-            assert off.mean() < 0.01, (dx, dy, off.sum())
-            assert np.mean(np.abs(np.asarray(base[0, :, :, 0]) - want) > 1e-3) > 0.01
-    assert len(moves) > 20  # of the 49 shifts
-    # The edge row: a shift with dx > 0 would take its start out of the zone, so it stayed or
-    # moved by dx <= 0; no start leaves the zone.
-    s, _ = prim.action_to_push(out.action[-1], CFG)
-    assert float(s[0]) <= 0.119 + 1e-6
-    assert float(jnp.abs(out.action[:, :2]).max()) <= 1.0
-    with pytest.raises(ValueError, match="augment_shift"):
-        TD3Config(augment_shift=-1)
+        choosers.make_select(cfg, group="rot45")

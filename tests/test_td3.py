@@ -20,7 +20,7 @@ import probe_envs as pe
 import pytest
 from brax.envs.wrappers.training import VmapWrapper
 
-from mjx_clutter import checkpoint, networks, replay, td3
+from mjx_clutter import checkpoint, choosers, losses, networks, replay, td3
 from mjx_clutter.config import TD3Config
 
 SMALL = dict(trunk_channels=(4, 8), hidden=16)
@@ -63,68 +63,6 @@ def test_network_shapes(channels):
         assert bool(jnp.all(jnp.abs(a) < 1))
         # The twins are independent: different initial weights, different outputs.
         assert not np.allclose(q[0], q[1])
-
-
-def _ascend_direction(head: bool, steps: int = 150) -> np.ndarray:
-    """Gradient ascent of the actor's push direction on a smooth score that is best for east
-    pushes, cos(theta), from an actor whose push heads west; returns its final action."""
-    import optax
-
-    from mjx_clutter import primitives as prim
-
-    cfg = TD3Config(trunk_channels=(2,), hidden=4, direction_head=head)
-    actor, _ = networks.make_networks(cfg)
-    obs = _obs(0, 1, 1, side=36)
-    params = actor.init(jax.random.PRNGKey(1), obs)["params"]
-    last = params["Dense_0"]
-    # Start west: the tanh head's a3 = -0.76, a4 = 0; the angle head's vector (-1, 0).
-    bias = jnp.asarray([0.0, 0.0, -1.0, 0.0]) if not head else jnp.asarray([0.0, 0.0, -1.0, 0.1])
-    params = {**params, "Dense_0": {"kernel": last["kernel"] * 0.0, "bias": bias}}
-
-    def score(p):  # what a critic that read the direction's cosine and sine could say
-        return prim.direction_features(actor.apply({"params": p}, obs))[0, 2]
-
-    opt = optax.adam(0.05)
-
-    def step(carry, _):
-        p, state = carry
-        upd, state = opt.update(jax.grad(lambda q: -score(q))(p), state)
-        return (optax.apply_updates(p, upd), state), None
-
-    (params, _), _ = jax.lax.scan(step, (params, opt.init(params)), None, length=steps)
-    return np.asarray(actor.apply({"params": params}, obs)[0])
-
-
-def test_direction_head_turns_the_push_across_the_side():
-    """The angle head (TD3Config.direction_head) follows the gradient from west round to east
-    (a3 turns positive); the paper's tanh head, from the same start, keeps a3 < 0, as its
-    gradient in a3 is 0 (the score depends on a3's sign alone): it only reaches a side's end."""
-    a = _ascend_direction(head=True)
-    assert a[2] == pytest.approx(1.0) and abs(a[3]) < 0.1  # east: right side, a4 near 0
-    b = _ascend_direction(head=False)
-    assert b[2] < 0 and abs(b[3]) > 0.9  # still the left side, turned to 90 or 270 deg
-
-
-def test_direction_features_give_one_q_to_both_encodings():
-    """With direction_head the critics read the push direction's cosine and sine: the two
-    encodings of a 90-degree push, (a3 > 0, a4 = 1) and (a3 < 0, a4 = -1), get the same Q;
-    the paper's critics tell them apart. The actor's pushes keep |a3| = 1, (a1, a2) in (-1, 1)."""
-    obs = _obs(0, 2, 1, side=36)
-    a = jnp.asarray([[0.1, 0.2, 0.6, 1.0], [0.1, 0.2, -0.3, -1.0]])
-    for head in (True, False):
-        cfg = TD3Config(trunk_channels=(2,), hidden=4, direction_head=head)
-        actor, critic = networks.make_networks(cfg)
-        cv = critic.init(jax.random.PRNGKey(2), obs, a)
-        q = np.asarray(critic.apply(cv, obs[:1].repeat(2, 0), a))
-        assert np.allclose(q[:, 0], q[:, 1], atol=1e-6) == head
-    pi = np.asarray(actor.apply(actor.init(jax.random.PRNGKey(3), obs), obs))
-    cfg = TD3Config(trunk_channels=(2,), hidden=4, direction_head=True)
-    actor, _ = networks.make_networks(cfg)
-    pi = np.asarray(actor.apply(actor.init(jax.random.PRNGKey(3), obs), obs))
-    np.testing.assert_allclose(np.abs(pi[:, 2]), 1.0)
-    assert np.all(np.abs(pi[:, :2]) < 1) and np.all(np.abs(pi[:, 3]) <= 1)
-    with pytest.raises(ValueError, match="direction_head"):
-        networks.make_networks(cfg, action_dim=2)
 
 
 @pytest.mark.parametrize(
@@ -312,7 +250,7 @@ def test_td3_target_by_hand():
     def q_fn(o, a):  # Q1 = sum(a), Q2 = a0 - a1 + 2 a3
         return jnp.stack([a.sum(-1), a[:, 0] - a[:, 1] + 2 * a[:, 3]])
 
-    y = td3.td3_target(
+    y = losses.td3_target(
         reward, done, next_obs, rng, lambda o: jnp.asarray(pi, jnp.float32), q_fn,
         gamma=gamma, noise_std=std, noise_clip=clip,
     )  # fmt: skip
@@ -326,7 +264,7 @@ def test_td3_target_by_hand():
     assert np.any(np.abs(eps[:, [0, 1, 3]]) == clip)  # the clip was exercised
 
     # a3 passes without noise: a critic that reads only a3 gives r + gamma * pi(s')_3 exactly.
-    y3 = td3.td3_target(
+    y3 = losses.td3_target(
         reward, jnp.zeros(3, bool), next_obs, rng, lambda o: jnp.asarray(pi, jnp.float32),
         lambda o, a: jnp.stack([a[:, 2], a[:, 2]]), gamma=gamma, noise_std=std, noise_clip=clip,
     )  # fmt: skip
@@ -335,7 +273,7 @@ def test_td3_target_by_hand():
 
 def test_act_noise_rules():
     cfg = TD3Config(**SMALL)
-    act = td3.make_act(cfg)
+    act = choosers.make_act(cfg)
     ts = npi.train_state(cfg, 0, (84, 84, 1))
     obs = _obs(1, 16, 1)
     clean = act(ts.actor_params, obs, jax.random.PRNGKey(2), 0.0)
@@ -509,7 +447,7 @@ def test_checkpoint_round_trip(probe_run, tmp_path):
     obs = jax.vmap(lambda k, c: pe.probe_obs(k, c, PROBE_SIDE))(
         jax.random.split(jax.random.PRNGKey(5), 4), jnp.array([0, 1, 0, 1])
     )
-    want = jax.jit(td3.make_act(PROBE_CFG))(ts.actor_params, obs, jax.random.PRNGKey(9), 0.1)
+    want = jax.jit(choosers.make_act(PROBE_CFG))(ts.actor_params, obs, jax.random.PRNGKey(9), 0.1)
     np.testing.assert_array_equal(pol.act(obs, jax.random.PRNGKey(9)), want)
 
     # A policy-only checkpoint acts the same and holds a fraction of the bytes.
@@ -541,15 +479,15 @@ def test_checkpoint_round_trip(probe_run, tmp_path):
 
     @jax.jit  # one compile for the references (op by op, each op compiles on its own)
     def references(ts, cv, obs):
-        a = td3.make_act(PROBE_CFG)(ts.actor_params, obs, jax.random.PRNGKey(0), 0.0)
+        a = choosers.make_act(PROBE_CFG)(ts.actor_params, obs, jax.random.PRNGKey(0), 0.0)
         best = [
-            td3.best_candidate(
+            choosers.best_candidate(
                 obs, a[:, None], jax.random.fold_in(key, 1), 8,
                 lambda o, c, v=v: critic.apply(v, o, c, train=False),
             )
             for v in (cv, trained)
         ]  # fmt: skip
-        want = td3.make_turned_select(PROBE_CFG, "mirror")(ts.actor_params, cv, obs, key, 0.0)
+        want = choosers.make_turned_select(PROBE_CFG, "mirror")(ts.actor_params, cv, obs, key, 0.0)
         return a, best[0], best[1][0], want
 
     a, (best, q_best, q_pi), best_trained, want = references(ts, cv, obs)
@@ -557,7 +495,7 @@ def test_checkpoint_round_trip(probe_run, tmp_path):
     assert bool(jnp.all(q_best >= q_pi)) and not np.allclose(best, a)
     np.testing.assert_allclose(pol.select(obs, key, 8, 0.0), best_trained, rtol=1e-6, atol=1e-6)
     noisy = pol3.select(obs, key, 8)  # evaluation noise on every component but a3
-    np.testing.assert_array_equal(noisy[:, td3.A3], best[:, td3.A3])
+    np.testing.assert_array_equal(noisy[:, choosers.A3], best[:, choosers.A3])
     assert not np.allclose(noisy, best)
     # `turned` is the orientation-picking policy on the saved critics; none without them.
     assert pol2.turned is None
@@ -613,7 +551,7 @@ def test_checkpoint_missing_and_corrupt(tmp_path):
         checkpoint.restore_policy(str(tmp_path / "empty"))
 
     cfg = TD3Config(trunk_channels=(2,), hidden=4, batch_size=4, buffer_size=8)
-    ts = td3.create_train_state(cfg, jax.random.PRNGKey(0), (36, 36, 1))
+    ts = losses.create_train_state(cfg, jax.random.PRNGKey(0), (36, 36, 1))
     wd = tmp_path / "run"
     checkpoint.save(str(wd), 1, ts, cfg, obs_shape=(36, 36, 1))
     with pytest.raises(FileNotFoundError, match="step 2 not in"):
@@ -639,7 +577,7 @@ def test_checkpoint_missing_and_corrupt(tmp_path):
 # --------------------------------------------------------------------------- push-frame patch
 
 
-_patch = jax.jit(networks.push_patch, static_argnums=(2, 3, 4))  # one compile per patch side
+_patch = jax.jit(networks.push_patch, static_argnums=(2, 3))  # one compile per patch side
 
 
 def _pixel_centre(i: int, j: int, res: int, table: float) -> tuple[float, float]:
@@ -703,54 +641,6 @@ def test_push_patch_is_a_plain_crop_at_zero_degrees_and_fills_off_the_table():
         networks.push_patch(jnp.zeros((84, 80, 1)), action, size, env.push_zone)
     with pytest.raises(ValueError, match="critic_patch"):
         networks.make_networks(TD3Config(critic_patch=40), action_dim=2)
-    with pytest.raises(ValueError, match="critic_zone_channel"):
-        TD3Config(critic_zone_channel=True)  # no patch to draw the zone on
-
-
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_push_patch_zone_channel_marks_the_points_inside_the_push_zone(seed):
-    """The zone channel is 1 exactly at the patch points whose table position, placed from the
-    start and direction `primitives.action_to_push` gives and the map's pixel spacing, lies in
-    the env's push zone (`EnvConfig.push_zone_half`); the map's channel is the plain patch."""
-    from mjx_clutter import primitives as prim
-    from mjx_clutter.config import EnvConfig
-
-    env = EnvConfig()
-    res, table, size = 84, env.scene.table_size, 40
-    # Starts near the zone's edge, so the patch crosses it.
-    action = jax.random.uniform(jax.random.PRNGKey(seed), (4,), minval=-1, maxval=1)
-    action = action.at[:2].set(jnp.sign(action[:2]) * jnp.array([0.9, 0.6]))
-    img = _obs(10 + seed, 1, 1)[0]
-    p = np.asarray(_patch(img, action, size, env.push_zone, True))
-    plain = np.asarray(_patch(img, action, size, env.push_zone))
-    np.testing.assert_allclose(p[..., :1], plain, atol=1e-6)  # XLA may fuse it otherwise
-    start, th = (np.asarray(v, np.float64) for v in prim.action_to_push(action, env))
-    u = np.arange(size) - size // 4  # along the push, in pixel spacings
-    v = size // 2 - np.arange(size)  # to its left
-    uu, vv = (g * (table / res) for g in np.meshgrid(u, v))
-    x = start[0] + uu * np.cos(th) - vv * np.sin(th)
-    y = start[1] + uu * np.sin(th) + vv * np.cos(th)
-    d = env.push_zone_half - np.maximum(np.abs(x), np.abs(y))  # > 0 inside the zone
-    clear = np.abs(d) > 1e-6  # points on the zone's edge could round either way
-    np.testing.assert_array_equal(p[..., 1][clear], (d > 0)[clear].astype(np.float32))
-    assert 0 < (d > 0).mean() < 1  # the patch crosses the zone's edge
-    # The zone is a centred square: turning the table by quarter turns (image and action) turns
-    # it into itself, so both channels, and the patch critic's Q (tested below for the map),
-    # stay the same.
-    from mjx_clutter import symmetry
-
-    for k in range(1, 4):
-        perm = symmetry.pixel_permutation(res, res, k, False)
-        turned = img.reshape(-1, 1)[perm].reshape(img.shape)
-        a = symmetry.transform_action(action, jnp.int32(k), jnp.bool_(False))
-        pk = np.asarray(_patch(turned, a, size, env.push_zone, True))
-        np.testing.assert_allclose(pk[..., 0], p[..., 0], atol=1e-4)  # coordinates' rounding
-        np.testing.assert_array_equal(pk[..., 1][clear], p[..., 1][clear])
-    # The mask enters the patch trunk as a second input channel (shapes only: no compile).
-    cfg = TD3Config(**SMALL, critic_patch=size, critic_zone_channel=True)
-    _, critic = networks.make_networks(cfg)
-    v = jax.eval_shape(critic.init, jax.random.PRNGKey(0), img[None], action[None])
-    assert v["params"]["q1"]["Trunk_0"]["Conv_0"]["kernel"].shape[2] == 2
 
 
 def test_patch_critic_gives_the_same_q_on_a_turned_table():
@@ -792,7 +682,7 @@ def test_patch_critic_update_trains_and_keeps_shapes():
         next_obs=_obs(3, b, 1),
         done=jnp.zeros((b,), bool),
     )
-    ts2, m = jax.jit(td3.make_update(cfg, 4))(ts, batch)
+    ts2, m = jax.jit(losses.make_update(cfg, 4))(ts, batch)
     assert np.isfinite(float(m["critic_loss"])) and np.isfinite(float(m["actor_loss"]))
     assert _shapes(ts2.critic_params) == _shapes(ts.critic_params)
     moved = jax.tree.map(
@@ -830,7 +720,7 @@ def test_best_candidate_by_hand():
 
     fixed = jnp.asarray([[[0.0, 0.0, 0.0, 0.0], [0.3, -0.6, 0.5, 0.1]], [[0.9] * 4, [-0.9] * 4]])
     rng = jax.random.PRNGKey(7)
-    best, q_best, q_first = td3.best_candidate(jnp.zeros((2, 1)), fixed, rng, 6, q_fn)
+    best, q_best, q_first = choosers.best_candidate(jnp.zeros((2, 1)), fixed, rng, 6, q_fn)
     rand = np.asarray(jax.random.uniform(rng, (2, 6, 4), jnp.float32, -1.0, 1.0))
     cands = np.concatenate([np.asarray(fixed), rand], axis=1)
     q1 = -np.sum((cands - t) ** 2, -1)
@@ -842,21 +732,23 @@ def test_best_candidate_by_hand():
     assert k[0] == 1  # world 0's second fixed action is t itself, the maximum of Q1 and Q2
     # Equal scores: the first fixed action (the actor's) is kept.
     flat = lambda o, a: jnp.zeros((2, *a.shape[:-1]))  # noqa: E731
-    kept, _, _ = td3.best_candidate(jnp.zeros((2, 1)), fixed, rng, 6, flat)
+    kept, _, _ = choosers.best_candidate(jnp.zeros((2, 1)), fixed, rng, 6, flat)
     np.testing.assert_array_equal(kept, fixed[:, 0])
 
 
-# With 32-row minibatches the actor's worst reward over the test's 8 images crossed 0.9 at
-# interval 21 of seed 1 and stayed above 0.99 to 40 (seeds 0 and 2: at 20 and 22; seed 3 at 31).
-# The probe's 64 rows needed 27-31 intervals of nearly twice the cost. 26 keeps a margin.
+# With 32-row minibatches the actor's worst reward over the test's 8 images crossed 0.9 by
+# interval 16 of seed 1 and stayed above 0.98 to 36 (seed 2: by 24), and the critics' value of the
+# peak was within 0.2 of 1 from interval 20 (seed 2: from 32). With a cone of radius 0.25 the
+# critics did not learn it in 48 intervals (seed 1); they did with the Fourier features of the
+# action that were retired. 26 keeps a margin for seed 1.
 CANDIDATE_INTERVALS = 26
 
 
 @pytest.fixture(scope="module")
 def candidate_run():
-    """The probe's loop on the two-peak bandit, with critic-scored candidates and Fourier action
-    features: the actor has to leave the broad hill's slope for the narrow cone."""
-    cfg = dataclasses.replace(PROBE_CFG, candidates=64, action_octaves=4, batch_size=32)
+    """The probe's loop on the two-peak bandit, with critic-scored candidates: the actor has to
+    leave the broad hill's slope for the narrow cone."""
+    cfg = dataclasses.replace(PROBE_CFG, candidates=64, batch_size=32)
     env = pe.TwoPeakBandit(side=PROBE_SIDE)
     init, train_interval = td3.make_train(VmapWrapper(env, batch_size=cfg.num_envs), cfg)
     carry = init(jax.random.PRNGKey(1))
@@ -866,8 +758,8 @@ def candidate_run():
 
 
 def test_candidates_find_the_narrow_peak(candidate_run):
-    # Without candidates and features (the paper's TD3) the same loop ended on the broad hill
-    # (reward 0.5) in both seeds tried; so did candidates with a pull of weight 1 (between them).
+    # Without candidates (the paper's TD3) the same loop ended on the broad hill (reward 0.5;
+    # seed 1, 32 intervals).
     cfg, env, carry = candidate_run
     assert env.step_traces == 1
     ts = carry.train_state
@@ -875,7 +767,7 @@ def test_candidates_find_the_narrow_peak(candidate_run):
     obs = jax.vmap(lambda k, c: pe.probe_obs(k, c, PROBE_SIDE))(
         jax.random.split(jax.random.PRNGKey(123), 8), jnp.array([0, 1] * 4)
     )
-    explore = td3.make_explore(dataclasses.replace(cfg, expl_noise=0.0))
+    explore = choosers.make_explore(dataclasses.replace(cfg, expl_noise=0.0))
     peak = jnp.tile(jnp.asarray([*pe.NARROW, 0.0, 0.0]), (8, 1))
 
     @jax.jit  # one compile for all the figures (op by op, each op compiles on its own)
