@@ -491,7 +491,7 @@ def _details(res: dict) -> list[str]:
     if cl:
         L.append(
             "CleanRL structure: the same jitted batched env step and jitted actor and TD3 "
-            "update (`td3.make_act` / `make_update`), a Python loop per decision, actions and "
+            "update (`choosers.make_act` / `make_update`), a Python loop per decision, actions and "
             "transitions copied to the host, a numpy replay buffer (float32), minibatches "
             "sampled in numpy and sent to the device for every update; the same update-to-data "
             "ratio as `td3.make_train`."

@@ -314,13 +314,13 @@ def train_runs(name, env_cfg, td3_cfg, keys, gammas, seconds, max_pushes, args, 
 def evaluate_runs(env, td3_cfg, actor_r, args, record: bool, critic_r=None, chooser=None):
     """The paper's protocol for every run of one input type, in one batch. With `critic_r`
     (the runs' critics, stacked like `actor_r`), the critic-scored policy of `chooser`
-    (`td3.make_select` over `chooser.select` random actions and, with `chooser.symmetries`,
+    (`choosers.make_select` over `chooser.select` random actions and, with `chooser.symmetries`,
     the actor's pushes on the turned images) instead of the actor alone.
 
     Returns (per run: {scenario: metrics}, trajectories of the first run's first Test 1 and
     Test 2 worlds when `record`, seconds).
     """
-    from mjx_clutter import evaluate, failures, scene, td3
+    from mjx_clutter import choosers, evaluate, failures, scene
 
     per_run = []
     layout = (("test1", 1), ("test2", 1), ("random", 2)) if args.quick else EVAL_LAYOUT
@@ -344,9 +344,9 @@ def evaluate_runs(env, td3_cfg, actor_r, args, record: bool, critic_r=None, choo
         episode_of.append(seen.get(scen, 0))
         seen[scen] = episode_of[-1] + 1
     if critic_r is None:
-        policy = evaluate.stacked_policy(td3.make_act(td3_cfg), actor_r, td3_cfg.eval_noise)
+        policy = evaluate.stacked_policy(choosers.make_act(td3_cfg), actor_r, td3_cfg.eval_noise)
     else:
-        sel, n = td3.make_select(td3_cfg, group=chooser.symmetries), chooser.select
+        sel, n = choosers.make_select(td3_cfg, group=chooser.symmetries), chooser.select
         policy = evaluate.stacked_policy(
             lambda p, x, r, std: sel(p[0], p[1], x, r, n, std), (actor_r, critic_r),
             td3_cfg.eval_noise,

@@ -772,7 +772,7 @@ def stage_cleanrl(b: Bench) -> None:
     jitted env step, the transition comes to the host into a numpy replay buffer, and every owed
     update samples a minibatch in numpy and sends it to the jitted TD3 update. Update-to-data
     ratio and credit as in `td3.make_train`."""
-    from mjx_clutter import replay, td3
+    from mjx_clutter import choosers, losses, replay
 
     a = b.args
     out = b.partial
@@ -784,8 +784,8 @@ def stage_cleanrl(b: Bench) -> None:
         zeros = jnp.zeros((n, 4))
         step = b.env_step_fn(n, s0, zeros)
         obs_shape = tuple(s0.obs.shape[1:])
-        ts = jax.jit(functools.partial(td3.create_train_state, cfg, obs_shape=obs_shape))(key)
-        act_fn = functools.partial(td3.make_act(cfg), noise_std=cfg.expl_noise, noise_a3=True)
+        ts = jax.jit(functools.partial(losses.create_train_state, cfg, obs_shape=obs_shape))(key)
+        act_fn = functools.partial(choosers.make_act(cfg), noise_std=cfg.expl_noise, noise_a3=True)
         act = b.compile("act", n, act_fn, ts.actor_params, s0.obs, key)
         bs = cfg.batch_size
         example = replay.Transition(
@@ -795,7 +795,7 @@ def stage_cleanrl(b: Bench) -> None:
             next_obs=jnp.zeros((bs, *obs_shape)),
             done=jnp.zeros(bs, bool),
         )
-        update = b.compile("td3_update", bs, td3.make_update(cfg), ts, example)
+        update = b.compile("td3_update", bs, losses.make_update(cfg), ts, example)
         buf = HostReplay(cfg.buffer_size, obs_shape, 4)
         state = step(s0, zeros)  # every world's reset step
         obs = np.asarray(state.obs)
@@ -956,20 +956,20 @@ def stage_levers(b: Bench) -> None:
 
 
 def stage_runs(b: Bench) -> None:
-    """--runs runs' TD3 updates (one `td3.make_update` on a random minibatch of 84x84 depth
-    images each) and acting (`td3.make_act` on min(--train-worlds) images a run): vmapped over
+    """--runs runs' TD3 updates (one `losses.make_update` on a random minibatch of 84x84 depth
+    images each) and acting (`choosers.make_act` on min(--train-worlds) images a run): vmapped over
     the runs, as `td3.make_train_runs` does (each run's networks are data, so every convolution
     is a grouped one over the runs), against `lax.map` over them and one run's time times R;
     with the largest difference between the vmapped and mapped results."""
-    from mjx_clutter import replay, td3
+    from mjx_clutter import choosers, losses, replay
     from mjx_clutter.config import TD3Config
 
     a = b.args
     r, w = a.runs, min(a.train_worlds)
     cfg = TD3Config(batch_size=2 if a.quick else TD3Config.batch_size)
-    upd, act = td3.make_update(cfg), td3.make_act(cfg)
+    upd, act = losses.make_update(cfg), choosers.make_act(cfg)
     keys = jax.random.split(jax.random.PRNGKey(0), r)
-    ts = jax.jit(jax.vmap(lambda k: td3.create_train_state(cfg, k, (84, 84, 1))))(keys)
+    ts = jax.jit(jax.vmap(lambda k: losses.create_train_state(cfg, k, (84, 84, 1))))(keys)
     k = jax.random.split(jax.random.PRNGKey(1), 5)
     bs = cfg.batch_size
     # Heights of 0-8 cm, like the env's depth observations.

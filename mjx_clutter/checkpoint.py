@@ -5,7 +5,7 @@ Layout of a workdir:
     WORKDIR/config.json        TD3Config (`config.dumps`), written atomically at every save
     WORKDIR/env_config.json    EnvConfig, when `save(..., env_cfg=...)` got one
     WORKDIR/chooser.json       ChooserConfig: how the policy picks its pushes in evaluation
-    WORKDIR/<step>/state       the whole `td3.TrainState` (orbax StandardSave)
+    WORKDIR/<step>/state       the whole `losses.TrainState` (orbax StandardSave)
     WORKDIR/<step>/meta        JSON: obs_shape, action_dim, the td3, env and chooser configs,
                                and the training rows logged up to this step (`extra`)
     WORKDIR/<step>/sha256.json the SHA-256 of every other file of the step, checked on load
@@ -44,15 +44,10 @@ import orbax.checkpoint as ocp
 
 from mjx_clutter import config as config_lib
 from mjx_clutter import metrics, replay
+from mjx_clutter.choosers import make_act, make_select, make_turned_select
 from mjx_clutter.config import TD3Config
+from mjx_clutter.losses import TrainState, create_train_state
 from mjx_clutter.networks import make_networks
-from mjx_clutter.td3 import (
-    TrainState,
-    create_train_state,
-    make_act,
-    make_select,
-    make_turned_select,
-)
 
 CONFIG_FILE = "config.json"
 ENV_CONFIG_FILE = "env_config.json"
@@ -342,10 +337,10 @@ class Policy:
     Where the checkpoint holds the critics (`save_policy(..., critic_vars=...)`), `select(obs,
     rng, n, noise_std, group="none")` is the critic-scored policy: the best by min(Q1, Q2) of
     the actor's noise-free action (with `group`, its actions on the image turned by each of the
-    group's symmetries, turned back) and n uniform random ones (`td3.best_candidate`), then the
+    group's symmetries, turned back) and n uniform random ones (`choosers.best_candidate`), then the
     same evaluation noise; and `turned(obs, rng, group, noise_std)` the policy that picks the
     orientation: the actor's push on the image turned by each symmetry of `group`, the best by
-    the critics (`td3.make_turned_select`). Otherwise both are None.
+    the critics (`choosers.make_turned_select`). Otherwise both are None.
     """
 
     params: Any
