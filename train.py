@@ -223,10 +223,9 @@ def main(argv=None) -> int:
         return cli.fail(str(e))
 
     # What the run holds on the device, before anything is allocated.
-    need = sum(
-        x.size * x.dtype.itemsize
-        for x in jax.tree.leaves(jax.eval_shape(init, jax.random.PRNGKey(0)))
-    )
+    (worlds, _), k = init.worlds.eval_shape(jax.random.PRNGKey(0))
+    learner = init.learner.eval_shape(k, worlds.obs)
+    need = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves((worlds, learner)))
     free, where = _free_bytes(jax.local_devices()[0])
     if free is not None and need * 1.2 / n_dev > free:
         return cli.fail(
@@ -263,6 +262,8 @@ def main(argv=None) -> int:
             print(f"warning: skipping checkpoint step {step}: {e}", file=sys.stderr)
             continue
         rows = [_typed(r) for r in ckpt.step_meta(str(workdir), step)["extra"].get("rows", [])]
+        if main_process:
+            ckpt.discard_after(str(workdir), step)
         break
     compiled = train_interval.lower(carry).compile()
     print(f"compiled in {time.perf_counter() - t_launch:.0f} s", file=sys.stderr, flush=True)

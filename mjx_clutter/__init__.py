@@ -10,7 +10,8 @@ checks it, and that no import cycle and no import of the top-level scripts or be
 - perception: grasp (the morphology grasp detector, on render's pixel frame);
 - learning: networks (actor, critics), replay (the buffer), losses (the TD3 learner's state
   and update), choosers (how a push is chosen from a policy), td3 (the jitted training loop),
-  symmetry (the table's symmetries), sharding (data parallelism);
+  symmetry (the table's symmetries), sharding (data parallelism), brax_wrappers (the env in
+  the observation forms brax's own agents take);
 - run-time: config, cli and metrics, which every layer may import, and checkpoint (orbax
   checkpoints of the learner);
 - analysis: evaluate (the paper's metrics over episodes, episode strips), failures (why

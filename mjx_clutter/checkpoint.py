@@ -125,6 +125,16 @@ def clean_partial(workdir: str) -> list[str]:
     return gone
 
 
+def discard_after(workdir: str, step: int) -> list[int]:
+    """Delete the steps newer than `step` (skipped as corrupt or incomplete: a run resumed
+    from `step` writes them again); returns them."""
+    with _manager(workdir, create=False) as mngr:
+        newer = sorted(s for s in mngr.all_steps() if s > step)
+    for s in newer:
+        shutil.rmtree(_step_dir(workdir, s), ignore_errors=True)
+    return newer
+
+
 def _prune(workdir: str, keep: int | None) -> None:
     """Keep the newest `keep` steps (orbax's own limit forgets steps a resumed run found)."""
     if keep is None:

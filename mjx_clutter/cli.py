@@ -145,6 +145,7 @@ class CommandLine:
             name = leaf.path.rsplit(".", 1)[-1]
             counts[name] = counts.get(name, 0) + 1
         self.flag_of: dict[str, str] = {}  # tree path -> the flag shown in messages
+        self._aliases: dict[str, list[str]] = {}
         if presets is not None:
             names = sorted(presets)
             self.p.add_argument(
@@ -170,7 +171,8 @@ class CommandLine:
                 flags = [_flag(leaf.path)]
                 if counts[name] == 1 and name not in taken:
                     flags.append(_flag(name))
-                self.flag_of[leaf.path] = flags[-1]
+                self.flag_of[leaf.path] = flags[0]
+                self._aliases[leaf.path] = flags[1:]
                 self._add(g, leaf, flags, dest="tree:" + leaf.path, suppress=True)
 
     def _preset_text(self, name: str) -> str:
@@ -189,7 +191,13 @@ class CommandLine:
 
     def parse(self, argv: list[str] | None = None) -> tuple[Any, dict[str, Any], str | None]:
         """(run arguments, tree overrides {dotted path: value} in the order given, preset)."""
-        ns = vars(self.p.parse_args(sys.argv[1:] if argv is None else argv))
+        argv = sys.argv[1:] if argv is None else list(argv)
+        ns = vars(self.p.parse_args(argv))
+        given = {a.split("=")[0] for a in argv if a.startswith("--")}
+        for path, aliases in self._aliases.items():  # messages name the flag as it was typed
+            for a in aliases:
+                if a in given or "--no-" + a[2:] in given:
+                    self.flag_of[path] = a
         preset = ns.pop("preset", None)
         over = {k[5:]: v for k, v in ns.items() if k.startswith("tree:")}
         run = {k: v for k, v in ns.items() if not k.startswith("tree:")}
@@ -229,8 +237,16 @@ def apply(base: Any, values: dict[str, Any], flag_of: dict[str, str] | None = No
     try:
         return dataclasses.replace(base, **here)
     except config_lib.ConfigError as e:
+        import re
+
         flag = flag_of.get(e.field, _flag(e.field))
-        raise ValueError(f"{flag}: {e.msg}") from None
+        # Fields the message names beside its own are named by their flags too.
+        msg = re.sub(
+            r"\b[a-z][a-z0-9]*(?:_[a-z0-9]+)+\b|\b[a-z]+\b",
+            lambda m: flag_of.get(m.group(0), m.group(0)) if m.group(0) in names else m.group(0),
+            e.msg,
+        )
+        raise ValueError(f"{flag}: {msg}") from None
 
 
 def to_argv(values: dict[str, Any]) -> list[str]:

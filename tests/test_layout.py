@@ -14,9 +14,21 @@ import pytest
 PACKAGE = pathlib.Path(__file__).resolve().parent.parent / "mjx_clutter"
 
 LAYERS = (
-    ("simulation", ("scene", "render", "primitives", "env")),
+    ("simulation", ("scene", "render", "warp_physics", "primitives", "env")),
     ("perception", ("grasp",)),
-    ("learning", ("networks", "replay", "losses", "td3", "choosers", "symmetry", "sharding")),
+    (
+        "learning",
+        (
+            "networks",
+            "replay",
+            "losses",
+            "td3",
+            "choosers",
+            "symmetry",
+            "sharding",
+            "brax_wrappers",
+        ),
+    ),
     ("run-time", ("config", "cli", "checkpoint", "metrics")),
     ("analysis", ("evaluate", "failures", "viz")),
 )

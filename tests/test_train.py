@@ -29,7 +29,7 @@ PUSHES = "16"
 TINY = [
     "--preset", "paper", "--scenario", "test1", "--num-envs", "2", "--total-pushes", PUSHES,
     "--warmup-pushes", "8", "--batch-size", "8", "--buffer-size", "64",
-    "--checkpoint-every", "4", "--steps-per-interval", "4", "--seed", "3",
+    "--checkpoint-every", "1", "--steps-per-interval", "4", "--seed", "3",
     "--trunk-channels", "8,16", "--hidden", "32", "--augment", "d4",
 ]  # fmt: skip
 TIMING = {"pushes_per_s", "decisions_per_s", "seconds"}
@@ -80,7 +80,11 @@ def tb_scalars(workdir) -> dict[str, set[int]]:
         (["--td3.tau", "0"], "--td3.tau"),
         (["--decision-steps", "0"], "--decision-steps"),
         (["--push-zone", "0"], "--push-zone"),
-        (["--num-envs", "100", "--buffer-size", "64"], "--buffer-size 64 must be >= --num-envs"),
+        (
+            ["--num-envs", "100", "--buffer-size", "64", "--batch-size", "8"],
+            "--buffer-size 64 must be >= --num-envs",
+        ),
+        (["--buffer-size", "64"], "--buffer-size: must be >= --td3.batch-size"),
         (["--resume"], "no intact checkpoint"),
         (["--resume", "--overwrite"], "exclude each other"),
         (["--checkpoint-every", "0"], "--checkpoint-every"),
@@ -185,7 +189,7 @@ def runs(tmp_path_factory):
     CSV write, and during an interval."""
     base = tmp_path_factory.mktemp("train")
     # A compile cache of these runs alone (the flag overrides the suite's cache).
-    cache = ("--compile-cache", str(base / "cache"))
+    cache = ("--compile-cache", str(base / "cache"), "--checkpoint-every", "1")
     ref = base / "ref"
     train("--workdir", str(ref), *TINY, *cache)
     killed = base / "killed"
@@ -196,8 +200,12 @@ def runs(tmp_path_factory):
     p = train("--workdir", str(killed), "--resume", *cache, env={"KILL_AT": "csv:2"}, check=False)
     out["csv"] = (p.returncode, p.stderr)
     out["csv_rows"] = rows(killed)
+
     # During an interval: killed as soon as the resumed run saved a step beyond the restored one.
-    newest = ckpt.latest_step(str(killed))
+    def newest():
+        return max((int(n) for n in os.listdir(killed) if n.isdigit()), default=0)
+
+    start = newest()
     proc = subprocess.Popen(
         [sys.executable, str(ROOT / "train.py"), "--workdir", str(killed), "--resume", *cache],
         cwd=ROOT,
@@ -205,10 +213,8 @@ def runs(tmp_path_factory):
         stderr=subprocess.DEVNULL,
     )
     t0 = time.time()
-    while (
-        ckpt.latest_step(str(killed)) == newest and proc.poll() is None and time.time() - t0 < 800
-    ):
-        time.sleep(0.05)
+    while newest() == start and proc.poll() is None and time.time() - t0 < 800:
+        time.sleep(0.005)
     out["interval_running"] = proc.poll() is None
     proc.kill()
     proc.wait()
@@ -251,7 +257,7 @@ def test_kills_lose_nothing(runs):
     jax.tree.map(np.testing.assert_array_equal, a, b)  # every parameter, bit for bit
     assert rows(ref) == rows(killed)  # same metrics, timing columns aside
     want = {int(r["interval"]) for r in rows(ref)}
-    for tag in ("completion_running", "critic_loss"):
+    for tag in ("pushes", "critic_loss"):
         assert want <= tb_scalars(killed)[tag], tag
 
 
@@ -279,7 +285,7 @@ def test_resume_refuses_config_flags_and_keeps_the_saved_length(runs, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and flag[0] in err[0], err
     # Without --total-pushes the saved length stands: nothing more to train.
-    cache = ["--compile-cache", str(runs[-1])]
+    cache = ["--compile-cache", str(runs[-1]), "--checkpoint-every", "1"]
     assert train_cli.main(["--workdir", str(killed), "--resume", *cache]) == 0
     assert (killed / "metrics.csv").read_text() == before
 
