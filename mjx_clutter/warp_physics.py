@@ -16,12 +16,26 @@ the gripper's placing and parking in JAX, the steps in MuJoCo Warp); `world_roll
 as a one-world function whose `jax.vmap` runs the batch as one call, so that the environment
 keeps its one-world step, vmapped at one edge.
 
-Warp is imported when a WarpRollout is built, never at `import mjx_clutter`.
+Wiring it into the environment (`EnvConfig.physics = "warp"`): the batch is known to
+`BatchedEnv`, so it builds `WarpRollout(env.mj_model, batch_size, cfg.decision_steps,
+env.layout)` and hands the env `world_rollout(wr, env.mjx_model, env.layout,
+cfg.decision_steps)`; `ClutterEnv.step` calls that where it calls `primitives.rollout` (whose
+one-world result it matches, overflow in place of the deepest penetration, which step does not
+use) and adds the overflow to its `invalid` test. `ClutterEnv.step` stays a one-world function
+and `BatchedEnv`'s `jax.vmap` stays the one place where worlds are batched: the custom_vmap rule
+receives that vmap's whole batch and makes it one call. The rollout is built for one world
+count on one device: a vmap over another count raises, a nested vmap raises in the FFI call
+(`vmap_method=None`), a call outside any vmap flags its world; an evaluation over another
+number of worlds needs its own WarpRollout, and sharding over devices is not supported.
+
+Warp is imported when a WarpRollout is built, never at `import mjx_clutter` (mujoco.mjx 4.2
+imports warp itself wherever it is installed).
 
 What the rollout carries across a decision as MJX does: qpos, qvel and the solver's warm start
-(`qacc_warmstart`: the last step's qacc, MJX's Newton solver and MuJoCo Warp's both start from
-it). Everything else MuJoCo Warp's step needs (contacts, constraint rows, the kinematics) it
-recomputes from those and the controls, and the scene has no actuator state, mocap bodies or
+(`qacc_warmstart`: the last step's qacc; MJX's Newton solver starts from it where it costs
+less than the unconstrained qacc, MuJoCo Warp's wherever the world has constraint rows).
+Everything else MuJoCo Warp's step needs (contacts, constraint rows, the kinematics) it
+recomputes from those and the controls; the scene has no actuator state, mocap bodies or
 applied forces.
 
 Capacity overflow is never silent: MuJoCo Warp flags each world's constraint rows past `njmax`
