@@ -197,12 +197,12 @@ def main(argv=None) -> int:
 
     use_compile_cache(args.compile_cache)
     n_dev = args.devices or jax.device_count()
-    if n_dev > jax.device_count():
-        return cli.fail(f"--devices {n_dev}: only {jax.device_count()} devices visible")
     for path in ("td3.num_envs", "td3.buffer_size", "td3.batch_size"):
         value = getattr(td3_cfg, path.split(".")[1])
         if value % n_dev:
             return cli.fail(f"{_flag(cl, path)} {value} does not divide by --devices {n_dev}")
+    if n_dev > jax.device_count():
+        return cli.fail(f"--devices {n_dev}: only {jax.device_count()} devices visible")
     mesh = None if n_dev == 1 else sharding.make_mesh(n_dev)
     main_process = jax.process_index() == 0  # writes the logs (every process checkpoints)
 

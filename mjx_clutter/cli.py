@@ -171,8 +171,8 @@ class CommandLine:
                 flags = [_flag(leaf.path)]
                 if counts[name] == 1 and name not in taken:
                     flags.append(_flag(name))
-                self.flag_of[leaf.path] = flags[0]
-                self._aliases[leaf.path] = flags[1:]
+                self.flag_of[leaf.path] = flags[-1]  # the short form, unless typed otherwise
+                self._aliases[leaf.path] = flags
                 self._add(g, leaf, flags, dest="tree:" + leaf.path, suppress=True)
 
     def _preset_text(self, name: str) -> str:
@@ -194,8 +194,9 @@ class CommandLine:
         argv = sys.argv[1:] if argv is None else list(argv)
         ns = vars(self.p.parse_args(argv))
         given = {a.split("=")[0] for a in argv if a.startswith("--")}
-        for path, aliases in self._aliases.items():  # messages name the flag as it was typed
-            for a in aliases:
+        for path, forms in self._aliases.items():  # messages name the flag as it was typed
+            self.flag_of[path] = forms[-1]
+            for a in forms:
                 if a in given or "--no-" + a[2:] in given:
                     self.flag_of[path] = a
         preset = ns.pop("preset", None)

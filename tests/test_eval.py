@@ -217,7 +217,7 @@ def baseline_runs():
     seen = []  # observe's calls: the states before and after each step, and its actions
     pushed = evaluate.run_episodes(
         env, None, episodes=4, num_envs=2, seed=41,
-        observe=lambda a, act, b: seen.append((id(a), id(b), act.shape, a.info["decisions"])),
+        observe=lambda a, act, b: seen.append((id(a), id(b), act.shape, a.info["world"].decisions)),
     )  # fmt: skip
     pushed.observed = seen
     # A mixed batch (bench/reproduce.py's): a fixed layout beside a random world that runs
@@ -255,10 +255,10 @@ def test_settled_worlds_are_at_rest_and_say_which_need_a_push(baseline_runs):
     keys = jax.random.split(jax.random.PRNGKey(7), 2)
     st, need = evaluate.settled_worlds(env, keys, [OBJECTS, EDGE_PAIR])
     assert need.tolist() == [False, True]
-    assert np.all(np.asarray(st.info["settle_left"]) == 0)
-    assert not np.asarray(st.info["needs_reset"]).any()
+    assert np.all(np.asarray(st.info["world"].settle_left) == 0)
+    assert not np.asarray(st.info["world"].needs_reset).any()
     pos = np.asarray(jax.vmap(lambda d: block_positions(d, env.layout))(st.pipeline_state))
-    active = np.asarray(st.info["active"])
+    active = np.asarray(st.info["world"].active)
     assert active.sum(1).tolist() == [3, 2]
     np.testing.assert_allclose(pos[active][:, 2], 0.02, atol=0.002)
 
@@ -436,7 +436,7 @@ def test_a_wider_push_zone_moves_where_patch_critics_read(tmp_path):
     assert ckpt.restore_policy(wd, push_zone=0.8).cfg == dataclasses.replace(
         cfg, critic_patch_zone=0.8
     )
-    assert ckpt.restore_policy(POLICY, push_zone=0.8).cfg == ckpt.restore_policy(POLICY).cfg
+    assert ckpt.restore_policy(PAPER, push_zone=0.8).cfg == ckpt.restore_policy(PAPER).cfg
 
 
 def test_select_scores_candidates_with_saved_critics(
@@ -526,6 +526,7 @@ EDGE_PAIR = [
 
 
 EDGE_PUSH = (0.08, 0.0, 0.0)  # start x, y (m), theta (rad): east, toward the pair
+EDGE_CFG = dataclasses.replace(EVAL_CFG, push_edge_guard=False)  # the paper's full stroke
 
 
 @pytest.fixture(scope="module")
@@ -533,8 +534,8 @@ def edge_run():
     """Two tracked episodes of EDGE_PAIR (the first world recorded), every push EDGE_PUSH."""
     from mjx_clutter import primitives as prim
 
-    env = ClutterEnv(EVAL_CFG)
-    act = jnp.asarray(prim.push_to_action(*EDGE_PUSH, EVAL_CFG), jnp.float32)
+    env = ClutterEnv(EDGE_CFG)
+    act = jnp.asarray(prim.push_to_action(*EDGE_PUSH, EDGE_CFG), jnp.float32)
     policy = jax.jit(lambda obs, r: jnp.broadcast_to(act, (obs.shape[0], 4)))
     res = evaluate.run_episodes(
         env, policy, episodes=2, num_envs=2, seed=3, objects=EDGE_PAIR, track=True, record=1
@@ -554,12 +555,13 @@ def test_edge_guard_shortens_the_envs_push_at_the_edge_pair(edge_run):
     t = res.trajectories
     first = int(np.argmax(t["is_push"][:, 0]))
     assert t["is_push"][first, 0] and t["push_stroke"][first, 0] == pytest.approx(0.1)
-    guarded = ClutterEnv(dataclasses.replace(EVAL_CFG, push_edge_guard=True))
+    guarded = ClutterEnv(EVAL_CFG)  # the recommended policy's: the guard on
+    assert EVAL_CFG.push_edge_guard
     act = jnp.asarray(prim.push_to_action(*EDGE_PUSH, EVAL_CFG), jnp.float32)
-    info = guarded.init_state(jax.random.PRNGKey(0), EDGE_PAIR).info
-    info = {**info, "height": jnp.asarray(t["height"][first, 0])}
-    stroke = jax.jit(lambda i, a: guarded.decision_schedule(i, a)[4])
-    assert float(stroke(info, act)) == pytest.approx(0.03, abs=0.004)
+    w = guarded.init_state(jax.random.PRNGKey(0), EDGE_PAIR).info["world"]
+    w = w.replace(height=jnp.asarray(t["height"][first, 0]))
+    stroke = jax.jit(lambda i, a: guarded.decision_schedule(i, a).stroke)
+    assert float(stroke(w, act)) == pytest.approx(0.03, abs=0.004)
 
 
 def test_failures_name_the_lost_blocks_and_the_push(edge_run):

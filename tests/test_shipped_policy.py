@@ -107,10 +107,11 @@ def test_each_policy_says_how_it_acts():
 
 
 def test_old_configs_load_past_retired_keys(capsys):
-    """The shipped configs hold retired fields at their neutral values: dropped with a one-line
-    notice; a config that set one otherwise is refused."""
+    """A config saved before options were retired holds them at their neutral values: dropped
+    with a one-line notice; a config that set one otherwise is refused."""
     raw = json.loads((POLICIES / "recommended" / ckpt.CONFIG_FILE).read_text())
-    assert raw["direction_head"] is False
+    assert "direction_head" not in raw  # the shipped configs are current
+    raw = {**raw, "direction_head": False, "action_octaves": 0, "critic_zone_channel": False}
     cfg = from_dict(TD3Config, raw)
     assert cfg.critic_patch == 40
     err = capsys.readouterr().err.strip().splitlines()

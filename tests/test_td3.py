@@ -562,7 +562,10 @@ def test_checkpoint_missing_and_corrupt(tmp_path):
             if "ocdbt" in root or f.endswith(".ocdbt") or root.endswith("/d"):
                 with open(os.path.join(root, f), "wb") as fh:
                     fh.write(b"\x00garbage")
-    with pytest.raises(ValueError, match="corrupt"):
+    with pytest.raises(ValueError, match="checksum mismatch"):  # its manifest names the file
+        checkpoint.restore(str(wd))
+    (wd / "1" / checkpoint.MANIFEST_FILE).unlink()  # a save a kill cut short
+    with pytest.raises(ValueError, match="incomplete save"):
         checkpoint.restore(str(wd))
     # Corrupt metadata (the config JSON inside the step).
     checkpoint.save(str(wd), 2, ts, cfg, obs_shape=(36, 36, 1))

@@ -84,7 +84,7 @@ def tb_scalars(workdir) -> dict[str, set[int]]:
             ["--num-envs", "100", "--buffer-size", "64", "--batch-size", "8"],
             "--buffer-size 64 must be >= --num-envs",
         ),
-        (["--buffer-size", "64"], "--buffer-size: must be >= --td3.batch-size"),
+        (["--buffer-size", "64"], "--buffer-size: must be >= --batch-size"),
         (["--resume"], "no intact checkpoint"),
         (["--resume", "--overwrite"], "exclude each other"),
         (["--checkpoint-every", "0"], "--checkpoint-every"),
