@@ -160,8 +160,11 @@ def main(argv=None) -> int:
             k = 1 if args.scenario == "single" else env_cfg.scene.n_blocks
             env_cfg = dataclasses.replace(env_cfg, min_blocks=k, max_blocks=k)
             scenario = "random"
-        env_cfg = evaluate.protocol_config(dataclasses.replace(env_cfg, scenario=scenario))
-        env = ClutterEnv(env_cfg)
+        # The engine is this machine's choice, not the checkpoint's (unless --physics says).
+        physics = over.get("env.physics", "auto")
+        env_cfg = dataclasses.replace(env_cfg, scenario=scenario, physics=physics)
+        env = ClutterEnv(evaluate.protocol_config(env_cfg))
+        env_cfg = env.cfg
     except ValueError as e:
         return cli.fail(str(e))
     if pol is not None and tuple(pol.obs_shape) != tuple(env.observation_size):
@@ -239,6 +242,7 @@ def main(argv=None) -> int:
             {where: PAPER[where]} if where in PAPER and policy_name == "checkpoint" else None,
         )
         report += f"\nPush chooser: {chooser.describe() if pol else policy_name}.\n"
+    report += f"Physics: {env_cfg.physics} ({versions()['device']}).\n"
     fails = None
     if grasp_trials is None:
         from mjx_clutter import failures

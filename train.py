@@ -57,7 +57,7 @@ CSV_FIELDS = [
 ]
 INT_FIELDS = ("interval", "pushes", "decisions")
 RUN_FILES = ("config.json", "env_config.json", "chooser.json", "metrics.csv", "tb")
-RESUMABLE = ("td3.total_pushes",)  # the only config a resumed run may change: its length
+RESUMABLE = ("td3.total_pushes", "env.physics")  # a resumed run's length, and its engine
 RUNNING_EPISODES = 50
 
 
@@ -70,7 +70,7 @@ class Args:
     --resume and --overwrite)."""
     resume: bool = False
     """Continue the run in --workdir from its newest intact checkpoint, with its saved config;
-    only --total-pushes may be given beside it (a longer or shorter run)."""
+    only --total-pushes (a longer or shorter run) and --physics may be given beside it."""
     overwrite: bool = False
     """Delete what --workdir holds (another run's checkpoints, configs and logs) and start anew."""
     checkpoint_every: int = 200
@@ -173,7 +173,7 @@ def main(argv=None) -> int:
             if refused:
                 return cli.fail(
                     f"--resume continues the saved run: {_flag(cl, refused[0])} cannot change "
-                    "(only --total-pushes can); start a new --workdir to change it"
+                    "(only --total-pushes and --physics can); start a new --workdir to change it"
                 )
             meta = ckpt.step_meta(str(workdir), steps[0])
             cfg = Config(
@@ -216,6 +216,7 @@ def main(argv=None) -> int:
         env = ClutterEnv(env_cfg)
     except ValueError as e:
         return cli.fail(str(e))
+    env_cfg = env.cfg  # "auto" physics resolved: what the run saves is the engine that ran
     benv = BatchedEnv(env, td3_cfg.num_envs)
     try:
         init, train_interval = td3.make_train(benv, td3_cfg, mesh=mesh)

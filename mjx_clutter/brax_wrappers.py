@@ -33,6 +33,8 @@ import numpy as np
 from brax.envs.base import Env, State, Wrapper
 from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 
+from mjx_clutter.env import INFO_KEY
+
 PIXELS_KEY = "pixels/view"
 """The observation key of `PixelsObservation` (brax's vision networks read keys "pixels/...")."""
 
@@ -108,7 +110,7 @@ class ResetInStep(Wrapper):
 class OwnResetWrapper(Wrapper):
     """brax's AutoResetWrapper for an env that resets itself (ClutterEnv): the step after
     `done` is the env's own reset step, and an episode that EpisodeWrapper ends at its length
-    ends the env's episode too (info["needs_reset"]), so that the next step draws afresh
+    ends the env's episode too (its `WorldInfo.needs_reset`), so that the next step draws afresh
     instead of going on under counters that have started again."""
 
     def reset(self, rng: jax.Array) -> State:
@@ -121,7 +123,8 @@ class OwnResetWrapper(Wrapper):
         info = dict(state.info)
         if "steps" in info:
             info["steps"] = jnp.where(done, jnp.zeros_like(info["steps"]), info["steps"])
-        info["needs_reset"] = info["needs_reset"] | done
+        w = info[INFO_KEY]
+        info[INFO_KEY] = w.replace(needs_reset=w.needs_reset | done)
         state = state.replace(done=jnp.zeros_like(state.done), info=info)
         return self.env.step(state, action)
 

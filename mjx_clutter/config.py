@@ -300,6 +300,10 @@ class EnvConfig:
     """Never push: where a push would be needed the episode ends, uncleared (VPG's baseline)."""
     input: str = "depth"
     """Policy input: "depth" (1 channel), "rgb" (3) or "rgbd" (4)."""
+    physics: str = "auto"
+    """Engine of a decision's physics: "jax" (MJX's JAX solver, any device), "warp" (MuJoCo
+    Warp: the whole rollout one CUDA graph; needs warp-lang and a CUDA device) or "auto": warp
+    where both are present, else jax. Runs save the engine that ran."""
 
     def __post_init__(self) -> None:
         _require(
@@ -308,6 +312,7 @@ class EnvConfig:
             f"need 1 <= min_blocks <= max_blocks <= n_blocks ({self.scene.n_blocks})",
         )
         _require(self.input in ("depth", "rgb", "rgbd"), "input", "must be depth, rgb or rgbd")
+        _require(self.physics in ("auto", "jax", "warp"), "physics", "must be auto, jax or warp")
         for name in (
             "decision_steps",
             "settle_decisions",

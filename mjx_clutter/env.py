@@ -30,6 +30,7 @@ by the usual reset.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from typing import NamedTuple
 
@@ -212,7 +213,8 @@ class ClutterEnv(Env):
     """
 
     def __init__(self, cfg: EnvConfig | None = None):
-        self.cfg = cfg = cfg or EnvConfig()
+        cfg = cfg or EnvConfig()
+        self.cfg = cfg = dataclasses.replace(cfg, physics=resolve_physics(cfg.physics))
         self.mj_model = scene.build_model(cfg.scene)
         self.mjx_model = mjx.put_model(self.mj_model)
         self.layout = lay = scene.layout(self.mj_model, cfg.scene)
@@ -225,6 +227,8 @@ class ClutterEnv(Env):
         self._data0 = mjx.put_data(self.mj_model, d)
         self.renderer = render.Renderer.from_model(self.mj_model, cfg.render)
         self._fixed = None
+        self._rollout = None  # MuJoCo Warp's one-world rollout for `with_worlds`' count
+        self._warp: dict[int, ClutterEnv] = {}
         self._packs = None  # (q f32[K, n_blocks, 7], active bool[K, n_blocks]) of random packs
         if cfg.pack_fraction > 0:
             self._packs = scene.pack_bank(lay, cfg)
@@ -235,6 +239,24 @@ class ClutterEnv(Env):
                 objs = scene.load_arrangement(cfg.scenario, cfg.scene)
             q = scene.arrangement_qpos(objs, lay, cfg.scene)
             self._fixed = (q, q[:, 2] < cfg.scene.park_height / 2)
+
+    def with_worlds(self, n: int) -> ClutterEnv:
+        """This env for a batch of `n` worlds: itself under the jax physics; under warp a copy
+        whose rollout is MuJoCo Warp's for exactly `n` worlds (built once per count), which
+        only a `jax.vmap` over `n` worlds may step."""
+        if self.cfg.physics != "warp":
+            return self
+        if n not in self._warp:
+            from mjx_clutter import warp_physics
+
+            wr = warp_physics.WarpRollout(self.mj_model, n, self.cfg.decision_steps, self.layout)
+            twin = copy.copy(self)
+            twin._rollout = warp_physics.world_rollout(
+                wr, self.mjx_model, self.layout, self.cfg.decision_steps
+            )
+            twin._warp = {n: twin}
+            self._warp[n] = twin
+        return self._warp[n]
 
     # -- brax Env API ---------------------------------------------------------------------------
     @property
@@ -380,7 +402,13 @@ class ClutterEnv(Env):
         """The decision's physics; lifted blocks are removed, blocks off the table lost, and
         both parked."""
         cfg, lay = self.cfg, self.layout
-        data, _ = prim.rollout(self.mjx_model, data, d.schedule, ~active, lay, cfg.decision_steps)
+        if self._rollout is None:
+            data, _ = prim.rollout(
+                self.mjx_model, data, d.schedule, ~active, lay, cfg.decision_steps
+            )
+            overflow = jnp.zeros((), bool)
+        else:  # MuJoCo Warp: the vmap of this over the batch is one CUDA-graph call
+            data, overflow = self._rollout(data, d.schedule, ~active)
         pos = prim.block_positions(data, lay)
         lifted = active & (pos[:, 2] > cfg.lift_success_height) & d.grasp
         half = cfg.scene.table_size / 2
@@ -389,7 +417,8 @@ class ClutterEnv(Env):
         active = active & ~lifted & ~lost
         vel = data.qvel
         invalid = (
-            ~jnp.all(jnp.isfinite(data.qpos))
+            overflow  # MuJoCo Warp ran out of contact or constraint capacity
+            | ~jnp.all(jnp.isfinite(data.qpos))
             | ~jnp.all(jnp.isfinite(vel))
             | jnp.any(active & (jnp.max(jnp.abs(pos), axis=1) > 0.5))
             | (jnp.max(jnp.abs(vel)) > 50.0)
@@ -588,6 +617,16 @@ class ClutterEnv(Env):
         return jnp.concatenate([rgb84, h84[..., None]], axis=-1)
 
 
+def resolve_physics(physics: str) -> str:
+    """"jax" or "warp" for an `EnvConfig.physics` value: "auto" is warp where warp-lang and a
+    CUDA device are present, else jax."""
+    if physics != "auto":
+        return physics
+    from mjx_clutter import warp_physics
+
+    return "warp" if warp_physics.available() else "jax"
+
+
 def _settling(w: WorldInfo) -> jax.Array:
     """bool[]: the next step is a reset step or a settle step after one (no decision)."""
     return w.needs_reset | (w.settle_left > 0)
@@ -600,7 +639,7 @@ class BatchedEnv(Env):
     """
 
     def __init__(self, env: ClutterEnv, batch_size: int):
-        self.env = env
+        self.env = env.with_worlds(batch_size)
         self.batch_size = batch_size
 
     def reset(self, rng: jax.Array) -> State:

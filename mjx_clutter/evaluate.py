@@ -131,6 +131,7 @@ def run_episodes(
     """
     t0 = time.perf_counter()
     num_envs = max(1, min(num_envs, episodes))
+    env = env.with_worlds(num_envs)  # under warp: MuJoCo Warp's rollout for this batch
     rounds = math.ceil(episodes / num_envs)
     rng = jax.random.PRNGKey(seed)
     world_rng, policy_rng = jax.random.split(rng)

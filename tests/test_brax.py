@@ -14,20 +14,13 @@ import pytest
 from brax.envs.base import Env, State
 from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper, VmapWrapper
 from brax.training.agents.ppo import networks as ppo_networks
+from flax import struct
 
 from mjx_clutter import brax_wrappers as bw
-from mjx_clutter.config import RETIRED, EnvConfig, RenderConfig
+from mjx_clutter.config import EnvConfig, RenderConfig
+from mjx_clutter.env import INFO_KEY
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _fill_retired(cls=EnvConfig):
-    """env.py, primitives.py and scene.py's random drops still read EnvConfig fields that
-    config.py retired; until they stop, the retired fields read as their neutral values
-    (`RETIRED`, the behaviour they had). A field the class has is left alone."""
-    for k, v in RETIRED[cls.__name__].items():
-        if not hasattr(cls, k):
-            setattr(cls, k, v)
 
 
 # Tiny worlds: 16x16 policy images, 64x64 grasp maps, 8 physics steps a decision.
@@ -39,7 +32,6 @@ RES = dict(grasp_res=64, policy_res=16)
 def clutter():
     from mjx_clutter.env import ClutterEnv
 
-    _fill_retired()
     return ClutterEnv(EnvConfig(render=RenderConfig(**RES), **TINY))
 
 
@@ -77,21 +69,28 @@ def test_wrapped_observations_are_what_brax_networks_take(clutter):
         bw.FlatObservation(flat)
 
 
+@struct.dataclass
+class _Count:
+    needs_reset: jax.Array
+    episode: jax.Array
+    t: jax.Array
+
+
 class _Counting(Env):
-    """A self-resetting env like ClutterEnv: info["needs_reset"] makes its next step start
-    episode info["episode"] + 1 at t = 0; its own episodes end at t = 5; obs is t."""
+    """A self-resetting env like ClutterEnv: its world info's needs_reset makes its next step
+    start episode `episode` + 1 at t = 0; its own episodes end at t = 5; obs is t."""
 
     def reset(self, rng):
         z = jnp.zeros((), jnp.int32)
-        info = {"needs_reset": jnp.ones((), bool), "episode": z - 1, "t": z}
+        info = {INFO_KEY: _Count(jnp.ones((), bool), z - 1, z)}
         return State(jnp.zeros(()), jnp.zeros((1, 1, 1)), jnp.zeros(()), jnp.zeros(()), {}, info)
 
     def step(self, state, action):
-        info = state.info
-        t = jnp.where(info["needs_reset"], 0, info["t"] + 1)
-        episode = info["episode"] + info["needs_reset"]
+        w = state.info[INFO_KEY]
+        t = jnp.where(w.needs_reset, 0, w.t + 1)
+        episode = w.episode + w.needs_reset
         done = t >= 5
-        info = {**info, "needs_reset": done, "episode": episode, "t": t}
+        info = {**state.info, INFO_KEY: _Count(done, episode, t)}
         obs = jnp.full((1, 1, 1), t, jnp.float32)
         return state.replace(obs=obs, done=done.astype(jnp.float32), info=info)
 
@@ -114,10 +113,8 @@ def _run(env, n):
     seen = []
     for _ in range(n):
         state = step(state, jnp.zeros((1, 4)))
-        i = state.info
-        seen.append(
-            (int(i["episode"][0]), int(i["t"][0]), int(state.obs[0, 0]), int(i["steps"][0]))
-        )
+        i, w = state.info, state.info[INFO_KEY]
+        seen.append((int(w.episode[0]), int(w.t[0]), int(state.obs[0, 0]), int(i["steps"][0])))
     return seen
 
 
@@ -164,11 +161,11 @@ from brax.training.agents.ppo import networks as ppo_networks
 from brax.training.agents.ppo import networks_vision
 from mjx_clutter import brax_wrappers as bw
 from mjx_clutter.config import EnvConfig, RenderConfig
+from mjx_clutter.env import INFO_KEY
 from mjx_clutter.env import ClutterEnv
 sys.path.insert(0, "tests")
-from test_brax import RES, TINY, _fill_retired
+from test_brax import RES, TINY
 
-_fill_retired()
 kind = sys.argv[1]
 env = bw.ResetInStep(ClutterEnv(EnvConfig(render=RenderConfig(**RES), **TINY)))
 small = dict(policy_hidden_layer_sizes=(8,), value_hidden_layer_sizes=(8,))
