@@ -347,3 +347,18 @@ def test_versions_are_pinned():
         for r in map(Requirement, extra):
             if _norm(r.name) in pins:
                 assert pins[_norm(r.name)] in r.specifier, r
+
+
+def test_results_are_strict_json():
+    """NaN and infinities are written as null (`allow_nan=False`): strict parsers read them."""
+    import json
+    import math
+
+    from mjx_clutter import metrics
+
+    text = metrics.dumps({"reward_per_step": math.nan, "rows": [{"x": math.inf}], "n": 1})
+    assert json.loads(text, parse_constant=lambda c: pytest.fail(f"constant {c}")) == {
+        "reward_per_step": None,
+        "rows": [{"x": None}],
+        "n": 1,
+    }

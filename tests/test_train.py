@@ -261,6 +261,14 @@ def test_kills_lose_nothing(runs):
         assert want <= tb_scalars(killed)[tag], tag
 
 
+def test_compile_is_announced_and_timed_apart(runs):
+    """A line says the program is compiling before the wait, and the progress bar starts after
+    the compile, so its rate and ETA are the training's alone."""
+    err = runs[3].stderr
+    assert "compiling the training program" in err and "compiled in" in err
+    assert err.index("compiled in") < err.index("train:")
+
+
 def test_retention_and_no_partial_saves_after_resumes(runs):
     killed = runs[1]
     names = os.listdir(killed)
@@ -276,18 +284,19 @@ def test_resumed_run_compiles_no_program_of_its_own(runs):
 
 
 def test_resume_refuses_config_flags_and_keeps_the_saved_length(runs, capsys):
+    """Config flags beside --resume are refused in one line naming the flag; the resumes above
+    passed no --total-pushes and stopped at the saved 16 (TD3Config's default is 400)."""
     import train as train_cli
 
-    killed = runs[1]
+    ref, killed = runs[0], runs[1]
     before = (killed / "metrics.csv").read_text()
     for flag in (["--hidden", "64"], ["--num-envs", "8"], ["--preset", "paper"]):
         assert train_cli.main(["--workdir", str(killed), "--resume", *flag]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and flag[0] in err[0], err
-    # Without --total-pushes the saved length stands: nothing more to train.
-    cache = ["--compile-cache", str(runs[-1]), "--checkpoint-every", "1"]
-    assert train_cli.main(["--workdir", str(killed), "--resume", *cache]) == 0
     assert (killed / "metrics.csv").read_text() == before
+    assert rows(killed)[-1]["pushes"] == rows(ref)[-1]["pushes"]
+    assert int(float(rows(killed)[-1]["pushes"])) < 40
 
 
 def test_existing_run_is_not_overwritten(runs, capsys):
