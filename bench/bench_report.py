@@ -373,10 +373,10 @@ def render(res: dict, plot_name: str | None = None) -> str:
     if not S:
         return "No results yet: run `python bench/run.py`.\n"
     devices = sorted({runs[r]["device"] for r in used_runs(res)})
-    dates = sorted({runs[r]["date"] for r in used_runs(res)})
     first = runs[next(iter(S.values()))["run"]]
+    # The card and versions say what produced a figure; the dates stay in bench.json.
     L.append(
-        f"## {', '.join(dates)}, {' / '.join(devices)}, jax {first['jax']}, mujoco "
+        f"## {' / '.join(devices)}, jax {first['jax']}, mujoco "
         f"{first['mujoco']} / mujoco-mjx {first['mujoco_mjx']}, {first['cpu_threads']} CPU "
         "threads"
     )
