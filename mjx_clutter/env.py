@@ -618,7 +618,7 @@ class ClutterEnv(Env):
 
 
 def resolve_physics(physics: str) -> str:
-    """"jax" or "warp" for an `EnvConfig.physics` value: "auto" is warp where warp-lang and a
+    """ "jax" or "warp" for an `EnvConfig.physics` value: "auto" is warp where warp-lang and a
     CUDA device are present, else jax."""
     if physics != "auto":
         return physics
