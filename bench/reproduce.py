@@ -966,7 +966,7 @@ def write_report(dirs: list[str], out_md: pathlib.Path | None = None) -> int:
             L.append(
                 f"| {a['scenario']} | {a['grasp_mode']} | {m['grasp_attempts']} | "
                 f"{m['grasp_rate']:.3f} | {'-' if pp is None else pp} | `python eval.py "
-                f"--grasp-trials {a['grasp_trials']} --scenario {a['scenario']} --grasp-mode "
+                f"--grasp-trials {a['grasp_trials']} --scenario {a['scenario']} --env.grasp.mode "
                 f"{a['grasp_mode']} --seed {a['seed']}` |"
             )
         L.append("")

@@ -400,7 +400,7 @@ class TD3Config:
     in training only: a world pushes with the best-scored one (exploration noise added), and the
     actor's update also pulls it toward its minibatch rows' best-scored candidate where that
     scores above the actor's action (weight `candidate_pull`). 0: the paper's TD3, the actor's
-    action alone. The actor alone acts in evaluation either way."""
+    action alone. In evaluation the saved push chooser (`ChooserConfig`) decides."""
     augment: str = "none"
     """Replay augmentation by the table's symmetries (`symmetry`): "none" (the paper's), "mirror"
     (each minibatch row mirrored x -> -x or not, at random) or "d4" (each row turned by one of
@@ -417,7 +417,8 @@ class TD3Config:
     candidate_pull: float = 10.0
     """Weight of the actor's squared-distance pull toward the best-scored candidate (action
     units; against -Q1), used when `candidates` > 0. At 1 the two pulls balanced between the
-    peaks of the two-peak probe (tests/probe_envs.py); at 10 the actor reached the higher one."""
+    peaks of the two-peak probe (tests/probe_envs.py, measured with its narrower cone and the
+    retired action features); at 10 the actor reached the higher one."""
 
     def __post_init__(self) -> None:
         _require(self.num_envs >= 1, "num_envs", "must be >= 1")
@@ -502,7 +503,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 """Named bundles of settings over `Config()`, by dotted field path. "paper": the paper's method
 (the dataclass defaults). "recommended" (train.py's default): that of the shipped
-`depth_p40_zone1_h100` (0.95 / 0.965 of Test 1 / Test 2 over 200 episodes a layout,
+`policies/recommended` (0.95 / 0.965 of Test 1 / Test 2 over 200 episodes a layout,
 docs/RESULTS.md): random packs in half of training's resets, 80-step decisions, the edge guard,
 push starts over the whole table with no stranding reward, patch critics, the table's
 symmetries in the replay, 64 critic-scored candidates in training and in evaluation, 0.5

@@ -16,7 +16,7 @@ count beyond the push zone (where no push start reaches behind them: the paper's
 stay in a corner") and the count that touch another block (footprints closer than `TOUCH`, with
 yaw) are given.
 
-    python eval.py --checkpoint mjx_clutter/policies/depth_packs80 --scenario test2 --out DIR
+    python eval.py --checkpoint mjx_clutter/policies/recommended --scenario test2 --out DIR
 writes DIR/failures.png and a "Failure modes" table in DIR/report.md from these.
 """
 
