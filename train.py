@@ -59,6 +59,7 @@ INT_FIELDS = ("interval", "pushes", "decisions")
 RUN_FILES = ("config.json", "env_config.json", "chooser.json", "metrics.csv", "tb")
 RESUMABLE = ("td3.total_pushes", "env.physics")  # a resumed run's length, and its engine
 RUNNING_EPISODES = 50
+CHECKPOINT_SECONDS = 60.0  # --checkpoint-every 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,8 +74,10 @@ class Args:
     only --total-pushes (a longer or shorter run) and --physics may be given beside it."""
     overwrite: bool = False
     """Delete what --workdir holds (another run's checkpoints, configs and logs) and start anew."""
-    checkpoint_every: int = 200
-    """Save a checkpoint every this many stored pushes (and at the end)."""
+    checkpoint_every: int = 0
+    """Save a checkpoint every this many stored pushes (and at the end); 0: every 60 s of
+    training. A GPU run's checkpoint holds its replay buffer (5.6 GB at 200,000 depth pushes),
+    so saving after every interval bounded its wall clock."""
     devices: int = 0
     """Devices for data-parallel training; 0: every visible device."""
     compile_cache: str = "auto"
@@ -143,8 +146,8 @@ def main(argv=None) -> int:
     cl = command_line()
     args, over, preset = cl.parse(argv)
     given = sys.argv[1:] if argv is None else argv
-    if args.checkpoint_every < 1:
-        return cli.fail("--checkpoint-every must be >= 1")
+    if args.checkpoint_every < 0:
+        return cli.fail("--checkpoint-every must be >= 0 (0: every 60 s)")
     if args.devices < 0:
         return cli.fail("--devices must be >= 0 (0: every visible device)")
     workdir = pathlib.Path(args.workdir)
@@ -293,7 +296,7 @@ def main(argv=None) -> int:
     running = metrics.RunningCompletion(RUNNING_EPISODES)
     for r in rows:  # a resumed run picks the window up where its checkpoint left it
         running.add(r["episodes"], r["cleared"])
-    last_ckpt = pushes
+    last_ckpt, last_ckpt_t = pushes, time.perf_counter()
     seconds0 = rows[-1]["seconds"] if rows else 0.0
     t_start = time.perf_counter()
     decisions_per_interval = td3_cfg.num_envs * td3_cfg.steps_per_interval
@@ -337,7 +340,12 @@ def main(argv=None) -> int:
             ep=int(sum(r["episodes"] for r in rows)),
             completion=f"{row['completion_running']:.2f}",
         )
-        if pushes - last_ckpt >= args.checkpoint_every or pushes >= total:
+        due = (
+            pushes - last_ckpt >= args.checkpoint_every
+            if args.checkpoint_every
+            else time.perf_counter() - last_ckpt_t >= CHECKPOINT_SECONDS
+        )
+        if due or pushes >= total:
             # Scalars first, then the checkpoint that holds the rows, then the CSV: a kill
             # between any two loses nothing that the resumed run does not write again.
             if tb is not None:
@@ -354,7 +362,7 @@ def main(argv=None) -> int:
             )
             if main_process:
                 _write_csv(workdir / "metrics.csv", rows)
-            last_ckpt = pushes
+            last_ckpt, last_ckpt_t = pushes, time.perf_counter()
     bar.close()
     if main_process:
         tb.close()

@@ -87,7 +87,7 @@ def tb_scalars(workdir) -> dict[str, set[int]]:
         (["--buffer-size", "64"], "--buffer-size: must be >= --batch-size"),
         (["--resume"], "no intact checkpoint"),
         (["--resume", "--overwrite"], "exclude each other"),
-        (["--checkpoint-every", "0"], "--checkpoint-every"),
+        (["--checkpoint-every", "-1"], "--checkpoint-every"),
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, why):
