@@ -228,6 +228,7 @@ class ClutterEnv(Env):
         self.renderer = render.Renderer.from_model(self.mj_model, cfg.render)
         self._fixed = None
         self._rollout = None  # MuJoCo Warp's one-world rollout for `with_worlds`' count
+        self.worlds: int | None = None  # that count (None: any, the jax physics)
         self._warp: dict[int, ClutterEnv] = {}
         self._packs = None  # (q f32[K, n_blocks, 7], active bool[K, n_blocks]) of random packs
         if cfg.pack_fraction > 0:
@@ -254,7 +255,7 @@ class ClutterEnv(Env):
             twin._rollout = warp_physics.world_rollout(
                 wr, self.mjx_model, self.layout, self.cfg.decision_steps
             )
-            twin._warp = {n: twin}
+            twin._warp, twin.worlds = {n: twin}, n
             self._warp[n] = twin
         return self._warp[n]
 
@@ -402,6 +403,13 @@ class ClutterEnv(Env):
         """The decision's physics; lifted blocks are removed, blocks off the table lost, and
         both parked."""
         cfg, lay = self.cfg, self.layout
+        if cfg.physics == "warp" and self._rollout is None:
+            # Never MJX's physics under a config that says warp (what runs is what is saved).
+            raise ValueError(
+                "a ClutterEnv with physics 'warp' steps as `env.with_worlds(n)` under a vmap "
+                "of n worlds (BatchedEnv, evaluate.run_episodes); other batching needs "
+                "physics 'jax'"
+            )
         if self._rollout is None:
             data, _ = prim.rollout(
                 self.mjx_model, data, d.schedule, ~active, lay, cfg.decision_steps

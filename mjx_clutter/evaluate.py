@@ -345,7 +345,7 @@ def _step_fn(env: ClutterEnv):
     decision per call (the host reads the episode ends in between); the same program serves
     every policy, and the policy runs as its own jitted call. `step` reads the arrangement from
     the state, so envs of equal config share one traced and compiled step."""
-    key = (type(env), env.cfg)
+    key = (type(env), env.cfg, env.worlds)  # under warp, a step per world count
     if key not in _STEPS:
         jitted = jax.jit(jax.vmap(env.step))
         dev = jax.devices()[0]
