@@ -71,12 +71,10 @@ class Args:
 
 def command_line() -> cli.CommandLine:
     """eval.py's parser: Args, then the env and chooser parts of the config tree."""
-    doc = __doc__.split("\n")
     return cli.CommandLine(
         Args,
         Config,
-        description=doc[0],
-        epilog="\n".join(doc[2:]) + f"\n--compile-cache: {mjx_clutter.COMPILE_CACHE_HELP}",
+        doc=f"{__doc__}\n--compile-cache: {mjx_clutter.COMPILE_CACHE_HELP}",
         exclude=("td3", "env.scenario"),
         tree_note="Default: the checkpoint's (else the paper's).",
     )
@@ -91,9 +89,8 @@ def check(args: Args) -> str | None:
         return f"--out {out}: exists and is not a folder"
     if out.is_dir() and not args.overwrite and any((out / f).exists() for f in OUT_FILES):
         return f"--out {out} holds results: pass --overwrite to replace them, or another --out"
-    for name in ("episodes",):
-        if getattr(args, name) < 1:
-            return f"--{name} must be >= 1"
+    if args.episodes < 1:
+        return "--episodes must be >= 1"
     for name in ("num_envs", "grasp_trials", "pictures"):
         if getattr(args, name) < 0:
             return f"--{name.replace('_', '-')} must be >= 0"
@@ -242,7 +239,8 @@ def main(argv=None) -> int:
             {where: PAPER[where]} if where in PAPER and policy_name == "checkpoint" else None,
         )
         report += f"\nPush chooser: {chooser.describe() if pol else policy_name}.\n"
-    report += f"Physics: {env_cfg.physics} ({versions()['device']}).\n"
+    ran_on = versions()
+    report += f"Physics: {env_cfg.physics} ({ran_on['device']}).\n"
     fails = None
     if grasp_trials is None:
         from mjx_clutter import failures
@@ -274,7 +272,7 @@ def main(argv=None) -> int:
             "flags": over,
             "env": dataclasses.asdict(env_cfg),
             "chooser": dataclasses.asdict(chooser),
-            "versions": versions(),
+            "versions": ran_on,
         },
     )
     for w in range(min(args.pictures, num_envs)):

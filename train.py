@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import os
 import pathlib
 import shutil
@@ -86,12 +87,10 @@ class Args:
 
 def command_line() -> cli.CommandLine:
     """train.py's parser: Args, then the whole config tree."""
-    doc = __doc__.split("\n")
     return cli.CommandLine(
         Args,
         Config,
-        description=doc[0],
-        epilog="\n".join(doc[2:]) + f"\n--compile-cache: {COMPILE_CACHE_HELP}",
+        doc=f"{__doc__}\n--compile-cache: {COMPILE_CACHE_HELP}",
         presets=PRESETS,
         preset_default="recommended",
     )
@@ -167,9 +166,7 @@ def main(argv=None) -> int:
     steps: list[int] = []
     try:
         if args.resume:
-            steps = ckpt.intact_steps(str(workdir))
-            if not steps:
-                return cli.fail(f"--resume: no intact checkpoint in {workdir}")
+            # The flags first: checking the steps reads every byte of them.
             if any(a == "--preset" or a.startswith("--preset=") for a in given):
                 return cli.fail("--resume continues the saved run: --preset cannot be given")
             refused = [p for p in over if p not in RESUMABLE]
@@ -178,6 +175,9 @@ def main(argv=None) -> int:
                     f"--resume continues the saved run: {_flag(cl, refused[0])} cannot change "
                     "(only --total-pushes and --physics can); start a new --workdir to change it"
                 )
+            steps = ckpt.intact_steps(str(workdir))
+            if not steps:
+                return cli.fail(f"--resume: no intact checkpoint in {workdir}")
             meta = ckpt.step_meta(str(workdir), steps[0])
             cfg = Config(
                 env=meta["env_cfg"] or Config().env,
@@ -259,7 +259,7 @@ def main(argv=None) -> int:
     interval, rows = 0, []
     for i, step in enumerate(steps):
         try:
-            carry, interval = ckpt.restore_carry(str(workdir), carry, step)
+            carry, interval = ckpt.restore_carry(str(workdir), carry, step, verified=True)
         except (FileNotFoundError, ValueError) as e:
             if i + 1 == len(steps):
                 return cli.fail(f"--resume: {e}")
@@ -274,9 +274,7 @@ def main(argv=None) -> int:
 
     tb = None
     if main_process:
-        metrics.write_text(workdir / "config.json", cfg_text(td3_cfg))
-        metrics.write_text(workdir / "env_config.json", cfg_text(env_cfg))
-        metrics.write_text(workdir / "chooser.json", cfg_text(cfg.chooser))
+        ckpt.write_configs(str(workdir), td3_cfg, env_cfg, cfg.chooser)
         _write_csv(workdir / "metrics.csv", rows)
         from tensorboardX import SummaryWriter
 
@@ -371,13 +369,6 @@ def main(argv=None) -> int:
     return 0
 
 
-def cfg_text(cfg) -> str:
-    """A config's JSON text (config.dumps)."""
-    from mjx_clutter.config import dumps
-
-    return dumps(cfg)
-
-
 def _typed(r: dict) -> dict:
     """A row from a checkpoint's JSON (None for NaN) as train.py logs it."""
     return {
@@ -388,14 +379,12 @@ def _typed(r: dict) -> dict:
 
 
 def _write_csv(path: pathlib.Path, rows: list[dict]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
-        w.writeheader()
-        w.writerows(rows)
-        f.flush()
-        os.fsync(f.fileno())
-    tmp.replace(path)
+    """metrics.csv, written atomically (`metrics.write_text`)."""
+    text = io.StringIO(newline="")
+    w = csv.DictWriter(text, fieldnames=CSV_FIELDS)
+    w.writeheader()
+    w.writerows(rows)
+    metrics.write_text(path, text.getvalue())
 
 
 if __name__ == "__main__":

@@ -155,8 +155,7 @@ QUICK_TREE = {
 COMMAND_LINE = cli.CommandLine(
     Args,
     Config,
-    description=__doc__.split("\n")[0],
-    epilog=__doc__.split("\n", 2)[2]
+    doc=__doc__
     + "\nThis script's base under --preset and the tree flags (BASE): "
     + " ".join(cli.to_argv(BASE)),
     exclude=EXCLUDE,

@@ -33,7 +33,7 @@ import numpy as np
 from brax.envs.base import Env, State, Wrapper
 from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 
-from mjx_clutter.env import INFO_KEY
+from mjx_clutter.env import replace_world, world_info
 
 PIXELS_KEY = "pixels/view"
 """The observation key of `PixelsObservation` (brax's vision networks read keys "pixels/...")."""
@@ -123,9 +123,8 @@ class OwnResetWrapper(Wrapper):
         info = dict(state.info)
         if "steps" in info:
             info["steps"] = jnp.where(done, jnp.zeros_like(info["steps"]), info["steps"])
-        w = info[INFO_KEY]
-        info[INFO_KEY] = w.replace(needs_reset=w.needs_reset | done)
         state = state.replace(done=jnp.zeros_like(state.done), info=info)
+        state = replace_world(state, needs_reset=world_info(state).needs_reset | done)
         return self.env.step(state, action)
 
 

@@ -181,6 +181,14 @@ def save(
     return _save(workdir, step, items, cfg, env_cfg, obs_shape, action_dim, max_to_keep, chooser)
 
 
+def write_configs(workdir: str, cfg: TD3Config, env_cfg: Any = None, chooser: Any = None) -> None:
+    """The configs beside a run's checkpoints (`CONFIG_FILE`, `ENV_CONFIG_FILE`, `CHOOSER_FILE`,
+    the last two where given), each written atomically."""
+    for name, c in ((CONFIG_FILE, cfg), (ENV_CONFIG_FILE, env_cfg), (CHOOSER_FILE, chooser)):
+        if c is not None:
+            metrics.write_text(os.path.join(workdir, name), config_lib.dumps(c))
+
+
 def _save(
     workdir, step, items, cfg, env_cfg, obs_shape, action_dim, max_to_keep, chooser, extra=None
 ) -> str:
@@ -201,19 +209,16 @@ def _save(
         mngr.save(int(step), args=ocp.args.Composite(**items), force=True)
         mngr.wait_until_finished()
     write_manifest(_step_dir(workdir, step))
-    metrics.write_text(os.path.join(workdir, CONFIG_FILE), config_lib.dumps(cfg))
-    if env_cfg is not None:
-        metrics.write_text(os.path.join(workdir, ENV_CONFIG_FILE), config_lib.dumps(env_cfg))
-    if chooser is not None:
-        metrics.write_text(os.path.join(workdir, CHOOSER_FILE), config_lib.dumps(chooser))
+    write_configs(workdir, cfg, env_cfg, chooser)
     _prune(workdir, max_to_keep)
     return _step_dir(workdir, step)
 
 
-def _restore(workdir: str, step: int, items: dict, what: str) -> dict:
-    """Restore `items` of `step` after checking its manifest; every orbax failure becomes one
-    ValueError."""
-    verify(_step_dir(workdir, step))
+def _restore(workdir: str, step: int, items: dict, what: str, verified: bool = False) -> dict:
+    """Restore `items` of `step` after checking its manifest (unless the caller `verified` it);
+    every orbax failure becomes one ValueError."""
+    if not verified:
+        verify(_step_dir(workdir, step))
     try:
         with _manager(workdir, create=False) as mngr:
             return mngr.restore(step, args=ocp.args.Composite(**items))
@@ -265,7 +270,7 @@ def intact_steps(workdir: str, warn: Callable[[str], None] | None = _warn) -> li
     for s in steps:
         try:
             verify(_step_dir(workdir, s))
-            _read_meta(workdir, s)
+            step_meta(workdir, s)
         except ValueError as e:
             if warn:
                 warn(f"skipping checkpoint step {s}: {e}")
@@ -274,7 +279,10 @@ def intact_steps(workdir: str, warn: Callable[[str], None] | None = _warn) -> li
     return good
 
 
-def _read_meta(workdir: str, step: int) -> dict:
+def step_meta(workdir: str, step: int) -> dict:
+    """A step's own metadata: cfg (TD3Config), env_cfg (EnvConfig or None), chooser
+    (ChooserConfig or None), obs_shape, action_dim, env (its dict), extra (e.g. train.py's rows).
+    ValueError naming the file when it is missing or corrupt."""
     path = os.path.join(_step_dir(workdir, step), "meta", "metadata")
     try:
         with _manager(workdir, create=False) as mngr:
@@ -301,12 +309,6 @@ def _read_meta(workdir: str, step: int) -> dict:
     }
 
 
-def step_meta(workdir: str, step: int) -> dict:
-    """A step's own metadata: cfg (TD3Config), env_cfg (EnvConfig or None), chooser
-    (ChooserConfig or None), obs_shape, action_dim, extra (e.g. train.py's rows)."""
-    return _read_meta(workdir, step)
-
-
 def restore(
     workdir: str, step: int | None = None, *, with_buffer: bool = False
 ) -> tuple[TrainState, TD3Config, dict, replay.ReplayBuffer | None]:
@@ -321,7 +323,7 @@ def restore(
       ValueError: the checkpoint's metadata or arrays are corrupt or do not match the config.
     """
     step = _existing_step(workdir, step)
-    meta = _read_meta(workdir, step)
+    meta = step_meta(workdir, step)
     cfg, obs_shape, action_dim = meta["cfg"], meta["obs_shape"], meta["action_dim"]
     abstract = _here(
         jax.eval_shape(
@@ -397,7 +399,7 @@ def export_policy(workdir: str, out: str, step: int | None = None) -> str:
     policy-only checkpoint in `out` (`save_policy`), with the same configs. Returns its step
     directory. Raises FileNotFoundError / ValueError as `restore` does."""
     step = _existing_step(workdir, step)
-    meta = _read_meta(workdir, step)
+    meta = step_meta(workdir, step)
     actor, critic = _policy_vars(workdir, step, meta)
     return save_policy(
         out,
@@ -469,7 +471,7 @@ def restore_chooser(workdir: str, step: int | None = None) -> config_lib.Chooser
         except (TypeError, ValueError) as e:
             raise ValueError(f"{path}: {e}") from None
     step = _existing_step(workdir, step)
-    meta = _read_meta(workdir, step)
+    meta = step_meta(workdir, step)
     if meta["chooser"] is not None:
         return meta["chooser"]
     has_critics = _has_item(workdir, step, "critic") or not _has_item(workdir, step, "actor")
@@ -490,7 +492,7 @@ def restore_policy(workdir: str, step: int | None = None, push_zone: float | Non
     Raises FileNotFoundError / ValueError as `restore` does.
     """
     step = _existing_step(workdir, step)
-    meta = _read_meta(workdir, step)
+    meta = step_meta(workdir, step)
     cfg, a_dim = meta["cfg"], meta["action_dim"]
     if push_zone is not None and cfg.critic_patch > 0:
         cfg = dataclasses.replace(cfg, critic_patch_zone=float(push_zone))
@@ -601,7 +603,9 @@ def save_carry(
     )
 
 
-def restore_carry(workdir: str, like: Any, step: int | None = None) -> tuple[Any, int]:
+def restore_carry(
+    workdir: str, like: Any, step: int | None = None, verified: bool = False
+) -> tuple[Any, int]:
     """Restore the newest (or `step`) saved carry into the structure of `like` (a fresh
     `td3.Carry` of the same configuration). Returns (carry, interval).
 
@@ -618,7 +622,8 @@ def restore_carry(workdir: str, like: Any, step: int | None = None) -> tuple[Any
         "buffer": ocp.args.StandardRestore(abstract.buffer),
         "env": ocp.args.StandardRestore(_sized_leaves(abstract.env_state)),
     }
-    out = _restore(workdir, step, items, "the training state")
+    # A resume checked its steps already (`intact_steps`): a GPU run's step holds gigabytes.
+    out = _restore(workdir, step, items, "the training state", verified)
     leaves, treedef = jax.tree.flatten(like.env_state)
     it = iter(out["env"])
     env_state = jax.tree.unflatten(treedef, [next(it) if x.size else x for x in leaves])

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import sys
 import typing
 from typing import Any
@@ -112,9 +113,10 @@ def _default_text(v: Any) -> str:
 class CommandLine:
     """The parser of one script: its run `args_cls` and the exposed part of the config tree.
 
-    `tree`: the root dataclass (`config.Config`) or None; `exclude`: dotted paths not exposed;
-    `presets`: preset name -> {path: value} (adds `--preset`, default `preset_default`);
-    `tree_note`: what a tree flag overrides (shown in each group's help).
+    `tree`: the root dataclass (`config.Config`) or None; `doc`: the script's docstring (its
+    first line the description, the lines after the second the epilog); `exclude`: dotted
+    paths not exposed; `presets`: preset name -> {path: value} (adds `--preset`, default
+    `preset_default`); `tree_note`: what a tree flag overrides (shown in each group's help).
     """
 
     def __init__(
@@ -122,18 +124,18 @@ class CommandLine:
         args_cls: type,
         tree: type | None = None,
         *,
-        description: str = "",
-        epilog: str = "",
+        doc: str = "",
         exclude: tuple[str, ...] = (),
         presets: dict[str, dict[str, Any]] | None = None,
         preset_default: str | None = None,
         tree_note: str = "",
     ):
-        self.args_cls, self.tree, self.presets = args_cls, tree, presets
+        self.args_cls, self.presets = args_cls, presets
+        lines = doc.split("\n")
         self.p = _Parser(
             usage="%(prog)s [flags]  (every flag below; config flags override the base config)",
-            description=description,
-            epilog=epilog,
+            description=lines[0],
+            epilog="\n".join(lines[2:]),
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
         run = _leaves(args_cls, "", frozenset())[0][2]
@@ -204,10 +206,6 @@ class CommandLine:
         run = {k: v for k, v in ns.items() if not k.startswith("tree:")}
         return self.args_cls(**run), over, preset
 
-    def error(self, message: str) -> None:
-        """Exit 2 with one line."""
-        self.p.error(message)
-
     def build(self, base: Any, overrides: dict[str, Any], preset: str | None = None) -> Any:
         """`base` (a tree instance) with preset `preset`'s values, then `overrides`, applied.
         ValueError (one line naming the flag) on a value a dataclass refuses."""
@@ -238,12 +236,10 @@ def apply(base: Any, values: dict[str, Any], flag_of: dict[str, str] | None = No
     try:
         return dataclasses.replace(base, **here)
     except config_lib.ConfigError as e:
-        import re
-
         flag = flag_of.get(e.field, _flag(e.field))
         # Fields the message names beside its own are named by their flags too.
         msg = re.sub(
-            r"\b[a-z][a-z0-9]*(?:_[a-z0-9]+)+\b|\b[a-z]+\b",
+            r"\b[a-z][a-z0-9_]*\b",
             lambda m: flag_of.get(m.group(0), m.group(0)) if m.group(0) in names else m.group(0),
             e.msg,
         )

@@ -551,15 +551,7 @@ def from_dict(cls: type, data: dict, notice=None) -> Any:
             if k not in retired:
                 raise ValueError(f"{cls.__name__}: unknown field {k!r}")
             neutral = retired[k]
-            if (
-                neutral is not None
-                and v != neutral
-                and not (
-                    isinstance(v, (int, float))
-                    and isinstance(neutral, (int, float))
-                    and float(v) == float(neutral)
-                )
-            ):
+            if neutral is not None and v != neutral:  # 0 == 0.0 == False: numbers compare
                 raise ValueError(
                     f"{cls.__name__}: {k}={v!r} is a retired option (this version supports "
                     f"only {neutral!r}); load it with an earlier release"
