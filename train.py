@@ -276,10 +276,8 @@ def main(argv=None) -> int:
     if main_process:
         ckpt.write_configs(str(workdir), td3_cfg, env_cfg, cfg.chooser)
         _write_csv(workdir / "metrics.csv", rows)
-        from tensorboardX import SummaryWriter
-
         # Events after the restored step belong to intervals this run computes again.
-        tb = SummaryWriter(str(workdir / "tb"), purge_step=interval + 1 if args.resume else None)
+        tb = metrics.Scalars(workdir / "tb", purge_step=interval + 1 if args.resume else None)
 
     total = td3_cfg.total_pushes
     pushes = int(carry.train_state.pushes)
@@ -331,7 +329,7 @@ def main(argv=None) -> int:
         if tb is not None:
             for k, v in row.items():
                 if k != "interval" and np.isfinite(v):
-                    tb.add_scalar(k, v, interval)
+                    tb.add(k, v, interval)
         bar.update(min(pushes, total) - bar.n)
         bar.set_postfix(
             push_s=f"{row['pushes_per_s']:.1f}",

@@ -7,6 +7,7 @@ import json
 import math
 import os
 import pathlib
+import time
 from collections import deque
 from typing import Any
 
@@ -84,3 +85,39 @@ def write_text(path: str | os.PathLike, text: str) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+class Scalars:
+    """TensorBoard scalars written in the caller's thread, so `flush` returns with every event
+    on disk (tensorboardX's SummaryWriter queues them to a thread its flush does not wait for)."""
+
+    def __init__(self, logdir: str | os.PathLike, purge_step: int | None = None):
+        from tensorboardX.event_file_writer import EventsWriter
+        from tensorboardX.proto import event_pb2, summary_pb2
+
+        self._pb, self._summary = event_pb2, summary_pb2
+        os.makedirs(logdir, exist_ok=True)
+        # The file is named by the second it opened; the count keeps a writer of the same
+        # second from truncating an earlier one's file.
+        n = len([f for f in os.listdir(logdir) if f.startswith("events.")])
+        self._w = EventsWriter(os.path.join(str(logdir), "events"), filename_suffix=f".{n}")
+        if purge_step is not None:  # TensorBoard hides earlier files' events from this step on
+            start = event_pb2.SessionLog(status=event_pb2.SessionLog.START)
+            self._w.write_event(event_pb2.Event(step=purge_step, session_log=start))
+
+    def add(self, tag: str, value: float, step: int) -> None:
+        """Append one scalar (not yet flushed)."""
+        v = self._summary.Summary.Value(tag=tag, simple_value=float(value))
+        ev = self._pb.Event(
+            step=step, wall_time=time.time(), summary=self._summary.Summary(value=[v])
+        )
+        self._w.write_event(ev)
+
+    def flush(self) -> None:
+        """Every added scalar on disk (flushed and fsynced)."""
+        self._w.flush()
+
+    def close(self) -> None:
+        """Flush and close the file."""
+        self._w.flush()
+        self._w.close()

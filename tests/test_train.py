@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from mjx_clutter import checkpoint as ckpt
+from mjx_clutter import metrics
 
 ROOT = Path(__file__).resolve().parent.parent
 PUSHES = "16"
@@ -67,6 +68,30 @@ def tb_scalars(workdir) -> dict[str, set[int]]:
                 out.setdefault(v.tag, set()).add(ev.step)
             i += 12 + n + 4
     return out
+
+
+def test_scalars_are_on_disk_when_flush_returns(tmp_path):
+    """metrics.Scalars.flush leaves every added scalar in the file with the writer still open
+    (what a kill right after a checkpoint finds); a resumed writer marks its purge step."""
+    from tensorboardX.proto import event_pb2
+
+    tb = metrics.Scalars(tmp_path / "tb")
+    for step in range(1, 40):
+        for tag in ("pushes", "critic_loss"):
+            tb.add(tag, step * 0.5, step)
+    tb.flush()
+    assert tb_scalars(tmp_path) == {t: set(range(1, 40)) for t in ("pushes", "critic_loss")}
+    metrics.Scalars(tmp_path / "tb", purge_step=7).flush()
+    starts = []
+    for path in (tmp_path / "tb").glob("events.*"):
+        data, i = path.read_bytes(), 0
+        while i + 12 <= len(data):
+            n = int.from_bytes(data[i : i + 8], "little")
+            ev = event_pb2.Event.FromString(data[i + 12 : i + 12 + n])
+            if ev.session_log.status == event_pb2.SessionLog.START:
+                starts.append(ev.step)
+            i += 12 + n + 4
+    assert starts == [7]
 
 
 @pytest.mark.parametrize(
