@@ -12,7 +12,12 @@ JSON layout (FORMAT 1):
    "stages": {stage: {"run": run_id, ... stage figures, "compile": {fn@batch: {...}}}}}
 Per-batch figures sit under a stage's "worlds" ({"1024": {...}}), each with the run it came
 from: a later call that measures only some batches of a stage keeps the others
-(`merge_stage`). Timings are {"median_s": s, "times_s": [s, ...]} (every timed call after the
+(`merge_stage`). In the physics, env and train stages, "backends" lists the physics backends
+measured; jax's figures are the per-batch entry's own keys (as before there were backends),
+another backend's sit under its name in the same entry ({"1024": {"median_s": ..., "warp":
+{"median_s": ...}}}; `backend`), or {"error": ...} where it failed; train's entries also hold
+"learner" (the update and acting timed alone, the same for every backend).
+Timings are {"median_s": s, "times_s": [s, ...]} (every timed call after the
 warm-up)."""
 
 from __future__ import annotations
@@ -140,6 +145,49 @@ def _by_worlds(d: dict) -> list[tuple[int, dict]]:
     return sorted(((int(k), v) for k, v in d.items()), key=lambda kv: kv[0])
 
 
+BACKENDS = ("jax", "warp")
+"""Physics backends (bench/run.py's PHYSICS), in the order their columns appear."""
+_OWN_KEY = {"physics": "median_s", "env": "median_s", "train": "interval_s"}
+"""The key that says a per-batch entry holds jax's own figures."""
+
+
+def backend(v: dict, name: str, stage: str) -> dict | None:
+    """Backend `name`'s figures in a per-batch entry `v` of `stage` (physics, env, train), or
+    None where it was not measured or failed."""
+    if name == "jax":
+        return v if _OWN_KEY[stage] in v else None
+    b = v.get(name)
+    return b if isinstance(b, dict) and _OWN_KEY[stage] in b else None
+
+
+def _backend_errors(st: dict) -> list[tuple[str, int, str]]:
+    """(backend, worlds, error) of every backend that failed at a batch of a stage."""
+    out = []
+    for n, v in _by_worlds(st.get("worlds", {})):
+        for name in _backends(st):
+            if isinstance(v.get(name), dict) and "error" in v[name]:
+                out.append((name, n, v[name]["error"]))
+    return out
+
+
+def _backends(st: dict) -> list[str]:
+    return [b for b in BACKENDS if b in st.get("backends", ["jax"])]
+
+
+def _tag(name: str) -> str:
+    return "" if name == "jax" else f" [{name}]"
+
+
+def _each(st: dict, stage: str):
+    """(worlds, per-batch entry, a backend's figures with "_name") of every measured backend
+    of a stage, by worlds then backend (a failed one is skipped: `_backend_errors`)."""
+    for n, v in _by_worlds(st.get("worlds", {})):
+        for name in _backends(st):
+            bk = backend(v, name, stage)
+            if bk is not None:
+                yield n, v, {**bk, "_name": name}
+
+
 # ---------------------------------------------------------------------------------------------
 # Rows of the main table
 
@@ -189,10 +237,10 @@ def rows(res: dict) -> list[dict]:
     def rows_physics():
         p = S["physics"]
         c = p.get("c")
-        for n, v in _by_worlds(p["worlds"]):
-            ours = n * p["steps"] / _med(v)
-            cell = f"{_num(ours)} steps/s ({_t(_med(v))})"
-            name = f"physics, one push ({p['steps']} steps)"
+        for n, v, bk in _each(p, "physics"):
+            ours = n * p["steps"] / _med(bk)
+            cell = f"{_num(ours)} steps/s ({_t(_med(bk))})"
+            name = f"physics, one push ({p['steps']} steps){_tag(bk['_name'])}"
             target = ">= 1M steps/s and >= 3x"
             if c is None:
                 add(name, n, cell, "n/a", None, target, None, run_of(p, v))
@@ -238,8 +286,8 @@ def rows(res: dict) -> list[dict]:
     def rows_env():
         e = S["env"]
         cpu = e.get("cpu")
-        for n, v in _by_worlds(e["worlds"]):
-            ours = n / _med(v)
+        for n, v, bk in _each(e, "env"):
+            ours = n / _med(bk)
             base, ratio, met = "n/a", None, None
             if cpu:
                 ratio = ours / cpu["decisions_per_s"]
@@ -248,14 +296,26 @@ def rows(res: dict) -> list[dict]:
                     f"{_num(cpu['decisions_per_s'])} decisions/s"
                 )
                 met = ratio >= 10
-            add("env decision (physics + render + detect)", n,
-                f"{_num(ours)} decisions/s ({_t(_med(v))})", base, ratio, ">= 10x", met,
+            add(f"env decision (physics + render + detect){_tag(bk['_name'])}", n,
+                f"{_num(ours)} decisions/s ({_t(_med(bk))})", base, ratio, ">= 10x", met,
                 run_of(e, v), e["run"] if cpu else None)  # fmt: skip
 
     def rows_train():
         t = S["train"]
         cl = S.get("cleanrl")
-        W = _by_worlds(t["worlds"])
+        for n, v, bk in _each(t, "train"):
+            if bk["_name"] == "jax":
+                continue
+            ours = (
+                f"{_num(bk['pushes_per_s'])} pushes/s, {_num(bk['decisions_per_s'])} "
+                f"decisions/s, {_num(bk['updates_per_s'])} updates/s"
+            )
+            j = backend(v, "jax", "train")
+            base = f"jax: {_num(j['pushes_per_s'])} pushes/s" if j else ""
+            ratio = bk["pushes_per_s"] / j["pushes_per_s"] if j and j["pushes_per_s"] else None
+            add(f"training{_tag(bk['_name'])}", n, ours, base, ratio, "", None, run_of(t, v))
+        # jax's rows as before there were backends: against CleanRL, cost per push and decision.
+        W = [(n, v) for n, v in _by_worlds(t["worlds"]) if backend(v, "jax", "train")]
         for n, v in W:
             ours = (
                 f"{_num(v['pushes_per_s'])} pushes/s, {_num(v['decisions_per_s'])} "
@@ -314,6 +374,8 @@ def rows(res: dict) -> list[dict]:
             err = err or f"incomplete results ({type(e).__name__}: {e})"
         if err:
             add(f"{name}: error", "", err, "", None, "", None, st["run"])
+        for bk, n, e in _backend_errors(st) if name in _OWN_KEY else []:
+            add(f"{name} [{bk}]: error", n, e, "", None, "", None, st["run"])
     return out
 
 
@@ -322,30 +384,183 @@ def rows(res: dict) -> list[dict]:
 
 
 def split(res: dict) -> list[dict]:
-    """A decision's time split at each env batch, from the env stage's parts timed alone on the
-    same worlds and decision: physics (the decision's rollout), rendering (288x288 + 84x84 of the
-    new state), detection (on the new map), the rest of the env step (schedules, outcomes,
-    bookkeeping: the env step minus the three); and learning from the train stage at the same
-    batch (a training interval per decision minus the env step: acting, replay insert, updates).
-    """
+    """A decision's time split at each env batch and backend, from the env stage's parts timed
+    alone on the same worlds and decision: physics (the decision's rollout on that backend),
+    rendering (288x288 + 84x84 of the new state), detection (on the new map), the rest of the
+    env step (schedules, outcomes, bookkeeping: the env step minus the three); and learning from
+    the train stage at the same batch and backend (a training interval per decision minus the
+    env step), split where the train stage timed the learner alone into updates (the interval's
+    updates per decision times one update), acting, and the rest (replay insert, sampling, the
+    loop). "bound": the largest part. Rows: dicts of seconds per decision, with "worlds" and
+    "backend"."""
     S = res["stages"]
     out = []
-    for n, v in _by_worlds(S.get("env", {}).get("worlds", {})):
-        env = _med(v)
-        row = {"worlds": n, "env": env}
-        parts = v.get("parts")
+    tr = S.get("train", {})
+    tw = tr.get("worlds", {})
+    for n, v, bk in _each(S.get("env", {}), "env"):
+        env = _med(bk)
+        name = bk["_name"]
+        row = {"worlds": n, "backend": name, "env": env}
+        parts = bk.get("parts")
         if parts:
             row["physics"] = _med(parts["physics"])
             row["render"] = _med(parts["render288"]) + _med(parts["render84"])
             row["detect"] = _med(parts["detect"])
             row["other"] = env - row["physics"] - row["render"] - row["detect"]
-        tw = S.get("train", {}).get("worlds", {})
         env_dev = res["runs"][v.get("run", S["env"]["run"])]["device"]
-        t_run = tw.get(str(n), {}).get("run", S.get("train", {}).get("run"))
-        if str(n) in tw and res["runs"][t_run]["device"] == env_dev:  # one card's times only
-            row["learning"] = tw[str(n)]["interval_s"] / S["train"]["steps_per_interval"] - env
+        tv = tw.get(str(n), {})
+        t = backend(tv, name, "train")
+        t_run = tv.get("run", tr.get("run"))
+        if t is not None and res["runs"][t_run]["device"] == env_dev:  # one card's times only
+            spi = tr["steps_per_interval"]
+            row["learning"] = t["interval_s"] / spi - env
+            lp = tv.get("learner")
+            if lp and "updates_per_interval" in t:
+                row["update"] = t["updates_per_interval"] / spi * _med(lp["update"])
+                row["act"] = _med(lp["explore"])
+                row["learning_other"] = row["learning"] - row["update"] - row["act"]
+        parts_of = ("physics", "render", "detect", "other", "update", "act", "learning_other")
+        have = {k: row[k] for k in parts_of if k in row}
+        if "update" not in row and "learning" in row:
+            have["learning"] = row["learning"]
+        if have:
+            row["bound"] = max(have, key=have.get)
         out.append(row)
     return out
+
+
+PART_NAMES = {
+    "physics": "physics",
+    "render": "rendering",
+    "detect": "detection",
+    "other": "other env work",
+    "update": "TD3 updates",
+    "act": "acting",
+    "learning_other": "replay and loop",
+    "learning": "learning",
+}
+"""What `split`'s parts are called in the tables."""
+
+
+def tables(res: dict) -> list[tuple[str, list[str], list[list[str]]]]:
+    """(title, header, rows) of the per-backend tables: physics, env and train rates with a
+    column per backend and the ratios (warp/jax; warp/C and jax/C for physics; warp/CPU pipeline
+    and jax/CPU pipeline for env decisions), and the profile of a decision and of a training
+    interval per backend (`split`) with what bounds it. Empty where no stage has figures."""
+    S = res["stages"]
+    out = []
+    p = S.get("physics")
+    if p and p.get("worlds"):
+        bks = _backends(p)
+        c = (p.get("c") or {}).get("steps_per_s")
+        head = ["worlds", *[f"{b} steps/s" for b in bks]]
+        if "warp" in bks:
+            head.append("warp graph alone")
+        head.append("MuJoCo C steps/s")
+        if {"jax", "warp"} <= set(bks):
+            head.append("warp/jax")
+        head += [f"{b}/C" for b in bks]
+        rows_ = []
+        for n, v in _by_worlds(p["worlds"]):
+            rate = {}
+            for b in bks:
+                f = backend(v, b, "physics")
+                rate[b] = n * p["steps"] / _med(f) if f else None
+            r = [str(n), *[_cell(rate[b]) for b in bks]]
+            if "warp" in bks:
+                g = (backend(v, "warp", "physics") or {}).get("graph_alone") or {}
+                r.append(_cell(g.get("steps_per_s")))
+            r.append(_cell(c))
+            if {"jax", "warp"} <= set(bks):
+                r.append(_div(rate["warp"], rate["jax"]))
+            r += [_div(rate[b], c) for b in bks]
+            rows_.append(r)
+        out.append((f"Physics, one push ({p['steps']} steps)", head, rows_))
+    e = S.get("env")
+    if e and e.get("worlds"):
+        bks = _backends(e)
+        cpu = (e.get("cpu") or {}).get("decisions_per_s")
+        head = ["worlds", *[f"{b} decisions/s" for b in bks], "CPU pipeline decisions/s"]
+        if {"jax", "warp"} <= set(bks):
+            head.append("warp/jax")
+        head += [f"{b}/CPU pipeline" for b in bks]
+        rows_ = []
+        for n, v in _by_worlds(e["worlds"]):
+            rate = {}
+            for b in bks:
+                f = backend(v, b, "env")
+                rate[b] = n / _med(f) if f else None
+            r = [str(n), *[_cell(rate[b]) for b in bks], _cell(cpu)]
+            if {"jax", "warp"} <= set(bks):
+                r.append(_div(rate["warp"], rate["jax"]))
+            r += [_div(rate[b], cpu) for b in bks]
+            rows_.append(r)
+        out.append(("Env decisions", head, rows_))
+    t = S.get("train")
+    if t and t.get("worlds"):
+        bks = _backends(t)
+        head = ["worlds", *[f"{b} pushes/s" for b in bks], *[f"{b} decisions/s" for b in bks]]
+        if {"jax", "warp"} <= set(bks):
+            head.append("warp/jax (pushes/s)")
+        rows_ = []
+        for n, v in _by_worlds(t["worlds"]):
+            f = {b: backend(v, b, "train") for b in bks}
+            r = [str(n), *[_cell(f[b] and f[b]["pushes_per_s"]) for b in bks]]
+            r += [_cell(f[b] and f[b]["decisions_per_s"]) for b in bks]
+            if {"jax", "warp"} <= set(bks):
+                r.append(_div(*(f[b] and f[b]["pushes_per_s"] for b in ("warp", "jax"))))
+            rows_.append(r)
+        out.append((f"Training ({t['steps_per_interval']} decisions an interval)", head, rows_))
+    sp = split(res)
+    if sp:
+        head = ["backend", "worlds", "env decision", "physics", "rendering", "detection",
+                "other env work", "learning", "TD3 updates", "acting", "replay and loop",
+                "bound"]  # fmt: skip
+        rows_ = []
+        for row in sp:
+            total = row["env"] + max(row.get("learning", 0.0), 0.0)
+
+            def cell(k, row=row, total=total):
+                if k not in row:
+                    return "n/a"
+                return f"{_t(row[k])} ({100 * row[k] / total:.0f}%)"
+
+            rows_.append(
+                [row["backend"], str(row["worlds"]), _t(row["env"]),
+                 *[cell(k) for k in ("physics", "render", "detect", "other", "learning",
+                                     "update", "act", "learning_other")],
+                 PART_NAMES.get(row.get("bound"), "n/a")]
+            )  # fmt: skip
+        out.append(("Profile of one decision and its share of a training interval", head, rows_))
+    return out
+
+
+def _cell(x: float | None) -> str:
+    return "n/a" if x is None else _num(x)
+
+
+def _div(a: float | None, b: float | None) -> str:
+    return "n/a" if a is None or not b else _ratio(a / b)
+
+
+def profile_text(res: dict, stage: str) -> list[str]:
+    """Plain-text lines (aligned columns) of the `tables` that concern `stage` (physics, env,
+    train): its rate table, and for env and train the decision / interval profile."""
+    want = {
+        "physics": ("Physics",),
+        "env": ("Env decisions", "Profile"),
+        "train": ("Training", "Profile"),
+    }[stage]
+    lines = []
+    for title, head, rows_ in _safe(tables, res, []):
+        if not title.startswith(want):
+            continue
+        w = [max(len(h), *(len(r[i]) for r in rows_)) if rows_ else len(h)
+             for i, h in enumerate(head)]  # fmt: skip
+        lines.append(f"{title}:")
+        lines.append("  " + "  ".join(h.ljust(w[i]) for i, h in enumerate(head)))
+        lines += ["  " + "  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows_]
+    return lines
 
 
 def _runs_of(res: dict, stages) -> set:
@@ -375,9 +590,11 @@ def render(res: dict, plot_name: str | None = None) -> str:
     devices = sorted({runs[r]["device"] for r in used_runs(res)})
     first = runs[next(iter(S.values()))["run"]]
     # The card and versions say what produced a figure; the dates stay in bench.json.
+    warp = sorted({runs[r]["warp"] for r in used_runs(res) if runs[r].get("warp")})
+    warp = f", warp-lang {' / '.join(warp)}" if warp and _any_warp(res) else ""
     L.append(
         f"## {' / '.join(devices)}, jax {first['jax']}, mujoco "
-        f"{first['mujoco']} / mujoco-mjx {first['mujoco_mjx']}, {first['cpu_threads']} CPU "
+        f"{first['mujoco']} / mujoco-mjx {first['mujoco_mjx']}{warp}, {first['cpu_threads']} CPU "
         "threads"
     )
     L.append("")
@@ -415,39 +632,29 @@ def render(res: dict, plot_name: str | None = None) -> str:
             + (f" {runs[r['run']]['device']} |" if card else "")
         )
     L += _safe(_details, res, [])
-    sp = _safe(split, res, [])
-    if sp:
-        L += ["", "### Where a decision's time goes", ""]
+    tabs = _safe(tables, res, [])
+    if tabs:
+        L += ["", "### Physics backends and where a decision's time goes", ""]
         L.append(
-            "The env step's parts timed alone on the same worlds and decision (physics: the "
-            "decision's rollout; rendering: the 288x288 and 84x84 maps of the new state; "
-            "detection: on the new 288x288 map; other: the env step minus the three, i.e. "
-            "schedules, outcomes and bookkeeping, negative where the fused step beats its "
-            "parts); learning: a training interval per decision minus the env step (acting, "
-            "replay insert, gradient updates), n/a where the two were timed on different "
-            "cards. Shares are of env decision + learning."
+            "The physics, env and train stages under each physics backend (`--physics`; jax: "
+            "MJX's JAX solver, warp: MuJoCo Warp replaying one CUDA graph per decision), on the "
+            "same states and actions, with the ratios between them and to the CPU baselines. "
+            "Profile: the env step's parts timed alone on the same worlds and decision "
+            "(physics: the decision's rollout on that backend; rendering: the 288x288 and 84x84 "
+            "maps of the new state; detection: on the new 288x288 map; other env work: the env "
+            "step minus the three, i.e. schedules, outcomes and bookkeeping, negative where the "
+            "fused step beats its parts); learning: a training interval per decision minus the "
+            "env step, n/a where the two were timed on different cards, split into TD3 updates "
+            "(the interval's updates per decision times one update timed alone), acting (timed "
+            "alone) and replay and loop (the rest: insert, sampling, the update loop). Shares "
+            "are of env decision + learning; bound: the largest part."
         )
         if len(_runs_of(res, ("env", "train"))) > 1:
             L.append("Learning comes from another call than the env step (see above).")
-        L += [
-            "",
-            "| worlds | env decision | physics | rendering | detection | other env work "
-            "| learning |",
-            "| --- | --- | --- | --- | --- | --- | --- |",
-        ]
-        for row in sp:
-            total = row["env"] + max(row.get("learning", 0.0), 0.0)
-
-            def cell(k, row=row, total=total):
-                if k not in row:
-                    return "n/a"
-                return f"{_t(row[k])} ({100 * row[k] / total:.0f}%)"
-
-            L.append(
-                f"| {row['worlds']} | {_t(row['env'])} | {cell('physics')} | "
-                f"{cell('render')} | {cell('detect')} | {cell('other')} | "
-                f"{cell('learning')} |"
-            )
+        for title, head, rows_ in tabs:
+            L += ["", f"{title}:", "", "| " + " | ".join(head) + " |"]
+            L.append("|" + " --- |" * len(head))
+            L += ["| " + " | ".join(r) + " |" for r in rows_]
     L += _safe(_levers, res, [])
     L += _safe(_runs, res, [])
     L += _memory(res)
@@ -455,6 +662,11 @@ def render(res: dict, plot_name: str | None = None) -> str:
     if plot_name:
         L += ["", f"![cost per world against worlds]({plot_name})"]
     return "\n".join(L) + "\n"
+
+
+def _any_warp(res: dict) -> bool:
+    """Some stage measured a backend other than jax."""
+    return any(set(st.get("backends", ["jax"])) - {"jax"} for st in res["stages"].values())
 
 
 def _safe(fn, res: dict, default):
@@ -587,7 +799,7 @@ def _memory(res: dict) -> list[str]:
     for _stage, key, info in compile_rows(res):
         b = info.get("bytes")
         n = info.get("worlds")
-        name = key.split("@")[0]
+        name = key.split("@")[0].split("[")[0]
         if not b or not n or key in seen or name not in ("physics", "env_step", "train_interval"):
             continue
         seen.add(key)
@@ -695,14 +907,20 @@ def series(res: dict) -> dict[str, list[tuple[float, float]]]:
 
     t = S.get("train", {})
     p = S.get("physics", {})
-    curve("env decision (MJX)", per_world("env", _med))
-    curve("physics, one push (MJX)", per_world("physics", _med))
+
+    def by_backend(stage, name, cost):
+        each = _each(S.get(stage, {}), stage)
+        return [(n, cost(bk) / n) for n, _, bk in each if bk["_name"] == name]
+
+    spi = t.get("steps_per_interval", 1)
+    for name, engine in (("jax", "MJX"), ("warp", "MuJoCo Warp")):
+        curve(f"env decision ({engine})", by_backend("env", name, _med))
+        curve(f"physics, one push ({engine})", by_backend("physics", name, _med))
     curve("render 288 + 84", per_world("depth", lambda v: _med(v["r288"]) + _med(v["r84"])))
     curve("grasp detect", per_world("detect", _med))
-    curve(
-        "training, per decision",
-        per_world("train", lambda v: v["interval_s"] / t["steps_per_interval"]),
-    )
+    for name in BACKENDS:
+        pts = by_backend("train", name, lambda bk: bk["interval_s"] / spi)
+        curve("training, per decision" + ("" if name == "jax" else " (MuJoCo Warp)"), pts)
     curve(
         "CleanRL structure, per decision", per_world("cleanrl", lambda v: v["wall_s"] / v["steps"])
     )

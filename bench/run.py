@@ -5,22 +5,33 @@
     python bench/run.py --report-only              # Markdown + plot from the JSON alone
     python bench/run.py --quick                    # tiny sizes, any machine (runs/bench-quick/)
     python bench/run.py --stages levers,runs       # the two stages a plain call leaves out
+    python bench/run.py --physics jax              # MJX's physics alone (no MuJoCo Warp)
 
-Stages, run in this order whatever order --stages lists them (baselines in the same call):
-  physics  MJX `primitives.rollout` of one push decision (160 steps; 8 blocks dropped and
-           settled, gripper) at each --worlds, against MuJoCo C (`mujoco.rollout`, all CPU
-           threads) on the same states and per-step set-points.
+Stages, run in this order whatever order --stages lists them (baselines in the same call).
+The physics, env and train stages run every --physics backend at each world count: "jax" (MJX's
+JAX solver) and "warp" (MuJoCo Warp replaying one captured CUDA graph per decision,
+`warp_physics.WarpRollout`, built once per world count), on the same states and actions:
+  physics  one push decision (160 steps; 8 blocks dropped and settled, gripper) at each
+           --worlds: MJX `primitives.rollout` and `warp_physics.batched_rollout` (plus the warp
+           graph replayed alone, bench/physics_backends.py's `graph_only`), against MuJoCo C
+           (`mujoco.rollout`, all CPU threads) on the same states and per-step set-points.
   env      the batched env step (decision physics + 288/84 rendering + grasp detection) at each
-           --worlds, against a CPU pipeline doing the same work per world on all cores: MuJoCo
-           C physics of the same set-point schedules, C ray casting (`mj_multiRay`) of both maps,
-           OpenCV detection.
+           --worlds under each backend (`ClutterEnv.with_worlds(n)` for warp), from the same
+           states, with the profile of one decision: its parts timed alone (physics of the
+           same schedules on the step's backend, both renders, detection); against a CPU
+           pipeline doing the same work per world on all cores: MuJoCo C physics of the same
+           set-point schedules, C ray casting (`mj_multiRay`) of both maps, OpenCV detection.
   detect   `grasp.detect` on 288x288 maps at each --worlds, against OpenCV on all cores.
   policy   actor inference on max(--worlds) images in one call, against one image a call.
   depth    the renderer at 84x84 and 288x288 at each --worlds, against `vmap(mjx.ray)` (84 at
            the largest batch, 288 at the smallest: it does not fit at 4096).
   cleanrl  the training loop in CleanRL's structure at --cleanrl-worlds (a Python loop per
            decision around the jitted env step, actor and TD3 update; host numpy replay).
-  train    `td3.make_train` intervals at each --train-worlds.
+  train    `td3.make_train` intervals at each --train-worlds under each backend, with the
+           learner's parts timed alone for the profile of an interval: one TD3 update
+           (`losses.make_update`, the mean of a critic-only and a critic + actor step) and
+           acting on the worlds' images (`choosers.make_explore`); the env step comes from the
+           env stage, the rest (replay insert, sampling, the loop) is the remainder.
   levers   (only when named) one push decision of the physics stage under variants of the
            solver and contact settings (`LEVERS`), each on scenes settled under its own
            physics, against the default settings: speed, deepest contact, and how far the
@@ -37,7 +48,8 @@ compilation cache (.jax_cache) lets a later call reuse what an earlier one compi
 marks such cache hits. Each figure is the median of several timed calls after a warm-up call
 (`jax.block_until_ready`). After every stage the results are merged into the JSON (--json) and
 the report is rewritten between the markers of --out (plus a PNG, --plot), so a call cut at its
-time limit keeps what it finished; one progress line per step goes to stderr.
+time limit keeps what it finished; one progress line per step goes to stderr, and the env and
+train stages end with a short table of where a decision / an interval goes and what bounds it.
 """
 
 from __future__ import annotations
@@ -73,6 +85,11 @@ peak memory after it is the env step's (mjx.ray in depth needs far more)."""
 DEFAULT_STAGES = STAGES[:7]
 """What a call without --stages runs: levers and runs compile a program per variant or way of
 running and answer questions about settings, not about a target of the report."""
+
+PHYSICS = ("jax", "warp")
+"""Physics backends of the physics, env and train stages (`EnvConfig.physics`), in the order
+they run. jax's figures sit where they always did in the JSON; another backend's under its name
+in the same per-batch entry (bench_report.backend)."""
 
 LEVERS = {
     # ls_iterations was 8 until the 2026-12-16 levers run measured 4 (now the default).
@@ -128,6 +145,23 @@ def _ints(name: str, text: str) -> list[int]:
     return sorted(set(vals))
 
 
+def _physics_list(p: _Parser, text: str | None) -> list[str]:
+    """The --physics backends in PHYSICS order; unknown names and an unimportable warp end the
+    program through p.error."""
+    from mjx_clutter import warp_physics
+
+    if text is None:
+        return ["jax", "warp"] if warp_physics.available() else ["jax"]
+    names = [v.strip() for v in text.split(",") if v.strip()]
+    bad = [v for v in names if v not in PHYSICS]
+    if bad or not names:
+        what = f"unknown backend {bad[0]!r}" if bad else "no backend given"
+        p.error(f"--physics: {what} (choose from {', '.join(PHYSICS)})")
+    if "warp" in names and not warp_physics.importable():
+        p.error("--physics: warp does not import here (pip install warp-lang==1.20.0)")
+    return [v for v in PHYSICS if v in names]
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     """Flags, checked; a bad value ends the program with one line on stderr and exit status 2."""
     p = _Parser(
@@ -157,6 +191,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=None,
         help="training runs R in one program of the runs stage (default 9, as the gamma sweep of "
         "bench/reproduce.py; --quick 2)",
+    )
+    p.add_argument(
+        "--physics",
+        default=None,
+        help="comma-separated physics backends of the physics, env and train stages, from "
+        f"{', '.join(PHYSICS)} (default: jax,warp where warp imports and sees a CUDA device, "
+        "else jax)",
     )
     p.add_argument(
         "--worlds",
@@ -247,6 +288,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     bad = [v for v in a.lever_list if v not in LEVERS]
     if bad:
         p.error(f"--levers: unknown variant {bad[0]!r} (choose from {'; '.join(LEVERS)})")
+    # --report-only measures nothing: the default backends need no warp start-up there.
+    quiet = a.report_only and a.physics is None
+    a.physics_list = ["jax"] if quiet else _physics_list(p, a.physics)
     q = a.quick
     try:
         a.worlds = _ints("--worlds", a.worlds or ("4" if q else "1024,4096"))
@@ -317,8 +361,11 @@ def _head(tree, n: int):
 def decision_schedule(env, state, action):
     """The set-points and parked blocks of the decision `ClutterEnv.step` makes for one world
     (`ClutterEnv.decision_schedule`). Returns (primitives.Schedule, parked bool[n_blocks])."""
-    sched, *_ = env.decision_schedule(state.info, action)
-    return sched, ~state.info["active"]
+    from mjx_clutter.env import world_info
+
+    w = world_info(state)
+    sched, *_ = env.decision_schedule(w, action)
+    return sched, ~w.active
 
 
 class Bench:
@@ -326,14 +373,17 @@ class Bench:
     and the results being written."""
 
     def __init__(self, args, res: dict, run_id: str, env=None):
-        """`env`: the ClutterEnv to measure (default: the default config's)."""
+        """`env`: the ClutterEnv to measure (default: the default config's, jax physics; the
+        warp backend's env is the same config with physics "warp", `env_for`)."""
         from mjx_clutter.config import EnvConfig
         from mjx_clutter.env import ClutterEnv
 
         self.args = args
         self.res = res
         self.run_id = run_id
-        self.env = ClutterEnv(EnvConfig()) if env is None else env
+        self.env = ClutterEnv(EnvConfig(physics="jax")) if env is None else env
+        self._envs = {self.env.cfg.physics: self.env}
+        self._warp: dict = {}
         self.fns: dict = {}
         self.compiles: dict = {}
         self._scenes = None
@@ -401,10 +451,77 @@ class Bench:
 
         return self.compile("physics", n, jax.vmap(run), data, sched, parked)
 
-    def env_step_fn(self, n: int, state, action):
+    def env_step_fn(self, n: int, state, action, backend: str = "jax"):
+        """The compiled batched env step of n worlds under `backend`'s physics."""
+        name = "env_step" if backend == "jax" else f"env_step[{backend}]"
+        return self.compile(name, n, self.batched_env(backend, n).step, state, action)
+
+    # -- backends -------------------------------------------------------------------------------
+    def env_for(self, backend: str):
+        """The measured env's config under `backend`'s physics (one ClutterEnv per backend)."""
+        import dataclasses
+
+        from mjx_clutter.env import ClutterEnv
+
+        if backend not in self._envs:
+            cfg = dataclasses.replace(self.env.cfg, physics=backend)
+            self._envs[backend] = ClutterEnv(cfg)
+        return self._envs[backend]
+
+    def batched_env(self, backend: str, n: int):
+        """`BatchedEnv` of n worlds of `env_for(backend)`; under warp its first build for n
+        (`ClutterEnv.with_worlds`: MuJoCo Warp's rollout for n worlds) is recorded."""
         from mjx_clutter.env import BatchedEnv
 
-        return self.compile("env_step", n, BatchedEnv(self.env, n).step, state, action)
+        key = f"env_rollout[{backend}]@{n}"
+        t = time.perf_counter()
+        benv = BatchedEnv(self.env_for(backend), n)
+        if backend != "jax" and key not in self.fns:
+            self._record_build(key, n, time.perf_counter() - t)
+            self.fns[key] = benv
+        return benv
+
+    def _record_build(self, key: str, n: int, seconds: float) -> None:
+        """A MuJoCo Warp rollout's build (its kernels' compile, first time in the process or
+        from warp's kernel cache, and the graph capture) in the compile records."""
+        self.compiles[key] = {
+            "worlds": n,
+            "lower_s": 0.0,
+            "compile_s": seconds,
+            "cache_hit": False,
+            "bytes": None,
+            "what": "MuJoCo Warp build: kernels and CUDA graph capture",
+        }
+        log(f"  built {key}: {seconds:.1f} s (MuJoCo Warp kernels and capture)")
+
+    def warp_rollout(self, n: int):
+        """The physics stage's `warp_physics.WarpRollout` of n worlds, one decision's steps
+        (built once per count for the whole call)."""
+        if n not in self._warp:
+            from mjx_clutter import warp_physics
+
+            env = self.env
+            t = time.perf_counter()
+            self._warp[n] = warp_physics.WarpRollout(
+                env.mj_model, n, env.cfg.decision_steps, env.layout
+            )
+            self._record_build(f"warp_rollout@{n}", n, time.perf_counter() - t)
+        return self._warp[n]
+
+    def backend_physics_fn(self, backend: str, n: int, data, sched, parked):
+        """One decision's physics of n worlds under `backend`, compiled: (data, sched, parked)
+        -> (mjx.Data, f32[n] deepest contact (jax) | bool[n] overflow (warp))."""
+        if backend == "jax":
+            return self.physics_fn(n, data, sched, parked)
+        from mjx_clutter import warp_physics
+
+        env, wr = self.env, self.warp_rollout(n)
+        steps = env.cfg.decision_steps
+
+        def run(d, s, p):
+            return warp_physics.batched_rollout(wr, env.mjx_model, d, s, p, env.layout, steps)
+
+        return self.compile(f"physics[{backend}]", n, run, data, sched, parked)
 
     def env_reset(self, n: int, key):
         """State of n worlds whose next step is their reset step (env.init_state, batched)."""
@@ -485,7 +602,33 @@ def _train_cfg(n: int, quick: bool):
 # Stages. Each fills b.partial (saved with b.flush() as it goes).
 
 
+def _try_backend(backend: str, fn, row: dict):
+    """fn()'s value under `backend`: jax's failures end the stage as before; another backend's
+    are recorded as row[backend] = {"error": ...} (value None) so that jax's figures of the
+    batch stay."""
+    if backend == "jax":
+        return fn()
+    try:
+        return fn()
+    except Exception as e:  # noqa: BLE001 - keep the other backends' figures
+        traceback.print_exc()
+        row[backend] = {"error": f"{type(e).__name__}: {e}"[:400]}
+        log(f"  {backend} FAILED: {row[backend]['error']}")
+        return None
+
+
+def _put(row: dict, backend: str, figures: dict) -> None:
+    """jax's figures at the top of a per-batch entry (where they always were), another
+    backend's under its name."""
+    if backend == "jax":
+        row.update(figures)
+    else:
+        row[backend] = figures
+
+
 def stage_physics(b: Bench) -> None:
+    import physics_backends
+
     from mjx_clutter.scene import GRIPPER_NQ
 
     assert GRIPPER_NQ == bench_cpu.GRIPPER_NQ
@@ -493,13 +636,22 @@ def stage_physics(b: Bench) -> None:
     sc = b.scenes()
     steps = env.cfg.decision_steps
     out = b.partial
-    out.update(steps=steps, worlds={})
+    out.update(steps=steps, backends=list(a.physics_list), worlds={})
     for n in sorted(a.worlds, reverse=True):
         args = (_head(sc["data"], n), _head(sc["sched"], n), sc["parked"][:n])
-        f = b.physics_fn(n, *args)
-        t = timed(f, *args, reps=a.reps)
-        out["worlds"][str(n)] = t
-        log(f"  physics {n} worlds: {n * steps / t['median_s']:,.0f} steps/s")
+        row = out["worlds"][str(n)] = {}
+
+        def one(backend, n=n, args=args, row=row):
+            f = b.backend_physics_fn(backend, n, *args)
+            t = timed(f, *args, reps=a.reps)
+            if backend != "jax":
+                t["overflow_worlds"] = int(np.sum(np.asarray(f(*args)[1])))
+                t["graph_alone"] = physics_backends.graph_only(b.warp_rollout(n), n, steps)
+            _put(row, backend, t)
+            log(f"  physics [{backend}] {n} worlds: {n * steps / t['median_s']:,.0f} steps/s")
+
+        for backend in a.physics_list:
+            _try_backend(backend, functools.partial(one, backend), row)
         b.peak(n)
         b.flush()
     # MuJoCo C on the same states and set-points (the first c_worlds worlds).
@@ -514,26 +666,80 @@ def stage_physics(b: Bench) -> None:
     n1 = max(1, nc // a.threads)
     one, _ = bench_cpu.c_rollout_rate(m, states[:n1], ctrl[:n1], 1, reps)
     c.update(one_thread_steps_per_s=one["steps_per_s"], one_thread_worlds=n1)
-    # Same work: the blocks end where MJX's do (float64 against float32, a chaotic system).
+    # Same work: the blocks end where each backend's do (float64 against float32, a chaotic
+    # system). jax's figures keep their keys; every backend's are under "by_backend".
     big = (sc["data"], sc["sched"], sc["parked"])
-    end_q = np.asarray(b.physics_fn(max(a.worlds), *big)(*big)[0].qpos[:nc])
     pos = env.layout.block_qadr[:, None] + np.arange(3)
     c_pos = final[:, 1 : 1 + m.nq][:, pos]  # FULLPHYSICS state: time, qpos, ...
-    diff = np.linalg.norm(c_pos - end_q[:, pos], axis=-1).max(-1)
-    moved = np.linalg.norm((end_q - d.qpos)[:, pos], axis=-1).max(-1)
-    c["block_diff_m"] = {"median": float(np.median(diff)), "p90": float(np.quantile(diff, 0.9))}
-    c["block_moved_m"] = {"median": float(np.median(moved)), "p90": float(np.quantile(moved, 0.9))}
+    c["by_backend"] = {}
+    for backend in a.physics_list:
+        if "error" in out["worlds"][str(max(a.worlds))].get(backend, {}):
+            continue
+        f = b.backend_physics_fn(backend, max(a.worlds), *big)
+        end_q = np.asarray(f(*big)[0].qpos[:nc])
+        diff = np.linalg.norm(c_pos - end_q[:, pos], axis=-1).max(-1)
+        moved = np.linalg.norm((end_q - d.qpos)[:, pos], axis=-1).max(-1)
+        agree = {
+            "block_diff_m": {
+                "median": float(np.median(diff)),
+                "p90": float(np.quantile(diff, 0.9)),
+            },
+            "block_moved_m": {
+                "median": float(np.median(moved)),
+                "p90": float(np.quantile(moved, 0.9)),
+            },
+        }
+        c["by_backend"][backend] = agree
+        if backend == "jax":
+            c.update(agree)
+        log(
+            f"  final block positions [{backend}]: C's within "
+            f"{agree['block_diff_m']['median'] * 1e3:.2f} mm (median over worlds; blocks moved "
+            f"{agree['block_moved_m']['median'] * 1e3:.1f} mm)"
+        )
     out["c"] = c
+    log(f"  MuJoCo C, {a.threads} threads, {nc} worlds: {c['steps_per_s']:,.0f} steps/s")
+    b.flush()
+    for line in bench_report.profile_text(b.res, "physics"):
+        log(line)
+
+
+def _env_decision(b: Bench, backend: str, step, state, act, sched, parked, row: dict):
+    """The env stage at one batch under one backend: the compiled `step` timed on (state, act),
+    its parts timed alone (physics of the decision's schedules `sched`, `parked` on `backend`,
+    both renders of the new state, detection on its map), into row; returns the new state's
+    grasp found bool[n]."""
+    a, rc = b.args, b.env.cfg.render
+    n = act.shape[0]
+    t = timed(step, state, act, reps=a.reps)
+    nxt = step(state, act)
+    from mjx_clutter.env import world_info
+
+    w = world_info(nxt)
+    push, grasp = jax.device_get((w.is_push, w.is_grasp))
+    t["push_fraction"] = float(np.mean(push))
+    t["grasp_fraction"] = float(np.mean(grasp))
+    log(f"  env step [{backend}] {n} worlds: {n / t['median_s']:,.0f} decisions/s")
+    d0, d1, h = state.pipeline_state, nxt.pipeline_state, w.height
+    phys = b.backend_physics_fn(backend, n, d0, sched, parked)
+    t["parts"] = {
+        "physics": timed(phys, d0, sched, parked, reps=a.reps),
+        "render288": timed(b.render_fn(rc.grasp_res, n, d1), d1, reps=a.reps),
+        "render84": timed(b.render_fn(rc.policy_res, n, d1), d1, reps=a.reps),
+        "detect": timed(b.detect_fn(n, h), h, reps=a.reps),
+    }
     log(
-        f"  MuJoCo C, {a.threads} threads, {nc} worlds: {c['steps_per_s']:,.0f} steps/s; "
-        f"final block positions within {c['block_diff_m']['median'] * 1e3:.2f} mm of MJX's "
-        f"(median over worlds; blocks moved {c['block_moved_m']['median'] * 1e3:.1f} mm)"
+        f"  parts [{backend}]: "
+        + ", ".join(f"{k} {v['median_s'] * 1e3:.2f} ms" for k, v in t["parts"].items())
     )
+    _put(row, backend, t)
+    return w.grasp.found
 
 
 def stage_env(b: Bench) -> None:
-    """The env step at each --worlds; at each, its parts timed alone on the same worlds and
-    decision (physics of the same schedules, both renders of the new state, detection on the new
+    """The env step at each --worlds under each --physics backend, all from the same states
+    and actions; at each, its parts timed alone on the same worlds and decision (physics of the
+    same schedules on the step's backend, both renders of the new state, detection on the new
     288x288 map: functions the physics, depth and detect stages reuse); then the CPU pipeline on
     the first --cpu-worlds worlds of the smallest batch."""
     from mjx_clutter import scene
@@ -541,44 +747,41 @@ def stage_env(b: Bench) -> None:
     env, a = b.env, b.args
     rc = env.cfg.render
     out = b.partial
-    out["worlds"] = {}
+    out.update(backends=list(a.physics_list), worlds={})
     src = None
     for n in sorted(a.worlds):
         key = jax.random.PRNGKey(3)
         s0 = b.env_reset(n, key)
         zeros = jnp.zeros((n, 4))
-        step = b.env_step_fn(n, s0, zeros)
-        state = jax.block_until_ready(step(s0, zeros))  # every world's reset step: settled drops
+        row = out["worlds"][str(n)] = {}
+        steps = {}
+        for backend in a.physics_list:  # every step compiled while s0 is alive
+            step = _try_backend(
+                backend, functools.partial(b.env_step_fn, n, s0, zeros, backend), row
+            )
+            if step is not None:
+                steps[backend] = step
+        if not steps:
+            continue
+        # Every world's reset step (settled drops), under the first backend: the same states
+        # for every backend's timed decision.
+        state = jax.block_until_ready(next(iter(steps.values()))(s0, zeros))
         del s0
         act = jax.random.uniform(jax.random.PRNGKey(4), (n, 4), minval=-1.0, maxval=1.0)
-        t = timed(step, state, act, reps=a.reps)
-        nxt = step(state, act)
-        info = jax.device_get({k: nxt.info[k] for k in ("is_push", "is_grasp")})
-        t["push_fraction"] = float(np.mean(info["is_push"]))
-        t["grasp_fraction"] = float(np.mean(info["is_grasp"]))
-        log(f"  env step {n} worlds: {n / t['median_s']:,.0f} decisions/s")
         f = jax.vmap(functools.partial(decision_schedule, env))
         sched, parked = b.compile("decision_schedule", n, f, state, act)(state, act)
-        d0, d1, h = state.pipeline_state, nxt.pipeline_state, nxt.info["height"]
-        t["parts"] = {
-            "physics": timed(b.physics_fn(n, d0, sched, parked), d0, sched, parked, reps=a.reps),
-            "render288": timed(b.render_fn(rc.grasp_res, n, d1), d1, reps=a.reps),
-            "render84": timed(b.render_fn(rc.policy_res, n, d1), d1, reps=a.reps),
-            "detect": timed(b.detect_fn(n, h), h, reps=a.reps),
-        }
-        log(
-            "  parts: "
-            + ", ".join(f"{k} {v['median_s'] * 1e3:.2f} ms" for k, v in t["parts"].items())
-        )
-        out["worlds"][str(n)] = t
-        if src is None:
-            k = min(a.cpu_worlds, n)
-            src = (
-                n,
-                jax.device_get((_head(d0, k), _head(sched, k), parked[:k])),
-                np.asarray(nxt.info["grasp"].found[:k]),
-            )
-        del state, nxt, d0, d1, h
+        d0 = state.pipeline_state
+        for backend, step in steps.items():
+            one = functools.partial(_env_decision, b, backend, step, state, act, sched, parked, row)
+            found = _try_backend(backend, one, row)
+            if src is None and found is not None:
+                k = min(a.cpu_worlds, n)
+                src = (
+                    n,
+                    jax.device_get((_head(d0, k), _head(sched, k), parked[:k])),
+                    np.asarray(found[:k]),
+                )
+        del state, d0
         b.peak(n)
         b.flush()
 
@@ -606,6 +809,9 @@ def stage_env(b: Bench) -> None:
         f"  CPU pipeline, {a.threads} processes, {k} worlds: "
         f"{cpu['decisions_per_s']:,.1f} decisions/s"
     )
+    b.flush()
+    for line in bench_report.profile_text(b.res, "env"):
+        log(line)
 
 
 def cv_rule_args(g) -> tuple:
@@ -773,6 +979,7 @@ def stage_cleanrl(b: Bench) -> None:
     update samples a minibatch in numpy and sends it to the jitted TD3 update. Update-to-data
     ratio and credit as in `td3.make_train`."""
     from mjx_clutter import choosers, losses, replay
+    from mjx_clutter.env import world_info
 
     a = b.args
     out = b.partial
@@ -810,7 +1017,7 @@ def stage_cleanrl(b: Bench) -> None:
             action = np.asarray(act(ts.actor_params, jnp.asarray(obs), k))
             state = step(state, jnp.asarray(action))
             next_obs, reward, done, push = jax.device_get(
-                (state.obs, state.reward, state.done, state.info["is_push"])
+                (state.obs, state.reward, state.done, world_info(state).is_push)
             )
             stored = buf.add(
                 push, obs=obs, action=action, reward=reward, next_obs=next_obs, done=done
@@ -844,49 +1051,106 @@ def stage_cleanrl(b: Bench) -> None:
         b.flush()
 
 
-def stage_train(b: Bench) -> None:
-    from mjx_clutter import td3
-    from mjx_clutter.env import BatchedEnv
+def learner_parts(b: Bench, cfg, n: int, obs) -> dict:
+    """The learner's parts of a training decision timed alone: one TD3 update on a minibatch
+    (`losses.make_update`; "median_s" the mean of a critic-only step and a critic + actor step,
+    which alternate at policy_delay 2) and acting on the n worlds' images obs f32[n, H, W, C]
+    (`choosers.make_explore`)."""
+    from mjx_clutter import choosers, losses, replay
 
-    env, a = b.env, b.args
+    a = b.args
+    key = jax.random.PRNGKey(7)
+    obs_shape = tuple(obs.shape[1:])
+    # Built as the cleanrl stage builds its update, so that the two share one compile.
+    ts = jax.jit(functools.partial(losses.create_train_state, cfg, obs_shape=obs_shape))(key)
+    bs = cfg.batch_size
+    example = replay.Transition(
+        obs=jnp.zeros((bs, *obs_shape)),
+        action=jnp.zeros((bs, 4)),
+        reward=jnp.zeros(bs),
+        next_obs=jnp.zeros((bs, *obs_shape)),
+        done=jnp.zeros(bs, bool),
+    )
+    update = b.compile("td3_update", bs, losses.make_update(cfg), ts, example)
+    ts1, _ = update(ts, example)
+    t0 = timed(update, ts, example, reps=a.reps)
+    t1 = timed(update, ts1, example, reps=a.reps)
+    explore = b.compile("explore", n, choosers.make_explore(cfg), ts, obs, key)
+    return {
+        "update": {
+            "median_s": (t0["median_s"] + t1["median_s"]) / 2,
+            "steps_s": [t0["median_s"], t1["median_s"]],
+        },
+        "explore": timed(explore, ts, obs, key, reps=a.reps),
+    }
+
+
+def stage_train(b: Bench) -> None:
+    """`td3.make_train` intervals at each --train-worlds under each --physics backend, and the
+    learner's parts timed alone (`learner_parts`) for the profile of an interval."""
+    from mjx_clutter import td3
+
+    a = b.args
     out = b.partial
-    out["worlds"] = {}
+    out.update(backends=list(a.physics_list), worlds={})
     for n in a.train_worlds:
         cfg = _train_cfg(n, a.quick)
         out["steps_per_interval"] = cfg.steps_per_interval
-        init, interval = td3.make_train(BatchedEnv(env, n), cfg, donate=True)
-        key = jax.random.PRNGKey(6)
-        # init's two programs (td3.make_train), each compiled ahead of time for the table
-        (env_state, policy_ep), k = b.compile("train_init_worlds", n, init.worlds, key)(key)
-        learner = b.compile("train_init_learner", n, init.learner, k, env_state.obs)
-        ts, buf = learner(k, env_state.obs)
-        carry = td3.Carry(train_state=ts, env_state=env_state, buffer=buf, policy_episode=policy_ep)
-        f = b.compile("train_interval", n, interval, carry)
-        carry, m = f(carry)  # warm-up: includes every world's reset step
-        jax.block_until_ready(m)
-        ts, pushes, upd = [], [], []
-        for _ in range(a.train_reps):
-            t = time.perf_counter()
-            carry, m = f(carry)
-            m = jax.device_get(m)
-            ts.append(time.perf_counter() - t)
-            pushes.append(float(m["pushes"]))
-            upd.append(float(m["updates"]))
-        med = float(np.median(ts))
-        out["worlds"][str(n)] = {
-            "interval_s": med,
-            "times_s": ts,
-            "decisions_per_s": n * cfg.steps_per_interval / med,
-            "pushes_per_s": float(np.median(pushes)) / med,
-            "updates_per_s": float(np.median(upd)) / med,
-        }
-        del carry
-        log(
-            f"  train {n} worlds: {out['worlds'][str(n)]['pushes_per_s']:,.0f} pushes/s, "
-            f"{out['worlds'][str(n)]['updates_per_s']:,.1f} updates/s"
-        )
+        row = out["worlds"][str(n)] = {}
+
+        def one(backend, n=n, cfg=cfg, row=row):
+            tag = "" if backend == "jax" else f"[{backend}]"
+            benv = b.batched_env(backend, n)
+            init, interval = td3.make_train(benv, cfg, donate=True)
+            key = jax.random.PRNGKey(6)
+            # init's two programs (td3.make_train), each compiled ahead of time for the table
+            (env_state, policy_ep), k = b.compile(f"train_init_worlds{tag}", n, init.worlds, key)(
+                key
+            )
+            learner = b.compile(f"train_init_learner{tag}", n, init.learner, k, env_state.obs)
+            ts, buf = learner(k, env_state.obs)
+            carry = td3.Carry(
+                train_state=ts, env_state=env_state, buffer=buf, policy_episode=policy_ep
+            )
+            f = b.compile(f"train_interval{tag}", n, interval, carry)
+            carry, m = f(carry)  # warm-up: includes every world's reset step
+            jax.block_until_ready(m)
+            ts, pushes, upd = [], [], []
+            for _ in range(a.train_reps):
+                t = time.perf_counter()
+                carry, m = f(carry)
+                m = jax.device_get(m)
+                ts.append(time.perf_counter() - t)
+                pushes.append(float(m["pushes"]))
+                upd.append(float(m["updates"]))
+            med = float(np.median(ts))
+            _put(
+                row,
+                backend,
+                {
+                    "interval_s": med,
+                    "times_s": ts,
+                    "decisions_per_s": n * cfg.steps_per_interval / med,
+                    "pushes_per_s": float(np.median(pushes)) / med,
+                    "updates_per_s": float(np.median(upd)) / med,
+                    "updates_per_interval": float(np.median(upd)),
+                },
+            )
+            if "learner" not in row:
+                row["learner"] = learner_parts(b, cfg, n, carry.env_state.obs)
+            del carry
+            v = row if backend == "jax" else row[backend]
+            log(
+                f"  train [{backend}] {n} worlds: {v['pushes_per_s']:,.0f} pushes/s, "
+                f"{v['updates_per_s']:,.1f} updates/s"
+            )
+
+        for backend in a.physics_list:
+            _try_backend(backend, functools.partial(one, backend), row)
         b.peak(n)
         b.flush()
+    for line in bench_report.profile_text(b.res, "train"):
+        log(line)
 
 
 def lever_configs(overrides: dict):
@@ -895,7 +1159,7 @@ def lever_configs(overrides: dict):
 
     from mjx_clutter.config import EnvConfig
 
-    base = EnvConfig()
+    base = EnvConfig(physics="jax")  # the variants time MJX's physics
     scene = dataclasses.replace(
         base.scene, **{k: v for k, v in overrides.items() if k not in LEVER_ENV_FIELDS}
     )

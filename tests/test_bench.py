@@ -6,6 +6,7 @@ line's bad-input handling."""
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 import math
 import pathlib
@@ -408,3 +409,131 @@ def test_results_file_is_strict_json(tmp_path):
     back = json.loads(text)
     assert back["stages"]["physics"]["worlds"]["1024"]["median_s"] is None
     assert back["stages"]["policy"]["variants"]["space_to_depth"]["max_abs_action_diff"] is None
+
+
+def _with_warp(res: dict) -> dict:
+    """The fake results with warp figures beside jax's in the physics, env and train stages."""
+    t = lambda s: {"median_s": s, "times_s": [s, s]}  # noqa: E731
+    S = res["stages"]
+    for name in ("physics", "env", "train"):
+        S[name]["backends"] = ["jax", "warp"]
+        S[name]["run"] = "r1"
+    res["runs"]["r1"]["warp"] = "1.20.0"
+    S["physics"]["worlds"]["4096"]["warp"] = {**t(0.05), "graph_alone": {"steps_per_s": 2e7}}
+    S["physics"]["worlds"]["1024"]["warp"] = {"error": "RuntimeError: out of memory"}
+    S["env"]["worlds"]["4096"]["warp"] = {
+        **t(0.25),
+        "parts": {
+            "physics": t(0.05),
+            "render288": t(2.8e-3),
+            "render84": t(1e-3),
+            "detect": t(0.015),
+        },
+    }
+    for n, v in S["train"]["worlds"].items():
+        v.pop("run", None)
+        v["updates_per_interval"] = 4 * int(n) / 8 * 0.3
+        v["warp"] = {**v, "interval_s": v["interval_s"] / 2, "pushes_per_s": v["pushes_per_s"] * 2}
+        v["learner"] = {"update": t(1e-3), "explore": t(2e-3)}
+    return res
+
+
+def test_report_backends_ratios_and_profile():
+    """Per-backend tables: a column per backend, warp/jax, warp/C, warp/CPU and jax/CPU ratios;
+    the decision and interval profile names its bound; a failed backend is an error row."""
+    res = _with_warp(_fake_results())
+    tabs = {title.split(" (")[0]: (head, rows) for title, head, rows in bench_report.tables(res)}
+    head, rows = tabs["Physics, one push"]
+    row = dict(zip(head, rows[1], strict=True))  # 4096 worlds
+    assert row["warp/jax"] == "6.0x" and row["warp steps/s"] == "13,110,000"
+    assert row["warp/C"] == f"{4096 * 160 / 0.05 / 190e3:.1f}x" and row["jax/C"] == "11.5x"
+    assert dict(zip(head, rows[0], strict=True))["warp steps/s"] == "n/a"  # failed at 1024
+    head, rows = tabs["Env decisions"]
+    row = dict(zip(head, rows[1], strict=True))
+    assert row["warp/jax"] == "2.0x" and row["warp/CPU pipeline"] == f"{4096 / 0.25 / 640:.1f}x"
+    assert row["jax/CPU pipeline"] == f"{4096 / 0.5 / 640:.1f}x"
+    head, rows = tabs["Training"]
+    assert dict(zip(head, rows[0], strict=True))["warp/jax (pushes/s)"] == "2.0x"
+    prof = {(r["backend"], r["worlds"]): r for r in bench_report.split(res)}
+    assert prof[("jax", 4096)]["bound"] == "physics"
+    w = prof[("warp", 4096)]
+    assert w["learning"] == pytest.approx(4 * 0.9 / 2 / 4 - 0.25)  # interval per decision - env
+    assert w["update"] == pytest.approx(4 * 4096 / 8 * 0.3 / 4 * 1e-3)
+    assert w["bound"] == max(
+        ("physics", "render", "detect", "other", "update", "act", "learning_other"),
+        key=lambda k: w[k],
+    )
+    text = bench_report.render(res)
+    assert "warp-lang 1.20.0" in text and "| physics, one push (160 steps) [warp] | 4096 |" in text
+    assert "| physics [warp]: error | 1024 | RuntimeError: out of memory |" in text
+    assert "### Physics backends and where a decision's time goes" in text
+    assert "| backend | worlds | env decision | physics |" in text
+    lines = bench_report.profile_text(res, "train")
+    assert lines[0].startswith("Training") and any("bound" in ln for ln in lines)
+    assert "training, per decision (MuJoCo Warp)" in bench_report.series(res)
+
+
+def test_physics_flag(bench_script, capsys):
+    """--physics takes jax and warp in a fixed order; anything else exits 2 in one line."""
+    run = bench_script("run")
+    assert run.parse_args(["--physics", "jax"]).physics_list == ["jax"]
+    for argv in (["--physics", "bullet"], ["--physics", ","]):
+        with pytest.raises(SystemExit) as e:
+            run.parse_args(argv)
+        assert e.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and "--physics" in err
+
+
+def _quick(run, tmp_path, physics: str, stages: str) -> dict:
+    j = tmp_path / "bench.json"
+    argv = ["--quick", "--physics", physics, "--stages", stages, "--reps", "1"]
+    assert (
+        run.main([*argv, "--train-reps", "1", "--json", str(j), "--out", str(tmp_path / "p.md")])
+        == 0
+    )
+    return json.loads(j.read_text())
+
+
+def test_quick_jax_physics_keys(tmp_path, bench_script):
+    """`--quick --physics jax` on the CPU: the physics stage's figures where the report reads
+    them, the backends listed, MuJoCo C's agreement per backend."""
+    res = _quick(bench_script("run"), tmp_path, "jax", "physics")
+    p = res["stages"]["physics"]
+    assert p["backends"] == ["jax"] and "error" not in p
+    assert {"median_s", "times_s", "run"} <= set(p["worlds"]["4"]) and "warp" not in p["worlds"][
+        "4"
+    ]
+    assert set(p["c"]["by_backend"]) == {"jax"} and "block_diff_m" in p["c"]
+    assert "| physics, one push (160 steps) | 4 |" in (tmp_path / "p.md").read_text()
+
+
+@pytest.mark.slow
+def test_quick_jax_env_train_keys(tmp_path, bench_script):
+    """`--quick --physics jax` env and train stages (about 4 minutes cold on 2 cores): the
+    decision's parts, the CPU pipeline, the learner's parts and the profile."""
+    res = _quick(bench_script("run"), tmp_path, "jax", "env,train")
+    e, t = res["stages"]["env"], res["stages"]["train"]
+    assert "error" not in e and "error" not in t
+    assert set(e["worlds"]["4"]["parts"]) == {"physics", "render288", "render84", "detect"}
+    assert e["cpu"]["decisions_per_s"] > 0
+    v = t["worlds"]["4"]
+    assert {"interval_s", "pushes_per_s", "updates_per_interval", "learner"} <= set(v)
+    assert set(v["learner"]) == {"update", "explore"}
+    assert bench_report.split(res)[0]["bound"]
+
+
+@pytest.mark.skipif(
+    not importlib.util.find_spec("warp"), reason="warp is not installed (CI has none)"
+)
+def test_quick_warp_physics_keys(tmp_path, bench_script):
+    """`--quick --physics jax,warp` physics stage on warp's CPU device (MuJoCo Warp's kernels
+    compile in about 90 s the first time): warp's figures beside jax's, and their ratios."""
+    res = _quick(bench_script("run"), tmp_path, "jax,warp", "physics")
+    p = res["stages"]["physics"]
+    w = p["worlds"]["4"]["warp"]
+    assert "error" not in w and w["median_s"] > 0 and w["overflow_worlds"] == 0
+    assert set(p["c"]["by_backend"]) == {"jax", "warp"}
+    assert "warp_rollout@4" in p["compile"] and "physics[warp]@4" in p["compile"]
+    text = (tmp_path / "p.md").read_text()
+    assert "| physics, one push (160 steps) [warp] | 4 |" in text and "warp/jax" in text
