@@ -7,8 +7,8 @@ This module imports no jax and measures nothing: the report is a function of the
 
 JSON layout (FORMAT 1):
   {"format": 1, "quick": bool,
-   "runs": {run_id: {"date", "device", "platform", "jax", "mujoco", "mujoco_mjx", "python",
-                     "cpu_threads", "xla_flags", "argv"}},
+   "runs": {run_id: {"date", "device", "platform", "jax", "mujoco", "mujoco_mjx", "warp",
+                     "physics", "python", "cpu_threads", "xla_flags", "argv"}},
    "stages": {stage: {"run": run_id, ... stage figures, "compile": {fn@batch: {...}}}}}
 Per-batch figures sit under a stage's "worlds" ({"1024": {...}}), each with the run it came
 from: a later call that measures only some batches of a stage keeps the others

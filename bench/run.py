@@ -1308,6 +1308,10 @@ def _meta(args, argv) -> dict:
         mjx_version = importlib.metadata.version("mujoco-mjx")
     except importlib.metadata.PackageNotFoundError:
         mjx_version = "n/a"
+    try:
+        warp_version = importlib.metadata.version("warp-lang")
+    except importlib.metadata.PackageNotFoundError:
+        warp_version = None
     dev = jax.devices()[0]
     return {
         "date": datetime.date.today().isoformat(),
@@ -1316,6 +1320,8 @@ def _meta(args, argv) -> dict:
         "jax": jax.__version__,
         "mujoco": mujoco.__version__,
         "mujoco_mjx": mjx_version,
+        "warp": warp_version,
+        "physics": list(args.physics_list),
         "python": platform.python_version(),
         "cpu_threads": os.cpu_count(),
         "baseline_threads": args.threads,
@@ -1348,6 +1354,7 @@ def main(argv=None) -> int:
     res["runs"][run_id] = _meta(args, argv)
     log(
         f"device {res['runs'][run_id]['device']}; stages {', '.join(args.stage_list)}; "
+        f"physics {', '.join(args.physics_list)}; "
         f"worlds {args.worlds}, train {args.train_worlds}, cleanrl {args.cleanrl_worlds}"
     )
     b = Bench(args, res, run_id)
