@@ -32,6 +32,7 @@ from mjx_clutter.config import ChooserConfig, Config
 from mjx_clutter.metrics import PAPER, PAPER_TABLE1
 
 POLICIES = ("checkpoint", "random-push", "grasp-only")
+SCENARIOS = ("random", "test1", "test2", "packs")
 OUT_FILES = ("metrics.json", "report.md", "failures.json", "config.json")
 
 
@@ -40,14 +41,16 @@ class Args:
     """Run arguments of eval.py (the checkpoint's env and chooser flags follow them)."""
 
     checkpoint: str = ""
-    """Policy or training folder to evaluate (its newest step), acting as trained."""
+    """Policy or training folder to evaluate, acting as trained: a run's best policy by
+    validation (DIR/best) where it kept one, else its newest step."""
     policy: str = ""
     """What pushes: "checkpoint" (the default with --checkpoint), "random-push" (uniform
     random pushes) or "grasp-only" (never push)."""
     episodes: int = 50
     """Episodes to evaluate."""
     scenario: str = "random"
-    """random, test1 or test2 (with --grasp-trials: single or clutter)."""
+    """random, test1, test2 or packs: the held-out packs of training's validation, edges and
+    corners among them, one a world (with --grasp-trials: single or clutter)."""
     arrangement: str = ""
     """An arrangement JSON file to evaluate on instead of --scenario:
     {"objects": [{"size": "cube"|"long", "x": m, "y": m, "yaw": rad}, ...]}."""
@@ -101,8 +104,8 @@ def check(args: Args) -> str | None:
     if args.grasp_trials:
         if args.scenario not in ("single", "clutter"):
             return "--grasp-trials needs --scenario single or clutter"
-    elif not args.arrangement and args.scenario not in ("random", "test1", "test2"):
-        return f"--scenario must be random, test1 or test2, got {args.scenario!r}"
+    elif not args.arrangement and args.scenario not in SCENARIOS:
+        return f"--scenario must be one of {', '.join(SCENARIOS)}, got {args.scenario!r}"
     if not (args.checkpoint or args.policy or args.grasp_trials):
         return "give --checkpoint DIR or --policy random-push|grasp-only"
     return None
@@ -145,7 +148,7 @@ def main(argv=None) -> int:
             return cli.fail(f"--checkpoint {args.checkpoint}: {e}")
     if policy_name != "checkpoint":
         base = dataclasses.replace(base, chooser=ChooserConfig())
-    objects = None
+    objects = world_objects = None
     try:
         cfg = cl.build(base, over)
         env_cfg = cfg.env
@@ -153,6 +156,9 @@ def main(argv=None) -> int:
         if args.arrangement:
             objects = scene.load_arrangement(args.arrangement, env_cfg.scene)
             scenario = "random"  # the fixed layout travels in the state
+        elif args.scenario == "packs":
+            world_objects = evaluate.heldout_packs(args.episodes, env_cfg)
+            scenario = "random"
         elif args.grasp_trials:
             k = 1 if args.scenario == "single" else env_cfg.scene.n_blocks
             env_cfg = dataclasses.replace(env_cfg, min_blocks=k, max_blocks=k)
@@ -181,6 +187,8 @@ def main(argv=None) -> int:
     episodes = args.grasp_trials or args.episodes  # a grasp trial is at least one attempt
     grasp_trials = args.grasp_trials or None
     num_envs = args.num_envs or (min(episodes, 16) if on_cpu else episodes)
+    if world_objects is not None:
+        num_envs = episodes  # a held-out pack a world
     from tqdm import tqdm
 
     print(
@@ -206,6 +214,7 @@ def main(argv=None) -> int:
         seed=args.seed,
         grasp_only=policy_name == "grasp-only",
         objects=objects,
+        world_objects=world_objects,
         record=args.pictures,
         grasp_attempts=grasp_trials,
         progress=progress,
@@ -239,6 +248,10 @@ def main(argv=None) -> int:
             {where: PAPER[where]} if where in PAPER and policy_name == "checkpoint" else None,
         )
         report += f"\nPush chooser: {chooser.describe() if pol else policy_name}.\n"
+        if pol is not None:
+            best = ckpt.best_dir(args.checkpoint) is not None
+            report += f"Policy: {args.checkpoint}, step {pol.step}"
+            report += " (the run's best by validation).\n" if best else ".\n"
     ran_on = versions()
     report += f"Physics: {env_cfg.physics} ({ran_on['device']}).\n"
     fails = None

@@ -38,6 +38,8 @@ import time
 from mjx_clutter import COMPILE_CACHE_HELP, cli, metrics, use_compile_cache
 from mjx_clutter.config import PRESETS, Config
 
+VALIDATION_SETS = ("test1", "test2", "random", "packs")  # evaluate.VALIDATION_SETS, jax-free
+
 CSV_FIELDS = [
     "interval",
     "pushes",
@@ -55,6 +57,9 @@ CSV_FIELDS = [
     "decisions_per_s",
     "invalid_resets",
     "seconds",
+    "wall_s",
+    *(f"val_{k}" for k in VALIDATION_SETS),
+    "val_score",
 ]
 INT_FIELDS = ("interval", "pushes", "decisions")
 RUN_FILES = ("config.json", "env_config.json", "chooser.json", "metrics.csv", "tb")
@@ -83,6 +88,12 @@ class Args:
     """Devices for data-parallel training; 0: every visible device."""
     compile_cache: str = "auto"
     """JAX's persistent compilation cache: a folder, 'auto' or 'off'."""
+    validate_every: int = 4000
+    """Validate the policy with its own push chooser every this many stored pushes and at the
+    end, on Test 1, Test 2, random drops and held-out packs (`evaluate.validation_set`); the best
+    by mean completion is kept in WORKDIR/best, which eval.py and export use. 0: never."""
+    validate_episodes: int = 50
+    """Episodes of each validation set (one batch of 4x this many worlds)."""
 
 
 def command_line() -> cli.CommandLine:
@@ -142,6 +153,7 @@ def _free_bytes(device) -> tuple[int | None, str]:
 
 
 def main(argv=None) -> int:
+    t_main = time.perf_counter()  # the launch: "time to target" counts from here
     cl = command_line()
     args, over, preset = cl.parse(argv)
     given = sys.argv[1:] if argv is None else argv
@@ -149,6 +161,10 @@ def main(argv=None) -> int:
         return cli.fail("--checkpoint-every must be >= 0 (0: every 60 s)")
     if args.devices < 0:
         return cli.fail("--devices must be >= 0 (0: every visible device)")
+    if args.validate_every < 0:
+        return cli.fail("--validate-every must be >= 0 (0: never)")
+    if args.validate_episodes < 1:
+        return cli.fail("--validate-episodes must be >= 1")
     workdir = pathlib.Path(args.workdir)
     why = check_run_folder(workdir, args)
     if why:
@@ -212,11 +228,15 @@ def main(argv=None) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from mjx_clutter import td3
+    from mjx_clutter import evaluate, td3
     from mjx_clutter.env import BatchedEnv, ClutterEnv
 
+    assert evaluate.VALIDATION_SETS == VALIDATION_SETS
     try:
         env = ClutterEnv(env_cfg)
+        vset = None
+        if args.validate_every and main_process:
+            vset = evaluate.validation_set(env.cfg, args.validate_episodes)
     except ValueError as e:
         return cli.fail(str(e))
     env_cfg = env.cfg  # "auto" physics resolved: what the run saves is the engine that ran
@@ -294,6 +314,13 @@ def main(argv=None) -> int:
         running.add(r["episodes"], r["cleared"])
     last_ckpt, last_ckpt_t = pushes, time.perf_counter()
     seconds0 = rows[-1]["seconds"] if rows else 0.0
+    wall0 = rows[-1]["wall_s"] if rows and np.isfinite(rows[-1]["wall_s"]) else 0.0
+    validated = [r for r in rows if np.isfinite(r["val_score"])]
+    last_val = validated[-1]["pushes"] if validated else 0
+    # The best kept so far: the rows' (a kill may have left a best/ newer than the checkpoint).
+    best = max([r["val_score"] for r in validated] + [-1.0])
+    if main_process and ckpt.best_row(str(workdir)) is not None:
+        best = max(best, ckpt.best_row(str(workdir))["val_score"])
     t_start = time.perf_counter()
     decisions_per_interval = td3_cfg.num_envs * td3_cfg.steps_per_interval
     while pushes < total:
@@ -325,6 +352,27 @@ def main(argv=None) -> int:
             "invalid_resets": float(m.get("episode/invalid_resets", 0.0)),
             "seconds": seconds0 + time.perf_counter() - t_start,
         }
+        row.update({f"val_{k}": np.nan for k in (*VALIDATION_SETS, "score")})
+        if vset is not None and (
+            pushes // args.validate_every > last_val // args.validate_every or pushes >= total
+        ):
+            rates = validate(vset, carry.train_state, td3_cfg, env, cfg.chooser)
+            row.update({f"val_{k}": v for k, v in rates.items()})
+            row["val_score"] = float(np.mean(list(rates.values())))
+            last_val = pushes
+            if row["val_score"] > best:  # saved before the checkpoint that holds the row
+                best = row["val_score"]
+                ckpt.save_best(
+                    str(workdir),
+                    interval,
+                    carry.train_state,
+                    td3_cfg,
+                    env_cfg,
+                    obs_shape=env.observation_size,
+                    chooser=cfg.chooser,
+                    row=metrics.finite(row),
+                )
+        row["wall_s"] = wall0 + time.perf_counter() - t_main
         rows.append(row)
         if tb is not None:
             for k, v in row.items():
@@ -335,6 +383,7 @@ def main(argv=None) -> int:
             push_s=f"{row['pushes_per_s']:.1f}",
             ep=int(sum(r["episodes"] for r in rows)),
             completion=f"{row['completion_running']:.2f}",
+            **({"val": f"{best:.2f}"} if best >= 0 else {}),
         )
         due = (
             pushes - last_ckpt >= args.checkpoint_every
@@ -364,14 +413,60 @@ def main(argv=None) -> int:
         tb.close()
         _write_csv(workdir / "metrics.csv", rows)
         print(f"trained {pushes} pushes in {interval} intervals; checkpoint in {workdir}")
+        if vset is not None:
+            print(validation_summary(rows, workdir))
     return 0
 
 
+def validate(vset, train_state, td3_cfg, env, chooser) -> dict[str, float]:
+    """Validation completion {set: rate} of the train state's policy with `chooser`."""
+    import jax
+
+    from mjx_clutter import checkpoint as ckpt
+    from mjx_clutter import evaluate
+
+    ts = jax.device_get(train_state)  # one device's copy, whatever the training's layout
+    pol = ckpt.make_policy(
+        ts.actor_params,
+        td3_cfg,
+        obs_shape=env.observation_size,
+        critic_vars={"params": ts.critic_params, "batch_stats": ts.critic_batch_stats},
+        chooser=chooser,
+    )
+    return evaluate.validate(vset, ckpt.push_policy(pol))
+
+
+def validation_summary(rows: list[dict], workdir: pathlib.Path) -> str:
+    """Two lines: the best validation (kept in WORKDIR/best) and when the targets were first
+    reached together, in seconds from launch."""
+    from mjx_clutter import evaluate
+
+    val = [r for r in rows if r["val_score"] == r["val_score"]]  # NaN: no validation
+    if not val:
+        return "no validation ran"
+    b = max(val, key=lambda r: r["val_score"])
+    rates = " / ".join(f"{k} {b[f'val_{k}']:.2f}" for k in VALIDATION_SETS)
+    hit = next(
+        (r for r in val if evaluate.reached({k: r[f"val_{k}"] for k in VALIDATION_SETS})), None
+    )
+    goal = ", ".join(f"{k} >= {v}" for k, v in evaluate.TARGETS.items())
+    when = (
+        f"first reached after {hit['pushes']} pushes, {hit['wall_s']:.0f} s from launch"
+        if hit
+        else "not reached"
+    )
+    return (
+        f"best validation: interval {b['interval']} ({b['pushes']} pushes), {rates}; "
+        f"policy in {workdir / 'best'}\nvalidation targets ({goal}): {when}"
+    )
+
+
 def _typed(r: dict) -> dict:
-    """A row from a checkpoint's JSON (None for NaN) as train.py logs it."""
+    """A row from a checkpoint's JSON (None for NaN) as train.py logs it; fields that rows of
+    older runs lack are NaN."""
     return {
         k: (int(v) if k in INT_FIELDS else float("nan") if v is None else float(v))
-        for k, v in r.items()
+        for k, v in ({f: None for f in CSV_FIELDS} | r).items()
         if k in CSV_FIELDS
     }
 

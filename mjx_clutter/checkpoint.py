@@ -14,13 +14,16 @@ Layout of a workdir:
                                (`save_policy`: what is shipped and evaluated)
     WORKDIR/<step>/critic      optionally beside it, the twin critics' variables (params and
                                batch_stats): `Policy.select` scores candidate actions with them
+    WORKDIR/best/              train.py's best policy by validation so far (`save_best`): a
+                               policy checkpoint of one step, its validation row in `extra`
 
 The replay buffer is optional because of its size: `replay.bytes_per_transition` times
 `buffer_size` (2.8 GB for the default 100k depth transitions; tens of GB for a full-card
 buffer). Save it to resume training exactly; leave it out for evaluation checkpoints.
 `step` is any increasing integer (e.g. the stored pushes or the interval count).
 
-`restore_policy(workdir)` needs nothing but the directory: the networks are rebuilt from the
+`restore_policy(workdir)` needs nothing but the directory (and takes a run's best policy where
+it kept one): the networks are rebuilt from the
 saved config and observation shape. A step whose files do not match its manifest is refused
 with one line naming the file; `intact_steps` lists the steps that pass, newest first, so a
 resume skips a corrupt newest step for the one before it.
@@ -29,6 +32,7 @@ resume skips a corrupt newest step for the one before it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -53,6 +57,7 @@ CONFIG_FILE = "config.json"
 ENV_CONFIG_FILE = "env_config.json"
 CHOOSER_FILE = "chooser.json"
 MANIFEST_FILE = "sha256.json"
+BEST_DIR = "best"
 _TMP = ".orbax-checkpoint-tmp"
 
 
@@ -380,6 +385,7 @@ def save_policy(
     env_cfg: Any = None,
     critic_vars: Any = None,
     chooser: config_lib.ChooserConfig | None = None,
+    extra: dict | None = None,
 ) -> str:
     """Save only the actor's parameters (a policy to ship or evaluate: a few MB, where a full
     train state with critics, targets and optimiser moments is about 12 times larger), and
@@ -391,13 +397,51 @@ def save_policy(
     items = {"actor": ocp.args.StandardSave(actor_params)}
     if critic_vars is not None:
         items["critic"] = ocp.args.StandardSave(critic_vars)
-    return _save(workdir, step, items, cfg, env_cfg, obs_shape, action_dim, 1, chooser)
+    return _save(workdir, step, items, cfg, env_cfg, obs_shape, action_dim, 1, chooser, extra)
+
+
+def save_best(
+    workdir: str,
+    step: int,
+    train_state: TrainState,
+    cfg: TD3Config,
+    env_cfg: Any,
+    *,
+    obs_shape: tuple[int, ...],
+    chooser: config_lib.ChooserConfig,
+    row: dict,
+) -> str:
+    """Make `train_state`'s actor and online critics the run's best policy (`BEST_DIR`, one
+    step: the one before is dropped), with its validation `row` in the metadata."""
+    critic = {"params": train_state.critic_params, "batch_stats": train_state.critic_batch_stats}
+    return save_policy(
+        os.path.join(workdir, BEST_DIR),
+        step,
+        train_state.actor_params,
+        cfg,
+        obs_shape=obs_shape,
+        env_cfg=env_cfg,
+        critic_vars=critic,
+        chooser=chooser,
+        extra={"validation": row},
+    )
+
+
+def best_row(workdir: str) -> dict | None:
+    """The validation row of a run's best policy (`save_best`), or None without one."""
+    path = best_dir(workdir)
+    if path is None:
+        return None
+    return step_meta(path, latest_step(path))["extra"].get("validation")
 
 
 def export_policy(workdir: str, out: str, step: int | None = None) -> str:
     """Write the actor of a checkpoint in `workdir` (the newest step unless `step`) as a
     policy-only checkpoint in `out` (`save_policy`), with the same configs. Returns its step
-    directory. Raises FileNotFoundError / ValueError as `restore` does."""
+    directory. Without `step`, a run's best policy by validation where it kept one (`best_dir`).
+    Raises FileNotFoundError / ValueError as `restore` does."""
+    if step is None and best_dir(workdir) is not None:
+        workdir = best_dir(workdir)
     step = _existing_step(workdir, step)
     meta = step_meta(workdir, step)
     actor, critic = _policy_vars(workdir, step, meta)
@@ -480,36 +524,37 @@ def restore_chooser(workdir: str, step: int | None = None) -> config_lib.Chooser
     return config_lib.ChooserConfig()
 
 
-def restore_policy(workdir: str, step: int | None = None, push_zone: float | None = None) -> Policy:
-    """Rebuild the actor (and the critics, where saved) from a checkpoint's config alone and
-    return its params, `act` and `select`.
+@functools.cache
+def _program(cfg: TD3Config, action_dim: int, kind: str, group: str = "none") -> Callable:
+    """The jitted act / select / turned function of a policy of `cfg`, shared by every policy
+    of that config (params are arguments), so a run's validations trace it once."""
+    if kind == "act":
+        raw = make_act(cfg, action_dim)
+        return jax.jit(lambda p, obs, rng, std: raw(p, obs, rng, std, noise_a3=False))
+    if kind == "select":
+        return jax.jit(make_select(cfg, action_dim, group=group), static_argnums=4)
+    return jax.jit(make_turned_select(cfg, group, action_dim))
 
-    `push_zone` (a fraction of the table side, in (0, 1]): patch critics locate a push's start
-    on the map in a push zone of this side rather than the one they trained with
-    (`TD3Config.critic_patch_zone`); their parameters do not depend on it, since a patch
-    critic sees a push only through the map around it. None: the trained zone.
-    Works on full training checkpoints and on policy-only ones (`save_policy`).
-    Raises FileNotFoundError / ValueError as `restore` does.
-    """
-    step = _existing_step(workdir, step)
-    meta = step_meta(workdir, step)
-    cfg, a_dim = meta["cfg"], meta["action_dim"]
-    if push_zone is not None and cfg.critic_patch > 0:
-        cfg = dataclasses.replace(cfg, critic_patch_zone=float(push_zone))
-    raw_act = make_act(cfg, a_dim)
-    params, critic_vars = _policy_vars(workdir, step, meta)
 
-    @jax.jit
-    def _act(params, obs, rng, noise_std):
-        return raw_act(params, obs, rng, noise_std, noise_a3=False)
+def make_policy(
+    params: Any,
+    cfg: TD3Config,
+    *,
+    obs_shape: tuple[int, ...],
+    action_dim: int = 4,
+    step: int = 0,
+    critic_vars: Any = None,
+    chooser: config_lib.ChooserConfig | None = None,
+) -> Policy:
+    """A `Policy` of actor `params` (and the online critics' `critic_vars`, for `select` and
+    `turned`) in memory: what `restore_policy` returns for a saved one."""
 
     def act(obs: jnp.ndarray, rng: jax.Array, noise_std: float | None = None) -> jnp.ndarray:
         std = cfg.eval_noise if noise_std is None else noise_std
-        return _act(params, obs, rng, jnp.float32(std))
+        return _program(cfg, action_dim, "act")(params, obs, rng, jnp.float32(std))
 
     select = turned = None
     if critic_vars is not None:
-        select_fns = {}
 
         def select(
             obs: jnp.ndarray,
@@ -518,31 +563,65 @@ def restore_policy(workdir: str, step: int | None = None, push_zone: float | Non
             noise_std: float | None = None,
             group: str = "none",
         ) -> jnp.ndarray:
-            if group not in select_fns:
-                select_fns[group] = jax.jit(make_select(cfg, a_dim, group=group), static_argnums=4)
             std = cfg.eval_noise if noise_std is None else noise_std
-            return select_fns[group](params, critic_vars, obs, rng, int(n), jnp.float32(std))
-
-        turned_fns = {}
+            f = _program(cfg, action_dim, "select", group)
+            return f(params, critic_vars, obs, rng, int(n), jnp.float32(std))
 
         def turned(
             obs: jnp.ndarray, rng: jax.Array, group: str, noise_std: float | None = None
         ) -> jnp.ndarray:
-            if group not in turned_fns:
-                turned_fns[group] = jax.jit(make_turned_select(cfg, group, a_dim))
             std = cfg.eval_noise if noise_std is None else noise_std
-            return turned_fns[group](params, critic_vars, obs, rng, jnp.float32(std))
+            f = _program(cfg, action_dim, "turned", group)
+            return f(params, critic_vars, obs, rng, jnp.float32(std))
 
     return Policy(
         params=params,
         act=act,
         cfg=cfg,
-        obs_shape=meta["obs_shape"],
-        action_dim=a_dim,
+        obs_shape=tuple(obs_shape),
+        action_dim=action_dim,
         step=step,
         select=select,
         critic_vars=critic_vars,
         turned=turned,
+        chooser=chooser or config_lib.ChooserConfig(),
+    )
+
+
+def best_dir(workdir: str) -> str | None:
+    """The folder of a run's best policy by validation (`BEST_DIR` in `workdir`, saved by
+    train.py), or None when the run kept none."""
+    path = os.path.join(workdir, BEST_DIR)
+    return path if latest_step(path) is not None else None
+
+
+def restore_policy(workdir: str, step: int | None = None, push_zone: float | None = None) -> Policy:
+    """Rebuild the actor (and the critics, where saved) from a checkpoint's config alone and
+    return its params, `act` and `select`: a run's best policy by validation where it kept one
+    (`best_dir`) and no `step` is asked for, else its newest (or `step`) checkpoint.
+
+    `push_zone` (a fraction of the table side, in (0, 1]): patch critics locate a push's start
+    on the map in a push zone of this side rather than the one they trained with
+    (`TD3Config.critic_patch_zone`); their parameters do not depend on it, since a patch
+    critic sees a push only through the map around it. None: the trained zone.
+    Works on full training checkpoints and on policy-only ones (`save_policy`).
+    Raises FileNotFoundError / ValueError as `restore` does.
+    """
+    if step is None and best_dir(workdir) is not None:
+        workdir = best_dir(workdir)
+    step = _existing_step(workdir, step)
+    meta = step_meta(workdir, step)
+    cfg, a_dim = meta["cfg"], meta["action_dim"]
+    if push_zone is not None and cfg.critic_patch > 0:
+        cfg = dataclasses.replace(cfg, critic_patch_zone=float(push_zone))
+    params, critic_vars = _policy_vars(workdir, step, meta)
+    return make_policy(
+        params,
+        cfg,
+        obs_shape=meta["obs_shape"],
+        action_dim=a_dim,
+        step=step,
+        critic_vars=critic_vars,
         chooser=restore_chooser(workdir, step),
     )
 

@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_clutter import scene
+from mjx_clutter import metrics, scene
 from mjx_clutter.config import EnvConfig
 from mjx_clutter.env import EPISODE_KEYS, ClutterEnv, replace_world, world_info
 
@@ -423,20 +423,23 @@ def format_report(title: str, results: list[tuple[str, dict]], paper: dict | Non
     lines = [
         f"# {title}",
         "",
-        "| policy | episodes | completion | grasp rate | reward/step | action efficiency |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| policy | episodes | completion | 95% interval | grasp rate | reward/step | "
+        "action efficiency |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     fmt = lambda v: "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"  # noqa: E731
     for label, m in results:
+        lo, hi = metrics.wilson(m["completion"] * m["episodes"], m["episodes"])
         lines.append(
-            f"| {label} | {m['episodes']} | {fmt(m['completion'])} | {fmt(m['grasp_rate'])} | "
-            f"{fmt(m['reward_per_step'])} | {fmt(m['action_efficiency'])} |"
+            f"| {label} | {m['episodes']} | {fmt(m['completion'])} | {fmt(lo)}-{fmt(hi)} | "
+            f"{fmt(m['grasp_rate'])} | {fmt(m['reward_per_step'])} | "
+            f"{fmt(m['action_efficiency'])} |"
         )
     if paper:
         for label, m in paper.items():
             lines.append(
                 f"| {label} (paper) | {m.get('episodes', '')} | {fmt(m.get('completion'))} | "
-                f"{fmt(m.get('grasp_rate'))} | {fmt(m.get('reward_per_step'))} | n/a |"
+                f"n/a | {fmt(m.get('grasp_rate'))} | {fmt(m.get('reward_per_step'))} | n/a |"
             )
     return "\n".join(lines) + "\n"
 
@@ -484,3 +487,83 @@ def timing(policy_act: Callable | None, env: ClutterEnv, batch: int = 1024, repe
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+HELDOUT_SEED = 900_001
+"""Seed of the held-out packs (`heldout_packs`) and of validation's episodes: training draws its
+pack bank with seed 0 and its drops from the run's seed, evaluations in the docs use 1000."""
+VALIDATION_SETS = ("test1", "test2", "random", "packs")
+"""Validation's sets, in order: the hand-placed layouts, the protocol's random drops and the
+held-out packs."""
+TARGETS = {"test1": 0.95, "test2": 0.95, "random": 0.99}
+"""Completion a policy must reach on each set together: the time-to-target definition."""
+
+
+def heldout_packs(n: int, cfg: EnvConfig) -> list[list[dict]]:
+    """`n` random packs of 2 to max(n_blocks, 8) blocks of any mix the scene's slots allow, drawn
+    with `HELDOUT_SEED` (no training bank uses it), placed as `scene.random_packs` places them."""
+    k = min(cfg.scene.n_blocks, 8)
+    return scene.random_packs(n, dataclasses.replace(cfg, min_blocks=2, max_blocks=k), HELDOUT_SEED)
+
+
+@dataclasses.dataclass(frozen=True)
+class ValidationSet:
+    """A fixed set of episodes, one world each: `episodes` of every set in `VALIDATION_SETS`.
+
+    Attributes:
+      env: the protocol's env (`protocol_config`, random scenario: layouts travel per world).
+      world_objects: one arrangement per world (None: the protocol's random drop).
+      world_episodes: the episode index of each world within its set.
+      names: the set of each world.
+    """
+
+    env: ClutterEnv
+    world_objects: list
+    world_episodes: list[int]
+    names: list[str]
+
+    @property
+    def worlds(self) -> int:
+        return len(self.names)
+
+
+def validation_set(cfg: EnvConfig, episodes: int) -> ValidationSet:
+    """The validation set of a run trained on `cfg`: `episodes` of each of Test 1, Test 2, the
+    protocol's random drops and `heldout_packs`, under the protocol's rules."""
+    env_cfg = protocol_config(dataclasses.replace(cfg, scenario="random"))
+    layouts = {
+        "test1": [scene.fixed_arrangement("test1", cfg.scene)] * episodes,
+        "test2": [scene.fixed_arrangement("test2", cfg.scene)] * episodes,
+        "random": [None] * episodes,
+        "packs": heldout_packs(episodes, env_cfg),
+    }
+    objs = [o for name in VALIDATION_SETS for o in layouts[name]]
+    return ValidationSet(
+        env=ClutterEnv(env_cfg),
+        world_objects=objs,
+        world_episodes=list(range(episodes)) * len(VALIDATION_SETS),
+        names=[name for name in VALIDATION_SETS for _ in range(episodes)],
+    )
+
+
+def validate(vset: ValidationSet, policy: Callable) -> dict[str, float]:
+    """Completion of `policy` on each set of `vset` ({name: rate}), one batch of vset.worlds
+    worlds with the seed `HELDOUT_SEED`: the same episodes and noise at every call."""
+    res = run_episodes(
+        vset.env,
+        policy,
+        episodes=vset.worlds,
+        num_envs=vset.worlds,
+        seed=HELDOUT_SEED,
+        world_objects=vset.world_objects,
+        world_episodes=vset.world_episodes,
+    )
+    cleared: dict[str, list] = {name: [] for name in VALIDATION_SETS}
+    for r in res.rows:
+        cleared[vset.names[r["world"]]].append(r["cleared"])
+    return {k: float(np.mean(v)) for k, v in cleared.items()}
+
+
+def reached(rates: dict[str, float]) -> bool:
+    """Whether validation `rates` meet every one of `TARGETS`."""
+    return all(rates[k] >= v for k, v in TARGETS.items())

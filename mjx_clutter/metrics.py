@@ -54,6 +54,19 @@ def interval_completion(ended: float, cleared: float) -> float:
     return cleared / ended if ended else math.nan
 
 
+def wilson(successes: float, n: float, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval (95% for the default z) of a binomial rate successes / n, as
+    (low, high); (NaN, NaN) for n = 0."""
+    if n <= 0:
+        return math.nan, math.nan
+    p = successes / n
+    mid = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    # Exact at the ends, where rounding would leave p itself outside.
+    lo = 0.0 if successes <= 0 else max(0.0, mid - half)
+    return lo, 1.0 if successes >= n else min(1.0, mid + half)
+
+
 def finite(x: Any) -> Any:
     """`x` with every non-finite float (NaN, inf), at any depth, replaced by None."""
     if isinstance(x, float):

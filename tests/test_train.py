@@ -31,9 +31,10 @@ TINY = [
     "--preset", "paper", "--scenario", "test1", "--num-envs", "2", "--total-pushes", PUSHES,
     "--warmup-pushes", "8", "--batch-size", "8", "--buffer-size", "64",
     "--checkpoint-every", "1", "--steps-per-interval", "4", "--seed", "3",
-    "--trunk-channels", "8,16", "--hidden", "32", "--augment", "d4",
+    "--trunk-channels", "8,16", "--hidden", "32", "--augment", "d4", "--max-decisions", "6",
+    "--validate-every", "8", "--validate-episodes", "1",
 ]  # fmt: skip
-TIMING = {"pushes_per_s", "decisions_per_s", "seconds"}
+TIMING = {"pushes_per_s", "decisions_per_s", "seconds", "wall_s"}
 
 
 def train(*args, env=None, check=True):
@@ -253,7 +254,7 @@ def test_checkpoint_holds_config_and_restores(runs):
     assert cfg["num_envs"] == 2 and cfg["gamma"] == 0.5 and cfg["augment"] == "d4"
     assert json.loads((ref / "env_config.json").read_text())["input"] == "depth"
     assert json.loads((ref / "chooser.json").read_text()) == {"select": 0, "symmetries": "none"}
-    pol = ckpt.restore_policy(str(ref))
+    pol = ckpt.restore_policy(str(ref), step=ckpt.latest_step(str(ref)))
     obs = np.zeros((3, 84, 84, 1), np.float32)
     a = np.asarray(pol.act(obs, jax.random.PRNGKey(0), 0.0))
     assert a.shape == (3, 4) and np.all(np.abs(a) <= 1)
@@ -284,6 +285,33 @@ def test_kills_lose_nothing(runs):
     want = {int(r["interval"]) for r in rows(ref)}
     for tag in ("pushes", "critic_loss"):
         assert want <= tb_scalars(killed)[tag], tag
+
+
+def test_validation_keeps_the_best_policy(runs):
+    """Validation rows at every 8 pushes and at the end, each set's rate a share of its one
+    episode; best/ holds the first row of the highest score, and it is what restore_policy and
+    export_policy take; the killed and resumed run kept the same best, bit for bit."""
+    ref, killed = runs[0], runs[1]
+    r = [row for row in rows(ref) if row["val_score"] != "nan"]
+    assert len(r) >= 2 and r[-1]["pushes"] == rows(ref)[-1]["pushes"]
+    sets = ("test1", "test2", "random", "packs")
+    for row in r:
+        rates = [float(row[f"val_{k}"]) for k in sets]
+        assert set(rates) <= {0.0, 1.0}
+        assert float(row["val_score"]) == pytest.approx(np.mean(rates))
+    want = max(r, key=lambda row: float(row["val_score"]))
+    best = ckpt.best_dir(str(ref))
+    assert best == str(ref / "best") and ckpt.latest_step(best) == int(want["interval"])
+    assert ckpt.best_row(str(ref))["val_score"] == float(want["val_score"])
+    pol = ckpt.restore_policy(str(ref))
+    assert pol.step == int(want["interval"]) and pol.chooser == ckpt.restore_chooser(str(ref))
+    ts = ckpt.restore(str(ref))[0]
+    kept = ckpt.restore_policy(str(killed))
+    jax.tree.map(np.testing.assert_array_equal, pol.params, kept.params)
+    assert kept.step == pol.step
+    if pol.step != ckpt.latest_step(str(ref)):
+        differs = jax.tree.map(lambda a, b: bool(np.any(a != b)), pol.params, ts.actor_params)
+        assert any(jax.tree.leaves(differs))
 
 
 def test_compile_is_announced_and_timed_apart(runs):

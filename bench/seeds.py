@@ -1,0 +1,272 @@
+"""Train the default recipe once per seed as a user runs it, then evaluate each run's kept policy.
+
+    python bench/seeds.py --out results/seeds                 # 3 seeds at the README's GPU sizes
+    python bench/seeds.py --out /tmp/seeds --quick            # tiny sizes, any machine
+    python bench/seeds.py --report results/seeds              # summary and plot again
+    python bench/seeds.py --out r/s -- --total-pushes 30000   # flags after -- go to train.py
+
+Each seed is one `train.py` process, timed from launch to exit (compile and validation
+included), then `eval.py --checkpoint` on its kept policy (the best by validation) for
+--episodes episodes of Test 1, Test 2, random clutter and the held-out packs, --eval-seed
+arranging them. The summary gives each rate with its 95% Wilson interval, the spread over
+seeds (mean, min, max: never the best seed alone), the time until validation first met its
+targets, the issue's targets met or missed, and the failure modes counted from the episodes
+of every missed rate.
+
+Writes OUT/seed<S>/ (train.py's workdir), OUT/eval/seed<S>_<scenario>/ (eval.py's output),
+OUT/summary.json, OUT/summary.md and OUT/validation.png (validation completion of every seed
+against seconds from launch, one panel a set).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import pathlib
+import subprocess
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from mjx_clutter import metrics  # noqa: E402  (pure Python, no jax)
+
+GPU_TRAIN = ["--num-envs", "1024", "--total-pushes", "22000", "--buffer-size", "200000"]
+"""train.py's sizes of the README's GPU command."""
+QUICK_TRAIN = [
+    "--num-envs", "2", "--total-pushes", "16", "--warmup-pushes", "8", "--batch-size", "8",
+    "--buffer-size", "64", "--trunk-channels", "8,16", "--hidden", "32", "--max-decisions", "6",
+    "--validate-every", "8", "--validate-episodes", "1", "--select", "0",
+]  # fmt: skip
+SCENARIOS = ("test1", "test2", "random", "packs")
+TARGETS = {"test1": 0.95, "test2": 0.95, "random": 0.99, "packs": 0.95}
+"""Completion each evaluation must reach over its episodes (the robust-policy targets)."""
+TIME_TARGET_S = 300.0
+"""Seconds from launch within which a seed's run must end."""
+
+
+def parse(argv=None) -> argparse.Namespace:
+    """This script's arguments; what follows `--` is passed to train.py."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
+    argv = argv[: argv.index("--")] if "--" in argv else argv
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--out", default="", help="output folder (required unless --report)")
+    p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (default 0,1,2)")
+    p.add_argument("--episodes", type=int, default=200, help="episodes of each evaluation")
+    p.add_argument("--eval-seed", type=int, default=1000, help="seed of the evaluations")
+    p.add_argument("--quick", action="store_true", help="tiny sizes (any machine)")
+    p.add_argument("--report", default="", help="rewrite the summary and plot of this folder")
+    a = p.parse_args(argv)
+    a.train_flags = extra
+    try:
+        a.seed_list = [int(s) for s in a.seeds.split(",") if s.strip()]
+    except ValueError:
+        p.error(f"--seeds: comma-separated integers, got {a.seeds!r}")
+    if not a.seed_list:
+        p.error("--seeds: give at least one seed")
+    if a.episodes < 1:
+        p.error("--episodes must be >= 1")
+    if not (a.out or a.report):
+        p.error("--out DIR is required")
+    out = pathlib.Path(a.out or a.report)
+    if a.out and out.exists() and any(out.iterdir()):
+        p.error(f"--out {out}: holds files already (pick an empty folder)")
+    return a
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def run(cmd: list[str]) -> float:
+    """Run `cmd` from the project root, its output to ours; seconds it took. Exits on failure."""
+    t = time.perf_counter()
+    log("$ " + " ".join(cmd))
+    code = subprocess.call(cmd, cwd=ROOT)
+    if code:
+        sys.exit(f"{cmd[1]} exited with {code}")
+    return time.perf_counter() - t
+
+
+def rows(workdir: pathlib.Path) -> list[dict]:
+    """metrics.csv of a run, numbers as floats."""
+    with open(workdir / "metrics.csv") as f:
+        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def seed_summary(out: pathlib.Path, seed: int, train_s: float | None) -> dict:
+    """One seed's figures: training time, validation's best and time to target, evaluations."""
+    r = rows(out / f"seed{seed}")
+    val = [x for x in r if not math.isnan(x["val_score"])]
+    hit = next(
+        (x for x in val if all(x[f"val_{k}"] >= TARGETS[k] for k in ("test1", "test2", "random"))),
+        None,
+    )
+    best = max(val, key=lambda x: x["val_score"]) if val else None
+    s = {
+        "seed": seed,
+        "train_s": train_s,
+        "pushes": int(r[-1]["pushes"]),
+        "best_interval": int(best["interval"]) if best else None,
+        "best_pushes": int(best["pushes"]) if best else None,
+        "target_s": hit["wall_s"] if hit else None,
+        "eval": {},
+    }
+    for scen in SCENARIOS:
+        path = out / "eval" / f"seed{seed}_{scen}" / "metrics.json"
+        if not path.exists():
+            continue
+        m = json.loads(path.read_text())
+        n = m["episodes"]
+        k = round(m["completion"] * n)
+        s["eval"][scen] = {
+            "completion": m["completion"],
+            "episodes": n,
+            "interval": metrics.wilson(k, n),
+            "failures": m.get("failures"),
+        }
+    cfg = out / "eval" / f"seed{seed}_test1" / "config.json"
+    if cfg.exists():
+        s["versions"] = json.loads(cfg.read_text())["versions"]
+    return s
+
+
+def write_summary(out: pathlib.Path, seeds: list[dict], command: str) -> str:
+    """summary.md and summary.json from the seeds' figures; returns the Markdown."""
+    fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    v = next((s["versions"] for s in seeds if "versions" in s), {})
+    lines = [
+        f"Card: {v.get('device', '?')}; jax {v.get('jax')}, mujoco {v.get('mujoco')}, "
+        f"mujoco-mjx {v.get('mujoco-mjx')}. Command: `{command}`.",
+        "",
+        "| seed | launch to end (s) | to validation target (s) | best at pushes | "
+        + " | ".join(f"{k} (95% interval)" for k in SCENARIOS)
+        + " |",
+        "| --- | --- | --- | --- | " + " | ".join("---" for _ in SCENARIOS) + " |",
+    ]
+    for s in seeds:
+        cells = []
+        for k in SCENARIOS:
+            e = s["eval"].get(k)
+            if e is None:
+                cells.append("-")
+                continue
+            lo, hi = e["interval"]
+            mark = "" if e["completion"] >= TARGETS[k] else " (missed)"
+            cells.append(f"{e['completion']:.3f} ({lo:.2f}-{hi:.2f}){mark}")
+        lines.append(
+            f"| {s['seed']} | {fmt(s['train_s'])} | {fmt(s['target_s'])} | {s['best_pushes']} | "
+            + " | ".join(cells)
+            + " |"
+        )
+    spread = []
+    for k in SCENARIOS:
+        xs = [s["eval"][k]["completion"] for s in seeds if k in s["eval"]]
+        if xs:
+            spread.append(f"{k} {sum(xs) / len(xs):.3f} ({min(xs):.3f}-{max(xs):.3f})")
+    ts = [s["train_s"] for s in seeds if s["train_s"] is not None]
+    lines += ["", f"Over {len(seeds)} seeds, mean (min-max): " + "; ".join(spread) + "."]
+    if ts:
+        lines.append(
+            f"Launch to end: {sum(ts) / len(ts):.0f} s ({min(ts):.0f}-{max(ts):.0f}); target "
+            f"{TIME_TARGET_S:.0f} s."
+        )
+    met = [
+        s
+        for s in seeds
+        if len(s["eval"]) == len(SCENARIOS)
+        and all(s["eval"][k]["completion"] >= TARGETS[k] for k in SCENARIOS)
+        and (s["train_s"] or 0) <= TIME_TARGET_S
+    ]
+    goal = ", ".join(f"{k} >= {t}" for k, t in TARGETS.items())
+    lines.append(
+        f"Seeds meeting every target ({goal}, <= {TIME_TARGET_S:.0f} s): "
+        f"{len(met)} of {len(seeds)}."
+    )
+    missed = {}
+    for s in seeds:
+        for k, e in s["eval"].items():
+            if e["completion"] < TARGETS[k] and e.get("failures"):
+                for mode, count in e["failures"]["outcomes"].items():
+                    if mode != "cleared":
+                        missed.setdefault(k, {}).setdefault(mode, 0)
+                        missed[k][mode] += count
+    if missed:
+        lines += ["", "Failure modes of the missed evaluations (episodes, summed over seeds):"]
+        for k, modes in missed.items():
+            text = ", ".join(f"{m} {c}" for m, c in sorted(modes.items(), key=lambda x: -x[1]))
+            lines.append(f"- {k}: {text}")
+    md = "\n".join(lines) + "\n"
+    metrics.write_text(out / "summary.md", md)
+    metrics.write_json(out / "summary.json", {"command": command, "seeds": seeds})
+    return md
+
+
+def plot(out: pathlib.Path, seeds: list[int]) -> None:
+    """validation.png: each set's validation completion against seconds from launch."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(SCENARIOS), figsize=(4 * len(SCENARIOS), 3.4), sharey=True)
+    for ax, k in zip(axes, SCENARIOS, strict=True):
+        for seed in seeds:
+            val = [x for x in rows(out / f"seed{seed}") if not math.isnan(x["val_score"])]
+            ax.plot(
+                [x["wall_s"] for x in val], [x[f"val_{k}"] for x in val], "o-", label=f"seed {seed}"
+            )
+        ax.axhline(TARGETS[k], color="grey", ls="--", lw=1, label=f"target {TARGETS[k]}")
+        ax.set_title(
+            {"packs": "held-out packs", "random": "random clutter"}.get(
+                k, k.replace("test", "Test ")
+            )
+        )
+        ax.set_xlabel("seconds from launch")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("validation completion")
+    axes[-1].legend(loc="lower right", fontsize=8)
+    fig.suptitle("Validation during training (each run's own push chooser)")
+    fig.tight_layout()
+    fig.savefig(out / "validation.png", dpi=110)
+
+
+def main(argv=None) -> int:
+    a = parse(argv)
+    py = sys.executable
+    if a.report:
+        out = pathlib.Path(a.report)
+        old = json.loads((out / "summary.json").read_text())
+        seeds = [seed_summary(out, s["seed"], s["train_s"]) for s in old["seeds"]]
+        print(write_summary(out, seeds, old["command"]))
+        plot(out, [s["seed"] for s in seeds])
+        return 0
+    out = pathlib.Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    train_flags = (QUICK_TRAIN if a.quick else GPU_TRAIN) + a.train_flags
+    command = "python train.py " + " ".join(train_flags) + " --seed S --workdir OUT/seedS"
+    times = {}
+    for seed in a.seed_list:
+        workdir = out / f"seed{seed}"
+        times[seed] = run(
+            [py, "train.py", *train_flags, "--seed", str(seed), "--workdir", str(workdir)]
+        )
+        log(f"seed {seed}: {times[seed]:.0f} s from launch to exit")
+        for scen in SCENARIOS:
+            dest = out / "eval" / f"seed{seed}_{scen}"
+            run([py, "eval.py", "--checkpoint", str(workdir), "--scenario", scen, "--episodes",
+                 str(a.episodes), "--seed", str(a.eval_seed), "--out", str(dest)])  # fmt: skip
+        seeds = [seed_summary(out, s, times[s]) for s in times]
+        write_summary(out, seeds, command)  # after every seed: a cut call keeps what it did
+    print(write_summary(out, seeds, command))
+    plot(out, a.seed_list)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
