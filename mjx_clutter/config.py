@@ -13,7 +13,10 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-MAX_BLOCKS = 8
+MAX_BLOCKS = 16
+"""Most block slots a scene may hold (8 cube and 8 long slots cover any mix of 8 blocks)."""
+MAX_IN_PLAY = 8
+"""Most blocks on the table at once (the paper's up to 8; the contact caps are tuned for it)."""
 CUBE = "cube"
 LONG = "long"
 BLOCK_KINDS = (CUBE, LONG)
@@ -40,7 +43,9 @@ class SceneConfig:
     table_size: float = 0.4
     """Side of the square table top (m). The paper's table is 0.4 m x 0.4 m."""
     n_blocks: int = 8
-    """Block bodies in the model (block0 ... block{n-1}); at most 8. Unused ones are parked."""
+    """Block bodies in the model (block0 ... block{n-1}); at most 16, of which at most 8 are in
+    play at once. Unused ones are parked. 8 slots (4 cube, 4 long) are the paper's scene; 16
+    (8 and 8) hold any mix of up to 8 blocks."""
     n_long: int = 4
     """How many of the block bodies are long 4x8x4 cm blocks (the last `n_long` slots); the others
     are 4x4x4 cm cubes."""
@@ -236,7 +241,7 @@ class EnvConfig:
     min_blocks: int = 1
     """Random drops place k blocks, k uniform in [min_blocks, max_blocks]."""
     max_blocks: int = 8
-    """Upper end of k for random drops (at most scene.n_blocks)."""
+    """Upper end of k for random drops and packs (at most scene.n_blocks and 8)."""
     drop_region: float = 0.24
     """Side (m) of the central square over which random drops are spread."""
     pack_fraction: float = 0.0
@@ -246,6 +251,23 @@ class EnvConfig:
     the paper's protocol, and evaluation always uses 0."""
     pack_bank: int = 1024
     """Distinct random packs drawn at env construction (seed 0) when `pack_fraction` > 0."""
+    pack_placement: str = "centre"
+    """Where `scene.random_packs` puts packs: "centre" (each pack's centre uniform in the centred
+    square of 0.75 x the push zone, every corner 3 cm inside the edge: the packs that trained the
+    shipped policy) or "table" (anywhere it fits inside `pack_margin` of the edge, any yaw, slid
+    against an edge or into a corner with probabilities `pack_edge` and `pack_corner`, loose
+    blocks beside the packs in a `pack_loose` fraction of layouts)."""
+    pack_margin: float = 0.01
+    """"table" placement: the least gap (m) between a block's corner and the table's edge; a pack
+    slid against an edge has a corner at exactly this gap."""
+    pack_edge: float = 0.25
+    """"table" placement: probability that a pack is slid against one edge (chosen uniformly)."""
+    pack_corner: float = 0.25
+    """"table" placement: probability that a pack is slid into one corner (against two edges)."""
+    pack_loose: float = 0.25
+    """"table" placement: fraction of layouts of 3 or more blocks in which 1 to k - 2 of the k
+    blocks lie loose, one by one at uniform places and yaws on the table (inside `pack_margin`,
+    overlapping nothing), beside the packs of the others, as a random drop scatters them."""
     drop_height: float = 0.03
     """Height (m) of the lowest dropped block's centre; each further block is 0.045 m higher."""
     decision_steps: int = 160
@@ -306,10 +328,12 @@ class EnvConfig:
     where both are present, else jax. Runs save the engine that ran."""
 
     def __post_init__(self) -> None:
+        most = min(self.scene.n_blocks, MAX_IN_PLAY)
         _require(
-            1 <= self.min_blocks <= self.max_blocks <= self.scene.n_blocks,
+            1 <= self.min_blocks <= self.max_blocks <= most,
             "min_blocks/max_blocks",
-            f"need 1 <= min_blocks <= max_blocks <= n_blocks ({self.scene.n_blocks})",
+            f"need 1 <= min_blocks <= max_blocks <= {most} (n_blocks {self.scene.n_blocks},"
+            f" at most {MAX_IN_PLAY} in play)",
         )
         _require(self.input in ("depth", "rgb", "rgbd"), "input", "must be depth, rgb or rgbd")
         _require(self.physics in ("auto", "jax", "warp"), "physics", "must be auto, jax or warp")
@@ -326,6 +350,21 @@ class EnvConfig:
         for name in ("lost_push_reward", "strand_push_reward"):
             _require(-1 <= getattr(self, name) <= 1, name, "must be in [-1, 1]")
         _require(self.pack_bank >= 1, "pack_bank", "must be >= 1")
+        _require(
+            self.pack_placement in ("centre", "table"), "pack_placement", "must be centre or table"
+        )
+        _require(
+            0 <= self.pack_margin < self.scene.table_size / 4,
+            "pack_margin",
+            "must be in [0, table_size / 4)",
+        )
+        for name in ("pack_edge", "pack_corner", "pack_loose"):
+            _require(0 <= getattr(self, name) <= 1, name, "must be in [0, 1]")
+        _require(
+            self.pack_edge + self.pack_corner <= 1 + 1e-9,
+            "pack_edge/pack_corner",
+            "must sum to at most 1",
+        )
         _require(self.push_zone <= 1, "push_zone", "must be <= 1 (starts on the table)")
         _require(
             abs(self.render.table_size - self.scene.table_size) < 1e-9,
@@ -487,6 +526,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "recommended": {
         "env.pack_fraction": 0.5,
+        "env.pack_placement": "table",
+        "env.scene.n_blocks": 16,
+        "env.scene.n_long": 8,
         "env.decision_steps": 80,
         "env.settle_decisions": 2,
         "env.push_edge_guard": True,
@@ -504,7 +546,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 """Named bundles of settings over `Config()`, by dotted field path. "paper": the paper's method
 (the dataclass defaults). "recommended" (train.py's default): that of the shipped
 `policies/recommended` (0.95 / 0.965 of Test 1 / Test 2 over 200 episodes a layout,
-docs/RESULTS.md): random packs in half of training's resets, 80-step decisions, the edge guard,
+docs/RESULTS.md) with a wider training distribution, which that policy did not train on: its
+packs lay centred on the paper's 8 slots; here packs lie anywhere on the table, against edges
+and into corners, beside loose blocks ("table" placement), on 16 slots that hold any mix of up
+to 8 blocks. Also: random packs in half of training's resets, 80-step decisions, the edge guard,
 push starts over the whole table with no stranding reward, patch critics, the table's
 symmetries in the replay, 64 critic-scored candidates in training and in evaluation, 0.5
 updates a stored push, 2,048 warm-up pushes and 4 decisions an interval (its replay held

@@ -2,10 +2,11 @@
 
 World frame: origin at the centre of the table top, z up. The table is a plane geom named `table`
 (a plane is exempt from MJX's box-box pair cap, and the fingers never touch it). Blocks are free
-bodies `block0` ... `block7`; the last `n_long` slots are 4x8x4 cm long blocks, the others 4 cm
-cubes. The gripper is a floating parallel-jaw hand: slide joints x, y, z and a yaw hinge carry a
-palm, two finger slides coupled by an equality close it; all are driven by position actuators, so
-friction of moving fingers, not a kinematic (mocap) body, carries a lifted block.
+bodies `block0` ... `block{n_blocks - 1}` (8 by default, up to 16, at most 8 in play); the last
+`n_long` slots are 4x8x4 cm long blocks, the others 4 cm cubes. The gripper is a floating
+parallel-jaw hand: slide joints x, y, z and a yaw hinge carry a palm, two finger slides coupled
+by an equality close it; all are driven by position actuators, so friction of moving fingers,
+not a kinematic (mocap) body, carries a lifted block.
 
 qpos layout: [gx, gy, gz, gyaw, finger_l, finger_r] then 7 numbers (pos, quat) per block.
 gz is the height of the fingertips' lower ends; finger q is the half-opening (m).
@@ -26,7 +27,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_clutter.config import BLOCK_KINDS, CUBE, LONG, MAX_BLOCKS, EnvConfig, SceneConfig
+from mjx_clutter.config import BLOCK_KINDS, CUBE, LONG, MAX_IN_PLAY, EnvConfig, SceneConfig
 
 GRIPPER_NQ = 6
 BLOCK_NQ = 7
@@ -136,9 +137,18 @@ def build_model(cfg: SceneConfig | None = None) -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(build_xml(cfg or SceneConfig()))
 
 
+PARK_ROW = 8
+"""Parked slots per row: slots 0-7 keep the 8-slot scene's places, slots 8-15 a second row."""
+PARK_SPACING = 0.15
+"""Distance (m) between parked slots' centres: over a long block's 0.089 m diagonal, so parked
+blocks never touch, and MJX's distance-ranked pair cull puts them last."""
+
+
 def park_position(i: int, cfg: SceneConfig) -> tuple[float, float, float]:
-    """Where block slot i waits out of play (m): in the air, 0.15 m from its neighbours."""
-    return ((i - (MAX_BLOCKS - 1) / 2) * 0.15, 0.0, cfg.park_height)
+    """Where block slot i waits out of play (m): in the air, `PARK_SPACING` from its neighbours,
+    8 to a row along x, rows along +y."""
+    row, col = divmod(i, PARK_ROW)
+    return ((col - (PARK_ROW - 1) / 2) * PARK_SPACING, row * PARK_SPACING, cfg.park_height)
 
 
 GRIPPER_PARK = (0.0, 0.0, 0.7, 0.0, 0.0, 0.0)
@@ -263,8 +273,8 @@ def validate_arrangement(objects: list, cfg: SceneConfig) -> list[dict]:
 
     Each object needs "size" ("cube" | "long"), "x", "y" (m, table-centred) and "yaw" (rad,
     default 0), each a finite real number (not a bool, not a string); other keys are ignored.
-    Objects must lie wholly on the table, must not overlap, and must fit the scene's block slots
-    (at most `n_blocks - n_long` cubes and `n_long` long blocks).
+    Objects must lie wholly on the table, must not overlap, must be at most 8, and must fit the
+    scene's block slots (at most `n_blocks - n_long` cubes and `n_long` long blocks).
     """
     if not isinstance(objects, list) or not objects:
         raise ValueError("objects: must be a non-empty list")
@@ -287,6 +297,8 @@ def validate_arrangement(objects: list, cfg: SceneConfig) -> list[dict]:
         for b in range(a + 1, len(out)):
             if _overlap(_corners(out[a], cfg), _corners(out[b], cfg)):
                 raise ValueError(f"objects[{a}] and objects[{b}]: overlap")
+    if len(out) > MAX_IN_PLAY:
+        raise ValueError(f"objects: {len(out)} objects; at most {MAX_IN_PLAY} are in play at once")
     n_cube = sum(o["size"] == CUBE for o in out)
     n_long = len(out) - n_cube
     if n_cube > cfg.n_blocks - cfg.n_long or n_long > cfg.n_long:
@@ -417,60 +429,140 @@ def random_packs(n: int, cfg: EnvConfig, seed: int = 0) -> list[list[dict]]:
     """`n` random arrangements of tightly packed blocks (deterministic in `seed`).
 
     Each takes k blocks (k uniform in [max(min_blocks, 2), max_blocks], kinds drawn from the
-    scene's slots) and grows them into one or two packs of touching blocks on the cube's grid
-    (at most 4 cells, 16 cm, across), like the hand-placed Test 1 and Test 2 layouts but random.
-    Each pack is turned by a random yaw about its centre, which lands uniformly in the centred
-    square of 0.75 x the push zone; every corner stays 3 cm inside the table's edge and two packs
-    at least 4 cm apart (the layout is drawn again otherwise). Every arrangement passes
-    `validate_arrangement`.
+    scene's slots, so a 16-slot scene gives any mix) and grows them into one or two packs of
+    touching blocks on the cube's grid (at most 4 cells, 16 cm, across), like the hand-placed
+    Test 1 and Test 2 layouts but random. Each pack is turned by a random yaw about its centre and
+    placed by `cfg.pack_placement`: "centre", uniformly in the centred square of 0.75 x the push
+    zone, every corner 3 cm inside the table's edge; "table", anywhere it fits within
+    `pack_margin` of the edge, slid against an edge or into a corner with probabilities
+    `pack_edge` / `pack_corner`, and in a `pack_loose` fraction of layouts some blocks lie loose
+    beside the packs. Two packs are at least 4 cm apart (the layout is drawn again otherwise).
+    Every arrangement passes `validate_arrangement`. Edge- or corner-only packs: `cfg` with
+    pack_edge + pack_corner = 1.
     """
     sc = cfg.scene
     cell = sc.cube_size[0] + PLACE_GAP
     slots = [LONG] * sc.n_long + [CUBE] * (sc.n_blocks - sc.n_long)
-    reach = 0.75 * cfg.push_zone_half  # 9 cm: the packs' centres
-    edge = sc.table_size / 2 - 0.03
+    table = cfg.pack_placement == "table"
     out = []
     for p in range(n):
         rng = np.random.default_rng([seed, p])
         k = int(rng.integers(max(cfg.min_blocks, 2), cfg.max_blocks + 1))
         kinds = [slots[i] for i in rng.permutation(len(slots))[:k]]
-        n_packs = 1 if k < 4 else int(rng.integers(1, 3))
-        cut = k if n_packs == 1 else int(rng.integers(2, k - 1))
+        loose = []
+        if table and k >= 3 and rng.uniform() < cfg.pack_loose:
+            n_loose = int(rng.integers(1, k - 1))  # at least 2 blocks stay packed
+            loose, kinds = kinds[:n_loose], kinds[n_loose:]
+        kp = len(kinds)
+        n_packs = 1 if kp < 4 else int(rng.integers(1, 3))
+        cut = kp if n_packs == 1 else int(rng.integers(2, kp - 1))
         groups = [kinds[:cut], kinds[cut:]] if n_packs == 2 else [kinds]
         placed = None
         while placed is None:
             shapes = [_grow_pack(rng, g, 4) for g in groups]
             for _ in range(20):  # placements of these packs before growing others
-                placed = _place_packs(rng, shapes, cell, reach, edge, sc)
+                if table:
+                    placed = _place_on_table(rng, shapes, loose, cell, cfg)
+                else:
+                    placed = _place_packs(rng, shapes, cell, cfg)
                 if placed is not None:
                     break
         out.append(validate_arrangement(placed, sc))
     return out
 
 
+def _pack_objects(blocks: list, cell: float, yaw: float) -> list[dict]:
+    """Blocks of one `_grow_pack` pack turned by `yaw` about the pack's centre, centred on the
+    origin (objects with x, y in m)."""
+    centres = [np.mean(cells, axis=0) * cell for _, cells in blocks]
+    mid = (np.min(centres, axis=0) + np.max(centres, axis=0)) / 2
+    rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    pack = []
+    for (kind, cells), c in zip(blocks, centres, strict=True):
+        along_y = kind == LONG and cells[0][0] == cells[1][0]
+        x, y = rot @ (c - mid)
+        pack.append({"size": kind, "x": x, "y": y, "yaw": yaw + along_y * np.pi / 2})
+    return pack
+
+
+def _moved(pack: list[dict], shift) -> list[dict]:
+    return [{**o, "x": o["x"] + shift[0], "y": o["y"] + shift[1]} for o in pack]
+
+
 def _place_packs(
-    rng: np.random.Generator, shapes: list, cell: float, reach: float, edge: float, sc: SceneConfig
+    rng: np.random.Generator, shapes: list, cell: float, cfg: EnvConfig
 ) -> list[dict] | None:
-    """Packs from `_grow_pack` turned by a random yaw each, centred uniformly within `reach` (m)
-    of the table centre; None unless every corner is within `edge` (m) of the centre lines and
-    two packs are at least 4 cm apart."""
+    """ "centre" placement: packs from `_grow_pack` turned by a random yaw each, centred
+    uniformly within 0.75 x the push zone's half side (m) of the table centre; None unless every
+    corner is 3 cm inside the table's edge and two packs are at least 4 cm apart."""
+    sc = cfg.scene
+    reach = 0.75 * cfg.push_zone_half  # 9 cm at the paper's zone
+    edge = sc.table_size / 2 - 0.03
     objs, hulls = [], []
     for blocks in shapes:
-        centres = [np.mean(cells, axis=0) * cell for _, cells in blocks]
-        mid = (np.min(centres, axis=0) + np.max(centres, axis=0)) / 2
-        yaw = rng.uniform(-np.pi, np.pi)
-        rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
-        shift = rng.uniform(-reach, reach, 2)
-        pack = []
-        for (kind, cells), c in zip(blocks, centres, strict=True):
-            along_y = kind == LONG and cells[0][0] == cells[1][0]
-            x, y = rot @ (c - mid) + shift
-            pack.append({"size": kind, "x": x, "y": y, "yaw": yaw + along_y * np.pi / 2})
+        pack = _pack_objects(blocks, cell, rng.uniform(-np.pi, np.pi))
+        pack = _moved(pack, rng.uniform(-reach, reach, 2))
         objs += pack
         hulls.append(np.concatenate([_corners(o, sc) for o in pack]))
     inside = all(np.abs(h).max() <= edge for h in hulls)
     apart = len(hulls) == 1 or _hull_gap(hulls[0], hulls[1]) >= 0.04
     return objs if inside and apart else None
+
+
+def pack_shift(
+    rng: np.random.Generator, corners: np.ndarray, cfg: EnvConfig
+) -> tuple[np.ndarray, str]:
+    """ "table" placement of one pack whose block corners (f32[N, 2], m) are centred on the
+    origin: the shift f32[2] (m) that puts it uniformly where it fits inside `pack_margin` of the
+    edge, or against an edge ("edge") or into a corner ("corner") with their probabilities;
+    returns the shift and "free" / "edge" / "corner"."""
+    e = cfg.scene.table_size / 2 - cfg.pack_margin
+    lo, hi = -e - corners.min(axis=0), e - corners.max(axis=0)  # the shifts that keep it inside
+    shift = rng.uniform(lo, hi)
+    u = rng.uniform()
+    if u < cfg.pack_corner:
+        side = rng.integers(2, size=2)  # one corner: low or high end on each axis
+        return np.where(side == 1, hi, lo), "corner"
+    if u < cfg.pack_corner + cfg.pack_edge:
+        axis, side = int(rng.integers(2)), int(rng.integers(2))
+        shift[axis] = (lo, hi)[side][axis]
+        return shift, "edge"
+    return shift, "free"
+
+
+def _place_on_table(
+    rng: np.random.Generator, shapes: list, loose: list[str], cell: float, cfg: EnvConfig
+) -> list[dict] | None:
+    """ "table" placement: packs from `_grow_pack` turned by a random yaw each and placed by
+    `pack_shift`, then the `loose` blocks (kinds) one by one at uniform places and yaws inside
+    `pack_margin` of the edge, overlapping nothing (20 tries each); None unless two packs are at
+    least 4 cm apart and every loose block found a place."""
+    sc = cfg.scene
+    objs, hulls = [], []
+    for blocks in shapes:
+        pack = _pack_objects(blocks, cell, rng.uniform(-np.pi, np.pi))
+        shift, _ = pack_shift(rng, np.concatenate([_corners(o, sc) for o in pack]), cfg)
+        pack = _moved(pack, shift)
+        objs += pack
+        hulls.append(np.concatenate([_corners(o, sc) for o in pack]))
+    if len(hulls) == 2 and _hull_gap(hulls[0], hulls[1]) < 0.04:
+        return None
+    polys = [_corners(o, sc) for o in objs]
+    e = sc.table_size / 2 - cfg.pack_margin
+    for kind in loose:
+        for _ in range(20):
+            o = {"size": kind, "x": 0.0, "y": 0.0, "yaw": rng.uniform(-np.pi, np.pi)}
+            c = _corners(o, sc)
+            x, y = rng.uniform(-e - c.min(axis=0), e - c.max(axis=0))
+            o["x"], o["y"] = x, y
+            c = c + np.array([x, y])
+            if not any(_overlap(c, q) for q in polys):
+                objs.append(o)
+                polys.append(c)
+                break
+        else:
+            return None
+    return objs
 
 
 def _hull_gap(a: np.ndarray, b: np.ndarray) -> float:

@@ -1,5 +1,6 @@
 """Scene construction, arrangements, and stability of the contact caps under MJX physics."""
 
+import dataclasses
 import json
 
 import jax
@@ -7,6 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from mjx_clutter import config as config_lib
 from mjx_clutter import primitives as prim
 from mjx_clutter import scene
 from mjx_clutter.config import EnvConfig, RenderConfig, SceneConfig
@@ -67,7 +69,7 @@ def test_block_mix(model):
 @pytest.mark.parametrize(
     "cls,kwargs,field",
     [
-        (SceneConfig, {"n_blocks": 9}, "n_blocks"),
+        (SceneConfig, {"n_blocks": 17}, "n_blocks"),
         (SceneConfig, {"table_size": 0.0}, "table_size"),
         (SceneConfig, {"solver": "PGS"}, "solver"),
         (SceneConfig, {"cube_size": (0.04, -0.04, 0.04)}, "cube_size"),
@@ -77,6 +79,10 @@ def test_block_mix(model):
         (EnvConfig, {"input": "lidar"}, "input"),
         (EnvConfig, {"pack_fraction": 1.5}, "pack_fraction"),
         (EnvConfig, {"pack_bank": 0}, "pack_bank"),
+        (EnvConfig, {"scene": SceneConfig(n_blocks=16, n_long=8), "max_blocks": 9}, "max_blocks"),
+        (EnvConfig, {"pack_placement": "edge"}, "pack_placement"),
+        (EnvConfig, {"pack_margin": -0.01}, "pack_margin"),
+        (EnvConfig, {"pack_edge": 0.6, "pack_corner": 0.6}, "pack_edge"),
     ],
 )
 def test_bad_config_names_field(cls, kwargs, field):
@@ -268,3 +274,197 @@ def test_reset_arrangement_mixes_packs_into_drops():
     none = scene.reset_arrangement(keys[0], lay, cfg, None)
     assert np.array_equal(np.asarray(none[0]), q0[0])
     assert not bool(none[2])
+
+
+# ---------------------------------------------------------------------------------------------
+# Packs anywhere on the table, and scenes of 16 slots (any mix of up to 8 blocks).
+
+MIX = SceneConfig(n_blocks=16, n_long=8)
+
+
+def _hand_corners(o: dict, sc: SceneConfig) -> np.ndarray:
+    """The four footprint corners f[4, 2] (m) of an object, from its half extents turned by yaw."""
+    ext = sc.long_size if o["size"] == "long" else sc.cube_size
+    hx, hy = ext[0] / 2, ext[1] / 2
+    c, s = np.cos(o["yaw"]), np.sin(o["yaw"])
+    return np.array(
+        [[o["x"] + c * a - s * b, o["y"] + s * a + c * b] for a in (hx, -hx) for b in (hy, -hy)]
+    )
+
+
+def test_centre_packs_unchanged():
+    """The "centre" placement (the default) draws the packs it drew before the "table" one was
+    added: the first block of seed 0's first layout, as the earlier code placed it."""
+    objs = scene.random_packs(1, EnvConfig(), seed=0)[0]
+    assert len(objs) == 7
+    o = objs[0]
+    assert o["size"] == "long"
+    np.testing.assert_allclose(
+        [o["x"], o["y"], o["yaw"]], [0.03559331721570189, 0.02406605668191543, 0.27410390540137985]
+    )
+
+
+@pytest.mark.parametrize("where", ["edge", "corner"])
+def test_table_packs_touch_the_margin(where):
+    """Single packs slid against an edge (or into a corner) lie inside the 1 cm margin and touch
+    it on one side (two sides), by the corners of their blocks computed by hand."""
+    cfg = EnvConfig(
+        pack_placement="table",
+        max_blocks=3,  # k < 4: one pack
+        pack_loose=0.0,
+        pack_edge=float(where == "edge"),
+        pack_corner=float(where == "corner"),
+    )
+    e = cfg.scene.table_size / 2 - cfg.pack_margin
+    for objs in scene.random_packs(40, cfg, seed=3):
+        c = np.concatenate([_hand_corners(o, cfg.scene) for o in objs])
+        assert np.abs(c).max() <= e + 1e-9
+        touching = [
+            np.isclose(c[:, a].max(), e, atol=1e-9) or np.isclose(c[:, a].min(), -e, atol=1e-9)
+            for a in (0, 1)
+        ]
+        assert sum(touching) == (1 if where == "edge" else 2)
+
+
+def test_pack_shift_by_hand():
+    """One cube of corners (+-2 cm) in a 0.4 m table with a 1 cm margin: shifts lie in
+    [-0.17, 0.17] on each axis; a corner shift is (+-0.17, +-0.17)."""
+    cfg = EnvConfig(pack_placement="table", pack_corner=1.0, pack_edge=0.0)
+    corners = np.array([[0.02, 0.02], [-0.02, 0.02], [-0.02, -0.02], [0.02, -0.02]])
+    rng = np.random.default_rng(0)
+    seen = set()
+    for _ in range(32):
+        shift, how = scene.pack_shift(rng, corners, cfg)
+        assert how == "corner"
+        np.testing.assert_allclose(np.abs(shift), [0.17, 0.17], atol=1e-12)
+        seen.add(tuple(np.sign(shift)))
+    assert len(seen) == 4
+    free = dataclasses.replace(cfg, pack_corner=0.0)
+    s = np.array([scene.pack_shift(rng, corners, free)[0] for _ in range(400)])
+    assert np.abs(s).max() <= 0.17 and np.abs(s).max() > 0.15 and np.abs(s.mean(0)).max() < 0.02
+
+
+def test_table_packs_cover_the_table():
+    """The recommended preset's packs: deterministic in the seed, valid, on the 16-slot scene
+    with any mix (more than 4 cubes or 4 long blocks in some layouts), centres reaching beyond
+    the old 9 cm square and touching the margin in about half the packs; loose blocks in some."""
+    cfg = config_lib.Config()
+    from mjx_clutter.cli import apply
+
+    cfg = apply(cfg, config_lib.PRESETS["recommended"]).env
+    assert cfg.pack_placement == "table" and cfg.scene == MIX
+    packs = scene.random_packs(120, cfg, seed=11)
+    assert packs == scene.random_packs(120, cfg, seed=11) != scene.random_packs(120, cfg, seed=12)
+    e = cfg.scene.table_size / 2 - cfg.pack_margin
+    touch, far, mixes = 0, 0, set()
+    for objs in packs:
+        assert 2 <= len(objs) <= 8
+        c = np.concatenate([_hand_corners(o, cfg.scene) for o in objs])
+        assert np.abs(c).max() <= e + 1e-9
+        touch += np.isclose(np.abs(c).max(), e, atol=1e-9)
+        far += max(abs(o["x"]) for o in objs) > 0.12
+        cubes = sum(o["size"] == "cube" for o in objs)
+        mixes.add((cubes, len(objs) - cubes))
+    assert 0.3 < touch / len(packs) < 0.8 and far > 20
+    assert max(c for c, _ in mixes) >= 5 and max(n for _, n in mixes) >= 5
+
+
+def test_old_env_config_loads():
+    """An env_config.json written before pack placement and 16-slot scenes existed (no such
+    keys) loads and means what it meant: centred packs, the paper's 8 slots."""
+    old = config_lib.to_dict(EnvConfig(pack_fraction=0.5))
+    for k in ("pack_placement", "pack_margin", "pack_edge", "pack_corner", "pack_loose"):
+        del old[k]
+    cfg = config_lib.from_dict(EnvConfig, json.loads(json.dumps(old)))
+    assert cfg.pack_placement == "centre" and cfg.scene.n_blocks == 8
+    assert cfg == EnvConfig(pack_fraction=0.5)
+
+
+def _settle_c(objs: list[dict], sc: SceneConfig, seconds: float = 2.4):
+    """Place `objs` on the scene in MuJoCo C, parked slots held each step; block centres
+    f[n, 3] after `seconds` and after as long again, and the deepest contact (m) of the second
+    half."""
+    m = scene.build_model(sc)
+    lay = scene.layout(m, sc)
+    q = scene.arrangement_qpos(objs, lay, sc)
+    parked = q[:, 2] > sc.park_height / 2
+    d = mujoco.MjData(m)
+    d.qpos[: scene.GRIPPER_NQ] = scene.GRIPPER_PARK
+    d.ctrl[:] = scene.GRIPPER_PARK[:5]
+    qadr = lay.block_qadr[:, None] + np.arange(7)
+    vadr = lay.block_vadr[:, None] + np.arange(6)
+    d.qpos[qadr] = q
+    steps = int(round(seconds / sc.timestep))
+    out, deepest = [], 1.0
+    for half in range(2):
+        for _ in range(steps):
+            mujoco.mj_step(m, d)
+            d.qpos[qadr[parked]] = q[parked]
+            d.qvel[vadr[parked]] = 0.0
+            if half and d.ncon:
+                deepest = min(deepest, float(d.contact.dist[: d.ncon].min()))
+        out.append(d.qpos[qadr[:, :3]].copy())
+    return out[0], out[1], deepest, parked
+
+
+@pytest.mark.parametrize(
+    "objs",
+    [
+        [{"size": "cube", "x": -0.1 + 0.04 * k, "y": 0.05, "yaw": 0.0} for k in range(5)],
+        [
+            {"size": "long", "x": -0.04 + 0.08 * (k % 2), "y": -0.06 + 0.04 * (k // 2), "yaw": 0}
+            for k in range(8)
+        ],
+    ],
+    ids=["5 cubes", "8 long"],
+)
+def test_mix_settles_on_16_slots(objs):
+    """5 cubes in a row, or 8 long blocks in a 16 x 16 cm slab, validate on the 16-slot scene
+    (not on the paper's 8) and stay put in MuJoCo C: over 2.4 s after 2.4 s of settling they
+    drift < 2 mm and no contact is deeper than 2 mm; parked slots stay parked."""
+    with pytest.raises(ValueError, match="slots"):
+        scene.validate_arrangement(objs, SceneConfig())
+    objs = scene.validate_arrangement(objs, MIX)
+    p0, p1, deepest, parked = _settle_c(objs, MIX)
+    drift = np.linalg.norm(p1 - p0, axis=-1)
+    print(f"drift {drift.max() * 1e3:.3f} mm, deepest {deepest * 1e3:.3f} mm")
+    assert drift.max() < 2e-3 and deepest > -2e-3
+    placed = np.array([[o["x"], o["y"]] for o in objs])
+    inplay = p1[~parked]
+    assert np.abs(inplay[:, 2] - 0.02).max() < 2e-3
+    assert np.linalg.norm(inplay[:, :2] - placed, axis=-1).max() < 3e-3
+    assert np.all(p1[parked, 2] == MIX.park_height)
+
+
+def test_16_slots_parked_out_of_contact():
+    """Every slot of the 16-slot scene parked: no contact at all (C), parked centres at least
+    0.15 m apart (over a long block's 0.089 m diagonal), the first 8 where the 8-slot scene has
+    them; at most 8 blocks in play."""
+    m = scene.build_model(MIX)
+    lay = scene.layout(m, MIX)
+    d = mujoco.MjData(m)
+    d.qpos[: scene.GRIPPER_NQ] = scene.GRIPPER_PARK
+    d.qpos[lay.block_qadr[:, None] + np.arange(7)] = lay.park_qpos
+    mujoco.mj_forward(m, d)
+    assert d.ncon == 0
+    p = lay.park_qpos[:, :3]
+    gaps = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(16)
+    assert gaps.min() >= 0.15 - 1e-6  # float32 park_qpos
+    eight = scene.layout(scene.build_model(SceneConfig()), SceneConfig())
+    np.testing.assert_array_equal(lay.park_qpos[:8], eight.park_qpos)
+    nine = [{"size": "cube", "x": -0.16 + 0.04 * k, "y": 0.0, "yaw": 0.0} for k in range(9)]
+    with pytest.raises(ValueError, match="at most 8"):
+        scene.validate_arrangement(nine, MIX)
+
+
+def test_random_drop_mixes_on_16_slots():
+    """Random drops on the 16-slot scene put at most 8 blocks in play, of any mix."""
+    cfg = EnvConfig(scene=MIX, min_blocks=8)
+    lay = scene.layout(scene.build_model(MIX), MIX)
+    _, active = jax.jit(jax.vmap(lambda r: scene.random_drop(r, lay, cfg)))(
+        jax.random.split(jax.random.PRNGKey(0), 64)
+    )
+    active = np.asarray(active)
+    assert np.all(active.sum(-1) == 8)
+    cubes = active[:, :8].sum(-1)
+    assert cubes.max() >= 6 and cubes.min() <= 2
