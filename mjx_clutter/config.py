@@ -527,8 +527,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     "recommended": {
         "env.pack_fraction": 0.5,
         "env.pack_placement": "table",
-        "env.scene.n_blocks": 16,
-        "env.scene.n_long": 8,
         "env.decision_steps": 80,
         "env.settle_decisions": 2,
         "env.push_edge_guard": True,
@@ -546,11 +544,12 @@ PRESETS: dict[str, dict[str, Any]] = {
 """Named bundles of settings over `Config()`, by dotted field path. "paper": the paper's method
 (the dataclass defaults). "recommended" (train.py's default): that of the shipped
 `policies/recommended` (0.95 / 0.965 of Test 1 / Test 2 over 200 episodes a layout,
-docs/RESULTS.md) with a wider training distribution, which that policy did not train on: its
-packs lay centred on the paper's 8 slots; here packs lie anywhere on the table, against edges
-and into corners, beside loose blocks ("table" placement), on 16 slots that hold any mix of up
-to 8 blocks. Also: random packs in half of training's resets, 80-step decisions, the edge guard,
-push starts over the whole table with no stranding reward, patch critics, the table's
+docs/RESULTS.md) but for where packs lie, which that policy did not train on: its packs lay
+centred; here anywhere on the table, against edges and into corners, beside loose blocks
+("table" placement). Any mix of up to 8 blocks needs the 16-slot scene on top
+(`--env.scene.n-blocks 16 --env.scene.n-long 8`), left out here for its physics cost
+(docs/RESULTS.md). Also: random packs in half of training's resets, 80-step decisions, the
+edge guard, push starts over the whole table with no stranding reward, patch critics, the table's
 symmetries in the replay, 64 critic-scored candidates in training and in evaluation, 0.5
 updates a stored push, 2,048 warm-up pushes and 4 decisions an interval (its replay held
 200,000 pushes: `--buffer-size 200000` on a GPU)."""

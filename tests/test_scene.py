@@ -345,14 +345,15 @@ def test_pack_shift_by_hand():
 
 
 def test_table_packs_cover_the_table():
-    """The recommended preset's packs: deterministic in the seed, valid, on the 16-slot scene
+    """The recommended preset's packs on the 16-slot scene: deterministic in the seed, valid,
     with any mix (more than 4 cubes or 4 long blocks in some layouts), centres reaching beyond
     the old 9 cm square and touching the margin in about half the packs; loose blocks in some."""
     cfg = config_lib.Config()
     from mjx_clutter.cli import apply
 
     cfg = apply(cfg, config_lib.PRESETS["recommended"]).env
-    assert cfg.pack_placement == "table" and cfg.scene == MIX
+    assert cfg.pack_placement == "table"
+    cfg = dataclasses.replace(cfg, scene=MIX)
     packs = scene.random_packs(120, cfg, seed=11)
     assert packs == scene.random_packs(120, cfg, seed=11) != scene.random_packs(120, cfg, seed=12)
     e = cfg.scene.table_size / 2 - cfg.pack_margin
