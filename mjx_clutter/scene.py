@@ -388,10 +388,11 @@ def fixed_arrangement(name: str, cfg: SceneConfig) -> list[dict]:
     return validate_arrangement(objs, cfg)
 
 
-def _grow_pack(rng: np.random.Generator, kinds: list[str], max_cells: int) -> list[tuple]:
+def _grow_pack(rng: np.random.Generator, kinds: list[str], max_cells: int) -> list[tuple] | None:
     """One pack on a unit grid: each block (a cube is 1 cell, a long block 2) is put where it
     shares an edge with the blocks already placed, the pack at most `max_cells` cells across.
-    Returns (kind, cells) per block; cells are (i, j) grid squares."""
+    Returns (kind, cells) per block; cells are (i, j) grid squares. None where a block finds no
+    place (the pack grew into a dead end)."""
     taken: set = set()
     out = []
     for kind in kinds:
@@ -419,6 +420,8 @@ def _grow_pack(rng: np.random.Generator, kinds: list[str], max_cells: int) -> li
                     ):
                         cands.add(cells)
         cands = sorted(cands)  # a fixed order, so a seed gives one pack
+        if not cands:
+            return None
         cells = cands[rng.integers(len(cands))]
         taken |= set(cells)
         out.append((kind, cells))
@@ -430,15 +433,15 @@ def random_packs(n: int, cfg: EnvConfig, seed: int = 0) -> list[list[dict]]:
 
     Each takes k blocks (k uniform in [max(min_blocks, 2), max_blocks], kinds drawn from the
     scene's slots, so a 16-slot scene gives any mix) and grows them into one or two packs of
-    touching blocks on the cube's grid (at most 4 cells, 16 cm, across), like the hand-placed
-    Test 1 and Test 2 layouts but random. Each pack is turned by a random yaw about its centre and
-    placed by `cfg.pack_placement`: "centre", uniformly in the centred square of 0.75 x the push
-    zone, every corner 3 cm inside the table's edge; "table", anywhere it fits within
-    `pack_margin` of the edge, slid against an edge or into a corner with probabilities
-    `pack_edge` / `pack_corner`, and in a `pack_loose` fraction of layouts some blocks lie loose
-    beside the packs. Two packs are at least 4 cm apart (the layout is drawn again otherwise).
-    Every arrangement passes `validate_arrangement`. Edge- or corner-only packs: `cfg` with
-    pack_edge + pack_corner = 1.
+    touching blocks on the cube's grid (at most 4 cells, 16 cm, across; 5 for over 12 cells),
+    like the hand-placed Test 1 and Test 2 layouts but random. Each pack is turned by a random yaw
+    about its centre and placed by `cfg.pack_placement`: "centre", uniformly in the centred
+    square of 0.75 x the push zone, every corner 3 cm inside the table's edge; "table", anywhere
+    it fits within `pack_margin` of the edge, slid against an edge or into a corner with
+    probabilities `pack_edge` / `pack_corner`, and in a `pack_loose` fraction of layouts some
+    blocks lie loose beside the packs. Two packs are at least 4 cm apart (the layout is drawn
+    again otherwise). Every arrangement passes `validate_arrangement`. Edge- or corner-only
+    packs: `cfg` with pack_edge + pack_corner = 1.
     """
     sc = cfg.scene
     cell = sc.cube_size[0] + PLACE_GAP
@@ -459,7 +462,11 @@ def random_packs(n: int, cfg: EnvConfig, seed: int = 0) -> list[list[dict]]:
         groups = [kinds[:cut], kinds[cut:]] if n_packs == 2 else [kinds]
         placed = None
         while placed is None:
-            shapes = [_grow_pack(rng, g, 4) for g in groups]
+            # 4 cells (16 cm) across; 5 for a pack of over 12 cells (7 or 8 long blocks, only
+            # on 16 slots), which a 4 x 4 square holds only as an exact tiling.
+            shapes = [_grow_pack(rng, g, 4 + (_cells(g) > 12)) for g in groups]
+            if any(sh is None for sh in shapes):
+                continue
             for _ in range(20):  # placements of these packs before growing others
                 if table:
                     placed = _place_on_table(rng, shapes, loose, cell, cfg)
@@ -469,6 +476,11 @@ def random_packs(n: int, cfg: EnvConfig, seed: int = 0) -> list[list[dict]]:
                     break
         out.append(validate_arrangement(placed, sc))
     return out
+
+
+def _cells(kinds: list[str]) -> int:
+    """Grid cells that blocks of `kinds` cover (a cube 1, a long block 2)."""
+    return sum(1 + (k == LONG) for k in kinds)
 
 
 def _pack_objects(blocks: list, cell: float, yaw: float) -> list[dict]:

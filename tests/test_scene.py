@@ -370,6 +370,18 @@ def test_table_packs_cover_the_table():
     assert max(c for c, _ in mixes) >= 5 and max(n for _, n in mixes) >= 5
 
 
+def test_eight_long_packs_on_16_slots():
+    """Layouts of 8 blocks, 7 or 8 of them long (too many cells for a 4 x 4 pack to hold but as
+    an exact tiling), are drawn too, in both placements (a scene of 14 long slots makes them
+    common; 8 of 16 slots draw them in 0.5% of layouts)."""
+    sc = SceneConfig(n_blocks=16, n_long=14)
+    for placement in ("table", "centre"):
+        cfg = EnvConfig(scene=sc, pack_placement=placement, min_blocks=8, pack_loose=0.0)
+        packs = scene.random_packs(30, cfg, seed=2)
+        longs = [sum(o["size"] == "long" for o in objs) for objs in packs]
+        assert all(len(objs) == 8 for objs in packs) and sum(n >= 7 for n in longs) >= 10
+
+
 def test_old_env_config_loads():
     """An env_config.json written before pack placement and 16-slot scenes existed (no such
     keys) loads and means what it meant: centred packs, the paper's 8 slots."""
