@@ -433,7 +433,7 @@ def validate(vset, train_state, td3_cfg, env, chooser) -> dict[str, float]:
         critic_vars={"params": ts.critic_params, "batch_stats": ts.critic_batch_stats},
         chooser=chooser,
     )
-    return evaluate.validate(vset, ckpt.push_policy(pol))
+    return evaluate.validate(vset, ckpt.push_policy(pol))[0]
 
 
 def validation_summary(rows: list[dict], workdir: pathlib.Path) -> str:

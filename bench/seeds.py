@@ -6,16 +6,18 @@
     python bench/seeds.py --out r/s -- --total-pushes 30000   # flags after -- go to train.py
 
 Each seed is one `train.py` process, timed from launch to exit (compile and validation
-included), then `eval.py --checkpoint` on its kept policy (the best by validation) for
---episodes episodes of Test 1, Test 2, random clutter and the held-out packs, --eval-seed
-arranging them. The summary gives each rate with its 95% Wilson interval, the spread over
-seeds (mean, min, max: never the best seed alone), the time until validation first met its
-targets, the issue's targets met or missed, and the failure modes counted from the episodes
-of every missed rate.
+included). Then a process of its own (`--evaluate`) evaluates the seed's kept policy (the best
+by validation, with its own push chooser, on this machine's physics) on --episodes episodes
+each of Test 1, Test 2, random clutter and the held-out packs, in one batch of 4N worlds with
+one compiled step (`evaluate.validation_set`): the arrangements of `eval.py --scenario S
+--episodes N --seed E` for each S (the noise is drawn for the whole batch, so it differs).
+The summary gives each rate with its 95% Wilson interval, the spread over seeds (mean, min,
+max: never the best seed alone), the time until validation first met its targets, the targets
+met or missed, and the failure modes counted from the episodes of every missed rate.
 
-Writes OUT/seed<S>/ (train.py's workdir), OUT/eval/seed<S>_<scenario>/ (eval.py's output),
-OUT/summary.json, OUT/summary.md and OUT/validation.png (validation completion of every seed
-against seconds from launch, one panel a set).
+Writes OUT/seed<S>/ (train.py's workdir), OUT/eval/seed<S>_<scenario>/metrics.json (rates,
+rows, failure counts, versions), OUT/summary.json, OUT/summary.md and OUT/validation.png
+(validation completion of every seed against seconds from launch, one panel a set).
 """
 
 from __future__ import annotations
@@ -60,6 +62,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--eval-seed", type=int, default=1000, help="seed of the evaluations")
     p.add_argument("--quick", action="store_true", help="tiny sizes (any machine)")
     p.add_argument("--report", default="", help="rewrite the summary and plot of this folder")
+    p.add_argument(
+        "--evaluate", default="", help="only evaluate the trained --seeds of this folder"
+    )
     a = p.parse_args(argv)
     a.train_flags = extra
     try:
@@ -70,9 +75,9 @@ def parse(argv=None) -> argparse.Namespace:
         p.error("--seeds: give at least one seed")
     if a.episodes < 1:
         p.error("--episodes must be >= 1")
-    if not (a.out or a.report):
+    if not (a.out or a.report or a.evaluate):
         p.error("--out DIR is required")
-    out = pathlib.Path(a.out or a.report)
+    out = pathlib.Path(a.out or a.report or a.evaluate)
     if a.out and out.exists() and any(out.iterdir()):
         p.error(f"--out {out}: holds files already (pick an empty folder)")
     return a
@@ -96,6 +101,58 @@ def rows(workdir: pathlib.Path) -> list[dict]:
     """metrics.csv of a run, numbers as floats."""
     with open(workdir / "metrics.csv") as f:
         return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def evaluate_seeds(out: pathlib.Path, seeds: list[int], episodes: int, seed: int) -> None:
+    """Every seed's kept policy on `episodes` of each scenario, as eval.py evaluates it (the
+    protocol's rules, the machine's physics), written to OUT/eval/seed<S>_<scenario>/."""
+    import dataclasses
+
+    from mjx_clutter import checkpoint as ckpt
+    from mjx_clutter import evaluate, failures
+
+    for s in seeds:
+        workdir = str(out / f"seed{s}")
+        pol = ckpt.restore_policy(workdir)
+        env_cfg = dataclasses.replace(ckpt.restore_env_config(workdir), physics="auto")
+        vset = evaluate.validation_set(env_cfg, episodes)
+        rates, res = evaluate.validate(vset, ckpt.push_policy(pol), seed=seed, track=True)
+        fails = failures.episode_failures(
+            res.rows, res.tracks, vset.worlds, vset.world_episodes, vset.env.cfg, vset.env.layout
+        )
+        for scen in SCENARIOS:
+            picked = [i for i, r in enumerate(res.rows) if vset.names[r["world"]] == scen]
+            dest = out / "eval" / f"seed{s}_{scen}"
+            dest.mkdir(parents=True, exist_ok=True)
+            m = evaluate.metrics_from_episodes([res.rows[i] for i in picked])
+            m.update(
+                scenario=scen,
+                seed=seed,
+                checkpoint=workdir,
+                step=pol.step,
+                chooser=dataclasses.asdict(pol.chooser),
+                physics=vset.env.cfg.physics,
+                failures=failures.summary([fails[i] for i in picked]),
+                versions=versions(),
+                rows=[res.rows[i] for i in picked],
+            )
+            metrics.write_json(dest / "metrics.json", m)
+        log(f"seed {s}: " + ", ".join(f"{k} {v:.3f}" for k, v in rates.items()))
+
+
+def versions() -> dict:
+    """The card and the versions that produced a result."""
+    import importlib.metadata as md
+
+    import jax
+
+    out = {"device": jax.devices()[0].device_kind}
+    for name in ("jax", "mujoco", "mujoco-mjx", "warp-lang"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = None
+    return out
 
 
 def seed_summary(out: pathlib.Path, seed: int, train_s: float | None) -> dict:
@@ -129,19 +186,20 @@ def seed_summary(out: pathlib.Path, seed: int, train_s: float | None) -> dict:
             "interval": metrics.wilson(k, n),
             "failures": m.get("failures"),
         }
-    cfg = out / "eval" / f"seed{seed}_test1" / "config.json"
-    if cfg.exists():
-        s["versions"] = json.loads(cfg.read_text())["versions"]
+        s["versions"] = m.get("versions")
+        s["physics"] = m.get("physics")
     return s
 
 
 def write_summary(out: pathlib.Path, seeds: list[dict], command: str) -> str:
     """summary.md and summary.json from the seeds' figures; returns the Markdown."""
     fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
-    v = next((s["versions"] for s in seeds if "versions" in s), {})
+    v = next((s["versions"] for s in seeds if s.get("versions")), {})
+    phys = next((s["physics"] for s in seeds if s.get("physics")), "?")
     lines = [
         f"Card: {v.get('device', '?')}; jax {v.get('jax')}, mujoco {v.get('mujoco')}, "
-        f"mujoco-mjx {v.get('mujoco-mjx')}. Command: `{command}`.",
+        f"mujoco-mjx {v.get('mujoco-mjx')}, warp-lang {v.get('warp-lang')}; evaluation physics "
+        f"{phys}. Command: `{command}`.",
         "",
         "| seed | launch to end (s) | to validation target (s) | best at pushes | "
         + " | ".join(f"{k} (95% interval)" for k in SCENARIOS)
@@ -246,6 +304,9 @@ def main(argv=None) -> int:
         print(write_summary(out, seeds, old["command"]))
         plot(out, [s["seed"] for s in seeds])
         return 0
+    if a.evaluate:
+        evaluate_seeds(pathlib.Path(a.evaluate), a.seed_list, a.episodes, a.eval_seed)
+        return 0
     out = pathlib.Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     train_flags = (QUICK_TRAIN if a.quick else GPU_TRAIN) + a.train_flags
@@ -257,10 +318,8 @@ def main(argv=None) -> int:
             [py, "train.py", *train_flags, "--seed", str(seed), "--workdir", str(workdir)]
         )
         log(f"seed {seed}: {times[seed]:.0f} s from launch to exit")
-        for scen in SCENARIOS:
-            dest = out / "eval" / f"seed{seed}_{scen}"
-            run([py, "eval.py", "--checkpoint", str(workdir), "--scenario", scen, "--episodes",
-                 str(a.episodes), "--seed", str(a.eval_seed), "--out", str(dest)])  # fmt: skip
+        run([py, __file__, "--evaluate", str(out), "--seeds", str(seed), "--episodes",
+             str(a.episodes), "--eval-seed", str(a.eval_seed)])  # fmt: skip
         seeds = [seed_summary(out, s, times[s]) for s in times]
         write_summary(out, seeds, command)  # after every seed: a cut call keeps what it did
     print(write_summary(out, seeds, command))

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_clutter import metrics, scene
-from mjx_clutter.config import EnvConfig
+from mjx_clutter.config import MAX_IN_PLAY, EnvConfig
 from mjx_clutter.env import EPISODE_KEYS, ClutterEnv, replace_world, world_info
 
 
@@ -500,10 +500,19 @@ TARGETS = {"test1": 0.95, "test2": 0.95, "random": 0.99}
 
 
 def heldout_packs(n: int, cfg: EnvConfig) -> list[list[dict]]:
-    """`n` random packs of 2 to max(n_blocks, 8) blocks of any mix the scene's slots allow, drawn
-    with `HELDOUT_SEED` (no training bank uses it), placed as `scene.random_packs` places them."""
-    k = min(cfg.scene.n_blocks, 8)
-    return scene.random_packs(n, dataclasses.replace(cfg, min_blocks=2, max_blocks=k), HELDOUT_SEED)
+    """`n` random packs of 2 to 8 blocks (as many as the scene's slots allow, any mix they
+    allow) drawn with `HELDOUT_SEED`, which no training bank uses, anywhere on the table: against
+    an edge, in a corner or free (EnvConfig's "table" placement and its probabilities), so the
+    same packs whatever placement a run trained on."""
+    base = EnvConfig()
+    held = dataclasses.replace(
+        cfg,
+        min_blocks=2,
+        max_blocks=min(cfg.scene.n_blocks, MAX_IN_PLAY),
+        pack_placement="table",
+        **{f: getattr(base, f) for f in ("pack_margin", "pack_edge", "pack_corner", "pack_loose")},
+    )
+    return scene.random_packs(n, held, HELDOUT_SEED)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -546,22 +555,27 @@ def validation_set(cfg: EnvConfig, episodes: int) -> ValidationSet:
     )
 
 
-def validate(vset: ValidationSet, policy: Callable) -> dict[str, float]:
-    """Completion of `policy` on each set of `vset` ({name: rate}), one batch of vset.worlds
-    worlds with the seed `HELDOUT_SEED`: the same episodes and noise at every call."""
+def validate(
+    vset: ValidationSet, policy: Callable, seed: int = HELDOUT_SEED, track: bool = False
+) -> tuple[dict[str, float], Result]:
+    """Completion of `policy` on each set of `vset` ({name: rate}) and the run's `Result`, one
+    batch of vset.worlds worlds: the same episodes and noise at every call of one `seed`
+    (random drops of episode e are those of `run_episodes` on the random scenario with `seed`).
+    """
     res = run_episodes(
         vset.env,
         policy,
         episodes=vset.worlds,
         num_envs=vset.worlds,
-        seed=HELDOUT_SEED,
+        seed=seed,
         world_objects=vset.world_objects,
         world_episodes=vset.world_episodes,
+        track=track,
     )
     cleared: dict[str, list] = {name: [] for name in VALIDATION_SETS}
     for r in res.rows:
         cleared[vset.names[r["world"]]].append(r["cleared"])
-    return {k: float(np.mean(v)) for k, v in cleared.items()}
+    return {k: float(np.mean(v)) for k, v in cleared.items()}, res
 
 
 def reached(rates: dict[str, float]) -> bool:
