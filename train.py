@@ -88,12 +88,6 @@ class Args:
     """Devices for data-parallel training; 0: every visible device."""
     compile_cache: str = "auto"
     """JAX's persistent compilation cache: a folder, 'auto' or 'off'."""
-    validate_every: int = 4000
-    """Validate the policy with its own push chooser every this many stored pushes and at the
-    end, on Test 1, Test 2, random drops and held-out packs (`evaluate.validation_set`); the best
-    by mean completion is kept in WORKDIR/best, which eval.py and export use. 0: never."""
-    validate_episodes: int = 50
-    """Episodes of each validation set (one batch of 4x this many worlds)."""
 
 
 def command_line() -> cli.CommandLine:
@@ -161,10 +155,6 @@ def main(argv=None) -> int:
         return cli.fail("--checkpoint-every must be >= 0 (0: every 60 s)")
     if args.devices < 0:
         return cli.fail("--devices must be >= 0 (0: every visible device)")
-    if args.validate_every < 0:
-        return cli.fail("--validate-every must be >= 0 (0: never)")
-    if args.validate_episodes < 1:
-        return cli.fail("--validate-episodes must be >= 1")
     workdir = pathlib.Path(args.workdir)
     why = check_run_folder(workdir, args)
     if why:
@@ -235,8 +225,8 @@ def main(argv=None) -> int:
     try:
         env = ClutterEnv(env_cfg)
         vset = None
-        if args.validate_every and main_process:
-            vset = evaluate.validation_set(env.cfg, args.validate_episodes)
+        if td3_cfg.validate_every and main_process:
+            vset = evaluate.validation_set(env.cfg, td3_cfg.validate_episodes)
     except ValueError as e:
         return cli.fail(str(e))
     env_cfg = env.cfg  # "auto" physics resolved: what the run saves is the engine that ran
@@ -354,7 +344,7 @@ def main(argv=None) -> int:
         }
         row.update({f"val_{k}": np.nan for k in (*VALIDATION_SETS, "score")})
         if vset is not None and (
-            pushes // args.validate_every > last_val // args.validate_every or pushes >= total
+            pushes // td3_cfg.validate_every > last_val // td3_cfg.validate_every or pushes >= total
         ):
             rates = validate(vset, carry.train_state, td3_cfg, env, cfg.chooser)
             row.update({f"val_{k}": v for k, v in rates.items()})

@@ -134,6 +134,8 @@ EXCLUDE = (
     "td3.seed",
     "td3.gamma",
     "td3.total_pushes",
+    "td3.validate_every",  # train.py's validation: these runs are evaluated after training
+    "td3.validate_episodes",
     "td3.critic_patch_zone",
 )
 """Tree fields the parts set (input, discount, seed, worlds), that --seconds and --pushes

@@ -278,13 +278,11 @@ def plot(out: pathlib.Path, seeds: list[int]) -> None:
             ax.plot(
                 [x["wall_s"] for x in val], [x[f"val_{k}"] for x in val], "o-", label=f"seed {seed}"
             )
-        ax.axhline(TARGETS[k], color="grey", ls="--", lw=1, label=f"target {TARGETS[k]}")
-        ax.set_title(
-            {"packs": "held-out packs", "random": "random clutter"}.get(
-                k, k.replace("test", "Test ")
-            )
-        )
+        ax.axhline(TARGETS[k], color="grey", ls="--", lw=1, label="target")
+        name = {"packs": "held-out packs", "random": "random clutter"}.get(k, f"Test {k[-1]}")
+        ax.set_title(f"{name} (target {TARGETS[k]})")
         ax.set_xlabel("seconds from launch")
+        ax.set_xlim(left=0)
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("validation completion")

@@ -412,10 +412,18 @@ def save_best(
     row: dict,
 ) -> str:
     """Make `train_state`'s actor and online critics the run's best policy (`BEST_DIR`, one
-    step: the one before is dropped), with its validation `row` in the metadata."""
+    step: the one before is dropped once this one is whole), with its validation `row` in the
+    metadata. What a kill left of an earlier save goes first, so it cannot outlive this one."""
+    path = os.path.join(workdir, BEST_DIR)
+    clean_partial(path)
+    good = set(intact_steps(path, warn=None))
+    with _manager(path, create=True) as mngr:
+        for s in mngr.all_steps():
+            if s not in good:
+                shutil.rmtree(_step_dir(path, s), ignore_errors=True)
     critic = {"params": train_state.critic_params, "batch_stats": train_state.critic_batch_stats}
     return save_policy(
-        os.path.join(workdir, BEST_DIR),
+        path,
         step,
         train_state.actor_params,
         cfg,
@@ -432,7 +440,7 @@ def best_row(workdir: str) -> dict | None:
     path = best_dir(workdir)
     if path is None:
         return None
-    return step_meta(path, latest_step(path))["extra"].get("validation")
+    return step_meta(path, intact_steps(path, warn=None)[0])["extra"].get("validation")
 
 
 def export_policy(workdir: str, out: str, step: int | None = None) -> str:
@@ -440,9 +448,7 @@ def export_policy(workdir: str, out: str, step: int | None = None) -> str:
     policy-only checkpoint in `out` (`save_policy`), with the same configs. Returns its step
     directory. Without `step`, a run's best policy by validation where it kept one (`best_dir`).
     Raises FileNotFoundError / ValueError as `restore` does."""
-    if step is None and best_dir(workdir) is not None:
-        workdir = best_dir(workdir)
-    step = _existing_step(workdir, step)
+    workdir, step = _policy_step(workdir, step)
     meta = step_meta(workdir, step)
     actor, critic = _policy_vars(workdir, step, meta)
     return save_policy(
@@ -590,9 +596,18 @@ def make_policy(
 
 def best_dir(workdir: str) -> str | None:
     """The folder of a run's best policy by validation (`BEST_DIR` in `workdir`, saved by
-    train.py), or None when the run kept none."""
+    train.py), or None when the run kept none whole."""
     path = os.path.join(workdir, BEST_DIR)
-    return path if latest_step(path) is not None else None
+    return path if intact_steps(path, warn=None) else None
+
+
+def _policy_step(workdir: str, step: int | None) -> tuple[str, int]:
+    """(folder, step) of a run's policy: its best's newest whole step without `step`, where it
+    kept a best; else `step` (or the newest) of `workdir` itself."""
+    best = best_dir(workdir) if step is None else None
+    if best is not None:
+        return best, intact_steps(best, warn=None)[0]
+    return workdir, _existing_step(workdir, step)
 
 
 def restore_policy(workdir: str, step: int | None = None, push_zone: float | None = None) -> Policy:
@@ -607,9 +622,7 @@ def restore_policy(workdir: str, step: int | None = None, push_zone: float | Non
     Works on full training checkpoints and on policy-only ones (`save_policy`).
     Raises FileNotFoundError / ValueError as `restore` does.
     """
-    if step is None and best_dir(workdir) is not None:
-        workdir = best_dir(workdir)
-    step = _existing_step(workdir, step)
+    workdir, step = _policy_step(workdir, step)
     meta = step_meta(workdir, step)
     cfg, a_dim = meta["cfg"], meta["action_dim"]
     if push_zone is not None and cfg.critic_patch > 0:

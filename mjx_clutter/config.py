@@ -399,6 +399,13 @@ class TD3Config:
     """Training length in stored push transitions (summed over worlds)."""
     seed: int = 0
     """Random seed of everything: networks, noise, arrangements."""
+    validate_every: int = 4000
+    """train.py validates the policy with its own push chooser every this many stored pushes
+    and at the end, on Test 1, Test 2, random drops and held-out packs
+    (`evaluate.validation_set`), and keeps the best by mean completion in WORKDIR/best, which
+    eval.py and export use. 0: never. Saved with the run, so a resume validates as it did."""
+    validate_episodes: int = 50
+    """Episodes of each validation set (one batch of 4x this many worlds)."""
     gamma: float = 0.5
     """Discount; the paper finds 0.5 best (0.9 and above worse)."""
     actor_lr: float = 3e-4
@@ -462,6 +469,8 @@ class TD3Config:
     def __post_init__(self) -> None:
         _require(self.num_envs >= 1, "num_envs", "must be >= 1")
         _require(self.total_pushes >= 1, "total_pushes", "must be >= 1")
+        _require(self.validate_every >= 0, "validate_every", "must be >= 0 (0: never)")
+        _require(self.validate_episodes >= 1, "validate_episodes", "must be >= 1")
         _require(0 <= self.gamma < 1, "gamma", "must be in [0, 1)")
         _require(self.batch_size >= 1, "batch_size", "must be >= 1")
         _require(0 < self.tau <= 1, "tau", "must be in (0, 1]")

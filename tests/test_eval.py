@@ -73,7 +73,8 @@ def test_report_table():
         "action_efficiency": float("nan"),
     }
     text = evaluate.format_report("t", [("ours", m)], {"random": {"completion": 0.94}})
-    assert "| ours | 2 | 0.500 | 0.625 | 0.188 | n/a |" in text
+    # Wilson's 95% interval of 1 in 2 by hand: (0.5 + 0.9604 -+ 1.96 sqrt(0.125 + 0.2401)) / 2.9208
+    assert "| ours | 2 | 0.500 | 0.095-0.905 | 0.625 | 0.188 | n/a |" in text
     assert "| random (paper) |" in text
 
 

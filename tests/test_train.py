@@ -34,6 +34,7 @@ TINY = [
     "--trunk-channels", "8,16", "--hidden", "32", "--augment", "d4", "--max-decisions", "6",
     "--validate-every", "8", "--validate-episodes", "1",
 ]  # fmt: skip
+RUN_CONFIGS = ("config.json", "env_config.json", "chooser.json")
 TIMING = {"pushes_per_s", "decisions_per_s", "seconds", "wall_s"}
 
 
@@ -102,7 +103,7 @@ def test_scalars_are_on_disk_when_flush_returns(tmp_path):
         (["--total-pushes", "-5"], "--total-pushes"),
         (["--input", "lidar"], "--input"),
         (["--pack-fraction", "-0.1"], "--pack-fraction"),
-        (["--env.scene.n-blocks", "9"], "--env.scene.n-blocks"),
+        (["--env.scene.n-blocks", "17"], "--env.scene.n-blocks"),
         (["--td3.tau", "0"], "--td3.tau"),
         (["--decision-steps", "0"], "--decision-steps"),
         (["--push-zone", "0"], "--push-zone"),
@@ -312,6 +313,27 @@ def test_validation_keeps_the_best_policy(runs):
     if pol.step != ckpt.latest_step(str(ref)):
         differs = jax.tree.map(lambda a, b: bool(np.any(a != b)), pol.params, ts.actor_params)
         assert any(jax.tree.leaves(differs))
+
+
+def test_a_cut_best_save_is_skipped_and_cleared(runs, tmp_path):
+    """A best/ step that a kill left without its manifest is passed over by restore_policy and
+    removed by the next save_best, which keeps one whole step."""
+    ref = runs[0]
+    work = tmp_path / "run"
+    shutil.copytree(ref / "best", work / "best")
+    kept = ckpt.latest_step(str(work / "best"))
+    cut = work / "best" / str(kept + 50)
+    shutil.copytree(work / "best" / str(kept), cut)
+    (cut / "sha256.json").unlink()
+    assert ckpt.restore_policy(str(work)).step == kept
+    ts, cfg, _, _ = ckpt.restore(str(ref))
+    row = {"val_score": 1.0}
+    env_cfg, chooser = ckpt.restore_env_config(str(ref)), ckpt.restore_chooser(str(ref))
+    ckpt.save_best(
+        str(work), kept + 60, ts, cfg, env_cfg, obs_shape=(84, 84, 1), chooser=chooser, row=row
+    )
+    assert sorted(os.listdir(work / "best")) == sorted([str(kept + 60), *RUN_CONFIGS])
+    assert ckpt.best_row(str(work)) == row and ckpt.restore_policy(str(work)).step == kept + 60
 
 
 def test_compile_is_announced_and_timed_apart(runs):
