@@ -591,3 +591,45 @@ def test_failures_name_the_lost_blocks_and_the_push(edge_run):
     img = failures.picture(fails, env.cfg)
     assert img.ndim == 3 and img.shape[1] == 360
     assert np.any(np.all(img == (60, 60, 230), -1))  # the lost blocks' crosses and arrows drawn
+
+
+def _far_corner(obj: dict, cfg) -> tuple[float, float]:
+    """max |x| and max |y| (m) over a block's four corners, by hand from its size and yaw."""
+    ext = cfg.scene.long_size if obj["size"] == "long" else cfg.scene.cube_size
+    hx, hy, c, s = ext[0] / 2, ext[1] / 2, math.cos(obj["yaw"]), math.sin(obj["yaw"])
+    pts = [
+        (obj["x"] + c * a - s * b, obj["y"] + s * a + c * b) for a in (hx, -hx) for b in (hy, -hy)
+    ]
+    return max(abs(p[0]) for p in pts), max(abs(p[1]) for p in pts)
+
+
+def test_heldout_packs_reach_edges_and_corners():
+    """The held-out packs: fixed, 2-8 blocks, inside the margin, a share with a corner on the
+    margin on one side (edge) or on two (corner), none of them a training bank's pack."""
+    cfg = EnvConfig()
+    packs = evaluate.heldout_packs(200, cfg)
+    assert packs == evaluate.heldout_packs(200, cfg)
+    assert {len(p) for p in packs} <= set(range(2, 9)) and max(len(p) for p in packs) == 8
+    edge = cfg.scene.table_size / 2 - cfg.pack_margin
+    touching = []
+    for p in packs:
+        far = [_far_corner(o, cfg) for o in p]
+        fx, fy = max(f[0] for f in far), max(f[1] for f in far)
+        assert fx <= edge + 1e-6 and fy <= edge + 1e-6
+        touching.append((fx > edge - 1e-4) + (fy > edge - 1e-4))
+    assert 0.1 < np.mean([t >= 1 for t in touching]) < 0.9 and any(t == 2 for t in touching)
+    bank = scene.random_packs(200, dataclasses.replace(cfg, pack_placement="table"), seed=0)
+    assert not [p for p in packs if p in bank]
+
+
+def test_validation_set_lays_out_four_sets():
+    """Worlds of each set in VALIDATION_SETS order, numbered 0..N-1 within it, Test 1 and Test 2
+    their fixed layouts, random ones None, the packs the held-out ones; protocol rules."""
+    cfg = dataclasses.replace(EnvConfig(), pack_fraction=0.5, scenario="test1")
+    vs = evaluate.validation_set(cfg, 3)
+    assert vs.worlds == 12 and vs.names == [n for n in evaluate.VALIDATION_SETS for _ in range(3)]
+    assert vs.world_episodes == [0, 1, 2] * 4
+    assert vs.world_objects[:3] == [scene.fixed_arrangement("test1", cfg.scene)] * 3
+    assert vs.world_objects[6:9] == [None] * 3
+    assert vs.world_objects[9:] == evaluate.heldout_packs(3, vs.env.cfg)
+    assert vs.env.cfg.pack_fraction == 0.0 and vs.env.cfg.scenario == "random"
