@@ -226,7 +226,7 @@ def main(argv=None) -> int:
         env = ClutterEnv(env_cfg)
         vset = None
         if td3_cfg.validate_every and main_process:
-            vset = evaluate.validation_set(env.cfg, td3_cfg.validate_episodes)
+            vset = evaluate.validation_set(env.cfg, td3_cfg.validation_episodes)
     except ValueError as e:
         return cli.fail(str(e))
     env_cfg = env.cfg  # "auto" physics resolved: what the run saves is the engine that ran
@@ -346,7 +346,15 @@ def main(argv=None) -> int:
         if vset is not None and (
             pushes // td3_cfg.validate_every > last_val // td3_cfg.validate_every or pushes >= total
         ):
+            t_val = time.perf_counter()
+            bar.write(f"validating at {pushes} pushes ({vset.worlds} episodes) ...", sys.stderr)
             rates = validate(vset, carry.train_state, td3_cfg, env, cfg.chooser)
+            bar.write(
+                "validation: "
+                + ", ".join(f"{k} {v:.2f}" for k, v in rates.items())
+                + f" ({time.perf_counter() - t_val:.0f} s)",
+                sys.stderr,
+            )
             row.update({f"val_{k}": v for k, v in rates.items()})
             row["val_score"] = float(np.mean(list(rates.values())))
             last_val = pushes

@@ -404,8 +404,9 @@ class TD3Config:
     and at the end, on Test 1, Test 2, random drops and held-out packs
     (`evaluate.validation_set`), and keeps the best by mean completion in WORKDIR/best, which
     eval.py and export use. 0: never. Saved with the run, so a resume validates as it did."""
-    validate_episodes: int = 50
-    """Episodes of each validation set (one batch of 4x this many worlds)."""
+    validate_episodes: int = 0
+    """Episodes of each validation set (one batch of 4x this many worlds); 0: min(50,
+    num_envs), so a CPU run of a few worlds validates on as many a set."""
     gamma: float = 0.5
     """Discount; the paper finds 0.5 best (0.9 and above worse)."""
     actor_lr: float = 3e-4
@@ -466,11 +467,16 @@ class TD3Config:
     peaks of the two-peak probe (tests/probe_envs.py, measured with its narrower cone and the
     retired action features); at 10 the actor reached the higher one."""
 
+    @property
+    def validation_episodes(self) -> int:
+        """Episodes of each validation set: `validate_episodes`, or min(50, num_envs) for 0."""
+        return self.validate_episodes or min(50, self.num_envs)
+
     def __post_init__(self) -> None:
         _require(self.num_envs >= 1, "num_envs", "must be >= 1")
         _require(self.total_pushes >= 1, "total_pushes", "must be >= 1")
         _require(self.validate_every >= 0, "validate_every", "must be >= 0 (0: never)")
-        _require(self.validate_episodes >= 1, "validate_episodes", "must be >= 1")
+        _require(self.validate_episodes >= 0, "validate_episodes", "must be >= 0")
         _require(0 <= self.gamma < 1, "gamma", "must be in [0, 1)")
         _require(self.batch_size >= 1, "batch_size", "must be >= 1")
         _require(0 < self.tau <= 1, "tau", "must be in (0, 1]")

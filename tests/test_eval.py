@@ -633,3 +633,8 @@ def test_validation_set_lays_out_four_sets():
     assert vs.world_objects[6:9] == [None] * 3
     assert vs.world_objects[9:] == evaluate.heldout_packs(3, vs.env.cfg)
     assert vs.env.cfg.pack_fraction == 0.0 and vs.env.cfg.scenario == "random"
+    # train.py's episodes a set: as given, else as many as the run's worlds, at most 50
+    from mjx_clutter.config import TD3Config
+
+    assert [TD3Config(num_envs=n).validation_episodes for n in (4, 1024)] == [4, 50]
+    assert TD3Config(num_envs=4, validate_episodes=7).validation_episodes == 7
