@@ -423,7 +423,8 @@ def validate(vset, train_state, td3_cfg, env, chooser) -> dict[str, float]:
     from mjx_clutter import checkpoint as ckpt
     from mjx_clutter import evaluate
 
-    ts = jax.device_get(train_state)  # one device's copy, whatever the training's layout
+    # One device's copy, whatever the training's layout, placed once for every step's policy.
+    ts = jax.device_put(jax.device_get(train_state), jax.devices()[0])
     pol = ckpt.make_policy(
         ts.actor_params,
         td3_cfg,
