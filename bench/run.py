@@ -978,7 +978,7 @@ def stage_cleanrl(b: Bench) -> None:
     jitted env step, the transition comes to the host into a numpy replay buffer, and every owed
     update samples a minibatch in numpy and sends it to the jitted TD3 update. Update-to-data
     ratio and credit as in `td3.make_train`."""
-    from mjx_clutter import choosers, losses, replay
+    from mjx_clutter import choosers, replay
     from mjx_clutter.env import world_info
 
     a = b.args
@@ -991,18 +991,10 @@ def stage_cleanrl(b: Bench) -> None:
         zeros = jnp.zeros((n, 4))
         step = b.env_step_fn(n, s0, zeros)
         obs_shape = tuple(s0.obs.shape[1:])
-        ts = jax.jit(functools.partial(losses.create_train_state, cfg, obs_shape=obs_shape))(key)
+        ts, example, update = update_program(b, cfg, obs_shape, key)
         act_fn = functools.partial(choosers.make_act(cfg), noise_std=cfg.expl_noise, noise_a3=True)
         act = b.compile("act", n, act_fn, ts.actor_params, s0.obs, key)
         bs = cfg.batch_size
-        example = replay.Transition(
-            obs=jnp.zeros((bs, *obs_shape)),
-            action=jnp.zeros((bs, 4)),
-            reward=jnp.zeros(bs),
-            next_obs=jnp.zeros((bs, *obs_shape)),
-            done=jnp.zeros(bs, bool),
-        )
-        update = b.compile("td3_update", bs, losses.make_update(cfg), ts, example)
         buf = HostReplay(cfg.buffer_size, obs_shape, 4)
         state = step(s0, zeros)  # every world's reset step
         obs = np.asarray(state.obs)
@@ -1051,17 +1043,11 @@ def stage_cleanrl(b: Bench) -> None:
         b.flush()
 
 
-def learner_parts(b: Bench, cfg, n: int, obs) -> dict:
-    """The learner's parts of a training decision timed alone: one TD3 update on a minibatch
-    (`losses.make_update`; "median_s" the mean of a critic-only step and a critic + actor step,
-    which alternate at policy_delay 2) and acting on the n worlds' images obs f32[n, H, W, C]
-    (`choosers.make_explore`)."""
-    from mjx_clutter import choosers, losses, replay
+def update_program(b: Bench, cfg, obs_shape: tuple, key: jax.Array):
+    """(a fresh train state, a zero minibatch of cfg.batch_size, the compiled TD3 update): one
+    compile, shared by the cleanrl stage and `learner_parts`."""
+    from mjx_clutter import losses, replay
 
-    a = b.args
-    key = jax.random.PRNGKey(7)
-    obs_shape = tuple(obs.shape[1:])
-    # Built as the cleanrl stage builds its update, so that the two share one compile.
     ts = jax.jit(functools.partial(losses.create_train_state, cfg, obs_shape=obs_shape))(key)
     bs = cfg.batch_size
     example = replay.Transition(
@@ -1071,7 +1057,19 @@ def learner_parts(b: Bench, cfg, n: int, obs) -> dict:
         next_obs=jnp.zeros((bs, *obs_shape)),
         done=jnp.zeros(bs, bool),
     )
-    update = b.compile("td3_update", bs, losses.make_update(cfg), ts, example)
+    return ts, example, b.compile("td3_update", bs, losses.make_update(cfg), ts, example)
+
+
+def learner_parts(b: Bench, cfg, n: int, obs) -> dict:
+    """The learner's parts of a training decision timed alone: one TD3 update on a minibatch
+    (`losses.make_update`; "median_s" the mean of a critic-only step and a critic + actor step,
+    which alternate at policy_delay 2) and acting on the n worlds' images obs f32[n, H, W, C]
+    (`choosers.make_explore`)."""
+    from mjx_clutter import choosers
+
+    a = b.args
+    key = jax.random.PRNGKey(7)
+    ts, example, update = update_program(b, cfg, tuple(obs.shape[1:]), key)
     ts1, _ = update(ts, example)
     t0 = timed(update, ts, example, reps=a.reps)
     t1 = timed(update, ts1, example, reps=a.reps)
