@@ -252,7 +252,7 @@ def main(argv=None) -> int:
             best = ckpt.best_dir(args.checkpoint) is not None
             report += f"Policy: {args.checkpoint}, step {pol.step}"
             report += " (the run's best by validation).\n" if best else ".\n"
-    ran_on = versions()
+    ran_on = metrics.versions()
     report += f"Physics: {env_cfg.physics} ({ran_on['device']}).\n"
     fails = None
     if grasp_trials is None:
@@ -295,21 +295,6 @@ def main(argv=None) -> int:
     print(report)
     print(f"wrote {out / 'metrics.json'}")
     return 0
-
-
-def versions() -> dict:
-    """Versions of what produced a result, and the device it ran on."""
-    import importlib.metadata as md
-
-    import jax
-
-    out = {"device": jax.devices()[0].device_kind, "platform": jax.devices()[0].platform}
-    for name in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "flax", "mjx_clutter"):
-        try:
-            out[name] = md.version(name)
-        except md.PackageNotFoundError:
-            out[name] = None
-    return out
 
 
 if __name__ == "__main__":

@@ -37,8 +37,7 @@ import time
 # Pure Python (no jax yet), so imported here.
 from mjx_clutter import COMPILE_CACHE_HELP, cli, metrics, use_compile_cache
 from mjx_clutter.config import PRESETS, Config
-
-VALIDATION_SETS = ("test1", "test2", "random", "packs")  # evaluate.VALIDATION_SETS, jax-free
+from mjx_clutter.metrics import VALIDATION_SETS
 
 CSV_FIELDS = [
     "interval",
@@ -221,7 +220,6 @@ def main(argv=None) -> int:
     from mjx_clutter import evaluate, td3
     from mjx_clutter.env import BatchedEnv, ClutterEnv
 
-    assert evaluate.VALIDATION_SETS == VALIDATION_SETS
     try:
         env = ClutterEnv(env_cfg)
         vset = None
@@ -308,9 +306,8 @@ def main(argv=None) -> int:
     validated = [r for r in rows if np.isfinite(r["val_score"])]
     last_val = validated[-1]["pushes"] if validated else 0
     # The best kept so far: the rows' (a kill may have left a best/ newer than the checkpoint).
-    best = max([r["val_score"] for r in validated] + [-1.0])
-    if main_process and ckpt.best_row(str(workdir)) is not None:
-        best = max(best, ckpt.best_row(str(workdir))["val_score"])
+    kept = ckpt.best_row(str(workdir)) if main_process else None
+    best = max([r["val_score"] for r in validated] + [kept["val_score"] if kept else -1.0])
     t_start = time.perf_counter()
     decisions_per_interval = td3_cfg.num_envs * td3_cfg.steps_per_interval
     while pushes < total:
@@ -438,17 +435,12 @@ def validate(vset, train_state, td3_cfg, env, chooser) -> dict[str, float]:
 def validation_summary(rows: list[dict], workdir: pathlib.Path) -> str:
     """Two lines: the best validation (kept in WORKDIR/best) and when the targets were first
     reached together, in seconds from launch."""
-    from mjx_clutter import evaluate
-
-    val = [r for r in rows if r["val_score"] == r["val_score"]]  # NaN: no validation
-    if not val:
+    b = metrics.best_validation(rows)
+    if b is None:
         return "no validation ran"
-    b = max(val, key=lambda r: r["val_score"])
     rates = " / ".join(f"{k} {b[f'val_{k}']:.2f}" for k in VALIDATION_SETS)
-    hit = next(
-        (r for r in val if evaluate.reached({k: r[f"val_{k}"] for k in VALIDATION_SETS})), None
-    )
-    goal = ", ".join(f"{k} >= {v}" for k, v in evaluate.TARGETS.items())
+    hit = metrics.first_reached(rows)
+    goal = ", ".join(f"{k} >= {v}" for k, v in metrics.TARGETS.items())
     when = (
         f"first reached after {hit['pushes']} pushes, {hit['wall_s']:.0f} s from launch"
         if hit

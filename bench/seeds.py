@@ -43,8 +43,8 @@ QUICK_TRAIN = [
     "--buffer-size", "64", "--trunk-channels", "8,16", "--hidden", "32", "--max-decisions", "6",
     "--validate-every", "8", "--validate-episodes", "1", "--select", "0",
 ]  # fmt: skip
-SCENARIOS = ("test1", "test2", "random", "packs")
-TARGETS = {"test1": 0.95, "test2": 0.95, "random": 0.99, "packs": 0.95}
+SCENARIOS = metrics.VALIDATION_SETS
+TARGETS = {**metrics.TARGETS, "packs": 0.95}
 """Completion each evaluation must reach over its episodes (the robust-policy targets)."""
 TIME_TARGET_S = 300.0
 """Seconds from launch within which a seed's run must end."""
@@ -133,37 +133,17 @@ def evaluate_seeds(out: pathlib.Path, seeds: list[int], episodes: int, seed: int
                 chooser=dataclasses.asdict(pol.chooser),
                 physics=vset.env.cfg.physics,
                 failures=failures.summary([fails[i] for i in picked]),
-                versions=versions(),
+                versions=metrics.versions(),
                 rows=[res.rows[i] for i in picked],
             )
             metrics.write_json(dest / "metrics.json", m)
         log(f"seed {s}: " + ", ".join(f"{k} {v:.3f}" for k, v in rates.items()))
 
 
-def versions() -> dict:
-    """The card and the versions that produced a result."""
-    import importlib.metadata as md
-
-    import jax
-
-    out = {"device": jax.devices()[0].device_kind}
-    for name in ("jax", "mujoco", "mujoco-mjx", "warp-lang"):
-        try:
-            out[name] = md.version(name)
-        except md.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
 def seed_summary(out: pathlib.Path, seed: int, train_s: float | None) -> dict:
     """One seed's figures: training time, validation's best and time to target, evaluations."""
     r = rows(out / f"seed{seed}")
-    val = [x for x in r if not math.isnan(x["val_score"])]
-    hit = next(
-        (x for x in val if all(x[f"val_{k}"] >= TARGETS[k] for k in ("test1", "test2", "random"))),
-        None,
-    )
-    best = max(val, key=lambda x: x["val_score"]) if val else None
+    hit, best = metrics.first_reached(r), metrics.best_validation(r)
     s = {
         "seed": seed,
         "train_s": train_s,

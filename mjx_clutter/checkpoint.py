@@ -437,10 +437,9 @@ def save_best(
 
 def best_row(workdir: str) -> dict | None:
     """The validation row of a run's best policy (`save_best`), or None without one."""
-    path = best_dir(workdir)
-    if path is None:
-        return None
-    return step_meta(path, intact_steps(path, warn=None)[0])["extra"].get("validation")
+    path = os.path.join(workdir, BEST_DIR)
+    good = intact_steps(path, warn=None)
+    return step_meta(path, good[0])["extra"].get("validation") if good else None
 
 
 def export_policy(workdir: str, out: str, step: int | None = None) -> str:
@@ -604,9 +603,11 @@ def best_dir(workdir: str) -> str | None:
 def _policy_step(workdir: str, step: int | None) -> tuple[str, int]:
     """(folder, step) of a run's policy: its best's newest whole step without `step`, where it
     kept a best; else `step` (or the newest) of `workdir` itself."""
-    best = best_dir(workdir) if step is None else None
-    if best is not None:
-        return best, intact_steps(best, warn=None)[0]
+    if step is None:
+        best = os.path.join(workdir, BEST_DIR)
+        good = intact_steps(best, warn=None)
+        if good:
+            return best, good[0]
     return workdir, _existing_step(workdir, step)
 
 

@@ -485,18 +485,9 @@ def timing(policy_act: Callable | None, env: ClutterEnv, batch: int = 1024, repe
     return out
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
-
-
 HELDOUT_SEED = 900_001
 """Seed of the held-out packs (`heldout_packs`) and of validation's episodes: training draws its
 pack bank with seed 0 and its drops from the run's seed, evaluations in the docs use 1000."""
-VALIDATION_SETS = ("test1", "test2", "random", "packs")
-"""Validation's sets, in order: the hand-placed layouts, the protocol's random drops and the
-held-out packs."""
-TARGETS = {"test1": 0.95, "test2": 0.95, "random": 0.99}
-"""Completion a policy must reach on each set together: the time-to-target definition."""
 
 
 def heldout_packs(n: int, cfg: EnvConfig) -> list[list[dict]]:
@@ -517,7 +508,8 @@ def heldout_packs(n: int, cfg: EnvConfig) -> list[list[dict]]:
 
 @dataclasses.dataclass(frozen=True)
 class ValidationSet:
-    """A fixed set of episodes, one world each: `episodes` of every set in `VALIDATION_SETS`.
+    """A fixed set of episodes, one world each: `episodes` of every set in
+    `metrics.VALIDATION_SETS`.
 
     Attributes:
       env: the protocol's env (`protocol_config`, random scenario: layouts travel per world).
@@ -546,12 +538,12 @@ def validation_set(cfg: EnvConfig, episodes: int) -> ValidationSet:
         "random": [None] * episodes,
         "packs": heldout_packs(episodes, env_cfg),
     }
-    objs = [o for name in VALIDATION_SETS for o in layouts[name]]
+    objs = [o for name in metrics.VALIDATION_SETS for o in layouts[name]]
     return ValidationSet(
         env=ClutterEnv(env_cfg),
         world_objects=objs,
-        world_episodes=list(range(episodes)) * len(VALIDATION_SETS),
-        names=[name for name in VALIDATION_SETS for _ in range(episodes)],
+        world_episodes=list(range(episodes)) * len(metrics.VALIDATION_SETS),
+        names=[name for name in metrics.VALIDATION_SETS for _ in range(episodes)],
     )
 
 
@@ -572,12 +564,11 @@ def validate(
         world_episodes=vset.world_episodes,
         track=track,
     )
-    cleared: dict[str, list] = {name: [] for name in VALIDATION_SETS}
+    cleared: dict[str, list] = {name: [] for name in metrics.VALIDATION_SETS}
     for r in res.rows:
         cleared[vset.names[r["world"]]].append(r["cleared"])
     return {k: float(np.mean(v)) for k, v in cleared.items()}, res
 
 
-def reached(rates: dict[str, float]) -> bool:
-    """Whether validation `rates` meet every one of `TARGETS`."""
-    return all(rates[k] >= v for k, v in TARGETS.items())
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -54,6 +54,40 @@ def interval_completion(ended: float, cleared: float) -> float:
     return cleared / ended if ended else math.nan
 
 
+VALIDATION_SETS = ("test1", "test2", "random", "packs")
+"""Validation's sets, in order: the hand-placed layouts, the protocol's random drops and the
+held-out packs (`evaluate.validation_set`); train.py logs each as a `val_<set>` column."""
+TARGETS = {"test1": 0.95, "test2": 0.95, "random": 0.99}
+"""Completion a policy must reach on each of these sets together: the time-to-target definition."""
+
+
+def first_reached(rows: list[dict]) -> dict | None:
+    """The first of train.py's rows whose validation meets every one of `TARGETS`, or None."""
+    return next((r for r in rows if all(r[f"val_{k}"] >= v for k, v in TARGETS.items())), None)
+
+
+def best_validation(rows: list[dict]) -> dict | None:
+    """The first of train.py's rows with the highest `val_score` (NaN rows: no validation), or
+    None when none validated: the row of the policy train.py keeps."""
+    val = [r for r in rows if not math.isnan(r["val_score"])]
+    return max(val, key=lambda r: r["val_score"]) if val else None
+
+
+def versions() -> dict:
+    """The device and the versions of what produced a result."""
+    import importlib.metadata as md
+
+    import jax
+
+    out = {"device": jax.devices()[0].device_kind, "platform": jax.devices()[0].platform}
+    for name in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "warp-lang", "flax", "mjx_clutter"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
 def wilson(successes: float, n: float, z: float = 1.959964) -> tuple[float, float]:
     """The Wilson score interval (95% for the default z) of a binomial rate successes / n, as
     (low, high); (NaN, NaN) for n = 0."""

@@ -17,7 +17,7 @@ import pytest
 
 import eval as eval_cli
 from mjx_clutter import checkpoint as ckpt
-from mjx_clutter import evaluate, scene
+from mjx_clutter import evaluate, metrics, scene
 from mjx_clutter.config import EnvConfig
 from mjx_clutter.env import EPISODE_KEYS, ClutterEnv
 
@@ -627,7 +627,7 @@ def test_validation_set_lays_out_four_sets():
     their fixed layouts, random ones None, the packs the held-out ones; protocol rules."""
     cfg = dataclasses.replace(EnvConfig(), pack_fraction=0.5, scenario="test1")
     vs = evaluate.validation_set(cfg, 3)
-    assert vs.worlds == 12 and vs.names == [n for n in evaluate.VALIDATION_SETS for _ in range(3)]
+    assert vs.worlds == 12 and vs.names == [n for n in metrics.VALIDATION_SETS for _ in range(3)]
     assert vs.world_episodes == [0, 1, 2] * 4
     assert vs.world_objects[:3] == [scene.fixed_arrangement("test1", cfg.scene)] * 3
     assert vs.world_objects[6:9] == [None] * 3
