@@ -22,11 +22,10 @@ The replay buffer is optional because of its size: `replay.bytes_per_transition`
 buffer). Save it to resume training exactly; leave it out for evaluation checkpoints.
 `step` is any increasing integer (e.g. the stored pushes or the interval count).
 
-`restore_policy(workdir)` needs nothing but the directory (and takes a run's best policy where
-it kept one): the networks are rebuilt from the
-saved config and observation shape. A step whose files do not match its manifest is refused
-with one line naming the file; `intact_steps` lists the steps that pass, newest first, so a
-resume skips a corrupt newest step for the one before it.
+`restore_policy(workdir)` needs nothing but the directory (and takes a run's best policy where it
+kept one): the networks are rebuilt from the saved config and observation shape. A step whose files
+do not match its manifest is refused with one line naming the file; `intact_steps` lists the steps
+that pass, newest first, so a resume skips a corrupt newest step for the one before it.
 """
 
 from __future__ import annotations
