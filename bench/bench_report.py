@@ -174,6 +174,14 @@ def _backends(st: dict) -> list[str]:
     return [b for b in BACKENDS if b in st.get("backends", ["jax"])]
 
 
+WARP_TARGETS = {
+    "physics": ">= 1.5M steps/s, >= 6x jax and >= 3.5x C",
+    "env": ">= 5x",
+    "train": ">= 4x jax (pushes/s)",
+}
+"""The MuJoCo Warp backend's targets (the jax rows keep the targets they were set against)."""
+
+
 def _tag(name: str) -> str:
     return "" if name == "jax" else f" [{name}]"
 
@@ -241,7 +249,8 @@ def rows(res: dict) -> list[dict]:
             ours = n * p["steps"] / _med(bk)
             cell = f"{_num(ours)} steps/s ({_t(_med(bk))})"
             name = f"physics, one push ({p['steps']} steps){_tag(bk['_name'])}"
-            target = ">= 1M steps/s and >= 3x"
+            warp = bk["_name"] == "warp"
+            target = WARP_TARGETS["physics"] if warp else ">= 1M steps/s and >= 3x"
             if c is None:
                 add(name, n, cell, "n/a", None, target, None, run_of(p, v))
                 continue
@@ -250,8 +259,14 @@ def rows(res: dict) -> list[dict]:
                 f"MuJoCo C, {c['threads']} threads: {_num(c['steps_per_s'])} steps/s "
                 f"(1 thread: {_num(c['one_thread_steps_per_s'])})"
             )
-            add(name, n, cell, base, ratio, target, ours >= 1e6 and ratio >= 3, run_of(p, v),
-                p["run"])  # fmt: skip
+            met = ours >= 1e6 and ratio >= 3
+            if warp:
+                j = backend(v, "jax", "physics")
+                jax_rate = n * p["steps"] / _med(j) if j else None
+                met = ours >= 1.5e6 and ratio >= 3.5 and bool(jax_rate and ours >= 6 * jax_rate)
+                if jax_rate:
+                    base += f"; jax: {_num(jax_rate)} steps/s ({ours / jax_rate:.1f}x)"
+            add(name, n, cell, base, ratio, target, met, run_of(p, v), p["run"])
 
     def rows_detect():
         d = S["detect"]
@@ -295,10 +310,13 @@ def rows(res: dict) -> list[dict]:
                     f"CPU pipeline, {cpu['procs']} processes, {cpu['worlds']} worlds: "
                     f"{_num(cpu['decisions_per_s'])} decisions/s"
                 )
-                met = ratio >= 10
+            warp = bk["_name"] == "warp"
+            if cpu:
+                met = ratio >= (5 if warp else 10)
             add(f"env decision (physics + render + detect){_tag(bk['_name'])}", n,
-                f"{_num(ours)} decisions/s ({_t(_med(bk))})", base, ratio, ">= 10x", met,
-                run_of(e, v), e["run"] if cpu else None)  # fmt: skip
+                f"{_num(ours)} decisions/s ({_t(_med(bk))})", base, ratio,
+                WARP_TARGETS["env"] if warp else ">= 10x", met, run_of(e, v),
+                e["run"] if cpu else None)  # fmt: skip
 
     def rows_train():
         t = S["train"]
@@ -313,7 +331,10 @@ def rows(res: dict) -> list[dict]:
             j = backend(v, "jax", "train")
             base = f"jax: {_num(j['pushes_per_s'])} pushes/s" if j else ""
             ratio = bk["pushes_per_s"] / j["pushes_per_s"] if j and j["pushes_per_s"] else None
-            add(f"training{_tag(bk['_name'])}", n, ours, base, ratio, "", None, run_of(t, v))
+            warp = bk["_name"] == "warp"
+            add(f"training{_tag(bk['_name'])}", n, ours, base, ratio,
+                WARP_TARGETS["train"] if warp else "", (ratio >= 4) if warp and ratio else None,
+                run_of(t, v))  # fmt: skip
         # jax's rows as before there were backends: against CleanRL, cost per push and decision.
         W = [(n, v) for n, v in _by_worlds(t["worlds"]) if backend(v, "jax", "train")]
         for n, v in W:
@@ -390,9 +411,9 @@ def split(res: dict) -> list[dict]:
     env step (schedules, outcomes, bookkeeping: the env step minus the three); and learning from
     the train stage at the same batch and backend (a training interval per decision minus the
     env step), split where the train stage timed the learner alone into updates (the interval's
-    updates per decision times one update), acting, and the rest (replay insert, sampling, the
-    loop). "bound": the largest part. Rows: dicts of seconds per decision, with "worlds" and
-    "backend"."""
+    updates per decision times one update, timed as a `lax.scan` of updates in one program),
+    acting, and the rest (replay insert, sampling, the loop). "bound": the largest part. Rows:
+    dicts of seconds per decision, with "worlds" and "backend"."""
     S = res["stages"]
     out = []
     tr = S.get("train", {})
@@ -415,7 +436,9 @@ def split(res: dict) -> list[dict]:
             spi = tr["steps_per_interval"]
             row["learning"] = t["interval_s"] / spi - env
             lp = tv.get("learner")
-            if lp and "updates_per_interval" in t:
+            # Only updates timed inside one program: one jitted call an update also times its
+            # dispatch (5.2 ms an update on an H100 against at most 1.1 ms inside the loop).
+            if lp and "updates_per_interval" in t and "scan" in lp["update"]:
                 row["update"] = t["updates_per_interval"] / spi * _med(lp["update"])
                 row["act"] = _med(lp["explore"])
                 row["learning_other"] = row["learning"] - row["update"] - row["act"]
@@ -592,10 +615,12 @@ def render(res: dict, plot_name: str | None = None) -> str:
     # The card and versions say what produced a figure; the dates stay in bench.json.
     warp = sorted({runs[r]["warp"] for r in used_runs(res) if runs[r].get("warp")})
     warp = f", warp-lang {' / '.join(warp)}" if warp and _any_warp(res) else ""
+    def each(key):  # every version the used calls ran, oldest first
+        return " / ".join(dict.fromkeys(runs[r][key] for r in sorted(used_runs(res))))
+
     L.append(
-        f"## {' / '.join(devices)}, jax {first['jax']}, mujoco "
-        f"{first['mujoco']} / mujoco-mjx {first['mujoco_mjx']}{warp}, {first['cpu_threads']} CPU "
-        "threads"
+        f"## {' / '.join(devices)}, jax {each('jax')}, mujoco {each('mujoco')}, mujoco-mjx "
+        f"{each('mujoco_mjx')}{warp}, {first['cpu_threads']} CPU threads"
     )
     L.append("")
     if res.get("quick"):
@@ -613,7 +638,8 @@ def render(res: dict, plot_name: str | None = None) -> str:
     used = used_runs(res)
     if len(used) > 1:
         calls = "; ".join(
-            f"{', '.join(st)} on {runs[r]['device']} with jax {runs[r]['jax']} ({r})"
+            f"{', '.join(st)} on {runs[r]['device']} with jax {runs[r]['jax']}, mujoco "
+            f"{runs[r]['mujoco']} ({r})"
             for r, st in used.items()
         )
         L += ["", f"Figures came from separate calls: {calls}."]
@@ -645,9 +671,9 @@ def render(res: dict, plot_name: str | None = None) -> str:
             "step minus the three, i.e. schedules, outcomes and bookkeeping, negative where the "
             "fused step beats its parts); learning: a training interval per decision minus the "
             "env step, n/a where the two were timed on different cards, split into TD3 updates "
-            "(the interval's updates per decision times one update timed alone), acting (timed "
-            "alone) and replay and loop (the rest: insert, sampling, the update loop). Shares "
-            "are of env decision + learning; bound: the largest part."
+            "(the interval's updates per decision times one update timed alone, in a scan of "
+            "updates), acting (timed alone) and replay and loop (the rest: insert, sampling, "
+            "the update loop). Shares are of env decision + learning; bound: the largest part."
         )
         if len(_runs_of(res, ("env", "train"))) > 1:
             L.append("Learning comes from another call than the env step (see above).")

@@ -29,7 +29,8 @@ JAX solver) and "warp" (MuJoCo Warp replaying one captured CUDA graph per decisi
            decision around the jitted env step, actor and TD3 update; host numpy replay).
   train    `td3.make_train` intervals at each --train-worlds under each backend, with the
            learner's parts timed alone for the profile of an interval: one TD3 update
-           (`losses.make_update`, the mean of a critic-only and a critic + actor step) and
+           (`losses.make_update`, from a `lax.scan` of 16 in one program, so without the
+           dispatch a call an update adds) and
            acting on the worlds' images (`choosers.make_explore`); the env step comes from the
            env stage, the rest (replay insert, sampling, the loop) is the remainder.
   levers   (only when named) one push decision of the physics stage under variants of the
@@ -978,7 +979,7 @@ def stage_cleanrl(b: Bench) -> None:
     jitted env step, the transition comes to the host into a numpy replay buffer, and every owed
     update samples a minibatch in numpy and sends it to the jitted TD3 update. Update-to-data
     ratio and credit as in `td3.make_train`."""
-    from mjx_clutter import choosers, replay
+    from mjx_clutter import choosers, losses, replay
     from mjx_clutter.env import world_info
 
     a = b.args
@@ -991,7 +992,8 @@ def stage_cleanrl(b: Bench) -> None:
         zeros = jnp.zeros((n, 4))
         step = b.env_step_fn(n, s0, zeros)
         obs_shape = tuple(s0.obs.shape[1:])
-        ts, example, update = update_program(b, cfg, obs_shape, key)
+        ts, example = update_inputs(cfg, obs_shape, key)
+        update = b.compile("td3_update", cfg.batch_size, losses.make_update(cfg), ts, example)
         act_fn = functools.partial(choosers.make_act(cfg), noise_std=cfg.expl_noise, noise_a3=True)
         act = b.compile("act", n, act_fn, ts.actor_params, s0.obs, key)
         bs = cfg.batch_size
@@ -1043,9 +1045,9 @@ def stage_cleanrl(b: Bench) -> None:
         b.flush()
 
 
-def update_program(b: Bench, cfg, obs_shape: tuple, key: jax.Array):
-    """(a fresh train state, a zero minibatch of cfg.batch_size, the compiled TD3 update): one
-    compile, shared by the cleanrl stage and `learner_parts`."""
+def update_inputs(cfg, obs_shape: tuple, key: jax.Array):
+    """(a fresh train state, a zero minibatch of cfg.batch_size): what a timed TD3 update takes,
+    shared by the cleanrl stage and `learner_parts`."""
     from mjx_clutter import losses, replay
 
     ts = jax.jit(functools.partial(losses.create_train_state, cfg, obs_shape=obs_shape))(key)
@@ -1057,28 +1059,34 @@ def update_program(b: Bench, cfg, obs_shape: tuple, key: jax.Array):
         next_obs=jnp.zeros((bs, *obs_shape)),
         done=jnp.zeros(bs, bool),
     )
-    return ts, example, b.compile("td3_update", bs, losses.make_update(cfg), ts, example)
+    return ts, example
+
+
+SCAN_UPDATES = 16
+"""TD3 updates in the program `learner_parts` times: as in the interval's update loop, no
+dispatch between them (even, so critic-only and critic + actor steps alternate evenly)."""
 
 
 def learner_parts(b: Bench, cfg, n: int, obs) -> dict:
     """The learner's parts of a training decision timed alone: one TD3 update on a minibatch
-    (`losses.make_update`; "median_s" the mean of a critic-only step and a critic + actor step,
-    which alternate at policy_delay 2) and acting on the n worlds' images obs f32[n, H, W, C]
-    (`choosers.make_explore`)."""
-    from mjx_clutter import choosers
+    (`losses.make_update`; "median_s" a `lax.scan` of SCAN_UPDATES updates over their count,
+    since one jitted call an update also times its dispatch) and acting on the n worlds' images
+    obs f32[n, H, W, C] (`choosers.make_explore`)."""
+    from mjx_clutter import choosers, losses
 
     a = b.args
     key = jax.random.PRNGKey(7)
-    ts, example, update = update_program(b, cfg, tuple(obs.shape[1:]), key)
-    ts1, _ = update(ts, example)
-    t0 = timed(update, ts, example, reps=a.reps)
-    t1 = timed(update, ts1, example, reps=a.reps)
+    ts, example = update_inputs(cfg, tuple(obs.shape[1:]), key)
+    update = losses.make_update(cfg)
+
+    def updates(ts, batch):
+        return jax.lax.scan(lambda t, _: (update(t, batch)[0], None), ts, None, SCAN_UPDATES)[0]
+
+    many = b.compile("td3_updates", cfg.batch_size, updates, ts, example)
+    t = timed(many, ts, example, reps=a.reps)
     explore = b.compile("explore", n, choosers.make_explore(cfg), ts, obs, key)
     return {
-        "update": {
-            "median_s": (t0["median_s"] + t1["median_s"]) / 2,
-            "steps_s": [t0["median_s"], t1["median_s"]],
-        },
+        "update": {"median_s": t["median_s"] / SCAN_UPDATES, "scan": SCAN_UPDATES},
         "explore": timed(explore, ts, obs, key, reps=a.reps),
     }
 

@@ -434,7 +434,7 @@ def _with_warp(res: dict) -> dict:
         v.pop("run", None)
         v["updates_per_interval"] = 4 * int(n) / 8 * 0.3
         v["warp"] = {**v, "interval_s": v["interval_s"] / 2, "pushes_per_s": v["pushes_per_s"] * 2}
-        v["learner"] = {"update": t(1e-3), "explore": t(2e-3)}
+        v["learner"] = {"update": {**t(1e-3), "scan": 16}, "explore": t(2e-3)}
     return res
 
 
@@ -470,6 +470,23 @@ def test_report_backends_ratios_and_profile():
     assert "| backend | worlds | env decision | physics |" in text
     lines = bench_report.profile_text(res, "train")
     assert lines[0].startswith("Training") and any("bound" in ln for ln in lines)
+    # The warp rows are judged by MuJoCo Warp's targets: ratios to jax measured in the same call.
+    met = {(r["stage"], r["batch"]): r["met"] for r in bench_report.rows(res)}
+    env = "env decision (physics + render + detect)"
+    assert met[(env, 4096)] is True and met[(env + " [warp]", 4096)] is True  # 12.8x, 25.6x
+    assert met[("training [warp]", 4096)] is False  # 2.0x jax
+    phys = [r for r in bench_report.rows(res) if r["stage"].endswith("[warp]")][0]
+    assert phys["met"] and phys["target"] == ">= 1.5M steps/s, >= 6x jax and >= 3.5x C"
+    v = res["stages"]["physics"]["worlds"]["4096"]["warp"]
+    v["median_s"] *= 1.01  # 5.94x jax: missed
+    phys = [r for r in bench_report.rows(res) if r["stage"].endswith("[warp]")][0]
+    assert phys["met"] is False
+    # An update timed one call at a time (older results) also timed its dispatch: no split.
+    res["stages"]["train"]["worlds"]["4096"]["learner"]["update"].pop("scan")
+    w = {(r["backend"], r["worlds"]): r for r in bench_report.split(res)}[("warp", 4096)]
+    assert "update" not in w and w["bound"] == max(
+        ("physics", "render", "detect", "other", "learning"), key=lambda k: w[k]
+    )
     assert "training, per decision (MuJoCo Warp)" in bench_report.series(res)
 
 
