@@ -46,6 +46,9 @@ QUICK_TRAIN = [
 SCENARIOS = metrics.VALIDATION_SETS
 TARGETS = {**metrics.TARGETS, "packs": 0.95}
 """Completion each evaluation must reach over its episodes (the robust-policy targets)."""
+PROTOCOL_EPISODES = {"test1": 20, "test2": 20, "random": 50, "packs": 20}
+"""The paper's episode counts (20 a test layout, 50 random; packs as a test): the first of an
+evaluation's episodes, whose arrangements are those of `eval.py --episodes N` at its seed."""
 TIME_TARGET_S = 300.0
 """Seconds from launch within which a seed's run must end."""
 
@@ -166,6 +169,9 @@ def seed_summary(out: pathlib.Path, seed: int, train_s: float | None) -> dict:
             "interval": metrics.wilson(k, n),
             "failures": m.get("failures"),
         }
+        first = [r for r in m.get("rows", []) if r["episode"] < PROTOCOL_EPISODES[scen]]
+        if first:
+            s["eval"][scen]["protocol"] = [round(sum(r["cleared"] for r in first)), len(first)]
         s["versions"] = m.get("versions")
         s["physics"] = m.get("physics")
     return s
@@ -173,7 +179,7 @@ def seed_summary(out: pathlib.Path, seed: int, train_s: float | None) -> dict:
 
 def write_summary(out: pathlib.Path, seeds: list[dict], command: str) -> str:
     """summary.md and summary.json from the seeds' figures; returns the Markdown."""
-    fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    fmt = lambda v: "-" if v is None else f"{v:.0f}"  # noqa: E731
     v = next((s["versions"] for s in seeds if s.get("versions")), {})
     phys = next((s["physics"] for s in seeds if s.get("physics")), "?")
     lines = [
@@ -201,6 +207,26 @@ def write_summary(out: pathlib.Path, seeds: list[dict], command: str) -> str:
             + " | ".join(cells)
             + " |"
         )
+    if any("protocol" in e for s in seeds for e in s["eval"].values()):
+        lines += [
+            "",
+            "The protocol's episode counts, the first episodes of the same evaluations (the "
+            "arrangements of `eval.py --episodes N` at the same seed; other noise):",
+            "",
+            "| seed | " + " | ".join(f"{k}, {PROTOCOL_EPISODES[k]} ep." for k in SCENARIOS) + " |",
+            "| --- | " + " | ".join("---" for _ in SCENARIOS) + " |",
+        ]
+        for s in seeds:
+            cells = []
+            for k in SCENARIOS:
+                e = s["eval"].get(k, {})
+                if "protocol" not in e:
+                    cells.append("-")
+                    continue
+                c, n = e["protocol"]
+                lo, hi = metrics.wilson(c, n)
+                cells.append(f"{c / n:.2f} ({lo:.2f}-{hi:.2f})")
+            lines.append(f"| {s['seed']} | " + " | ".join(cells) + " |")
     spread = []
     for k in SCENARIOS:
         xs = [s["eval"][k]["completion"] for s in seeds if k in s["eval"]]
@@ -225,19 +251,27 @@ def write_summary(out: pathlib.Path, seeds: list[dict], command: str) -> str:
         f"Seeds meeting every target ({goal}, <= {TIME_TARGET_S:.0f} s): "
         f"{len(met)} of {len(seeds)}."
     )
-    missed = {}
+    missed, detail = {}, {}
     for s in seeds:
         for k, e in s["eval"].items():
-            if e["completion"] < TARGETS[k] and e.get("failures"):
-                for mode, count in e["failures"]["outcomes"].items():
+            f = e.get("failures")
+            if e["completion"] < TARGETS[k] and f:
+                for mode, count in f["outcomes"].items():
                     if mode != "cleared":
                         missed.setdefault(k, {}).setdefault(mode, 0)
                         missed[k][mode] += count
+                d = detail.setdefault(k, {"touching": 0, "grasp": 0})
+                d["touching"] += f.get("limit_with_touching_blocks", 0)
+                d["grasp"] += f.get("lost_by_side", {}).get("by a grasp", 0)
     if missed:
         lines += ["", "Failure modes of the missed evaluations (episodes, summed over seeds):"]
         for k, modes in missed.items():
             text = ", ".join(f"{m} {c}" for m, c in sorted(modes.items(), key=lambda x: -x[1]))
-            lines.append(f"- {k}: {text}")
+            d = detail[k]
+            lines.append(
+                f"- {k}: {text} ({d['touching']} of the push limits with blocks still touching; "
+                f"{d['grasp']} blocks lost by a grasp)"
+            )
     md = "\n".join(lines) + "\n"
     metrics.write_text(out / "summary.md", md)
     metrics.write_json(out / "summary.json", {"command": command, "seeds": seeds})
@@ -252,18 +286,19 @@ def plot(out: pathlib.Path, seeds: list[int]) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(SCENARIOS), figsize=(4 * len(SCENARIOS), 3.4), sharey=True)
+    val = {s: [x for x in rows(out / f"seed{s}") if not math.isnan(x["val_score"])] for s in seeds}
+    # The axis starts just below the lowest rate, so that gaps to the targets can be read.
+    low = min([x[f"val_{k}"] for v in val.values() for x in v for k in SCENARIOS] + [0.9])
     for ax, k in zip(axes, SCENARIOS, strict=True):
         for seed in seeds:
-            val = [x for x in rows(out / f"seed{seed}") if not math.isnan(x["val_score"])]
-            ax.plot(
-                [x["wall_s"] for x in val], [x[f"val_{k}"] for x in val], "o-", label=f"seed {seed}"
-            )
+            ax.plot([x["wall_s"] for x in val[seed]], [x[f"val_{k}"] for x in val[seed]], "o-",
+                    label=f"seed {seed}")  # fmt: skip
         ax.axhline(TARGETS[k], color="grey", ls="--", lw=1, label="target")
         name = {"packs": "held-out packs", "random": "random clutter"}.get(k, f"Test {k[-1]}")
         ax.set_title(f"{name} (target {TARGETS[k]})")
         ax.set_xlabel("seconds from launch")
         ax.set_xlim(left=0)
-        ax.set_ylim(-0.02, 1.02)
+        ax.set_ylim(max(0.0, math.floor(10 * low - 0.5) / 10), 1.01)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("validation completion")
     axes[-1].legend(loc="lower right", fontsize=8)

@@ -57,6 +57,8 @@ def _run(out: pathlib.Path, seed: int, val: list[tuple], evals: dict[str, tuple[
         d.mkdir(parents=True)
         outcomes = {"cleared": k, "lost": n - k}
         m = {"completion": k / n, "episodes": n, "failures": {"outcomes": outcomes}}
+        if scen == "test1":  # episodes in batch order; the failures among the first
+            m["rows"] = [{"episode": e, "cleared": float(e >= n - k)} for e in range(n)[::-1]]
         (d / "metrics.json").write_text(json.dumps(m))
 
 
@@ -84,5 +86,9 @@ def test_seed_summary_reads_runs_and_counts_targets(tmp_path):
     assert a["eval"]["test1"]["interval"] == metrics.wilson(198, 200)
     md = s.write_summary(tmp_path, [a, b], "python train.py")
     assert "1 of 2" in md and "test1 0.870 (0.750-0.990)" in md
-    assert "- test1: lost 50" in md
+    assert "- test1: lost 50 (0 of the push limits" in md
+    # The protocol's 20 of Test 1: seed 0 missed episodes 0 and 1, seed 1 the first 50.
+    assert a["eval"]["test1"]["protocol"] == [18, 20] and b["eval"]["test1"]["protocol"] == [0, 20]
+    lo, hi = metrics.wilson(18, 20)
+    assert f"| 0 | 0.90 ({lo:.2f}-{hi:.2f}) | - | - | - |" in md
     assert json.loads((tmp_path / "summary.json").read_text())["seeds"][1]["seed"] == 1
