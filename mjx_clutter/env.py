@@ -37,6 +37,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from brax.envs.base import Env, State
 from flax import struct
 from mujoco import mjx
@@ -284,20 +285,28 @@ class ClutterEnv(Env):
         this world; by default it is the env's scenario (random drops, or its fixed layout).
         `grasp_only` (default cfg.grasp_only) is carried the same way.
         """
+        only = self.cfg.grasp_only if grasp_only is None else grasp_only
+        return self.init_state_from(rng, *self.arrangement_layout(objects), only)
+
+    def arrangement_layout(self, objects: list[dict] | None = None) -> tuple:
+        """What `init_state` carries of an arrangement, as host arrays: (block qpos
+        f32[n_blocks, 7], in play bool[n_blocks], fixed bool[]); `objects` None: the env's
+        scenario (its fixed layout, or random drops: parked qpos, none in play, not fixed)."""
         fixed = self._fixed
         if objects is not None:
             objs = scene.validate_arrangement(objects, self.cfg.scene)
             q = scene.arrangement_qpos(objs, self.layout, self.cfg.scene)
             fixed = (q, q[:, 2] < self.cfg.scene.park_height / 2)
         if fixed is None:
-            layout = (
-                jnp.asarray(self.layout.park_qpos),
-                jnp.zeros(self.layout.n_blocks, bool),
-                jnp.zeros((), bool),
-            )
-        else:
-            layout = (jnp.asarray(fixed[0]), jnp.asarray(fixed[1]), jnp.ones((), bool))
-        only = jnp.asarray(self.cfg.grasp_only if grasp_only is None else grasp_only)
+            n = self.layout.n_blocks
+            return np.asarray(self.layout.park_qpos), np.zeros(n, bool), np.zeros((), bool)
+        return np.asarray(fixed[0]), np.asarray(fixed[1]), np.ones((), bool)
+
+    def init_state_from(self, rng, layout_q, layout_active, fixed, grasp_only) -> State:
+        """`init_state` from `arrangement_layout`'s arrays and grasp_only bool[] (jittable, so
+        worlds of different arrangements are built in one vmapped program)."""
+        layout = (jnp.asarray(layout_q), jnp.asarray(layout_active), jnp.asarray(fixed))
+        only = jnp.asarray(grasp_only)
         return State(
             pipeline_state=self._data0,
             obs=jnp.zeros(self.observation_size),

@@ -23,7 +23,6 @@ own key, independent of the actions).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from collections.abc import Callable
@@ -250,22 +249,21 @@ def init_worlds(env: ClutterEnv, keys: jax.Array, world_objects: list, grasp_onl
     Args:
       keys: [N] PRNG keys; world_objects: N arrangements (lists of objects) or None each.
     Returns:
-      a State with leading axis N, world i built from keys[i] and world_objects[i] (worlds of
-      equal arrangement are built together: one trace per distinct arrangement).
+      a State with leading axis N, world i built from keys[i] and world_objects[i], in one
+      compiled program whatever the arrangements (they enter as arrays).
     """
-    groups: dict[str, list[int]] = {}
-    for i, objs in enumerate(world_objects):
-        groups.setdefault(json.dumps(objs, sort_keys=True), []).append(i)
-    parts, order = [], []
-    for key, idx in groups.items():
-        objs = json.loads(key)
-        parts.append(
-            jax.vmap(lambda k, o=objs: env.init_state(k, o, grasp_only))(keys[np.asarray(idx)])
-        )
-        order += idx
-    state = jax.tree.map(lambda *x: jnp.concatenate(x), *parts)
-    inv = np.argsort(np.asarray(order))
-    return jax.tree.map(lambda x: x[inv], state)
+    layouts = [env.arrangement_layout(o) for o in world_objects]
+    q, active, fixed = (np.stack(x) for x in zip(*layouts, strict=True))
+    return _init_fn(env)(keys, q, active, fixed, np.asarray(grasp_only))
+
+
+def _init_fn(env: ClutterEnv):
+    """`jax.jit(jax.vmap(env.init_state_from))` over the worlds (grasp_only shared), one per
+    env class and config, as `_step_fn`."""
+    key = ("init", type(env), env.cfg)
+    if key not in _STEPS:
+        _STEPS[key] = jax.jit(jax.vmap(env.init_state_from, in_axes=(0, 0, 0, 0, None)))
+    return _STEPS[key]
 
 
 def _number_episodes(state, world_episodes) -> object:

@@ -264,6 +264,23 @@ def test_settled_worlds_are_at_rest_and_say_which_need_a_push(baseline_runs):
     np.testing.assert_allclose(pos[active][:, 2], 0.02, atol=0.002)
 
 
+def test_init_worlds_is_init_state_per_world_in_one_program():
+    """evaluate.init_worlds of mixed arrangements (two packs, a fixed layout, random drops) is
+    env.init_state world by world, to the bit, from one trace whatever the arrangements."""
+    env = ClutterEnv(EVAL_CFG)
+    objs = [OBJECTS, EDGE_PAIR, None, scene.fixed_arrangement("test1", env.cfg.scene)]
+    keys = jax.random.split(jax.random.PRNGKey(3), len(objs))
+    fn = evaluate._init_fn(env)
+    before = fn._cache_size()
+    st = evaluate.init_worlds(env, keys, objs)
+    evaluate.init_worlds(env, keys[::-1], objs[::-1])
+    assert fn._cache_size() - before <= 1
+    for i, o in enumerate(objs):
+        want = env.init_state(keys[i], o, False)
+        for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(st), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[i])
+
+
 def test_cleared_without_push_is_the_grasp_only_completion(baseline_runs):
     """On the same episodes, random pushes and no pushes go alike until the first push: an
     episode is cleared by grasp-only exactly when the pushing run cleared it without a push."""
