@@ -615,6 +615,7 @@ def render(res: dict, plot_name: str | None = None) -> str:
     # The card and versions say what produced a figure; the dates stay in bench.json.
     warp = sorted({runs[r]["warp"] for r in used_runs(res) if runs[r].get("warp")})
     warp = f", warp-lang {' / '.join(warp)}" if warp and _any_warp(res) else ""
+
     def each(key):  # every version the used calls ran, oldest first
         return " / ".join(dict.fromkeys(runs[r][key] for r in sorted(used_runs(res))))
 
