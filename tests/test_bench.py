@@ -540,9 +540,8 @@ def test_quick_jax_env_train_keys(tmp_path, bench_script):
     assert bench_report.split(res)[0]["bound"]
 
 
-@pytest.mark.skipif(
-    not importlib.util.find_spec("warp"), reason="warp is not installed (CI has none)"
-)
+@pytest.mark.slow  # 66 s on two cores; CI's warp parity tests are tests/test_warp.py
+@pytest.mark.skipif(not importlib.util.find_spec("warp"), reason="warp is not installed")
 def test_quick_warp_physics_keys(tmp_path, bench_script):
     """`--quick --physics jax,warp` physics stage on warp's CPU device (MuJoCo Warp's kernels
     compile in about 90 s the first time): warp's figures beside jax's, and their ratios."""

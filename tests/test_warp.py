@@ -3,8 +3,8 @@
 MuJoCo Warp runs on warp's CPU device too (its kernels compile with warp's bundled LLVM: about
 95 s the first time on two cores, then from warp's kernel cache), and warp's JAX FFI serves JAX's
 CPU backend, so the whole JAX entry is tested here: copies in, the steps (run directly: CUDA
-graphs exist on CUDA devices only), copies out. The tests skip where warp is not installed
-(`pip install warp-lang==1.20.0`, the version mujoco-mjx 4.2's "warp" extra pins).
+graphs exist on CUDA devices only), copies out. The `test` extra installs warp-lang 1.20.0 (the
+version mujoco-mjx 4.2's "warp" extra pins), so CI runs them; they skip where warp is absent.
 
 The scene: a cube, a cube turned 0.3 rad and a long block resting apart on the table, the other
 slots parked; world 0 pushes the first cube 3 cm along +x with the closed fingers 3 mm above the
