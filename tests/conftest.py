@@ -24,6 +24,21 @@ jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
+# Subprocesses (train.py / eval.py runs) see no warp-lang: mujoco.mjx would import MuJoCo Warp
+# in each (6.5 s on two cores) for the jax physics they run. Tests of warp run in this process,
+# or pass `with_warp(env)` to their child.
+NO_WARP = str(pathlib.Path(__file__).resolve().parent / "no_warp")
+os.environ["PYTHONPATH"] = os.pathsep.join(
+    [NO_WARP, *[p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]]
+)
+
+
+def with_warp(env: dict) -> dict:
+    """`env` (a copy of os.environ) with warp-lang visible again on PYTHONPATH."""
+    paths = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p and p != NO_WARP]
+    return {**env, "PYTHONPATH": os.pathsep.join(paths)}
+
+
 import importlib.util  # noqa: E402
 import sys  # noqa: E402
 

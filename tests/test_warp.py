@@ -13,6 +13,7 @@ cube at friction 0.8), at 0.15 m/s, then lifts and waits; world 1 has that cube 
 its gripper sweeps empty space.
 """
 
+import os
 import subprocess
 import sys
 
@@ -21,6 +22,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import with_warp
 from mujoco import mjx
 
 from mjx_clutter import primitives as prim
@@ -56,7 +58,10 @@ def test_import_adds_no_warp():
         "import sys; import mujoco.mjx; a = 'warp' in sys.modules; "
         "import mjx_clutter.warp_physics; print(a, 'warp' in sys.modules)"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    env = with_warp(dict(os.environ))
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
+    )
     before, after = out.stdout.split()[-2:]
     assert before == after
 
