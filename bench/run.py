@@ -58,7 +58,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import functools
-import importlib.metadata
 import os
 import pathlib
 import platform
@@ -603,6 +602,11 @@ def _train_cfg(n: int, quick: bool):
 # Stages. Each fills b.partial (saved with b.flush() as it goes).
 
 
+def _median_p90(x) -> dict:
+    """{"median", "p90"} of the values x (an array over worlds), as floats."""
+    return {"median": float(np.median(x)), "p90": float(np.quantile(x, 0.9))}
+
+
 def _try_backend(backend: str, fn, row: dict):
     """fn()'s value under `backend`: jax's failures end the stage as before; another backend's
     are recorded as row[backend] = {"error": ...} (value None) so that jax's figures of the
@@ -680,16 +684,7 @@ def stage_physics(b: Bench) -> None:
         end_q = np.asarray(f(*big)[0].qpos[:nc])
         diff = np.linalg.norm(c_pos - end_q[:, pos], axis=-1).max(-1)
         moved = np.linalg.norm((end_q - d.qpos)[:, pos], axis=-1).max(-1)
-        agree = {
-            "block_diff_m": {
-                "median": float(np.median(diff)),
-                "p90": float(np.quantile(diff, 0.9)),
-            },
-            "block_moved_m": {
-                "median": float(np.median(moved)),
-                "p90": float(np.quantile(moved, 0.9)),
-            },
-        }
+        agree = {"block_diff_m": _median_p90(diff), "block_moved_m": _median_p90(moved)}
         c["by_backend"][backend] = agree
         if backend == "jax":
             c.update(agree)
@@ -1211,10 +1206,7 @@ def stage_levers(b: Bench) -> None:
             ref = pos
         else:
             diff = np.linalg.norm(pos - ref, axis=-1).max(-1) * 1e3
-            row["block_diff_mm"] = {
-                "median": float(np.median(diff)),
-                "p90": float(np.quantile(diff, 0.9)),
-            }
+            row["block_diff_mm"] = _median_p90(diff)
         if vb is not b:
             for key, info in vb.compiles.items():
                 fn, _, batch = key.rpartition("@")
@@ -1310,14 +1302,9 @@ def write_report(res: dict, args, plot: bool = True) -> None:
 def _meta(args, argv) -> dict:
     import mujoco
 
-    try:
-        mjx_version = importlib.metadata.version("mujoco-mjx")
-    except importlib.metadata.PackageNotFoundError:
-        mjx_version = "n/a"
-    try:
-        warp_version = importlib.metadata.version("warp-lang")
-    except importlib.metadata.PackageNotFoundError:
-        warp_version = None
+    from mjx_clutter import metrics
+
+    v = metrics.versions()
     dev = jax.devices()[0]
     return {
         "date": datetime.date.today().isoformat(),
@@ -1325,8 +1312,8 @@ def _meta(args, argv) -> dict:
         "platform": dev.platform,
         "jax": jax.__version__,
         "mujoco": mujoco.__version__,
-        "mujoco_mjx": mjx_version,
-        "warp": warp_version,
+        "mujoco_mjx": v["mujoco-mjx"] or "n/a",
+        "warp": v["warp-lang"],
         "physics": list(args.physics_list),
         "python": platform.python_version(),
         "cpu_threads": os.cpu_count(),
