@@ -28,7 +28,7 @@ import sys
 
 import mjx_clutter  # before jax starts: sets XLA's CPU scheduler flag
 from mjx_clutter import cli, metrics  # pure Python, no jax
-from mjx_clutter.config import MAX_IN_PLAY, ChooserConfig, Config
+from mjx_clutter.config import ChooserConfig, Config
 from mjx_clutter.metrics import PAPER, PAPER_TABLE1
 
 POLICIES = ("checkpoint", "random-push", "grasp-only")
@@ -160,7 +160,7 @@ def main(argv=None) -> int:
             world_objects = evaluate.heldout_packs(args.episodes, env_cfg)
             scenario = "random"
         elif args.grasp_trials:
-            k = 1 if args.scenario == "single" else min(env_cfg.scene.n_blocks, MAX_IN_PLAY)
+            k = 1 if args.scenario == "single" else env_cfg.scene.max_in_play
             env_cfg = dataclasses.replace(env_cfg, min_blocks=k, max_blocks=k)
             scenario = "random"
         # The engine is this machine's choice, not the checkpoint's (unless --physics says).

@@ -105,6 +105,11 @@ class SceneConfig:
     """Height (m) above the table where removed or unused blocks are held, out of every contact
     and above the camera's ray origin."""
 
+    @property
+    def max_in_play(self) -> int:
+        """Most blocks on this scene's table at once: its slots, at most MAX_IN_PLAY."""
+        return min(self.n_blocks, MAX_IN_PLAY)
+
     def __post_init__(self) -> None:
         _require(self.table_size > 0, "table_size", "must be positive")
         _require(1 <= self.n_blocks <= MAX_BLOCKS, "n_blocks", f"must be in [1, {MAX_BLOCKS}]")
@@ -328,7 +333,7 @@ class EnvConfig:
     where both are present, else jax. Runs save the engine that ran."""
 
     def __post_init__(self) -> None:
-        most = min(self.scene.n_blocks, MAX_IN_PLAY)
+        most = self.scene.max_in_play
         _require(
             1 <= self.min_blocks <= self.max_blocks <= most,
             "min_blocks/max_blocks",

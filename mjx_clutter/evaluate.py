@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_clutter import metrics, scene
-from mjx_clutter.config import MAX_IN_PLAY, EnvConfig
+from mjx_clutter.config import EnvConfig
 from mjx_clutter.env import EPISODE_KEYS, ClutterEnv, replace_world, world_info
 
 
@@ -497,7 +497,7 @@ def heldout_packs(n: int, cfg: EnvConfig) -> list[list[dict]]:
     held = dataclasses.replace(
         cfg,
         min_blocks=2,
-        max_blocks=min(cfg.scene.n_blocks, MAX_IN_PLAY),
+        max_blocks=cfg.scene.max_in_play,
         pack_placement="table",
         **{f: getattr(base, f) for f in ("pack_margin", "pack_edge", "pack_corner", "pack_loose")},
     )
