@@ -146,7 +146,8 @@ def _by_worlds(d: dict) -> list[tuple[int, dict]]:
 
 
 BACKENDS = ("jax", "warp")
-"""Physics backends (bench/run.py's PHYSICS), in the order their columns appear."""
+"""Physics backends (bench/run.py's PHYSICS, `--physics`), in the order they run and their
+columns appear."""
 _OWN_KEY = {"physics": "median_s", "env": "median_s", "train": "interval_s"}
 """The key that says a per-batch entry holds jax's own figures."""
 
@@ -303,6 +304,7 @@ def rows(res: dict) -> list[dict]:
         cpu = e.get("cpu")
         for n, v, bk in _each(e, "env"):
             ours = n / _med(bk)
+            warp = bk["_name"] == "warp"
             base, ratio, met = "n/a", None, None
             if cpu:
                 ratio = ours / cpu["decisions_per_s"]
@@ -310,8 +312,6 @@ def rows(res: dict) -> list[dict]:
                     f"CPU pipeline, {cpu['procs']} processes, {cpu['worlds']} worlds: "
                     f"{_num(cpu['decisions_per_s'])} decisions/s"
                 )
-            warp = bk["_name"] == "warp"
-            if cpu:
                 met = ratio >= (5 if warp else 10)
             add(f"env decision (physics + render + detect){_tag(bk['_name'])}", n,
                 f"{_num(ours)} decisions/s ({_t(_med(bk))})", base, ratio,

@@ -86,7 +86,7 @@ DEFAULT_STAGES = STAGES[:7]
 """What a call without --stages runs: levers and runs compile a program per variant or way of
 running and answer questions about settings, not about a target of the report."""
 
-PHYSICS = ("jax", "warp")
+PHYSICS = bench_report.BACKENDS
 """Physics backends of the physics, env and train stages (`EnvConfig.physics`), in the order
 they run. jax's figures sit where they always did in the JSON; another backend's under its name
 in the same per-batch entry (bench_report.backend)."""
