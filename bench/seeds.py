@@ -307,6 +307,14 @@ def plot(out: pathlib.Path, seeds: list[int]) -> None:
     fig.savefig(out / "validation.png", dpi=110)
 
 
+def merge_flags(base: list[str], extra: list[str]) -> list[str]:
+    """train.py's flags: `base` ("--flag value" pairs) less the pairs whose flag `extra` gives
+    again, then `extra`, so that the summary's command reads as a user would type it."""
+    given = {t.split("=")[0] for t in extra if t.startswith("--")}
+    pairs = zip(base[::2], base[1::2], strict=True)
+    return [t for flag, value in pairs if flag not in given for t in (flag, value)] + extra
+
+
 def main(argv=None) -> int:
     a = parse(argv)
     py = sys.executable
@@ -322,7 +330,7 @@ def main(argv=None) -> int:
         return 0
     out = pathlib.Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    train_flags = (QUICK_TRAIN if a.quick else GPU_TRAIN) + a.train_flags
+    train_flags = merge_flags(QUICK_TRAIN if a.quick else GPU_TRAIN, a.train_flags)
     command = "python train.py " + " ".join(train_flags) + " --seed S --workdir OUT/seedS"
     times = {}
     for seed in a.seed_list:

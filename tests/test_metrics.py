@@ -92,3 +92,12 @@ def test_seed_summary_reads_runs_and_counts_targets(tmp_path):
     lo, hi = metrics.wilson(18, 20)
     assert f"| 0 | 0.90 ({lo:.2f}-{hi:.2f}) | - | - | - |" in md
     assert json.loads((tmp_path / "summary.json").read_text())["seeds"][1]["seed"] == 1
+
+
+def test_seed_flags_after_dash_dash_replace_the_defaults():
+    """A flag given after `--` replaces the default pair of the same flag, in either spelling."""
+    s = _seeds()
+    base = ["--num-envs", "1024", "--total-pushes", "22000", "--buffer-size", "200000"]
+    got = s.merge_flags(base, ["--total-pushes", "44000", "--buffer-size=1000", "--no-tb"])
+    assert got == ["--num-envs", "1024", "--total-pushes", "44000", "--buffer-size=1000", "--no-tb"]
+    assert s.merge_flags(base, []) == base
