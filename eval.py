@@ -253,7 +253,7 @@ def main(argv=None) -> int:
             report += f"Policy: {args.checkpoint}, step {pol.step}"
             report += " (the run's best by validation).\n" if best else ".\n"
     ran_on = metrics.versions()
-    report += f"Physics: {env_cfg.physics} ({ran_on['device']}).\n"
+    report += f"Physics: {env_cfg.physics}, on {metrics.versions_line(ran_on)}.\n"
     fails = None
     if grasp_trials is None:
         from mjx_clutter import failures

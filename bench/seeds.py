@@ -183,9 +183,7 @@ def write_summary(out: pathlib.Path, seeds: list[dict], command: str) -> str:
     v = next((s["versions"] for s in seeds if s.get("versions")), {})
     phys = next((s["physics"] for s in seeds if s.get("physics")), "?")
     lines = [
-        f"Card: {v.get('device', '?')}; jax {v.get('jax')}, mujoco {v.get('mujoco')}, "
-        f"mujoco-mjx {v.get('mujoco-mjx')}, warp-lang {v.get('warp-lang')}; evaluation physics "
-        f"{phys}. Command: `{command}`.",
+        f"Card: {metrics.versions_line(v)}; evaluation physics {phys}. Command: `{command}`.",
         "",
         "| seed | launch to end (s) | to validation target (s) | best at pushes | "
         + " | ".join(f"{k} (95% interval)" for k in SCENARIOS)

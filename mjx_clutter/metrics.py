@@ -88,6 +88,12 @@ def versions() -> dict:
     return out
 
 
+def versions_line(v: dict) -> str:
+    """One line naming the card and versions of a `versions()` record, for reports."""
+    names = ("jax", "mujoco", "mujoco-mjx", "warp-lang")
+    return f"{v.get('device', '?')}; " + ", ".join(f"{k} {v.get(k)}" for k in names)
+
+
 def wilson(successes: float, n: float, z: float = 1.959964) -> tuple[float, float]:
     """The Wilson score interval (95% for the default z) of a binomial rate successes / n, as
     (low, high); (NaN, NaN) for n = 0."""

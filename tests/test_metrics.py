@@ -101,3 +101,10 @@ def test_seed_flags_after_dash_dash_replace_the_defaults():
     got = s.merge_flags(base, ["--total-pushes", "44000", "--buffer-size=1000", "--no-tb"])
     assert got == ["--num-envs", "1024", "--total-pushes", "44000", "--buffer-size=1000", "--no-tb"]
     assert s.merge_flags(base, []) == base
+
+
+def test_versions_line_names_card_and_versions():
+    v = {"device": "cpu", "jax": "0.10.2", "mujoco": "4.2.0", "mujoco-mjx": "4.2.0"}
+    assert metrics.versions_line(v) == (
+        "cpu; jax 0.10.2, mujoco 4.2.0, mujoco-mjx 4.2.0, warp-lang None"
+    )
