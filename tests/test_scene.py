@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import pathlib
 
 import jax
 import mujoco
@@ -481,3 +482,19 @@ def test_random_drop_mixes_on_16_slots():
     assert np.all(active.sum(-1) == 8)
     cubes = active[:, :8].sum(-1)
     assert cubes.max() >= 6 and cubes.min() <= 2
+
+
+@pytest.mark.parametrize("name", ["centre", "west_edge", "corner"])
+def test_bench_pair_layouts_are_two_long_blocks_side_by_side(name):
+    """bench/layouts/pair_*.json: two parallel long blocks 0.4 mm apart, wholly on the table
+    (validate_arrangement checks the table and the overlap), at the edge gaps RESULTS names."""
+    cfg = SceneConfig()
+    path = pathlib.Path(__file__).parent.parent / "bench" / "layouts" / f"pair_{name}.json"
+    a, b = scene.load_arrangement(path, cfg)
+    assert a["size"] == b["size"] == "long" and a["yaw"] == b["yaw"] == 0.0 and a["x"] == b["x"]
+    gap = abs(a["y"] - b["y"]) - cfg.long_size[1]
+    assert 0 < gap < 0.001
+    west = a["x"] - cfg.long_size[0] / 2 + cfg.table_size / 2  # gaps to the edges (m)
+    south = min(a["y"], b["y"]) - cfg.long_size[1] / 2 + cfg.table_size / 2
+    want = {"centre": (0.16, 0.1599), "west_edge": (0.011, 0.1599), "corner": (0.011, 0.0311)}
+    assert (west, south) == pytest.approx(want[name], abs=1e-6)
