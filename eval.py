@@ -13,11 +13,11 @@ guard`, ...) and report.md names the chooser that ran. Training-only settings (r
 lost- and strand-push rewards) are reset to the protocol's.
 
 Writes OUT/metrics.json (completion, grasp_rate, reward_per_step, action_efficiency, episodes,
-cleared_without_push, per-episode rows, failure counts), OUT/report.md (with a "Failure modes"
-table, mjx_clutter/failures.py), OUT/failures.json, OUT/failures.png, OUT/config.json and with
---pictures K, K episode strips. Bad input (a missing or corrupt checkpoint, a malformed
-arrangement, an --out that holds results) prints one line on stderr and exits with code 2,
-writing nothing.
+cleared_without_push, per-episode rows, failure counts, versions), OUT/report.md (with a
+"Failure modes" table, mjx_clutter/failures.py), OUT/failures.json, OUT/failures.png,
+OUT/config.json and with --pictures K, K episode strips. Bad input (a missing or corrupt
+checkpoint, a malformed arrangement, an --out that holds results) prints one line on stderr and
+exits with code 2, writing nothing.
 """
 
 from __future__ import annotations
@@ -267,6 +267,7 @@ def main(argv=None) -> int:
         scenario=where,
         seed=args.seed,
         seconds=res.seconds,
+        versions=ran_on,
         rows=res.rows,
     )
     if args.timing:

@@ -383,6 +383,7 @@ def test_eval_on_a_trained_checkpoint(baseline_runs, tmp_path, layout_file):
     assert (tmp_path / "eval0" / "report.md").read_text().startswith("# ")
     # The report names the versions that produced it.
     assert f"jax {jax.__version__}, mujoco " in (tmp_path / "eval0" / "report.md").read_text()
+    assert m["versions"]["jax"] == jax.__version__
     assert json.loads((tmp_path / "eval0" / "config.json").read_text())["args"]["seed"] == 1
     for f in ("metrics.json", "failures.json", "config.json"):  # strict JSON: no NaN
         json.loads((tmp_path / "eval0" / f).read_text(), parse_constant=_no_constant)
